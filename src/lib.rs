@@ -1,0 +1,15 @@
+//! pireward's core: the two vehicle models, the four reward variants, metrics, the optimal-control
+//! baseline and a deterministic DDPG learner. Pure computation: no files, clocks, processes or
+//! global random state (see ARCHITECTURE.md for the invariants).
+
+pub mod config;
+pub mod env;
+pub mod error;
+pub mod metrics;
+pub mod reward;
+
+pub use config::{Config, EnvKind};
+pub use env::{Env, State};
+pub use error::{Error, Result};
+pub use metrics::{rollout, rollout_actions, Metrics, Trajectory};
+pub use reward::{Reward, RewardKind};

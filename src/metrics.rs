@@ -1,0 +1,113 @@
+//! Trajectories and their metrics (SPEC section 5), and the rollout that produces them: a policy
+//! or a fixed action sequence run through an environment for the full horizon.
+
+use serde::{Deserialize, Serialize};
+
+use crate::env::{Env, State};
+use crate::error::{Error, Result};
+use crate::reward::{Reward, RewardKind};
+
+/// One full evaluation episode: `T + 1` states and `T` of everything else.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Trajectory {
+    pub states: Vec<State>,
+    /// Physical actions after the bounds.
+    pub actions: Vec<f64>,
+    pub rates: Vec<f64>,
+    /// The variant's base cost per step.
+    pub base_costs: Vec<f64>,
+    /// The variant's own reward per step (PI term included).
+    pub rewards: Vec<f64>,
+}
+
+/// The per-episode metrics of SPEC section 5.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Metrics {
+    /// `|err_T|`, the error of the final state.
+    pub steady_state_error: f64,
+    /// Mean `|err_t|` over the last `T/10` states, ending with `s_T`.
+    pub steady_state_error_tail: f64,
+    /// `−Σ C_base,t`.
+    pub episodic_reward: f64,
+    /// `Σ r_t` with the variant's own reward.
+    pub training_return: f64,
+    /// `max |rate|` (ACC m/s³, lane change rad/s).
+    pub rate_peak: f64,
+    /// Root mean square of the rate.
+    pub rate_rms: f64,
+}
+
+impl Trajectory {
+    pub fn metrics(&self, env: &Env) -> Metrics {
+        let n = self.states.len();
+        let tail = (env.horizon / 10).max(1).min(n);
+        let tail_sum: f64 = self.states[n - tail..].iter().map(|s| env.error(s).abs()).sum();
+        let rate_sq: f64 = self.rates.iter().map(|r| r * r).sum();
+        Metrics {
+            steady_state_error: env.error(&self.states[n - 1]).abs(),
+            steady_state_error_tail: tail_sum / tail as f64,
+            episodic_reward: -self.base_costs.iter().sum::<f64>(),
+            training_return: self.rewards.iter().sum(),
+            rate_peak: self.rates.iter().fold(0.0, |m, r| m.max(r.abs())),
+            rate_rms: if self.rates.is_empty() { 0.0 } else { (rate_sq / self.rates.len() as f64).sqrt() },
+        }
+    }
+}
+
+/// Run `policy` (observation → physical action, clipped to the bounds) for the full horizon from
+/// the configured initial state. Evaluation episodes never stop early.
+pub fn rollout(env: &Env, kind: RewardKind, reward: &mut Reward, mut policy: impl FnMut(&[f64]) -> f64) -> Trajectory {
+    debug_assert_eq!(reward.kind, kind);
+    reward.reset();
+    let t_len = env.horizon;
+    let mut traj = Trajectory {
+        states: Vec::with_capacity(t_len + 1),
+        actions: Vec::with_capacity(t_len),
+        rates: Vec::with_capacity(t_len),
+        base_costs: Vec::with_capacity(t_len),
+        rewards: Vec::with_capacity(t_len),
+    };
+    let mut s = env.initial_state;
+    let mut obs = vec![0.0; env.dim()];
+    traj.states.push(s);
+    for t in 0..t_len {
+        env.observe(&s, &mut obs);
+        let u = policy(&obs).clamp(env.u_min, env.u_max);
+        let rate = env.rate(&s, u);
+        let r = reward.step(t, env.error(&s), env.stage_cost(env.error(&s), u, rate));
+        s = env.step(&s, u);
+        traj.states.push(s);
+        traj.actions.push(u);
+        traj.rates.push(rate);
+        traj.base_costs.push(r.base_cost);
+        traj.rewards.push(r.reward);
+    }
+    traj
+}
+
+/// Replay a fixed sequence of physical actions; it must have exactly `T` finite entries within
+/// the bounds (an index `i` is reported as line `i + 1`).
+pub fn rollout_actions(env: &Env, reward: &mut Reward, actions: &[f64]) -> Result<Trajectory> {
+    if actions.len() != env.horizon {
+        return Err(Error::Actions {
+            index: actions.len(),
+            line: actions.len() + 1,
+            message: format!("expected exactly {} actions (the horizon), got {}", env.horizon, actions.len()),
+        });
+    }
+    for (i, &u) in actions.iter().enumerate() {
+        if !u.is_finite() || u < env.u_min || u > env.u_max {
+            return Err(Error::Actions {
+                index: i,
+                line: i + 1,
+                message: format!("{u} is outside the action bounds [{}, {}]", env.u_min, env.u_max),
+            });
+        }
+    }
+    let mut t = 0;
+    Ok(rollout(env, reward.kind, reward, |_| {
+        let u = actions[t];
+        t += 1;
+        u
+    }))
+}

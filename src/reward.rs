@@ -1,0 +1,135 @@
+//! The four reward variants (SPEC section 4). A [`Reward`] owns its per-episode state (the
+//! integral accumulator `c_I`), is reset at every episode start, and turns one transition's
+//! stage costs into the learner's reward and the episode's base cost.
+
+use serde::{Deserialize, Serialize};
+
+use crate::config::Config;
+use crate::env::StageCost;
+
+/// Which reward the learner sees.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Hash, PartialOrd, Ord)]
+#[serde(rename_all = "lowercase")]
+pub enum RewardKind {
+    /// Quadratic cost `C_qua`.
+    Qua,
+    /// Absolute-value cost `C_abs`.
+    Abs,
+    /// `C_qua` plus the thresholded integral term.
+    Pi1,
+    /// `C_qua` plus the sigmoid-weighted integral term.
+    Pi2,
+}
+
+impl RewardKind {
+    pub const ALL: [RewardKind; 4] = [RewardKind::Qua, RewardKind::Pi1, RewardKind::Pi2, RewardKind::Abs];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            RewardKind::Qua => "qua",
+            RewardKind::Abs => "abs",
+            RewardKind::Pi1 => "pi1",
+            RewardKind::Pi2 => "pi2",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<RewardKind> {
+        RewardKind::ALL.into_iter().find(|k| k.name() == s)
+    }
+
+    /// The cost an episode of this variant is scored with: `C_abs` for `abs`, else `C_qua`.
+    pub fn base_cost(self, c: StageCost) -> f64 {
+        match self {
+            RewardKind::Abs => c.abs,
+            _ => c.qua,
+        }
+    }
+}
+
+/// A reward variant with its parameters and per-episode accumulator.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Reward {
+    pub kind: RewardKind,
+    /// `(c_nmax, ω4)` of the active PI term (unused for qua/abs).
+    c_nmax: f64,
+    omega4: f64,
+    t_threshold: usize,
+    /// `T/2 + ln a`, the sigmoid's centre for PI2.
+    pi2_centre: f64,
+    /// The integral accumulator `c_I`, reset per episode.
+    c_integral: f64,
+}
+
+/// What one transition contributes.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct StepReward {
+    /// The learner's reward `−C_t` of the variant (PI term included).
+    pub reward: f64,
+    /// The variant's base cost `C_base,t` (positive).
+    pub base_cost: f64,
+}
+
+/// PI2's weight `κ(k) = 1/(1 + a·exp(T/2 − k)) = σ(k − T/2 − ln a)`, in the overflow-safe form.
+pub fn pi2_kappa(k: usize, horizon: usize, a: f64) -> f64 {
+    sigmoid(k as f64 - (horizon as f64 / 2.0 + libm::log(a)))
+}
+
+/// `σ(z) = 1/(1 + exp(−z))`, never overflowing.
+fn sigmoid(z: f64) -> f64 {
+    if z >= 0.0 {
+        1.0 / (1.0 + libm::exp(-z))
+    } else {
+        let ez = libm::exp(z);
+        ez / (1.0 + ez)
+    }
+}
+
+impl Reward {
+    pub fn new(kind: RewardKind, cfg: &Config) -> Reward {
+        let (c_nmax, omega4) = match kind {
+            RewardKind::Pi1 => (cfg.pi1.c_nmax, cfg.pi1.omega4),
+            RewardKind::Pi2 => (cfg.pi2.c_nmax, cfg.pi2.omega4),
+            _ => (1.0, 0.0),
+        };
+        Reward {
+            kind,
+            c_nmax,
+            omega4,
+            t_threshold: cfg.pi1.t_threshold,
+            pi2_centre: cfg.model.horizon as f64 / 2.0 + libm::log(cfg.pi2.a),
+            c_integral: 0.0,
+        }
+    }
+
+    /// Start a new episode: the accumulator returns to 0.
+    pub fn reset(&mut self) {
+        self.c_integral = 0.0;
+    }
+
+    /// The current accumulator `c_I`.
+    pub fn integral(&self) -> f64 {
+        self.c_integral
+    }
+
+    /// The reward of transition `t` whose pre-step error is `err`.
+    pub fn step(&mut self, t: usize, err: f64, cost: StageCost) -> StepReward {
+        let base_cost = self.kind.base_cost(cost);
+        let total = match self.kind {
+            RewardKind::Qua | RewardKind::Abs => base_cost,
+            RewardKind::Pi1 => {
+                if t >= self.t_threshold {
+                    self.c_integral += err.abs();
+                }
+                let z = self.c_integral / self.c_nmax;
+                cost.qua + self.omega4 * (z * z)
+            }
+            RewardKind::Pi2 => {
+                let kappa = sigmoid(t as f64 - self.pi2_centre);
+                self.c_integral += kappa * err.abs();
+                let z = self.c_integral / self.c_nmax;
+                cost.qua + self.omega4 * (z * z)
+            }
+        };
+        StepReward { reward: -total, base_cost }
+    }
+}
