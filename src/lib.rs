@@ -2,11 +2,17 @@
 //! baseline and a deterministic DDPG learner. Pure computation: no files, clocks, processes or
 //! global random state (see ARCHITECTURE.md for the invariants).
 
+pub mod adam;
 pub mod config;
+pub mod ddpg;
 pub mod env;
 pub mod error;
 pub mod metrics;
+pub mod nn;
+pub mod replay;
 pub mod reward;
+pub mod rng;
+pub mod train;
 
 pub use config::{Config, EnvKind};
 pub use env::{Env, State};

@@ -106,6 +106,11 @@ impl Reward {
         self.c_integral = 0.0;
     }
 
+    /// Restore the accumulator (from an environment snapshot).
+    pub fn set_integral(&mut self, c_integral: f64) {
+        self.c_integral = c_integral;
+    }
+
     /// The current accumulator `c_I`.
     pub fn integral(&self) -> f64 {
         self.c_integral

@@ -1,11 +1,17 @@
 //! The `pireward` command: a thin layer that parses flags, resolves the configuration and hands
 //! it to the core or to the harness modules that do I/O.
 
+mod bench;
+mod checkpoint;
 mod config;
+mod train_cmd;
 
 use std::process::ExitCode;
 
-use clap::{Parser, Subcommand, ValueEnum};
+use std::path::PathBuf;
+
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use pireward::RewardKind;
 
 /// Steady-state error compensation for DDPG with quadratic rewards: rerun the paper, score
 /// trajectories, train across processes, and check that nothing drifted.
@@ -33,8 +39,96 @@ impl From<EnvArg> for pireward::EnvKind {
     }
 }
 
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum RewardArg {
+    /// Quadratic cost.
+    Qua,
+    /// Absolute-value cost.
+    Abs,
+    /// Quadratic cost plus the thresholded integral term (PI1).
+    Pi1,
+    /// Quadratic cost plus the sigmoid-weighted integral term (PI2).
+    Pi2,
+}
+
+impl From<RewardArg> for RewardKind {
+    fn from(r: RewardArg) -> Self {
+        match r {
+            RewardArg::Qua => RewardKind::Qua,
+            RewardArg::Abs => RewardKind::Abs,
+            RewardArg::Pi1 => RewardKind::Pi1,
+            RewardArg::Pi2 => RewardKind::Pi2,
+        }
+    }
+}
+
+/// Flags that select and adjust a configuration.
+#[derive(Args, Debug, Clone)]
+pub struct ConfigArgs {
+    /// Which model.
+    #[arg(long, value_enum)]
+    env: EnvArg,
+    /// A TOML configuration replacing the built-in default (see `pireward config --env E`).
+    #[arg(long, value_name = "FILE")]
+    config: Option<PathBuf>,
+    /// Override one configuration value, e.g. `--set ddpg.actor_lr=3e-4` (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    set: Vec<String>,
+}
+
+impl ConfigArgs {
+    fn load(&self) -> anyhow::Result<pireward::Config> {
+        config::load(self.env.into(), self.config.as_deref(), &self.set)
+    }
+}
+
 #[derive(Subcommand, Debug)]
 enum Command {
+    /// Train one DDPG run into a run directory (config.toml, summary.json, curve.csv,
+    /// trajectory.csv, checkpoint.bin). Ctrl-C finishes the round, checkpoints and exits 130.
+    Train {
+        #[command(flatten)]
+        config: ConfigArgs,
+        /// Reward variant the learner sees.
+        #[arg(long, value_enum)]
+        reward: RewardArg,
+        /// Run seed: every random stream of the run derives from it.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Episode budget (replaces train.episodes); with --resume, the total to reach.
+        #[arg(long)]
+        episodes: Option<u64>,
+        /// Environment instances stepped in lockstep (replaces train.n_envs).
+        #[arg(long)]
+        envs: Option<usize>,
+        /// Run directory.
+        #[arg(long, value_name = "DIR")]
+        out: PathBuf,
+        /// Continue the run in DIR from its checkpoint.
+        #[arg(long)]
+        resume: bool,
+    },
+    /// Re-run the deterministic evaluation of a run directory's checkpoint and print its metrics.
+    Eval {
+        /// Run directory written by `pireward train`.
+        #[arg(long, value_name = "DIR")]
+        run: PathBuf,
+        /// Evaluate the best policy seen instead of the final one.
+        #[arg(long)]
+        best: bool,
+        /// Print one JSON object instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Measure learner updates/s, GFLOP/s, environment steps/s and the policy forward pass.
+    Bench {
+        /// Print one JSON object.
+        #[arg(long)]
+        json: bool,
+        /// Repetitions per measurement (the median is reported).
+        #[arg(long, default_value_t = 7)]
+        reps: usize,
+    },
     /// Print the built-in default configuration of a model (a starting point for --config).
     Config {
         /// Which model.
@@ -49,6 +143,36 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             print!("{}", config::default_text(env.into()));
             Ok(())
         }
+        Command::Train { config, reward, seed, episodes, envs, out, resume } => {
+            let mut cfg = config.load()?;
+            if let Some(e) = episodes {
+                cfg.train.episodes = e;
+            }
+            if let Some(n) = envs {
+                cfg.train.n_envs = n;
+            }
+            cfg.validate().map_err(|e| anyhow::anyhow!("command line: {e}"))?;
+            let spec = train_cmd::RunSpec { cfg, kind: reward.into(), seed, out };
+            train_cmd::install_sigint_handler();
+            let s = train_cmd::run(&spec, resume, train_cmd::Progress::Auto, &mut train_cmd::local_stepper)?;
+            println!(
+                "{} {} seed {}: {} episodes, {} updates in {:.1} s; final reward {:.4}, steady-state error {:.3e}, rate peak {:.3}; best {}",
+                s.env,
+                s.reward,
+                s.seed,
+                s.episodes,
+                s.updates,
+                s.wall_seconds,
+                s.episodic_reward,
+                s.steady_state_error,
+                s.rate_peak,
+                s.best.map(|b| format!("reward {:.4} sse {:.3e}", b.episodic_reward, b.steady_state_error)).unwrap_or_else(|| "none".into())
+            );
+            println!("params_digest {}\ncurve_digest  {}", s.params_digest, s.curve_digest);
+            Ok(())
+        }
+        Command::Eval { run, best, json } => train_cmd::eval_command(&run, best, json),
+        Command::Bench { json, reps } => bench::run(json, reps),
     }
 }
 
@@ -58,7 +182,11 @@ fn main() -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e:#}");
-            ExitCode::from(1)
+            if e.downcast_ref::<train_cmd::Interrupted>().is_some() {
+                ExitCode::from(130)
+            } else {
+                ExitCode::from(1)
+            }
         }
     }
 }

@@ -1,0 +1,154 @@
+//! `pireward bench`: the learner's gradient updates per second (batch 128, hidden [64, 64], ACC),
+//! its FLOP count and GFLOP/s, environment steps per second for both models, and the policy's
+//! single-observation forward pass. Each figure is the median of several repetitions after a
+//! warm-up, so a noisy shared machine moves it less.
+
+use std::time::Instant;
+
+use anyhow::Result;
+use pireward::ddpg::Learner;
+use pireward::nn::{Mlp, OutputActivation};
+use pireward::rng::Stream;
+use pireward::{Env, EnvKind};
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.partial_cmp(b).expect("timings are finite"));
+    v[v.len() / 2]
+}
+
+/// Multiply-adds of one dense pass over `sizes`, counting 2 FLOP each, for `batch` samples;
+/// `skip_first` leaves out layer 0 (an input gradient that is not needed).
+fn pass_flops(sizes: &[usize], batch: usize, skip_first: bool) -> f64 {
+    sizes.windows(2).enumerate().filter(|(l, _)| !(skip_first && *l == 0)).map(|(_, p)| 2.0 * (p[0] * p[1] * batch) as f64).sum()
+}
+
+/// FLOP of one DDPG update as `Learner::update` performs it.
+pub fn flops_per_update(obs_dim: usize, hidden: &[usize], batch: usize) -> f64 {
+    let mut actor = vec![obs_dim];
+    actor.extend(hidden);
+    actor.push(1);
+    let mut critic = vec![obs_dim + 1];
+    critic.extend(hidden);
+    critic.push(1);
+    let fwd = |s: &[usize]| pass_flops(s, batch, false);
+    // Target: actor' and critic' forward. Critic step: forward, parameter gradient, input
+    // gradients of layers above the first. Actor step: actor forward, critic forward, critic input
+    // gradients through every layer, actor parameter gradient and input gradients above layer 0.
+    fwd(&actor)
+        + fwd(&critic)
+        + fwd(&critic)
+        + pass_flops(&critic, batch, false)
+        + pass_flops(&critic, batch, true)
+        + fwd(&actor)
+        + fwd(&critic)
+        + pass_flops(&critic, batch, false)
+        + pass_flops(&actor, batch, false)
+        + pass_flops(&actor, batch, true)
+}
+
+/// This thread's CPU time [s]: unlike wall time it does not count time other processes took
+/// the core away, so it moves less on a loaded shared machine.
+fn thread_cpu_seconds() -> f64 {
+    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: clock_gettime writes one timespec into the pointer we pass.
+    unsafe {
+        libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts);
+    }
+    ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9
+}
+
+/// Median rate (items per wall second) and median rate per CPU second over `reps` runs of `f`.
+fn time_reps(reps: usize, mut f: impl FnMut() -> u64) -> (f64, f64) {
+    f(); // warm-up
+    let mut wall = Vec::new();
+    let mut cpu = Vec::new();
+    for _ in 0..reps {
+        let (t, c) = (Instant::now(), thread_cpu_seconds());
+        let n = f();
+        wall.push(n as f64 / t.elapsed().as_secs_f64());
+        cpu.push(n as f64 / (thread_cpu_seconds() - c));
+    }
+    (median(wall), median(cpu))
+}
+
+pub fn run(json: bool, reps: usize) -> Result<()> {
+    let reps = reps.max(1);
+    let cfg = crate::config::load(EnvKind::Acc, None, &[])?;
+    let mut ddpg = cfg.ddpg.clone();
+    ddpg.batch_size = 128;
+    ddpg.hidden = vec![64, 64];
+    let mut learner = Learner::new(&ddpg, 3, 0);
+    let mut rng = Stream::new(0, 99);
+    for _ in 0..10_000 {
+        let o: Vec<f64> = (0..3).map(|_| rng.uniform_in(-1.0, 1.0)).collect();
+        let n: Vec<f64> = (0..3).map(|_| rng.uniform_in(-1.0, 1.0)).collect();
+        learner.replay.push(&o, rng.uniform_in(-1.0, 1.0), -rng.uniform(), &n, false);
+    }
+    let n_updates = 500u64;
+    let (updates_per_second, updates_per_cpu_second) = time_reps(reps, || {
+        for _ in 0..n_updates {
+            learner.update(1e-4, 1e-4, 0).expect("finite on random data");
+        }
+        n_updates
+    });
+    let flops = flops_per_update(3, &ddpg.hidden, 128);
+    let gflops = updates_per_second * flops / 1e9;
+
+    let env_rate = |kind: EnvKind| -> Result<f64> {
+        let cfg = crate::config::load(kind, None, &[])?;
+        let env = Env::from_config(&cfg)?;
+        let u = 0.3 * env.u_max;
+        let steps = 200_000u64;
+        Ok(time_reps(reps, || {
+            let mut s = env.initial_state;
+            for i in 0..steps {
+                s = env.step(&s, if i % 2 == 0 { u } else { -u });
+                if i % 1000 == 999 {
+                    s = env.initial_state;
+                }
+            }
+            std::hint::black_box(s);
+            steps
+        })
+        .0)
+    };
+    let acc_steps = env_rate(EnvKind::Acc)?;
+    let lane_steps = env_rate(EnvKind::Lane)?;
+
+    let actor = Mlp::new(vec![3, 64, 64, 1], OutputActivation::Tanh, &mut Stream::new(0, 1));
+    let calls = 20_000u64;
+    let (forward_per_second, _) = time_reps(reps, || {
+        let mut acc = 0.0;
+        for i in 0..calls {
+            acc += actor.forward_one(&[i as f64 * 1e-4, 0.5, -0.2]);
+        }
+        std::hint::black_box(acc);
+        calls
+    });
+
+    if json {
+        let v = serde_json::json!({
+            "updates_per_second": updates_per_second,
+            "updates_per_cpu_second": updates_per_cpu_second,
+            "flops_per_update": flops,
+            "gflops": gflops,
+            "env_steps_per_second_acc": acc_steps,
+            "env_steps_per_second_lane": lane_steps,
+            "policy_forward_per_second": forward_per_second,
+            "policy_forward_microseconds": 1e6 / forward_per_second,
+            "reps": reps,
+            "batch_size": 128,
+            "hidden": [64, 64],
+        });
+        println!("{v}");
+    } else {
+        println!("pireward bench (median of {reps} repetitions, one thread)");
+        println!(
+            "  learner updates/s (ACC, batch 128, hidden [64, 64]): {updates_per_second:.0} per wall second, {updates_per_cpu_second:.0} per CPU second"
+        );
+        println!("  FLOP per update: {flops:.3e}  ->  {gflops:.2} GFLOP/s");
+        println!("  env steps/s: ACC {acc_steps:.3e}, lane change {lane_steps:.3e}");
+        println!("  policy forward (1 observation): {:.2} us", 1e6 / forward_per_second);
+    }
+    Ok(())
+}

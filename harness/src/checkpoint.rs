@@ -1,0 +1,94 @@
+//! Binary checkpoints: a fixed header (magic, format version, config hash, payload length,
+//! payload SHA-256) followed by the postcard encoding of the core's `Trainer`. Written atomically
+//! (temporary file, fsync, rename); a damaged, foreign or other-version file is refused whole.
+
+use std::fs::{self, File};
+use std::io::Write;
+use std::path::Path;
+
+use anyhow::{anyhow, bail, Context, Result};
+use pireward::train::Trainer;
+use sha2::{Digest, Sha256};
+
+/// The first eight bytes of every pireward checkpoint.
+pub const MAGIC: &[u8; 8] = b"PIRWCKPT";
+/// Bump whenever the payload layout changes; older files are then refused with a clear message.
+pub const FORMAT_VERSION: u32 = 1;
+const HEADER_LEN: usize = 8 + 4 + 32 + 8 + 32;
+
+/// Encode `trainer` behind the header.
+pub fn encode(trainer: &Trainer, config_hash: &[u8; 32]) -> Result<Vec<u8>> {
+    let payload = postcard::to_stdvec(trainer).context("cannot encode the checkpoint")?;
+    let mut out = Vec::with_capacity(HEADER_LEN + payload.len());
+    out.extend_from_slice(MAGIC);
+    out.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
+    out.extend_from_slice(config_hash);
+    out.extend_from_slice(&(payload.len() as u64).to_le_bytes());
+    out.extend_from_slice(&Sha256::digest(&payload));
+    out.extend_from_slice(&payload);
+    Ok(out)
+}
+
+/// Decode a checkpoint, checking every header field; `expected_hash` is the resolved config's.
+pub fn decode(bytes: &[u8], expected_hash: &[u8; 32], origin: &Path) -> Result<Trainer> {
+    decode_inner(bytes, Some(expected_hash), origin)
+}
+
+/// Decode checking magic, version, length and checksum, but not the config hash.
+pub fn decode_unchecked(bytes: &[u8], origin: &Path) -> Result<Trainer> {
+    decode_inner(bytes, None, origin)
+}
+
+fn decode_inner(bytes: &[u8], expected_hash: Option<&[u8; 32]>, origin: &Path) -> Result<Trainer> {
+    let o = origin.display();
+    if bytes.len() < HEADER_LEN {
+        bail!("checkpoint {o}: truncated ({} bytes, the header alone is {HEADER_LEN})", bytes.len());
+    }
+    if &bytes[..8] != MAGIC {
+        bail!("checkpoint {o}: not a pireward checkpoint (wrong magic number)");
+    }
+    let version = u32::from_le_bytes(bytes[8..12].try_into().expect("4 bytes"));
+    if version != FORMAT_VERSION {
+        bail!("checkpoint {o}: format version {version}, this build reads version {FORMAT_VERSION}");
+    }
+    let hash: [u8; 32] = bytes[12..44].try_into().expect("32 bytes");
+    let len = u64::from_le_bytes(bytes[44..52].try_into().expect("8 bytes")) as usize;
+    let checksum = &bytes[52..84];
+    let payload = &bytes[HEADER_LEN..];
+    if payload.len() != len {
+        bail!("checkpoint {o}: truncated or padded (payload is {} bytes, the header says {len})", payload.len());
+    }
+    if Sha256::digest(payload).as_slice() != checksum {
+        bail!("checkpoint {o}: checksum mismatch (the file is corrupted)");
+    }
+    if let Some(expected_hash) = expected_hash.filter(|h| **h != hash) {
+        bail!(
+            "checkpoint {o}: it was written with a different configuration (config hash {} , now {}); \
+             only train.episodes may change on --resume",
+            hex(&hash),
+            hex(expected_hash)
+        );
+    }
+    postcard::from_bytes(payload).map_err(|e| anyhow!("checkpoint {o}: cannot decode the payload: {e}"))
+}
+
+/// Write `bytes` to `path` atomically: a temporary file beside it, fsync, rename, fsync the dir.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let tmp = path.with_extension("tmp");
+    {
+        let mut f = File::create(&tmp).with_context(|| format!("cannot create {}", tmp.display()))?;
+        f.write_all(bytes).with_context(|| format!("cannot write {}", tmp.display()))?;
+        f.sync_all().with_context(|| format!("cannot fsync {}", tmp.display()))?;
+    }
+    fs::rename(&tmp, path).with_context(|| format!("cannot rename {} to {}", tmp.display(), path.display()))?;
+    if let Some(dir) = path.parent() {
+        if let Ok(d) = File::open(dir) {
+            let _ = d.sync_all();
+        }
+    }
+    Ok(())
+}
+
+pub fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}

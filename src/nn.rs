@@ -1,0 +1,330 @@
+//! A dense multi-layer perceptron on nalgebra storage with owned numeric kernels.
+//!
+//! All parameters of a network live in one `DVector<f64>` (layer by layer: the weight matrix
+//! `out × in` in column-major order, then the bias), so that the optimiser, Polyak averaging,
+//! digests, checkpoints and shared-memory transfer all see one flat slice. Activations are
+//! `features × batch` column-major: one sample is one contiguous column.
+//!
+//! Every product goes through the three kernels below. Each output element is a sum in one fixed
+//! order (bias first, then the input index ascending, or the batch index ascending for weight
+//! gradients); the inner loops run over *output* elements, which the compiler may vectorise at
+//! any width without changing a bit. No `mul_add`, no runtime CPU-feature dispatch (SPEC §9).
+
+use nalgebra::{DMatrix, DMatrixView, DVector};
+use serde::{Deserialize, Serialize};
+
+use crate::rng::Stream;
+
+/// The output layer's activation.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum OutputActivation {
+    /// `tanh`, for the actor (outputs in [-1, 1]).
+    Tanh,
+    /// None, for the critic.
+    Identity,
+}
+
+/// Layer sizes, activation and the flat parameter vector.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Mlp {
+    /// `[n_in, hidden..., n_out]`.
+    pub sizes: Vec<usize>,
+    pub output: OutputActivation,
+    pub params: DVector<f64>,
+}
+
+/// The forward pass's record: the input and every layer's post-activation output.
+#[derive(Clone, Debug)]
+pub struct Tape {
+    pub batch: usize,
+    /// `acts[0]` is the input, `acts[l + 1]` the output of layer `l`; each `features × batch`.
+    pub acts: Vec<Vec<f64>>,
+}
+
+impl Tape {
+    /// The network output, `n_out × batch` column-major.
+    pub fn output(&self) -> &[f64] {
+        self.acts.last().expect("a tape has at least the input")
+    }
+}
+
+/// Output elements per tile (two AVX-512 registers of f64, four AVX2 registers).
+const TILE_OUT: usize = 16;
+/// Samples (or input rows) per tile: each loaded weight vector is used this many times.
+const TILE_ROWS: usize = 4;
+/// Samples computed together where the output is narrower than a tile (the critic's last layer).
+const TILE_SAMPLES: usize = 8;
+
+/// The one product kernel: `y[:, s] = init + Σ_k x[k, s]·m[:, k]` for each sample `s`, with
+/// `m` an `n_out × n_in` column-major matrix and `init` the bias (or zero). Each output element
+/// is `init` plus the terms in ascending `k`; tiles only decide which elements are computed
+/// together, never the order of one element's sum.
+fn product_kernel(m: &[f64], init: Option<&[f64]>, x: &[f64], y: &mut [f64], n_in: usize, n_out: usize, batch: usize) {
+    assert_eq!(m.len(), n_in * n_out);
+    assert_eq!(x.len(), n_in * batch);
+    assert_eq!(y.len(), n_out * batch);
+    let full_j = n_out - n_out % TILE_OUT;
+    let mut s0 = 0;
+    while s0 + TILE_ROWS <= batch && full_j > 0 {
+        let xr: [&[f64]; TILE_ROWS] = std::array::from_fn(|r| &x[(s0 + r) * n_in..(s0 + r + 1) * n_in]);
+        for j0 in (0..full_j).step_by(TILE_OUT) {
+            let mut acc = [[0.0f64; TILE_OUT]; TILE_ROWS];
+            if let Some(b) = init {
+                for row in acc.iter_mut() {
+                    row.copy_from_slice(&b[j0..j0 + TILE_OUT]);
+                }
+            }
+            for (k, col) in m.chunks_exact(n_out).enumerate() {
+                let w: &[f64; TILE_OUT] = col[j0..j0 + TILE_OUT].try_into().expect("tile");
+                for (row, xs) in acc.iter_mut().zip(&xr) {
+                    let xv = xs[k];
+                    for (a, &wv) in row.iter_mut().zip(w) {
+                        *a += xv * wv;
+                    }
+                }
+            }
+            for (r, row) in acc.iter().enumerate() {
+                y[(s0 + r) * n_out + j0..(s0 + r) * n_out + j0 + TILE_OUT].copy_from_slice(row);
+            }
+        }
+        s0 += TILE_ROWS;
+    }
+    // What the tiles left: the last samples (all outputs) and, for the others, the outputs past
+    // the last full tile. Several samples at a time keep independent sums in flight.
+    let rest_from = |s: usize| if s < s0 { full_j } else { 0 };
+    let mut s = 0;
+    while s < batch {
+        let ns = TILE_SAMPLES.min(batch - s);
+        let j_start = rest_from(s);
+        // The block must not straddle s0, where the first output to compute changes.
+        let ns = if s < s0 { ns.min(s0 - s) } else { ns };
+        for j in j_start..n_out {
+            if ns == TILE_SAMPLES {
+                // A fixed-size block, so the sums stay in registers.
+                let mut acc = [init.map_or(0.0, |b| b[j]); TILE_SAMPLES];
+                let xb = &x[s * n_in..(s + TILE_SAMPLES) * n_in];
+                for (k, col) in m.chunks_exact(n_out).enumerate() {
+                    let wv = col[j];
+                    for (r, a) in acc.iter_mut().enumerate() {
+                        *a += xb[r * n_in + k] * wv;
+                    }
+                }
+                for (r, a) in acc.iter().enumerate() {
+                    y[(s + r) * n_out + j] = *a;
+                }
+            } else {
+                for r in 0..ns {
+                    let xs = &x[(s + r) * n_in..(s + r + 1) * n_in];
+                    let mut a = init.map_or(0.0, |b| b[j]);
+                    for (k, col) in m.chunks_exact(n_out).enumerate() {
+                        a += xs[k] * col[j];
+                    }
+                    y[(s + r) * n_out + j] = a;
+                }
+            }
+        }
+        s += ns;
+    }
+}
+
+/// `y[:, s] = b + Σ_k x[k, s]·W[:, k]` for each sample `s`, the sum in ascending `k`.
+pub fn dense_forward(w: &[f64], b: &[f64], x: &[f64], y: &mut [f64], n_in: usize, n_out: usize, batch: usize) {
+    product_kernel(w, Some(b), x, y, n_in, n_out, batch);
+}
+
+/// Weight and bias gradients: `dW[j, k] += Σ_s x[k, s]·dy[j, s]`, `db += Σ_s dy[:, s]`, each
+/// sum starting from what `dw`/`db` hold and adding the samples in ascending `s`.
+pub fn dense_backward_params(
+    x: &[f64],
+    dy: &[f64],
+    dw: &mut [f64],
+    db: &mut [f64],
+    n_in: usize,
+    n_out: usize,
+    batch: usize,
+) {
+    let mut k0 = 0;
+    while k0 < n_in {
+        let nk = TILE_ROWS.min(n_in - k0);
+        let mut j0 = 0;
+        while j0 < n_out {
+            let nj = TILE_OUT.min(n_out - j0);
+            if nk == TILE_ROWS && nj == TILE_OUT {
+                let mut acc = [[0.0f64; TILE_OUT]; TILE_ROWS];
+                for (r, row) in acc.iter_mut().enumerate() {
+                    row.copy_from_slice(&dw[(k0 + r) * n_out + j0..(k0 + r) * n_out + j0 + TILE_OUT]);
+                }
+                for s in 0..batch {
+                    let d: &[f64; TILE_OUT] = dy[s * n_out + j0..s * n_out + j0 + TILE_OUT].try_into().expect("tile");
+                    for (r, row) in acc.iter_mut().enumerate() {
+                        let xv = x[s * n_in + k0 + r];
+                        for (a, &dv) in row.iter_mut().zip(d) {
+                            *a += xv * dv;
+                        }
+                    }
+                }
+                for (r, row) in acc.iter().enumerate() {
+                    dw[(k0 + r) * n_out + j0..(k0 + r) * n_out + j0 + TILE_OUT].copy_from_slice(row);
+                }
+            } else {
+                for k in k0..k0 + nk {
+                    for j in j0..j0 + nj {
+                        let mut a = dw[k * n_out + j];
+                        for s in 0..batch {
+                            a += x[s * n_in + k] * dy[s * n_out + j];
+                        }
+                        dw[k * n_out + j] = a;
+                    }
+                }
+            }
+            j0 += nj;
+        }
+        k0 += nk;
+    }
+    for s in 0..batch {
+        for (g, &d) in db.iter_mut().zip(&dy[s * n_out..(s + 1) * n_out]) {
+            *g += d;
+        }
+    }
+}
+
+/// Input gradient `dx[:, s] = Σ_j dy[j, s]·Wᵀ[:, j]`, the sum in ascending `j`; `wt` is `W`
+/// transposed (`in × out` column-major, i.e. row `j` of `W` contiguous).
+pub fn dense_backward_input(wt: &[f64], dy: &[f64], dx: &mut [f64], n_in: usize, n_out: usize, batch: usize) {
+    product_kernel(wt, None, dy, dx, n_out, n_in, batch);
+}
+
+impl Mlp {
+    /// Number of parameters of a network with these sizes.
+    pub fn param_count(sizes: &[usize]) -> usize {
+        sizes.windows(2).map(|p| p[0] * p[1] + p[1]).sum()
+    }
+
+    /// A network initialised from its own stream: hidden layers `U(±1/√fan_in)` (weights and
+    /// biases), the output layer `U(±3e-3)` as in Lillicrap et al. (2016).
+    pub fn new(sizes: Vec<usize>, output: OutputActivation, rng: &mut Stream) -> Mlp {
+        assert!(sizes.len() >= 2, "an MLP needs an input and an output size");
+        let mut params = Vec::with_capacity(Mlp::param_count(&sizes));
+        let n_layers = sizes.len() - 1;
+        for l in 0..n_layers {
+            let (n_in, n_out) = (sizes[l], sizes[l + 1]);
+            let bound = if l + 1 == n_layers { 3e-3 } else { 1.0 / libm::sqrt(n_in as f64) };
+            for _ in 0..(n_in * n_out + n_out) {
+                params.push(rng.uniform_in(-bound, bound));
+            }
+        }
+        Mlp { sizes, output, params: DVector::from_vec(params) }
+    }
+
+    pub fn n_in(&self) -> usize {
+        self.sizes[0]
+    }
+
+    pub fn n_out(&self) -> usize {
+        *self.sizes.last().expect("non-empty")
+    }
+
+    /// Offset of layer `l`'s weights in `params`.
+    fn offset(&self, l: usize) -> usize {
+        self.sizes[..l + 1].windows(2).map(|p| p[0] * p[1] + p[1]).sum()
+    }
+
+    /// Layer `l`'s weight matrix `out × in` as a nalgebra view.
+    pub fn weights(&self, l: usize) -> DMatrixView<'_, f64> {
+        let (n_in, n_out) = (self.sizes[l], self.sizes[l + 1]);
+        let o = self.offset(l);
+        DMatrixView::from_slice(&self.params.as_slice()[o..o + n_in * n_out], n_out, n_in)
+    }
+
+    /// Forward a batch (`n_in × batch` column-major) and keep the tape for backward.
+    pub fn forward(&self, x: &[f64], batch: usize) -> Tape {
+        let p = self.params.as_slice();
+        let n_layers = self.sizes.len() - 1;
+        let mut acts = Vec::with_capacity(n_layers + 1);
+        acts.push(x.to_vec());
+        let mut off = 0;
+        for l in 0..n_layers {
+            let (n_in, n_out) = (self.sizes[l], self.sizes[l + 1]);
+            let w = &p[off..off + n_in * n_out];
+            let b = &p[off + n_in * n_out..off + n_in * n_out + n_out];
+            off += n_in * n_out + n_out;
+            let mut y = vec![0.0; n_out * batch];
+            dense_forward(w, b, &acts[l], &mut y, n_in, n_out, batch);
+            if l + 1 < n_layers {
+                for v in &mut y {
+                    *v = v.max(0.0);
+                }
+            } else if self.output == OutputActivation::Tanh {
+                for v in &mut y {
+                    *v = libm::tanh(*v);
+                }
+            }
+            acts.push(y);
+        }
+        Tape { batch, acts }
+    }
+
+    /// Forward one observation and return the first output.
+    pub fn forward_one(&self, x: &[f64]) -> f64 {
+        self.forward(x, 1).output()[0]
+    }
+
+    /// Backpropagate `d_out` (gradient of the loss w.r.t. the network output, `n_out × batch`)
+    /// through the tape: adds the parameter gradient to `grad` (if given) and, if asked, returns
+    /// the input gradient (`n_in × batch`).
+    pub fn backward(&self, tape: &Tape, d_out: &[f64], mut grad: Option<&mut [f64]>, want_input_grad: bool) -> Option<Vec<f64>> {
+        let p = self.params.as_slice();
+        let n_layers = self.sizes.len() - 1;
+        let batch = tape.batch;
+        let mut dy = d_out.to_vec();
+        if self.output == OutputActivation::Tanh {
+            for (d, &y) in dy.iter_mut().zip(tape.output()) {
+                *d *= 1.0 - y * y;
+            }
+        }
+        let mut wt = Vec::new();
+        for l in (0..n_layers).rev() {
+            let (n_in, n_out) = (self.sizes[l], self.sizes[l + 1]);
+            let off = self.offset(l);
+            if let Some(g) = grad.as_deref_mut() {
+                let (gw, gb) = g[off..off + n_in * n_out + n_out].split_at_mut(n_in * n_out);
+                dense_backward_params(&tape.acts[l], &dy, gw, gb, n_in, n_out, batch);
+            }
+            if l == 0 && !want_input_grad {
+                return None;
+            }
+            let w = &p[off..off + n_in * n_out];
+            wt.clear();
+            wt.resize(n_in * n_out, 0.0);
+            for k in 0..n_in {
+                for j in 0..n_out {
+                    wt[j * n_in + k] = w[k * n_out + j];
+                }
+            }
+            let mut dx = vec![0.0; n_in * batch];
+            dense_backward_input(&wt, &dy, &mut dx, n_in, n_out, batch);
+            if l > 0 {
+                // Through the ReLU of the layer below: its output is this layer's input.
+                for (d, &a) in dx.iter_mut().zip(&tape.acts[l]) {
+                    if a <= 0.0 {
+                        *d = 0.0;
+                    }
+                }
+            }
+            dy = dx;
+        }
+        Some(dy)
+    }
+
+    /// `self ← (1 − τ)·self + τ·source`, element by element.
+    pub fn polyak_from(&mut self, source: &Mlp, tau: f64) {
+        for (t, &s) in self.params.iter_mut().zip(source.params.iter()) {
+            *t = (1.0 - tau) * *t + tau * s;
+        }
+    }
+
+    /// A copy of the parameters as a `rows × cols` nalgebra matrix of layer `l` (tests, reports).
+    pub fn weights_owned(&self, l: usize) -> DMatrix<f64> {
+        self.weights(l).into_owned()
+    }
+}

@@ -1,0 +1,85 @@
+//! A fixed-capacity ring replay buffer with uniform sampling from its own stream.
+
+use serde::{Deserialize, Serialize};
+
+use crate::rng::Stream;
+
+/// Transitions stored column by column; `obs_dim` floats per observation.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Replay {
+    pub capacity: usize,
+    pub obs_dim: usize,
+    /// Next slot to write once the buffer is full.
+    pub cursor: usize,
+    pub obs: Vec<f64>,
+    pub next_obs: Vec<f64>,
+    pub action: Vec<f64>,
+    pub reward: Vec<f64>,
+    /// 1 where the target must not bootstrap (the envelope ended the episode), else 0.
+    pub terminal: Vec<f64>,
+}
+
+/// A sampled minibatch, laid out for the networks (`obs_dim × batch` column-major).
+#[derive(Clone, Debug, Default)]
+pub struct Batch {
+    pub size: usize,
+    pub obs: Vec<f64>,
+    pub next_obs: Vec<f64>,
+    pub action: Vec<f64>,
+    pub reward: Vec<f64>,
+    pub terminal: Vec<f64>,
+}
+
+impl Replay {
+    pub fn new(capacity: usize, obs_dim: usize) -> Replay {
+        Replay { capacity, obs_dim, cursor: 0, obs: vec![], next_obs: vec![], action: vec![], reward: vec![], terminal: vec![] }
+    }
+
+    pub fn len(&self) -> usize {
+        self.action.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.action.is_empty()
+    }
+
+    /// Store one transition, overwriting the oldest once full.
+    pub fn push(&mut self, obs: &[f64], action: f64, reward: f64, next_obs: &[f64], terminal: bool) {
+        let d = self.obs_dim;
+        let term = if terminal { 1.0 } else { 0.0 };
+        if self.len() < self.capacity {
+            self.obs.extend_from_slice(&obs[..d]);
+            self.next_obs.extend_from_slice(&next_obs[..d]);
+            self.action.push(action);
+            self.reward.push(reward);
+            self.terminal.push(term);
+        } else {
+            let i = self.cursor;
+            self.obs[i * d..(i + 1) * d].copy_from_slice(&obs[..d]);
+            self.next_obs[i * d..(i + 1) * d].copy_from_slice(&next_obs[..d]);
+            self.action[i] = action;
+            self.reward[i] = reward;
+            self.terminal[i] = term;
+            self.cursor = (i + 1) % self.capacity;
+        }
+    }
+
+    /// Draw `size` indices uniformly (with replacement) and gather them into `out`.
+    pub fn sample(&self, size: usize, rng: &mut Stream, out: &mut Batch) {
+        let d = self.obs_dim;
+        out.size = size;
+        out.obs.clear();
+        out.next_obs.clear();
+        out.action.clear();
+        out.reward.clear();
+        out.terminal.clear();
+        for _ in 0..size {
+            let i = rng.below(self.len());
+            out.obs.extend_from_slice(&self.obs[i * d..(i + 1) * d]);
+            out.next_obs.extend_from_slice(&self.next_obs[i * d..(i + 1) * d]);
+            out.action.push(self.action[i]);
+            out.reward.push(self.reward[i]);
+            out.terminal.push(self.terminal[i]);
+        }
+    }
+}

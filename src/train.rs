@@ -1,0 +1,441 @@
+//! Training in lockstep rounds (SPEC section 9). In round `k` the actor of parameter version `k`
+//! steps every environment instance `steps_per_round` times; the learner takes the transitions
+//! in environment-index order, runs its updates, and version `k + 1` exists. Stepping sits behind
+//! the [`Stepper`] seam, so in-process stepping ([`LocalStepper`]) and worker processes (the
+//! harness) produce the same transitions bit for bit.
+
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+
+use crate::config::Config;
+use crate::ddpg::Learner;
+use crate::env::{Env, State, MAX_STATE};
+use crate::error::{Error, Result};
+use crate::metrics::{rollout, Metrics, Trajectory};
+use crate::nn::Mlp;
+use crate::reward::{Reward, RewardKind};
+use crate::rng::{Stream, STREAM_ENV_BASE};
+
+/// What the learner tells the steppers at the start of a round.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RoundCommand {
+    pub round: u64,
+    /// Uniformly random actions, no noise (the warm-up).
+    pub warmup: bool,
+    /// Standard deviation of the exploration noise this round.
+    pub noise_sigma: f64,
+}
+
+/// One environment step as the learner receives it. `#[repr(C)]` of 8-byte fields only, so the
+/// harness can carry it through shared memory unchanged.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Transition {
+    pub obs: [f64; MAX_STATE],
+    pub next_obs: [f64; MAX_STATE],
+    /// The executed actor-space action in [-1, 1] (noise included).
+    pub action: f64,
+    /// The variant's reward, the envelope penalty included.
+    pub reward: f64,
+    pub base_cost: f64,
+    /// 1 when the envelope ended the episode (no bootstrap), else 0.
+    pub terminal: u64,
+    /// 1 when this step ended the episode (time limit or envelope), else 0.
+    pub episode_end: u64,
+    /// Where `episode_end`: the episode's summed reward and its length in steps.
+    pub episode_return: f64,
+    pub episode_len: u64,
+    pub env_index: u64,
+}
+
+/// The whole state of one environment instance between rounds (`#[repr(C)]`, 8-byte fields).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct EnvSnapshot {
+    pub env_index: u64,
+    pub state: [f64; MAX_STATE],
+    pub t: u64,
+    pub c_integral: f64,
+    pub episode_return: f64,
+    /// ChaCha word position of the instance's stream, low and high 64 bits.
+    pub rng_word_pos_lo: u64,
+    pub rng_word_pos_hi: u64,
+}
+
+/// One environment instance: its state, reward accumulator and random stream.
+#[derive(Clone, Debug)]
+pub struct EnvRunner {
+    env: Env,
+    reward: Reward,
+    index: usize,
+    rng: Stream,
+    state: State,
+    t: usize,
+    episode_return: f64,
+    extra_step_work: u64,
+}
+
+impl EnvRunner {
+    /// Instance `index` of a run, at the start of its first episode.
+    pub fn new(cfg: &Config, env: &Env, kind: RewardKind, seed: u64, index: usize) -> EnvRunner {
+        EnvRunner {
+            env: env.clone(),
+            reward: Reward::new(kind, cfg),
+            index,
+            rng: Stream::new(seed, STREAM_ENV_BASE + index as u64),
+            state: env.initial_state,
+            t: 0,
+            episode_return: 0.0,
+            extra_step_work: cfg.train.extra_step_work,
+        }
+    }
+
+    /// Instance `snap.env_index` restored from a snapshot.
+    pub fn from_snapshot(cfg: &Config, env: &Env, kind: RewardKind, seed: u64, snap: &EnvSnapshot) -> EnvRunner {
+        let mut r = EnvRunner::new(cfg, env, kind, seed, snap.env_index as usize);
+        r.state = snap.state;
+        r.t = snap.t as usize;
+        r.reward.set_integral(snap.c_integral);
+        r.episode_return = snap.episode_return;
+        let mut st = r.rng.state();
+        st.word_pos = (snap.rng_word_pos_hi as u128) << 64 | snap.rng_word_pos_lo as u128;
+        r.rng = Stream::restore(st);
+        r
+    }
+
+    pub fn snapshot(&self) -> EnvSnapshot {
+        let wp = self.rng.word_pos();
+        EnvSnapshot {
+            env_index: self.index as u64,
+            state: self.state,
+            t: self.t as u64,
+            c_integral: self.reward.integral(),
+            episode_return: self.episode_return,
+            rng_word_pos_lo: wp as u64,
+            rng_word_pos_hi: (wp >> 64) as u64,
+        }
+    }
+
+    /// One step with the actor (or a random warm-up action); resets itself after an episode end.
+    pub fn step(&mut self, cmd: &RoundCommand, actor: &Mlp, obs: &mut [f64; MAX_STATE]) -> Transition {
+        let env = &self.env;
+        let d = env.dim();
+        env.observe(&self.state, &mut obs[..d]);
+        let a = if cmd.warmup {
+            self.rng.uniform_in(-1.0, 1.0)
+        } else {
+            let mean = actor.forward_one(&obs[..d]);
+            (mean + cmd.noise_sigma * self.rng.normal()).clamp(-1.0, 1.0)
+        };
+        let u = env.action_from_policy(a);
+        let err = env.error(&self.state);
+        let rate = env.rate(&self.state, u);
+        let step_reward = self.reward.step(self.t, err, env.stage_cost(err, u, rate));
+        let next = env.step(&self.state, u);
+        burn(self.extra_step_work);
+        self.t += 1;
+        let terminal = env.outside_envelope(&next);
+        let truncated = self.t >= env.horizon;
+        let mut reward = step_reward.reward;
+        if terminal {
+            // The cost of staying at the exit state for the rest of the episode (SPEC §8),
+            // so that leaving the envelope is never rewarded.
+            let remaining = (env.horizon - self.t) as f64;
+            let stay = self.reward.kind.base_cost(env.stage_cost(env.error(&next), 0.0, 0.0));
+            reward -= remaining * stay;
+        }
+        self.episode_return += reward;
+        let mut tr = Transition {
+            obs: *obs,
+            action: a,
+            reward,
+            base_cost: step_reward.base_cost,
+            terminal: terminal as u64,
+            episode_end: (terminal || truncated) as u64,
+            env_index: self.index as u64,
+            ..Transition::default()
+        };
+        env.observe(&next, &mut tr.next_obs[..d]);
+        if terminal || truncated {
+            tr.episode_return = self.episode_return;
+            tr.episode_len = self.t as u64;
+            self.state = env.initial_state;
+            self.t = 0;
+            self.episode_return = 0.0;
+            self.reward.reset();
+        } else {
+            self.state = next;
+        }
+        tr
+    }
+}
+
+/// A benchmark aid: computation whose result is discarded but cannot be optimised away.
+fn burn(units: u64) {
+    let mut acc = 0.0;
+    for i in 0..units * 1000 {
+        acc += libm::sin(i as f64 * 1e-3);
+    }
+    std::hint::black_box(acc);
+}
+
+/// What one round of stepping returns, in environment-index order.
+#[derive(Clone, Debug, Default)]
+pub struct RoundOutput {
+    /// Environment 0's steps, then environment 1's, …
+    pub transitions: Vec<Transition>,
+    /// Every instance's state after its steps.
+    pub snapshots: Vec<EnvSnapshot>,
+}
+
+/// The seam between the learner and whoever steps the environments.
+pub trait Stepper {
+    /// Step every environment `steps_per_round` times with the actor of this round.
+    fn step_round(&mut self, cmd: &RoundCommand, actor: &Mlp, out: &mut RoundOutput) -> Result<()>;
+}
+
+/// Steps a contiguous range of environment instances in this process.
+#[derive(Clone, Debug)]
+pub struct LocalStepper {
+    pub runners: Vec<EnvRunner>,
+    pub steps_per_round: usize,
+}
+
+impl LocalStepper {
+    /// Runners for `snapshots` (one per instance, in index order).
+    pub fn from_snapshots(cfg: &Config, env: &Env, kind: RewardKind, seed: u64, snapshots: &[EnvSnapshot]) -> LocalStepper {
+        LocalStepper {
+            runners: snapshots.iter().map(|s| EnvRunner::from_snapshot(cfg, env, kind, seed, s)).collect(),
+            steps_per_round: cfg.train.steps_per_round,
+        }
+    }
+}
+
+impl Stepper for LocalStepper {
+    fn step_round(&mut self, cmd: &RoundCommand, actor: &Mlp, out: &mut RoundOutput) -> Result<()> {
+        out.transitions.clear();
+        out.snapshots.clear();
+        let mut obs = [0.0; MAX_STATE];
+        for r in &mut self.runners {
+            for _ in 0..self.steps_per_round {
+                out.transitions.push(r.step(cmd, actor, &mut obs));
+            }
+            out.snapshots.push(r.snapshot());
+        }
+        Ok(())
+    }
+}
+
+/// One row of the learning curve.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CurvePoint {
+    /// Training episodes finished when the evaluation ran.
+    pub episode: u64,
+    pub env_steps: u64,
+    pub metrics: Metrics,
+}
+
+/// The best evaluated actor so far (by base episodic reward only).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct BestPolicy {
+    pub episode: u64,
+    pub metrics: Metrics,
+    pub actor_params: Vec<f64>,
+}
+
+/// What happened in one round, for the harness.
+#[derive(Clone, Debug, Default)]
+pub struct RoundEvents {
+    /// Training episodes that ended this round: (return, length).
+    pub episodes_ended: Vec<(f64, u64)>,
+    /// The evaluation run at the end of the round, if one was due.
+    pub evaluation: Option<CurvePoint>,
+    /// A checkpoint is due (every `checkpoint_every` episodes).
+    pub checkpoint_due: bool,
+}
+
+/// A whole training run's state: the learner plus counters, curve and environment snapshots.
+/// Serialisable as a unit: this is what a checkpoint holds.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct Trainer {
+    pub kind: RewardKind,
+    pub seed: u64,
+    pub learner: Learner,
+    /// Rounds completed (= the actor's parameter version).
+    pub round: u64,
+    pub env_steps: u64,
+    pub episodes_done: u64,
+    pub curve: Vec<CurvePoint>,
+    pub best: Option<BestPolicy>,
+    pub env_snapshots: Vec<EnvSnapshot>,
+    #[serde(skip)]
+    scratch: RoundOutput,
+}
+
+impl Trainer {
+    /// A fresh run of `kind` with `seed`.
+    pub fn new(cfg: &Config, env: &Env, kind: RewardKind, seed: u64) -> Trainer {
+        let env_snapshots = (0..cfg.train.n_envs).map(|i| EnvRunner::new(cfg, env, kind, seed, i).snapshot()).collect();
+        Trainer {
+            kind,
+            seed,
+            learner: Learner::new(&cfg.ddpg, env.dim(), seed),
+            round: 0,
+            env_steps: 0,
+            episodes_done: 0,
+            curve: Vec::new(),
+            best: None,
+            env_snapshots,
+            scratch: RoundOutput::default(),
+        }
+    }
+
+    /// The in-process stepper for this run's environments at their current state.
+    pub fn local_stepper(&self, cfg: &Config, env: &Env) -> LocalStepper {
+        LocalStepper::from_snapshots(cfg, env, self.kind, self.seed, &self.env_snapshots)
+    }
+
+    pub fn is_done(&self, cfg: &Config) -> bool {
+        self.episodes_done >= cfg.train.episodes
+    }
+
+    /// Fraction of the episode budget used, for the schedules.
+    fn progress(&self, cfg: &Config) -> f64 {
+        (self.episodes_done as f64 / cfg.train.episodes as f64).min(1.0)
+    }
+
+    /// Linear decay from 1 to `final_fraction` over the budget.
+    fn decay(&self, cfg: &Config, final_fraction: f64) -> f64 {
+        1.0 - (1.0 - final_fraction) * self.progress(cfg)
+    }
+
+    /// The command of the next round.
+    pub fn next_command(&self, cfg: &Config) -> RoundCommand {
+        RoundCommand {
+            round: self.round,
+            warmup: self.env_steps < cfg.ddpg.warmup_steps,
+            noise_sigma: cfg.ddpg.noise_sigma * self.decay(cfg, cfg.ddpg.noise_final_fraction),
+        }
+    }
+
+    /// Run one round: step through `stepper`, store the transitions in environment order,
+    /// update, and evaluate when an evaluation is due.
+    pub fn run_round(&mut self, cfg: &Config, env: &Env, stepper: &mut dyn Stepper) -> Result<RoundEvents> {
+        let cmd = self.next_command(cfg);
+        let mut out = std::mem::take(&mut self.scratch);
+        stepper.step_round(&cmd, &self.learner.actor, &mut out)?;
+        let n_envs = cfg.train.n_envs;
+        let expected = n_envs * cfg.train.steps_per_round;
+        if out.transitions.len() != expected || out.snapshots.len() != n_envs {
+            return Err(Error::Shape {
+                op: "round output",
+                expected: format!("{expected} transitions and {n_envs} snapshots"),
+                got: format!("{} transitions and {} snapshots", out.transitions.len(), out.snapshots.len()),
+            });
+        }
+        let mut events = RoundEvents::default();
+        let episodes_before = self.episodes_done;
+        let d = env.dim();
+        for tr in &out.transitions {
+            let finite = tr.obs.iter().chain(&tr.next_obs).all(|v| v.is_finite())
+                && tr.reward.is_finite()
+                && tr.action.is_finite();
+            if !finite {
+                return Err(Error::NonFinite {
+                    round: self.round,
+                    what: format!("the observation or reward of environment {}", tr.env_index),
+                });
+            }
+            self.learner.replay.push(&tr.obs[..d], tr.action, tr.reward, &tr.next_obs[..d], tr.terminal != 0);
+            self.env_steps += 1;
+            if tr.episode_end != 0 {
+                self.episodes_done += 1;
+                events.episodes_ended.push((tr.episode_return, tr.episode_len));
+            }
+        }
+        self.env_snapshots.clone_from(&out.snapshots);
+        self.scratch = out;
+        if !cmd.warmup && self.learner.can_update() {
+            let lr_factor = self.decay(cfg, cfg.ddpg.lr_final_fraction);
+            for _ in 0..cfg.updates_per_round() {
+                self.learner.update(cfg.ddpg.actor_lr * lr_factor, cfg.ddpg.critic_lr * lr_factor, self.round)?;
+            }
+        }
+        self.round += 1;
+        let crossed = |every: u64| every > 0 && self.episodes_done / every > episodes_before / every;
+        if crossed(cfg.train.eval_every) {
+            let point = self.evaluate_point(cfg, env);
+            self.curve.push(point);
+            let better = self.best.as_ref().is_none_or(|b| point.metrics.episodic_reward > b.metrics.episodic_reward);
+            if better {
+                self.best = Some(BestPolicy {
+                    episode: point.episode,
+                    metrics: point.metrics,
+                    actor_params: self.learner.actor.params.as_slice().to_vec(),
+                });
+            }
+            events.evaluation = Some(point);
+        }
+        events.checkpoint_due = crossed(cfg.train.checkpoint_every);
+        Ok(events)
+    }
+
+    fn evaluate_point(&self, cfg: &Config, env: &Env) -> CurvePoint {
+        let (_, metrics) = evaluate(cfg, env, self.kind, &self.learner.actor);
+        CurvePoint { episode: self.episodes_done, env_steps: self.env_steps, metrics }
+    }
+
+    /// The best actor seen by evaluation (or the current one before any evaluation).
+    pub fn best_actor(&self) -> Mlp {
+        let mut a = self.learner.actor.clone();
+        if let Some(b) = &self.best {
+            a.params.as_mut_slice().copy_from_slice(&b.actor_params);
+        }
+        a
+    }
+
+    /// Lower-case hex SHA-256 of the learner's parameter vectors (order: actor, critic, actor
+    /// target, critic target, then TD3's second critic and its target), each f64 as 8
+    /// little-endian bytes.
+    pub fn params_digest(&self) -> String {
+        let mut h = Sha256::new();
+        for v in self.learner.param_vectors() {
+            for x in v {
+                h.update(x.to_le_bytes());
+            }
+        }
+        hex(&h.finalize())
+    }
+
+    /// Lower-case hex SHA-256 of the learning curve: per point, `episode` and `env_steps` as u64
+    /// little-endian, then the metrics in their declaration order as f64 little-endian.
+    pub fn curve_digest(&self) -> String {
+        curve_digest(&self.curve)
+    }
+}
+
+/// See [`Trainer::curve_digest`].
+pub fn curve_digest(curve: &[CurvePoint]) -> String {
+    let mut h = Sha256::new();
+    for p in curve {
+        h.update(p.episode.to_le_bytes());
+        h.update(p.env_steps.to_le_bytes());
+        let m = &p.metrics;
+        for x in [m.steady_state_error, m.steady_state_error_tail, m.episodic_reward, m.training_return, m.rate_peak, m.rate_rms] {
+            h.update(x.to_le_bytes());
+        }
+    }
+    hex(&h.finalize())
+}
+
+fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// One deterministic evaluation episode of `actor` (no noise, full horizon).
+pub fn evaluate(cfg: &Config, env: &Env, kind: RewardKind, actor: &Mlp) -> (Trajectory, Metrics) {
+    let mut reward = Reward::new(kind, cfg);
+    let traj = rollout(env, kind, &mut reward, |obs| env.action_from_policy(actor.forward_one(obs)));
+    let m = traj.metrics(env);
+    (traj, m)
+}
