@@ -6,6 +6,7 @@ pub mod config;
 pub mod env;
 pub mod error;
 pub mod metrics;
+pub mod optimal;
 pub mod reward;
 
 pub use config::{Config, EnvKind};

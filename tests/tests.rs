@@ -1,1 +1,10 @@
+//! pireward's one integration-test binary (`autotests = false`): every test module is listed here.
 
+// Shared fixtures: the built-in configurations parsed from `configs/*.toml`.
+mod common;
+// The discrete dynamics against independent calculations (matrix exponential, hand-written Euler).
+mod env;
+// The PI1/PI2 accumulators on hand-made error sequences.
+mod reward;
+// The optimal-control baseline against SPEC section 6, and the lane Jacobians against finite differences.
+mod optimal;
