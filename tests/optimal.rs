@@ -2,7 +2,7 @@
 //! bounds, refusal of the PI variants, and the lane Jacobians against central finite differences.
 
 use pireward::optimal::{self, lane_jacobians};
-use pireward::{EnvKind, Env, RewardKind};
+use pireward::{rollout_actions, Env, EnvKind, Error, Reward, RewardKind};
 
 use crate::common::config;
 
@@ -52,4 +52,67 @@ fn lane_qua_matches_spec() {
 #[test]
 fn lane_abs_matches_spec() {
     check(EnvKind::Lane, RewardKind::Abs, -6.076, 5e-3);
+}
+
+#[test]
+fn the_pi_variants_have_no_baseline() {
+    for kind in [RewardKind::Pi1, RewardKind::Pi2] {
+        match optimal::solve(&config(EnvKind::Acc), kind) {
+            Err(Error::Solver(msg)) => assert!(msg.contains(kind.name()), "{msg}"),
+            other => panic!("{} must be refused, got {other:?}", kind.name()),
+        }
+    }
+}
+
+#[test]
+fn acc_qua_optimum_is_not_improved_by_perturbations() {
+    let cfg = config(EnvKind::Acc);
+    let env = Env::from_config(&cfg).unwrap();
+    let sol = optimal::solve(&cfg, RewardKind::Qua).unwrap();
+    let best = sol.metrics.episodic_reward;
+    let mut reward = Reward::new(RewardKind::Qua, &cfg);
+    // Deterministic perturbations: single-step bumps and smooth waves.
+    for k in 0..40 {
+        let mut u = sol.actions.clone();
+        for (t, x) in u.iter_mut().enumerate() {
+            let bump = if t == 15 * k { 1e-3 } else { 0.0 };
+            let wave = 1e-3 * ((t as f64) * 0.05 * (k + 1) as f64).sin();
+            *x = (*x + bump + if k % 2 == 0 { wave } else { -wave }).clamp(env.u_min, env.u_max);
+        }
+        let r = rollout_actions(&env, &mut reward, &u).unwrap().metrics(&env).episodic_reward;
+        assert!(r <= best + 1e-9, "perturbation {k} improved the optimum: {r} > {best}");
+    }
+}
+
+#[test]
+fn lane_jacobians_match_finite_differences() {
+    let env = Env::from_config(&config(EnvKind::Lane)).unwrap();
+    let points: [([f64; 6], f64); 4] = [
+        ([4.0, 0.0, 30.0, 0.0, 0.0, 0.0], 0.0),
+        ([3.0, 0.05, 29.0, 0.3, -0.2, 0.01], 0.04),
+        ([-1.0, -0.2, 31.5, -0.6, 0.4, -0.07], -0.08),
+        ([0.5, 0.3, 25.0, 1.2, 0.6, 0.08], 0.087),
+    ];
+    for (s, d) in points {
+        let (js, jd) = lane_jacobians(&env, &s, d);
+        for j in 0..7 {
+            let x = if j < 6 { s[j] } else { d };
+            let h = 1e-6 * x.abs().max(1.0);
+            let (mut sp, mut sm, mut dp, mut dm) = (s, s, d, d);
+            if j < 6 {
+                sp[j] += h;
+                sm[j] -= h;
+            } else {
+                dp += h;
+                dm -= h;
+            }
+            let (fp, fm) = (env.lane_derivative(&sp, dp), env.lane_derivative(&sm, dm));
+            for i in 0..6 {
+                let fd = (fp[i] - fm[i]) / (2.0 * h);
+                let an = if j < 6 { js[i][j] } else { jd[i] };
+                let tol = 1e-6 * an.abs().max(1.0);
+                assert!((fd - an).abs() <= tol, "at {s:?}, δ {d}: ∂f{i}/∂x{j}: analytic {an} vs finite difference {fd}");
+            }
+        }
+    }
 }
