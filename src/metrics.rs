@@ -89,9 +89,11 @@ pub fn rollout(env: &Env, kind: RewardKind, reward: &mut Reward, mut policy: imp
 /// the bounds (an index `i` is reported as line `i + 1`).
 pub fn rollout_actions(env: &Env, reward: &mut Reward, actions: &[f64]) -> Result<Trajectory> {
     if actions.len() != env.horizon {
+        // The first offending entry: the first missing one, or the first one past the horizon.
+        let index = actions.len().min(env.horizon);
         return Err(Error::Actions {
-            index: actions.len(),
-            line: actions.len() + 1,
+            index,
+            line: index + 1,
             message: format!("expected exactly {} actions (the horizon), got {}", env.horizon, actions.len()),
         });
     }

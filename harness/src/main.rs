@@ -1,7 +1,9 @@
 //! The `pireward` command: a thin layer that parses flags, resolves the configuration and hands
 //! it to the core or to the harness modules that do I/O.
 
+mod cmd_baseline;
 mod config;
+mod output;
 
 use std::process::ExitCode;
 
@@ -41,6 +43,10 @@ enum Command {
         #[arg(long, value_enum)]
         env: EnvArg,
     },
+    /// Solve the optimal-control baseline (SPEC section 6) and print its metrics.
+    Optimal(cmd_baseline::OptimalArgs),
+    /// Replay an action sequence from a file and print its metrics.
+    Simulate(cmd_baseline::SimulateArgs),
 }
 
 fn run(cli: Cli) -> anyhow::Result<()> {
@@ -49,6 +55,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             print!("{}", config::default_text(env.into()));
             Ok(())
         }
+        Command::Optimal(args) => cmd_baseline::optimal(args),
+        Command::Simulate(args) => cmd_baseline::simulate(args),
     }
 }
 
