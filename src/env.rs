@@ -196,6 +196,7 @@ impl Env {
     }
 
     /// Whether a state lies outside the training envelope (never true when it is off).
+    #[allow(clippy::neg_cmp_op_on_partial_ord)] // `!(x <= b)` deliberately counts NaN as outside
     pub fn outside_envelope(&self, s: &State) -> bool {
         match &self.envelope {
             None => false,

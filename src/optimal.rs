@@ -29,8 +29,8 @@
 
 use clarabel::algebra::CscMatrix;
 use clarabel::solver::{
-    DefaultSettings, DefaultSettingsBuilder, DefaultSolver, IPSolver, NonnegativeConeT, SolverStatus, SupportedConeT,
-    ZeroConeT,
+    DefaultSettings, DefaultSettingsBuilder, DefaultSolver, IPSolver, NonnegativeConeT,
+    SolverStatus, SupportedConeT, ZeroConeT,
 };
 
 use crate::config::{Config, EnvKind};
@@ -58,7 +58,12 @@ pub struct ScpOptions {
 
 impl Default for ScpOptions {
     fn default() -> Self {
-        ScpOptions { max_iterations: 200, tolerance: 1e-9, initial_trust_region: 0.05, min_trust_region: 1e-12 }
+        ScpOptions {
+            max_iterations: 200,
+            tolerance: 1e-9,
+            initial_trust_region: 0.05,
+            min_trust_region: 1e-12,
+        }
     }
 }
 
@@ -101,7 +106,10 @@ pub fn solve_with(cfg: &Config, kind: RewardKind, opts: &ScpOptions) -> Result<O
     let (actions, iterations, ipm_iterations, converged) = match env.kind {
         EnvKind::Acc => {
             let lin = acc_linear_model(&env);
-            let tr = Trust { centre: &[], radius: f64::INFINITY };
+            let tr = Trust {
+                centre: &[],
+                radius: f64::INFINITY,
+            };
             let sol = solve_convex(&env, kind, &lin, &tr)?;
             let n = sol.iterations;
             (sol.actions, n, n, true)
@@ -110,14 +118,29 @@ pub fn solve_with(cfg: &Config, kind: RewardKind, opts: &ScpOptions) -> Result<O
     };
     let trajectory = rollout_actions(&env, &mut reward, &actions)?;
     let metrics = trajectory.metrics(&env);
-    Ok(OptimalSolution { reward: kind, actions, trajectory, metrics, iterations, ipm_iterations, converged })
+    Ok(OptimalSolution {
+        reward: kind,
+        actions,
+        trajectory,
+        metrics,
+        iterations,
+        ipm_iterations,
+        converged,
+    })
 }
 
 /// Analytic Jacobians of the bicycle model's right-hand side `f(s, δ)` ([`Env::lane_derivative`]):
 /// `(∂f/∂s, ∂f/∂δ)`, with `jac_s[i][j] = ∂f_i/∂s_j`. Panics on a non-lane environment.
 pub fn lane_jacobians(env: &Env, s: &State, delta: f64) -> (StateMatrix, State) {
-    let Dynamics::Lane { mass_kg: m, yaw_inertia_kgm2: iz, k_front: kf, k_rear: kr, l_front_m: lf, l_rear_m: lr, lag_s: tau } =
-        env.dynamics
+    let Dynamics::Lane {
+        mass_kg: m,
+        yaw_inertia_kgm2: iz,
+        k_front: kf,
+        k_rear: kr,
+        l_front_m: lf,
+        l_rear_m: lr,
+        lag_s: tau,
+    } = env.dynamics
     else {
         panic!("lane_jacobians called on a non-lane environment");
     };
@@ -173,12 +196,12 @@ struct LinearModel {
 impl LinearModel {
     fn next(&self, t: usize, s: &State, u: f64, n: usize) -> State {
         let mut out = [0.0; MAX_STATE];
-        for i in 0..n {
+        for (i, o) in out.iter_mut().enumerate().take(n) {
             let mut acc = self.c[t][i] + self.b[t][i] * u;
-            for j in 0..n {
-                acc += self.a[t][i][j] * s[j];
+            for (a, x) in self.a[t][i].iter().zip(s).take(n) {
+                acc += a * x;
             }
-            out[i] = acc;
+            *o = acc;
         }
         out
     }
@@ -199,14 +222,22 @@ fn acc_linear_model(env: &Env) -> LinearModel {
     }
     let b = env.step(&zero, 1.0);
     let t = env.horizon;
-    LinearModel { a: vec![a; t], b: vec![b; t], c: vec![zero; t] }
+    LinearModel {
+        a: vec![a; t],
+        b: vec![b; t],
+        c: vec![zero; t],
+    }
 }
 
 /// Linearise the lane change's Euler map `s + dt·f(s, δ)` around `(states[t], actions[t])`.
 fn lane_linear_model(env: &Env, states: &[State], actions: &[f64]) -> LinearModel {
     let n = env.dim();
     let dt = env.dt_s;
-    let mut lin = LinearModel { a: Vec::new(), b: Vec::new(), c: Vec::new() };
+    let mut lin = LinearModel {
+        a: Vec::new(),
+        b: Vec::new(),
+        c: Vec::new(),
+    };
     for (s, &u) in states.iter().zip(actions) {
         let (js, jd) = lane_jacobians(env, s, u);
         let mut a = [[0.0; MAX_STATE]; MAX_STATE];
@@ -269,7 +300,12 @@ struct ConvexSolution {
 }
 
 /// Solve the convex problem "minimise the base cost under `lin`, the bounds and `trust`".
-fn solve_convex(env: &Env, kind: RewardKind, lin: &LinearModel, trust: &Trust) -> Result<ConvexSolution> {
+fn solve_convex(
+    env: &Env,
+    kind: RewardKind,
+    lin: &LinearModel,
+    trust: &Trust,
+) -> Result<ConvexSolution> {
     let n = env.dim();
     let horizon = env.horizon;
     let stride = n + 1;
@@ -284,11 +320,18 @@ fn solve_convex(env: &Env, kind: RewardKind, lin: &LinearModel, trust: &Trust) -
     let rate_coef = affine_coefficients(n, |s, u| env.rate(s, u));
     let act_coef = affine_coefficients(n, |_, u| u);
     let [w1, w2, w3] = env.weights;
-    let channels = [(err_coef, w1, env.err_nmax), (act_coef, w2, env.u_n), (rate_coef, w3, env.rate_n)];
+    let channels = [
+        (err_coef, w1, env.err_nmax),
+        (act_coef, w2, env.u_n),
+        (rate_coef, w3, env.rate_n),
+    ];
 
     let s0 = env.initial_state;
     let expr = |t: usize, (ds, du, c0): &(State, f64, f64)| -> Affine {
-        let mut e = Affine { terms: Vec::new(), constant: *c0 };
+        let mut e = Affine {
+            terms: Vec::new(),
+            constant: *c0,
+        };
         for (i, &d) in ds.iter().enumerate().take(n) {
             if d != 0.0 {
                 if t == 0 {
@@ -306,9 +349,8 @@ fn solve_convex(env: &Env, kind: RewardKind, lin: &LinearModel, trust: &Trust) -
 
     let mut q = vec![0.0; n_var];
     let (mut pi, mut pj, mut pv) = (Vec::new(), Vec::new(), Vec::new());
-    // Constraint rows: first the dynamics (zero cone), then the inequalities (nonnegative cone).
-    let (mut ai, mut aj, mut av) = (Vec::new(), Vec::new(), Vec::new());
-    let mut rhs = Vec::new();
+    // Epigraph rows (abs only), numbered from 0 here and placed after all other rows below.
+    let (mut ei, mut ej, mut ev, mut erhs) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
 
     for t in 0..horizon {
         for (k, (coef, w, scale)) in channels.iter().enumerate() {
@@ -318,16 +360,16 @@ fn solve_convex(env: &Env, kind: RewardKind, lin: &LinearModel, trust: &Trust) -
                 let z = n_core + 3 * t + k;
                 q[z] += w / scale;
                 for sign in [1.0, -1.0] {
-                    let row = rhs.len();
+                    let row = erhs.len();
                     for &(v, c) in &e.terms {
-                        ai.push(row);
-                        aj.push(v);
-                        av.push(sign * c);
+                        ei.push(row);
+                        ej.push(v);
+                        ev.push(sign * c);
                     }
-                    ai.push(row);
-                    aj.push(z);
-                    av.push(-1.0);
-                    rhs.push(-sign * e.constant);
+                    ei.push(row);
+                    ej.push(z);
+                    ev.push(-1.0);
+                    erhs.push(-sign * e.constant);
                 }
             } else {
                 // w·(e/scale)² = ½ xᵀ(2k aaᵀ)x + 2k c aᵀx + k c², k = w/scale².
@@ -345,10 +387,10 @@ fn solve_convex(env: &Env, kind: RewardKind, lin: &LinearModel, trust: &Trust) -
             }
         }
     }
-    let n_cost_rows = rhs.len();
-    // The epigraph rows go after the dynamics: shift them below.
-    let (cost_i, cost_j, cost_v, cost_rhs) = (std::mem::take(&mut ai), std::mem::take(&mut aj), std::mem::take(&mut av), std::mem::take(&mut rhs));
 
+    // Constraint rows: first the dynamics (zero cone), then the inequalities (nonnegative cone).
+    let (mut ai, mut aj, mut av) = (Vec::new(), Vec::new(), Vec::new());
+    let mut rhs = Vec::new();
     // Dynamics: s_{t+1} − A_t s_t − B_t u_t = c_t (s_0 moves to the right-hand side).
     for t in 0..horizon {
         for i in 0..n {
@@ -357,8 +399,7 @@ fn solve_convex(env: &Env, kind: RewardKind, lin: &LinearModel, trust: &Trust) -
             ai.push(row);
             aj.push(s_var(t + 1, i));
             av.push(1.0);
-            for j in 0..n {
-                let a = lin.a[t][i][j];
+            for (j, &a) in lin.a[t][i].iter().enumerate().take(n) {
                 if a != 0.0 {
                     if t == 0 {
                         b += a * s0[j];
@@ -394,16 +435,17 @@ fn solve_convex(env: &Env, kind: RewardKind, lin: &LinearModel, trust: &Trust) -
         }
     }
     let shift = rhs.len();
-    for k in 0..cost_i.len() {
-        ai.push(cost_i[k] + shift);
-        aj.push(cost_j[k]);
-        av.push(cost_v[k]);
-    }
-    rhs.extend_from_slice(&cost_rhs);
-    debug_assert_eq!(rhs.len(), shift + n_cost_rows);
+    ai.extend(ei.iter().map(|r| r + shift));
+    aj.extend(ej);
+    av.extend(ev);
+    rhs.extend(erhs);
 
     let m = rhs.len();
-    let p = if abs { CscMatrix::zeros((n_var, n_var)) } else { CscMatrix::new_from_triplets(n_var, n_var, pi, pj, pv) };
+    let p = if abs {
+        CscMatrix::zeros((n_var, n_var))
+    } else {
+        CscMatrix::new_from_triplets(n_var, n_var, pi, pj, pv)
+    };
     let a = CscMatrix::new_from_triplets(m, n_var, ai, aj, av);
     let cones: Vec<SupportedConeT<f64>> = vec![ZeroConeT(n_eq), NonnegativeConeT(m - n_eq)];
     let mut solver = DefaultSolver::new(&p, &q, &a, &rhs, &cones, settings()?);
@@ -419,11 +461,18 @@ fn solve_convex(env: &Env, kind: RewardKind, lin: &LinearModel, trust: &Trust) -
             horizon
         )));
     }
-    let actions = (0..horizon).map(|t| sol.x[u_var(t)].clamp(env.u_min, env.u_max)).collect::<Vec<_>>();
+    let actions = (0..horizon)
+        .map(|t| sol.x[u_var(t)].clamp(env.u_min, env.u_max))
+        .collect::<Vec<_>>();
     if actions.iter().any(|u| !u.is_finite()) {
-        return Err(Error::Solver("clarabel returned a non-finite action".into()));
+        return Err(Error::Solver(
+            "clarabel returned a non-finite action".into(),
+        ));
     }
-    Ok(ConvexSolution { actions, iterations: sol.iterations as usize })
+    Ok(ConvexSolution {
+        actions,
+        iterations: sol.iterations as usize,
+    })
 }
 
 fn settings() -> Result<DefaultSettings<f64>> {
@@ -436,7 +485,12 @@ fn settings() -> Result<DefaultSettings<f64>> {
 
 /// Sequential convex programming for the lane change (see the module documentation).
 /// Returns `(actions, SCP iterations, IPM iterations, converged)`.
-fn scp(env: &Env, kind: RewardKind, reward: &mut Reward, opts: &ScpOptions) -> Result<(Vec<f64>, usize, usize, bool)> {
+fn scp(
+    env: &Env,
+    kind: RewardKind,
+    reward: &mut Reward,
+    opts: &ScpOptions,
+) -> Result<(Vec<f64>, usize, usize, bool)> {
     let span = env.u_max - env.u_min;
     let mut actions = vec![0.0_f64.clamp(env.u_min, env.u_max); env.horizon];
     let mut traj = rollout_actions(env, reward, &actions)?;
@@ -446,12 +500,16 @@ fn scp(env: &Env, kind: RewardKind, reward: &mut Reward, opts: &ScpOptions) -> R
     let mut converged = false;
     while iterations < opts.max_iterations {
         let lin = lane_linear_model(env, &traj.states, &actions);
-        let trust = Trust { centre: &actions, radius };
+        let trust = Trust {
+            centre: &actions,
+            radius,
+        };
         let sol = solve_convex(env, kind, &lin, &trust)?;
         iterations += 1;
         ipm += sol.iterations;
         // The model is exact at the centre, so the predicted decrease is model(ū) − model(u*).
-        let predicted = model_cost(env, kind, &lin, &actions) - model_cost(env, kind, &lin, &sol.actions);
+        let predicted =
+            model_cost(env, kind, &lin, &actions) - model_cost(env, kind, &lin, &sol.actions);
         if predicted <= opts.tolerance * cost.max(1.0) {
             converged = true;
             break;
@@ -459,7 +517,10 @@ fn scp(env: &Env, kind: RewardKind, reward: &mut Reward, opts: &ScpOptions) -> R
         let cand = rollout_actions(env, reward, &sol.actions)?;
         let cand_cost: f64 = cand.base_costs.iter().sum();
         let actual = cost - cand_cost;
-        let step = actions.iter().zip(&sol.actions).fold(0.0_f64, |m, (a, b)| m.max((a - b).abs()));
+        let step = actions
+            .iter()
+            .zip(&sol.actions)
+            .fold(0.0_f64, |m, (a, b)| m.max((a - b).abs()));
         let ratio = actual / predicted;
         if actual > 0.0 {
             actions = sol.actions;

@@ -40,9 +40,17 @@ fn acc_step_is_the_exact_zero_order_hold() {
         let want = phi * Vector4::new(s[0], s[1], s[2], u);
         let got = env.step(&state(&s), u);
         for i in 0..3 {
-            assert!((got[i] - want[i]).abs() <= 1e-12, "state {s:?}, u {u}: component {i}: step {} vs expm {}", got[i], want[i]);
+            assert!(
+                (got[i] - want[i]).abs() <= 1e-12,
+                "state {s:?}, u {u}: component {i}: step {} vs expm {}",
+                got[i],
+                want[i]
+            );
         }
-        assert!((want[3] - u).abs() <= 1e-12, "the held input must stay constant");
+        assert!(
+            (want[3] - u).abs() <= 1e-12,
+            "the held input must stay constant"
+        );
     }
 }
 
@@ -73,7 +81,12 @@ fn lane_step_is_forward_euler_on_the_bicycle_model() {
         let got = env.step(&s, d);
         for i in 0..6 {
             let tol = 1e-12 * want[i].abs().max(1.0);
-            assert!((got[i] - want[i]).abs() <= tol, "state {s:?}, delta {d}: component {i}: {} vs {}", got[i], want[i]);
+            assert!(
+                (got[i] - want[i]).abs() <= tol,
+                "state {s:?}, delta {d}: component {i}: {} vs {}",
+                got[i],
+                want[i]
+            );
         }
         // With tau = dt the memory component stores the command just applied.
         assert!((got[5] - d).abs() <= 1e-15);
@@ -88,9 +101,13 @@ fn rates_and_stage_costs_use_the_pre_step_state() {
     assert!((j - 3.0 / 0.4).abs() < 1e-12);
     let c = acc.stage_cost(6.0, 2.0, j);
     let w = 1.0 / 3.0;
-    let want_qua = w * (6.0_f64 / 15.0).powi(2) + w * (2.0_f64 / 3.0).powi(2) + w * (7.5_f64 / 12.5).powi(2);
+    let want_qua =
+        w * (6.0_f64 / 15.0).powi(2) + w * (2.0_f64 / 3.0).powi(2) + w * (7.5_f64 / 12.5).powi(2);
     let want_abs = w * (6.0 / 15.0) + w * (2.0 / 3.0) + w * (7.5 / 12.5);
-    assert!((c.qua - want_qua).abs() < 1e-12 && (c.abs - want_abs).abs() < 1e-12, "{c:?}");
+    assert!(
+        (c.qua - want_qua).abs() < 1e-12 && (c.abs - want_abs).abs() < 1e-12,
+        "{c:?}"
+    );
     let lane = Env::from_config(&config(EnvKind::Lane)).unwrap();
     let s = state(&[4.0, 0.0, 30.0, 0.0, 0.0, 0.05]);
     assert!((lane.rate(&s, -0.05) - (-1.0)).abs() < 1e-12);

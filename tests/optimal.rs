@@ -23,8 +23,17 @@ fn check(env: EnvKind, kind: RewardKind, expected: f64, rel_tol: f64) {
     );
     assert!(sol.converged, "the solver did not converge");
     let rel = (m.episodic_reward - expected).abs() / expected.abs();
-    assert!(rel <= rel_tol, "episodic reward {} is {:.3}% from SPEC's {expected}", m.episodic_reward, 100.0 * rel);
-    assert!(m.steady_state_error < 1e-4, "steady-state error {}", m.steady_state_error);
+    assert!(
+        rel <= rel_tol,
+        "episodic reward {} is {:.3}% from SPEC's {expected}",
+        m.episodic_reward,
+        100.0 * rel
+    );
+    assert!(
+        m.steady_state_error < 1e-4,
+        "steady-state error {}",
+        m.steady_state_error
+    );
     // The reported metrics are those of a true rollout of the returned actions.
     let e = Env::from_config(&cfg).unwrap();
     assert_eq!(sol.actions.len(), e.horizon);
@@ -79,8 +88,14 @@ fn acc_qua_optimum_is_not_improved_by_perturbations() {
             let wave = 1e-3 * ((t as f64) * 0.05 * (k + 1) as f64).sin();
             *x = (*x + bump + if k % 2 == 0 { wave } else { -wave }).clamp(env.u_min, env.u_max);
         }
-        let r = rollout_actions(&env, &mut reward, &u).unwrap().metrics(&env).episodic_reward;
-        assert!(r <= best + 1e-9, "perturbation {k} improved the optimum: {r} > {best}");
+        let r = rollout_actions(&env, &mut reward, &u)
+            .unwrap()
+            .metrics(&env)
+            .episodic_reward;
+        assert!(
+            r <= best + 1e-9,
+            "perturbation {k} improved the optimum: {r} > {best}"
+        );
     }
 }
 
@@ -111,7 +126,10 @@ fn lane_jacobians_match_finite_differences() {
                 let fd = (fp[i] - fm[i]) / (2.0 * h);
                 let an = if j < 6 { js[i][j] } else { jd[i] };
                 let tol = 1e-6 * an.abs().max(1.0);
-                assert!((fd - an).abs() <= tol, "at {s:?}, δ {d}: ∂f{i}/∂x{j}: analytic {an} vs finite difference {fd}");
+                assert!(
+                    (fd - an).abs() <= tol,
+                    "at {s:?}, δ {d}: ∂f{i}/∂x{j}: analytic {an} vs finite difference {fd}"
+                );
             }
         }
     }

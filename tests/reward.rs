@@ -10,7 +10,10 @@ use crate::common::config;
 const T: usize = 10;
 const THRESHOLD: usize = 4;
 const ERRORS: [f64; T] = [3.0, -2.0, 1.5, -1.0, 0.5, -0.25, 0.125, -0.5, 2.0, -4.0];
-const COST: StageCost = StageCost { qua: 0.25, abs: 0.75 };
+const COST: StageCost = StageCost {
+    qua: 0.25,
+    abs: 0.75,
+};
 
 fn small_config() -> Config {
     let mut cfg = config(EnvKind::Acc);
@@ -37,12 +40,26 @@ fn pi1_integrates_from_the_threshold_on() {
                 assert_eq!(r.integral(), 0.0, "t = t_threshold - 1 must add nothing");
             }
             if t == THRESHOLD {
-                assert_eq!(r.integral(), ERRORS[THRESHOLD].abs(), "t = t_threshold must add |err|");
+                assert_eq!(
+                    r.integral(),
+                    ERRORS[THRESHOLD].abs(),
+                    "t = t_threshold must add |err|"
+                );
             }
-            assert!((r.integral() - by_hand).abs() < 1e-15, "episode {episode}, t {t}");
+            assert!(
+                (r.integral() - by_hand).abs() < 1e-15,
+                "episode {episode}, t {t}"
+            );
             let want = -(COST.qua + w4 * (by_hand / c) * (by_hand / c));
-            assert!((out.reward - want).abs() < 1e-15, "episode {episode}, t {t}: {} vs {want}", out.reward);
-            assert_eq!(out.base_cost, COST.qua, "PI1 episodes are scored with C_qua");
+            assert!(
+                (out.reward - want).abs() < 1e-15,
+                "episode {episode}, t {t}: {} vs {want}",
+                out.reward
+            );
+            assert_eq!(
+                out.base_cost, COST.qua,
+                "PI1 episodes are scored with C_qua"
+            );
         }
         assert!(r.integral() > 0.0);
     }
@@ -72,9 +89,16 @@ fn pi2_weights_by_the_sigmoid() {
             let kappa = 1.0 / (1.0 + a * (T as f64 / 2.0 - t as f64).exp());
             by_hand += kappa * e.abs();
             if t == T / 2 {
-                assert!((r.integral() - before - e.abs() / (1.0 + a)).abs() < 1e-14, "the step at T/2 adds |err|/(1+a)");
+                assert!(
+                    (r.integral() - before - e.abs() / (1.0 + a)).abs() < 1e-14,
+                    "the step at T/2 adds |err|/(1+a)"
+                );
             }
-            assert!((r.integral() - by_hand).abs() < 1e-13, "episode {episode}, t {t}: {} vs {by_hand}", r.integral());
+            assert!(
+                (r.integral() - by_hand).abs() < 1e-13,
+                "episode {episode}, t {t}: {} vs {by_hand}",
+                r.integral()
+            );
             let want = -(COST.qua + w4 * (by_hand / c) * (by_hand / c));
             assert!((out.reward - want).abs() < 1e-13);
             assert_eq!(out.base_cost, COST.qua);

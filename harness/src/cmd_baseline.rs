@@ -6,7 +6,7 @@ use std::time::Instant;
 
 use anyhow::{anyhow, Context, Result};
 use clap::{Args, ValueEnum};
-use pireward::{optimal, rollout_actions, Env, Metrics, Reward, RewardKind, Trajectory};
+use pireward::{optimal, rollout_actions, Config, Env, Metrics, Reward, RewardKind, Trajectory};
 use serde_json::{json, Map, Value};
 
 use crate::{config, output, EnvArg};
@@ -69,7 +69,8 @@ pub struct OptimalArgs {
     #[arg(long)]
     pub json: bool,
     /// Also write DIR/trajectory.csv (per-step states, action, rate, base cost), DIR/actions.csv
-    /// (the optimal actions, replayable by `simulate --actions`) and DIR/metrics.json.
+    /// (the optimal actions, replayable by `simulate --actions`), DIR/metrics.json and
+    /// DIR/config.toml (the resolved configuration).
     #[arg(long, value_name = "DIR")]
     pub out: Option<PathBuf>,
 }
@@ -96,7 +97,8 @@ pub struct SimulateArgs {
     /// Print one JSON object instead of a table row.
     #[arg(long)]
     pub json: bool,
-    /// Also write DIR/trajectory.csv (per-step states, action, rate, base cost) and DIR/metrics.json.
+    /// Also write DIR/trajectory.csv (per-step states, action, rate, base cost), DIR/metrics.json
+    /// and DIR/config.toml (the resolved configuration).
     #[arg(long, value_name = "DIR")]
     pub out: Option<PathBuf>,
 }
@@ -119,7 +121,12 @@ impl Row {
     }
 
     fn to_json(&self) -> Value {
-        Value::Object(self.0.iter().map(|(k, v)| (k.to_string(), v.clone())).collect::<Map<_, _>>())
+        Value::Object(
+            self.0
+                .iter()
+                .map(|(k, v)| (k.to_string(), v.clone()))
+                .collect::<Map<_, _>>(),
+        )
     }
 
     /// A header line and one aligned row.
@@ -140,9 +147,25 @@ impl Row {
                 other => other.to_string(),
             })
             .collect();
-        let widths: Vec<usize> = self.0.iter().zip(&cells).map(|((k, _), c)| k.len().max(c.len())).collect();
-        let line = |items: Vec<&str>| items.iter().zip(&widths).map(|(s, w)| format!("{s:>w$}")).collect::<Vec<_>>().join("  ");
-        format!("{}\n{}", line(self.0.iter().map(|(k, _)| *k).collect()), line(cells.iter().map(String::as_str).collect()))
+        let widths: Vec<usize> = self
+            .0
+            .iter()
+            .zip(&cells)
+            .map(|((k, _), c)| k.len().max(c.len()))
+            .collect();
+        let line = |items: Vec<&str>| {
+            items
+                .iter()
+                .zip(&widths)
+                .map(|(s, w)| format!("{s:>w$}"))
+                .collect::<Vec<_>>()
+                .join("  ")
+        };
+        format!(
+            "{}\n{}",
+            line(self.0.iter().map(|(k, _)| *k).collect()),
+            line(cells.iter().map(String::as_str).collect())
+        )
     }
 
     fn print(&self, as_json: bool) {
@@ -155,11 +178,15 @@ impl Row {
 }
 
 fn create_out_dir(dir: &Path) -> Result<()> {
-    std::fs::create_dir_all(dir).with_context(|| format!("cannot create output directory {}", dir.display()))
+    std::fs::create_dir_all(dir)
+        .with_context(|| format!("cannot create output directory {}", dir.display()))
 }
 
-fn write_outputs(dir: &Path, env: &Env, traj: &Trajectory, row: &Row) -> Result<()> {
+fn write_outputs(dir: &Path, cfg: &Config, env: &Env, traj: &Trajectory, row: &Row) -> Result<()> {
     create_out_dir(dir)?;
+    let cfg_path = dir.join("config.toml");
+    std::fs::write(&cfg_path, config::to_text(cfg))
+        .with_context(|| format!("cannot write {}", cfg_path.display()))?;
     output::write_trajectory_csv(&dir.join("trajectory.csv"), env, traj)?;
     output::write_json(&dir.join("metrics.json"), &row.to_json())
 }
@@ -170,7 +197,8 @@ pub fn optimal(args: OptimalArgs) -> Result<()> {
     let kind: RewardKind = args.reward.into();
     let env = Env::from_config(&cfg)?;
     let start = Instant::now();
-    let sol = optimal::solve(&cfg, kind).with_context(|| format!("optimal baseline for {} {}", env.kind.name(), kind.name()))?;
+    let sol = optimal::solve(&cfg, kind)
+        .with_context(|| format!("optimal baseline for {} {}", env.kind.name(), kind.name()))?;
     let seconds = start.elapsed().as_secs_f64();
     let mut row = Row::new(&env, kind, &sol.metrics);
     row.0.extend([
@@ -180,7 +208,7 @@ pub fn optimal(args: OptimalArgs) -> Result<()> {
         ("solve_seconds", json!(seconds)),
     ]);
     if let Some(dir) = &args.out {
-        write_outputs(dir, &env, &sol.trajectory, &row)?;
+        write_outputs(dir, &cfg, &env, &sol.trajectory, &row)?;
         output::write_actions(&dir.join("actions.csv"), &sol.actions)?;
     }
     row.print(args.json);
@@ -190,19 +218,34 @@ pub fn optimal(args: OptimalArgs) -> Result<()> {
 /// Read an action file: one finite number per line; blank lines are allowed only at the end.
 /// Errors name the file and the line (1-based).
 pub fn read_actions(path: &Path) -> Result<Vec<f64>> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read actions file {}", path.display()))?;
-    let lines: Vec<&str> = text.split('\n').map(|l| l.strip_suffix('\r').unwrap_or(l)).collect();
-    let used = lines.iter().rposition(|l| !l.trim().is_empty()).map_or(0, |i| i + 1);
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("cannot read actions file {}", path.display()))?;
+    let lines: Vec<&str> = text
+        .split('\n')
+        .map(|l| l.strip_suffix('\r').unwrap_or(l))
+        .collect();
+    let used = lines
+        .iter()
+        .rposition(|l| !l.trim().is_empty())
+        .map_or(0, |i| i + 1);
     let mut actions = Vec::with_capacity(used);
     for (i, raw) in lines[..used].iter().enumerate() {
         let line = i + 1;
         let item = raw.trim();
         if item.is_empty() {
-            return Err(anyhow!("{}: line {line}: blank line (one action per line; blank lines only at the end)", path.display()));
+            return Err(anyhow!(
+                "{}: line {line}: blank line (one action per line; blank lines only at the end)",
+                path.display()
+            ));
         }
-        let u: f64 = item.parse().map_err(|_| anyhow!("{}: line {line}: `{item}` is not a number", path.display()))?;
+        let u: f64 = item
+            .parse()
+            .map_err(|_| anyhow!("{}: line {line}: `{item}` is not a number", path.display()))?;
         if !u.is_finite() {
-            return Err(anyhow!("{}: line {line}: `{item}` is not a finite number", path.display()));
+            return Err(anyhow!(
+                "{}: line {line}: `{item}` is not a finite number",
+                path.display()
+            ));
         }
         actions.push(u);
     }
@@ -216,10 +259,11 @@ pub fn simulate(args: SimulateArgs) -> Result<()> {
     let env = Env::from_config(&cfg)?;
     let actions = read_actions(&args.actions)?;
     let mut reward = Reward::new(kind, &cfg);
-    let traj = rollout_actions(&env, &mut reward, &actions).map_err(|e| anyhow!("{}: {e}", args.actions.display()))?;
+    let traj = rollout_actions(&env, &mut reward, &actions)
+        .map_err(|e| anyhow!("{}: {e}", args.actions.display()))?;
     let row = Row::new(&env, kind, &traj.metrics(&env));
     if let Some(dir) = &args.out {
-        write_outputs(dir, &env, &traj, &row)?;
+        write_outputs(dir, &cfg, &env, &traj, &row)?;
     }
     row.print(args.json);
     Ok(())

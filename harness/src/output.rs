@@ -17,7 +17,9 @@ pub fn state_names(env: EnvKind) -> &'static [&'static str] {
 }
 
 fn create(path: &Path) -> Result<BufWriter<File>> {
-    Ok(BufWriter::new(File::create(path).with_context(|| format!("cannot create {}", path.display()))?))
+    Ok(BufWriter::new(File::create(path).with_context(|| {
+        format!("cannot create {}", path.display())
+    })?))
 }
 
 /// Write `traj` as CSV: a header `t,<state components>,action,rate,base_cost`, then one row per
@@ -34,7 +36,11 @@ pub fn write_trajectory_csv(path: &Path, env: &Env, traj: &Trajectory) -> Result
                 write!(w, ",{x:?}")?;
             }
             if t < traj.actions.len() {
-                writeln!(w, ",{:?},{:?},{:?}", traj.actions[t], traj.rates[t], traj.base_costs[t])?;
+                writeln!(
+                    w,
+                    ",{:?},{:?},{:?}",
+                    traj.actions[t], traj.rates[t], traj.base_costs[t]
+                )?;
             } else {
                 writeln!(w, ",,,")?;
             }

@@ -18,7 +18,10 @@ fn scratch(name: &str) -> PathBuf {
 }
 
 fn run(args: &[&str]) -> Output {
-    Command::new(BIN).args(args).output().expect("the pireward binary runs")
+    Command::new(BIN)
+        .args(args)
+        .output()
+        .expect("the pireward binary runs")
 }
 
 fn stderr(o: &Output) -> String {
@@ -33,7 +36,11 @@ fn stdout(o: &Output) -> String {
 fn refused(args: &[&str], needles: &[&str]) {
     let o = run(args);
     let err = stderr(&o);
-    assert!(!o.status.success(), "{args:?} must fail, stdout: {}", stdout(&o));
+    assert!(
+        !o.status.success(),
+        "{args:?} must fail, stdout: {}",
+        stdout(&o)
+    );
     for n in needles {
         assert!(err.contains(n), "{args:?}: stderr lacks `{n}`:\n{err}");
     }
@@ -47,7 +54,9 @@ fn json_of(o: &Output) -> serde_json::Value {
 
 #[test]
 fn optimal_json_reports_the_spec_value() {
-    let v = json_of(&run(&["optimal", "--env", "acc", "--reward", "qua", "--json"]));
+    let v = json_of(&run(&[
+        "optimal", "--env", "acc", "--reward", "qua", "--json",
+    ]));
     for key in [
         "env",
         "reward",
@@ -75,10 +84,21 @@ fn optimal_table_row_and_pi_refusal() {
     let text = stdout(&o);
     let lines: Vec<&str> = text.lines().collect();
     assert_eq!(lines.len(), 2, "a header and one row: {text}");
-    for col in ["env", "reward", "episodic_reward", "steady_state_error", "rate_peak", "iterations", "solve_seconds"] {
+    for col in [
+        "env",
+        "reward",
+        "episodic_reward",
+        "steady_state_error",
+        "rate_peak",
+        "iterations",
+        "solve_seconds",
+    ] {
         assert!(lines[0].contains(col), "{text}");
     }
-    assert!(lines[1].contains("lane") && lines[1].contains("-3.78"), "{text}");
+    assert!(
+        lines[1].contains("lane") && lines[1].contains("-3.78"),
+        "{text}"
+    );
     refused(&["optimal", "--env", "acc", "--reward", "pi1"], &["pi1"]);
 }
 
@@ -86,56 +106,151 @@ fn optimal_table_row_and_pi_refusal() {
 fn optimal_out_writes_a_trajectory_that_simulate_replays() {
     let dir = scratch("roundtrip");
     let out = dir.join("run");
-    let v = json_of(&run(&["optimal", "--env", "acc", "--reward", "abs", "--json", "--out", out.to_str().unwrap()]));
+    let v = json_of(&run(&[
+        "optimal",
+        "--env",
+        "acc",
+        "--reward",
+        "abs",
+        "--json",
+        "--out",
+        out.to_str().unwrap(),
+    ]));
     let csv = std::fs::read_to_string(out.join("trajectory.csv")).unwrap();
     let lines: Vec<&str> = csv.lines().collect();
     assert_eq!(lines[0], "t,e,e_v,a_r,action,rate,base_cost");
     assert_eq!(lines.len(), 1 + 601, "header + t = 0..=600");
     assert!(lines[1].starts_with("0,5.0,5.0,0.0,"), "{}", lines[1]);
     assert!(lines[600].starts_with("599,"));
-    assert!(lines[601].starts_with("600,") && lines[601].ends_with(",,,"), "{}", lines[601]);
-    let cost_sum: f64 = lines[1..601].iter().map(|l| l.rsplit(',').next().unwrap().parse::<f64>().unwrap()).sum();
+    assert!(
+        lines[601].starts_with("600,") && lines[601].ends_with(",,,"),
+        "{}",
+        lines[601]
+    );
+    let cost_sum: f64 = lines[1..601]
+        .iter()
+        .map(|l| l.rsplit(',').next().unwrap().parse::<f64>().unwrap())
+        .sum();
     assert!((-cost_sum - v["episodic_reward"].as_f64().unwrap()).abs() < 1e-9);
 
+    // The resolved configuration is recorded and loads back as a config file.
+    let cfg = out.join("config.toml");
+    let again = json_of(&run(&[
+        "optimal",
+        "--env",
+        "acc",
+        "--reward",
+        "abs",
+        "--json",
+        "--config",
+        cfg.to_str().unwrap(),
+    ]));
+    assert_eq!(again["episodic_reward"], v["episodic_reward"]);
+
     let actions = out.join("actions.csv");
-    let s = json_of(&run(&["simulate", "--env", "acc", "--reward", "abs", "--actions", actions.to_str().unwrap(), "--json"]));
-    assert_eq!(s["episodic_reward"], v["episodic_reward"], "the replay reproduces the optimum exactly");
+    let s = json_of(&run(&[
+        "simulate",
+        "--env",
+        "acc",
+        "--reward",
+        "abs",
+        "--actions",
+        actions.to_str().unwrap(),
+        "--json",
+    ]));
+    assert_eq!(
+        s["episodic_reward"], v["episodic_reward"],
+        "the replay reproduces the optimum exactly"
+    );
     assert_eq!(s["steady_state_error"], v["steady_state_error"]);
     assert!(s.get("training_return").is_some());
     // The PI variants score the same actions with C_qua and their own training return.
-    let p = json_of(&run(&["simulate", "--env", "acc", "--reward", "pi2", "--actions", actions.to_str().unwrap(), "--json"]));
+    let p = json_of(&run(&[
+        "simulate",
+        "--env",
+        "acc",
+        "--reward",
+        "pi2",
+        "--actions",
+        actions.to_str().unwrap(),
+        "--json",
+    ]));
     assert!(p["training_return"].as_f64().unwrap() < p["episodic_reward"].as_f64().unwrap());
 
     let sim_out = dir.join("sim");
-    let o = run(&["simulate", "--env", "acc", "--reward", "qua", "--actions", actions.to_str().unwrap(), "--out", sim_out.to_str().unwrap()]);
+    let o = run(&[
+        "simulate",
+        "--env",
+        "acc",
+        "--reward",
+        "qua",
+        "--actions",
+        actions.to_str().unwrap(),
+        "--out",
+        sim_out.to_str().unwrap(),
+    ]);
     assert!(o.status.success(), "{}", stderr(&o));
-    assert_eq!(std::fs::read_to_string(sim_out.join("trajectory.csv")).unwrap().lines().count(), 602);
+    assert_eq!(
+        std::fs::read_to_string(sim_out.join("trajectory.csv"))
+            .unwrap()
+            .lines()
+            .count(),
+        602
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
 fn help_explains_every_flag() {
     for (cmd, flags) in [
-        ("optimal", &["--env", "--reward", "--config", "--json", "--out"][..]),
-        ("simulate", &["--env", "--reward", "--config", "--actions", "--json", "--out"][..]),
+        (
+            "optimal",
+            &["--env", "--reward", "--config", "--json", "--out"][..],
+        ),
+        (
+            "simulate",
+            &[
+                "--env",
+                "--reward",
+                "--config",
+                "--actions",
+                "--json",
+                "--out",
+            ][..],
+        ),
     ] {
         // The short help puts each flag and its explanation on one line.
         let o = run(&[cmd, "-h"]);
         assert!(o.status.success());
         let text = stdout(&o);
         for f in flags {
-            let line = text.lines().find(|l| l.trim_start().starts_with(f)).unwrap_or_else(|| panic!("{cmd} -h lacks {f}:\n{text}"));
-            let words: Vec<&str> = line.split_whitespace().filter(|w| !w.starts_with('<') && !w.starts_with("--")).collect();
-            assert!(words.len() >= 2, "{cmd} -h: {f} has no explanation:\n{text}");
+            let line = text
+                .lines()
+                .find(|l| l.trim_start().starts_with(f))
+                .unwrap_or_else(|| panic!("{cmd} -h lacks {f}:\n{text}"));
+            let words: Vec<&str> = line
+                .split_whitespace()
+                .filter(|w| !w.starts_with('<') && !w.starts_with("--"))
+                .collect();
+            assert!(
+                words.len() >= 2,
+                "{cmd} -h: {f} has no explanation:\n{text}"
+            );
         }
     }
     let text = stdout(&run(&["simulate", "--help"]));
-    assert!(text.contains("No header") && text.contains("radians"), "{text}");
+    assert!(
+        text.contains("No header") && text.contains("radians"),
+        "{text}"
+    );
 }
 
 /// Write the ACC default with `from` replaced by `to` (which must occur) and return the path.
 fn acc_config_with(dir: &Path, name: &str, from: &str, to: &str) -> PathBuf {
-    assert!(ACC.contains(from), "fixture: `{from}` not in configs/acc.toml");
+    assert!(
+        ACC.contains(from),
+        "fixture: `{from}` not in configs/acc.toml"
+    );
     let path = dir.join(name);
     std::fs::write(&path, ACC.replacen(from, to, 1)).unwrap();
     path
@@ -145,30 +260,113 @@ fn acc_config_with(dir: &Path, name: &str, from: &str, to: &str) -> PathBuf {
 fn bad_config_files_name_the_file_and_the_key() {
     let dir = scratch("configs");
     let cases: [(&str, &str, &str, &[&str]); 9] = [
-        ("unknown.toml", "dt_s = 0.1", "dt_s = 0.1\nbogus = 3", &["model.bogus", "unknown field"]),
-        ("missing.toml", "dt_s = 0.1", "", &["model", "missing field `dt_s`"]),
-        ("type.toml", "dt_s = 0.1", "dt_s = \"fast\"", &["model.dt_s", "invalid type"]),
-        ("negative_dt.toml", "dt_s = 0.1", "dt_s = -0.1", &["model.dt_s", "must be > 0"]),
-        ("zero_horizon.toml", "horizon = 600", "horizon = 0", &["model.horizon", "must be >= 1"]),
-        ("bounds.toml", "u_min = -3.0", "u_min = 2.5", &["model.u_min", "must be < model.u_max"]),
-        ("equal_bounds.toml", "u_min = -3.0", "u_min = 2.0", &["model.u_min", "must be < model.u_max"]),
-        ("nan.toml", "dt_s = 0.1", "dt_s = nan", &["model.dt_s", "finite"]),
-        ("inf.toml", "err_nmax = 15.0", "err_nmax = inf", &["cost.err_nmax", "finite"]),
+        (
+            "unknown.toml",
+            "dt_s = 0.1",
+            "dt_s = 0.1\nbogus = 3",
+            &["model.bogus", "unknown field"],
+        ),
+        (
+            "missing.toml",
+            "dt_s = 0.1",
+            "",
+            &["model", "missing field `dt_s`"],
+        ),
+        (
+            "type.toml",
+            "dt_s = 0.1",
+            "dt_s = \"fast\"",
+            &["model.dt_s", "invalid type"],
+        ),
+        (
+            "negative_dt.toml",
+            "dt_s = 0.1",
+            "dt_s = -0.1",
+            &["model.dt_s", "must be > 0"],
+        ),
+        (
+            "zero_horizon.toml",
+            "horizon = 600",
+            "horizon = 0",
+            &["model.horizon", "must be >= 1"],
+        ),
+        (
+            "bounds.toml",
+            "u_min = -3.0",
+            "u_min = 2.5",
+            &["model.u_min", "must be < model.u_max"],
+        ),
+        (
+            "equal_bounds.toml",
+            "u_min = -3.0",
+            "u_min = 2.0",
+            &["model.u_min", "must be < model.u_max"],
+        ),
+        (
+            "nan.toml",
+            "dt_s = 0.1",
+            "dt_s = nan",
+            &["model.dt_s", "finite"],
+        ),
+        (
+            "inf.toml",
+            "err_nmax = 15.0",
+            "err_nmax = inf",
+            &["cost.err_nmax", "finite"],
+        ),
     ];
     for (name, from, to, needles) in cases {
         let path = acc_config_with(&dir, name, from, to);
         let p = path.to_str().unwrap();
         let mut all = vec![name];
         all.extend_from_slice(needles);
-        refused(&["optimal", "--env", "acc", "--reward", "qua", "--config", p], &all);
+        refused(
+            &["optimal", "--env", "acc", "--reward", "qua", "--config", p],
+            &all,
+        );
         // The same loader guards `simulate`, before the actions file is even read.
-        refused(&["simulate", "--env", "acc", "--reward", "qua", "--config", p, "--actions", "/nonexistent.csv"], &all);
+        refused(
+            &[
+                "simulate",
+                "--env",
+                "acc",
+                "--reward",
+                "qua",
+                "--config",
+                p,
+                "--actions",
+                "/nonexistent.csv",
+            ],
+            &all,
+        );
     }
-    refused(&["optimal", "--env", "acc", "--reward", "qua", "--config", dir.join("absent.toml").to_str().unwrap()], &["absent.toml"]);
+    refused(
+        &[
+            "optimal",
+            "--env",
+            "acc",
+            "--reward",
+            "qua",
+            "--config",
+            dir.join("absent.toml").to_str().unwrap(),
+        ],
+        &["absent.toml"],
+    );
     let lane = include_str!("../../configs/lane.toml");
     let path = dir.join("lane.toml");
     std::fs::write(&path, lane).unwrap();
-    refused(&["optimal", "--env", "acc", "--reward", "qua", "--config", path.to_str().unwrap()], &["lane.toml", "`env`"]);
+    refused(
+        &[
+            "optimal",
+            "--env",
+            "acc",
+            "--reward",
+            "qua",
+            "--config",
+            path.to_str().unwrap(),
+        ],
+        &["lane.toml", "`env`"],
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -184,30 +382,85 @@ fn bad_action_files_name_the_file_and_the_line() {
     let sim = |file: &str, needles: &[&str]| {
         let mut all = vec![file];
         all.extend_from_slice(needles);
-        refused(&["simulate", "--env", "acc", "--reward", "qua", "--actions", file], &all);
+        refused(
+            &[
+                "simulate",
+                "--env",
+                "acc",
+                "--reward",
+                "qua",
+                "--actions",
+                file,
+            ],
+            &all,
+        );
     };
-    sim(&write("short.csv", &zeros(2), "\n"), &["line 3", "expected exactly 600 actions", "got 2"]);
-    sim(&write("long.csv", &zeros(601), "\n"), &["line 601", "expected exactly 600 actions", "got 601"]);
+    sim(
+        &write("short.csv", &zeros(2), "\n"),
+        &["line 3", "expected exactly 600 actions", "got 2"],
+    );
+    sim(
+        &write("long.csv", &zeros(601), "\n"),
+        &["line 601", "expected exactly 600 actions", "got 601"],
+    );
     let mut nn = zeros(600);
     nn[9] = "abc".into();
-    sim(&write("not_a_number.csv", &nn, "\n"), &["line 10", "`abc` is not a number"]);
+    sim(
+        &write("not_a_number.csv", &nn, "\n"),
+        &["line 10", "`abc` is not a number"],
+    );
     let mut nan = zeros(600);
     nan[41] = "NaN".into();
-    sim(&write("nan.csv", &nan, ""), &["line 42", "not a finite number"]);
+    sim(
+        &write("nan.csv", &nan, ""),
+        &["line 42", "not a finite number"],
+    );
     let mut oob = zeros(600);
     oob[19] = "2.5".into();
-    sim(&write("out_of_bounds.csv", &oob, "\n"), &["line 20", "2.5 is outside the action bounds [-3, 2]"]);
+    sim(
+        &write("out_of_bounds.csv", &oob, "\n"),
+        &["line 20", "2.5 is outside the action bounds [-3, 2]"],
+    );
     let mut header = zeros(600);
     header.insert(0, "u".into());
-    sim(&write("header.csv", &header, "\n"), &["line 1", "`u` is not a number"]);
+    sim(
+        &write("header.csv", &header, "\n"),
+        &["line 1", "`u` is not a number"],
+    );
     let mut blank = zeros(600);
     blank[5] = String::new();
     sim(&write("blank.csv", &blank, "\n"), &["line 6", "blank line"]);
     // Trailing blank lines, CRLF line ends and surrounding spaces are accepted.
-    let ok = write("ok.csv", &zeros(600).iter().map(|z| format!(" {z}\r")).collect::<Vec<_>>(), "\n\n\n");
-    let o = run(&["simulate", "--env", "acc", "--reward", "qua", "--actions", &ok]);
+    let ok = write(
+        "ok.csv",
+        &zeros(600)
+            .iter()
+            .map(|z| format!(" {z}\r"))
+            .collect::<Vec<_>>(),
+        "\n\n\n",
+    );
+    let o = run(&[
+        "simulate",
+        "--env",
+        "acc",
+        "--reward",
+        "qua",
+        "--actions",
+        &ok,
+    ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let lane = write("lane_oob.csv", &vec!["0.1".to_string(); 150], "\n");
-    refused(&["simulate", "--env", "lane", "--reward", "abs", "--actions", &lane], &["lane_oob.csv", "line 1", "outside the action bounds"]);
+    refused(
+        &[
+            "simulate",
+            "--env",
+            "lane",
+            "--reward",
+            "abs",
+            "--actions",
+            &lane,
+        ],
+        &["lane_oob.csv", "line 1", "outside the action bounds"],
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }
