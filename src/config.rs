@@ -375,7 +375,11 @@ impl Config {
         non_negative("pi2.omega4", self.pi2.omega4)?;
         let d = &self.ddpg;
         if d.hidden.is_empty() || d.hidden.contains(&0) {
-            return Err(config_err("ddpg.hidden", "must list at least one layer width, each >= 1", format!("{:?}", d.hidden)));
+            return Err(config_err(
+                "ddpg.hidden",
+                "must list at least one layer width, each >= 1",
+                format!("{:?}", d.hidden),
+            ));
         }
         positive("ddpg.actor_lr", d.actor_lr)?;
         positive("ddpg.critic_lr", d.critic_lr)?;

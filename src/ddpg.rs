@@ -9,7 +9,9 @@ use crate::config::{DdpgConfig, LearnerKind};
 use crate::error::{Error, Result};
 use crate::nn::{Mlp, OutputActivation};
 use crate::replay::{Batch, Replay};
-use crate::rng::{Stream, STREAM_ACTOR_INIT, STREAM_CRITIC2_INIT, STREAM_CRITIC_INIT, STREAM_REPLAY, STREAM_TD3_TARGET};
+use crate::rng::{
+    Stream, STREAM_ACTOR_INIT, STREAM_CRITIC2_INIT, STREAM_CRITIC_INIT, STREAM_REPLAY, STREAM_TD3_TARGET,
+};
 
 /// A critic with its target copy and optimiser.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

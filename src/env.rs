@@ -155,7 +155,10 @@ impl Env {
                 let one_m = 1.0 - alpha;
                 n[2] = alpha * a + one_m * u;
                 n[1] = ev - u * dt - (a - u) * tau * one_m;
-                n[0] = e + ev * dt - u * dt * dt / 2.0 - (a - u) * tau * (dt - tau * one_m) - h * (u * dt + (a - u) * tau * one_m);
+                n[0] = e + ev * dt
+                    - u * dt * dt / 2.0
+                    - (a - u) * tau * (dt - tau * one_m)
+                    - h * (u * dt + (a - u) * tau * one_m);
             }
             Dynamics::Lane { .. } => {
                 let f = self.lane_derivative(s, u);
@@ -169,8 +172,15 @@ impl Env {
 
     /// The bicycle model's continuous-time right-hand side `f(s, δ)` (SPEC section 3).
     pub fn lane_derivative(&self, s: &State, delta: f64) -> State {
-        let Dynamics::Lane { mass_kg: m, yaw_inertia_kgm2: iz, k_front: kf, k_rear: kr, l_front_m: lf, l_rear_m: lr, lag_s: tau } =
-            self.dynamics
+        let Dynamics::Lane {
+            mass_kg: m,
+            yaw_inertia_kgm2: iz,
+            k_front: kf,
+            k_rear: kr,
+            l_front_m: lf,
+            l_rear_m: lr,
+            lag_s: tau,
+        } = self.dynamics
         else {
             panic!("lane_derivative called on a non-lane environment");
         };
@@ -196,6 +206,7 @@ impl Env {
     }
 
     /// Whether a state lies outside the training envelope (never true when it is off).
+    #[allow(clippy::neg_cmp_op_on_partial_ord)] // `!(x <= b)` deliberately counts NaN as outside
     pub fn outside_envelope(&self, s: &State) -> bool {
         match &self.envelope {
             None => false,

@@ -9,6 +9,7 @@ pub mod env;
 pub mod error;
 pub mod metrics;
 pub mod nn;
+pub mod optimal;
 pub mod replay;
 pub mod reward;
 pub mod rng;

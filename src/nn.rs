@@ -272,7 +272,13 @@ impl Mlp {
     /// Backpropagate `d_out` (gradient of the loss w.r.t. the network output, `n_out × batch`)
     /// through the tape: adds the parameter gradient to `grad` (if given) and, if asked, returns
     /// the input gradient (`n_in × batch`).
-    pub fn backward(&self, tape: &Tape, d_out: &[f64], mut grad: Option<&mut [f64]>, want_input_grad: bool) -> Option<Vec<f64>> {
+    pub fn backward(
+        &self,
+        tape: &Tape,
+        d_out: &[f64],
+        mut grad: Option<&mut [f64]>,
+        want_input_grad: bool,
+    ) -> Option<Vec<f64>> {
         let p = self.params.as_slice();
         let n_layers = self.sizes.len() - 1;
         let batch = tape.batch;

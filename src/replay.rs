@@ -32,7 +32,16 @@ pub struct Batch {
 
 impl Replay {
     pub fn new(capacity: usize, obs_dim: usize) -> Replay {
-        Replay { capacity, obs_dim, cursor: 0, obs: vec![], next_obs: vec![], action: vec![], reward: vec![], terminal: vec![] }
+        Replay {
+            capacity,
+            obs_dim,
+            cursor: 0,
+            obs: vec![],
+            next_obs: vec![],
+            action: vec![],
+            reward: vec![],
+            terminal: vec![],
+        }
     }
 
     pub fn len(&self) -> usize {

@@ -203,7 +203,13 @@ pub struct LocalStepper {
 
 impl LocalStepper {
     /// Runners for `snapshots` (one per instance, in index order).
-    pub fn from_snapshots(cfg: &Config, env: &Env, kind: RewardKind, seed: u64, snapshots: &[EnvSnapshot]) -> LocalStepper {
+    pub fn from_snapshots(
+        cfg: &Config,
+        env: &Env,
+        kind: RewardKind,
+        seed: u64,
+        snapshots: &[EnvSnapshot],
+    ) -> LocalStepper {
         LocalStepper {
             runners: snapshots.iter().map(|s| EnvRunner::from_snapshot(cfg, env, kind, seed, s)).collect(),
             steps_per_round: cfg.train.steps_per_round,
@@ -421,7 +427,14 @@ pub fn curve_digest(curve: &[CurvePoint]) -> String {
         h.update(p.episode.to_le_bytes());
         h.update(p.env_steps.to_le_bytes());
         let m = &p.metrics;
-        for x in [m.steady_state_error, m.steady_state_error_tail, m.episodic_reward, m.training_return, m.rate_peak, m.rate_rms] {
+        for x in [
+            m.steady_state_error,
+            m.steady_state_error_tail,
+            m.episodic_reward,
+            m.training_return,
+            m.rate_peak,
+            m.rate_rms,
+        ] {
             h.update(x.to_le_bytes());
         }
     }

@@ -19,7 +19,12 @@ fn median(mut v: Vec<f64>) -> f64 {
 /// Multiply-adds of one dense pass over `sizes`, counting 2 FLOP each, for `batch` samples;
 /// `skip_first` leaves out layer 0 (an input gradient that is not needed).
 fn pass_flops(sizes: &[usize], batch: usize, skip_first: bool) -> f64 {
-    sizes.windows(2).enumerate().filter(|(l, _)| !(skip_first && *l == 0)).map(|(_, p)| 2.0 * (p[0] * p[1] * batch) as f64).sum()
+    sizes
+        .windows(2)
+        .enumerate()
+        .filter(|(l, _)| !(skip_first && *l == 0))
+        .map(|(_, p)| 2.0 * (p[0] * p[1] * batch) as f64)
+        .sum()
 }
 
 /// FLOP of one DDPG update as `Learner::update` performs it.

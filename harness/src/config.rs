@@ -19,7 +19,8 @@ pub fn default_text(env: EnvKind) -> &'static str {
 
 /// Parse and validate configuration text; `origin` names the file in messages.
 pub fn parse(text: &str, origin: &str) -> Result<Config> {
-    let value: toml::Value = text.parse::<toml::Value>().map_err(|e| anyhow!("{origin}: not valid TOML: {}", e.message()))?;
+    let value: toml::Value =
+        text.parse::<toml::Value>().map_err(|e| anyhow!("{origin}: not valid TOML: {}", e.message()))?;
     from_value(value, origin)
 }
 
@@ -44,7 +45,8 @@ pub fn load(env: EnvKind, file: Option<&Path>, overrides: &[String]) -> Result<C
         ),
         None => (default_text(env).to_string(), format!("(built-in configs/{}.toml)", env.name())),
     };
-    let mut value: toml::Value = text.parse::<toml::Value>().map_err(|e| anyhow!("{origin}: not valid TOML: {}", e.message()))?;
+    let mut value: toml::Value =
+        text.parse::<toml::Value>().map_err(|e| anyhow!("{origin}: not valid TOML: {}", e.message()))?;
     for ov in overrides {
         apply_override(&mut value, ov).with_context(|| format!("{origin}: override `{ov}`"))?;
     }
@@ -70,7 +72,8 @@ pub fn apply_override(root: &mut toml::Value, assignment: &str) -> Result<()> {
     let mut node = root;
     let parts: Vec<&str> = key.split('.').collect();
     for (i, part) in parts.iter().enumerate() {
-        let table = node.as_table_mut().ok_or_else(|| anyhow!("key `{key}`: `{}` is not a table", parts[..i].join(".")))?;
+        let table =
+            node.as_table_mut().ok_or_else(|| anyhow!("key `{key}`: `{}` is not a table", parts[..i].join(".")))?;
         let known: Vec<String> = table.keys().cloned().collect();
         let Some(child) = table.get_mut(*part) else {
             return Err(anyhow!("key `{key}` does not exist (known at this level: {})", known.join(", ")));

@@ -3,7 +3,9 @@
 
 mod bench;
 mod checkpoint;
+mod cmd_baseline;
 mod config;
+mod output;
 mod train_cmd;
 
 use std::process::ExitCode;
@@ -11,7 +13,7 @@ use std::process::ExitCode;
 use std::path::PathBuf;
 
 use clap::{Args, Parser, Subcommand, ValueEnum};
-use pireward::RewardKind;
+use cmd_baseline::RewardArg;
 
 /// Steady-state error compensation for DDPG with quadratic rewards: rerun the paper, score
 /// trajectories, train across processes, and check that nothing drifted.
@@ -35,29 +37,6 @@ impl From<EnvArg> for pireward::EnvKind {
         match e {
             EnvArg::Acc => pireward::EnvKind::Acc,
             EnvArg::Lane => pireward::EnvKind::Lane,
-        }
-    }
-}
-
-#[derive(Clone, Copy, Debug, ValueEnum)]
-pub enum RewardArg {
-    /// Quadratic cost.
-    Qua,
-    /// Absolute-value cost.
-    Abs,
-    /// Quadratic cost plus the thresholded integral term (PI1).
-    Pi1,
-    /// Quadratic cost plus the sigmoid-weighted integral term (PI2).
-    Pi2,
-}
-
-impl From<RewardArg> for RewardKind {
-    fn from(r: RewardArg) -> Self {
-        match r {
-            RewardArg::Qua => RewardKind::Qua,
-            RewardArg::Abs => RewardKind::Abs,
-            RewardArg::Pi1 => RewardKind::Pi1,
-            RewardArg::Pi2 => RewardKind::Pi2,
         }
     }
 }
@@ -135,6 +114,10 @@ enum Command {
         #[arg(long, value_enum)]
         env: EnvArg,
     },
+    /// Solve the optimal-control baseline (SPEC section 6) and print its metrics.
+    Optimal(cmd_baseline::OptimalArgs),
+    /// Replay an action sequence from a file and print its metrics.
+    Simulate(cmd_baseline::SimulateArgs),
 }
 
 fn run(cli: Cli) -> anyhow::Result<()> {
@@ -173,6 +156,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Eval { run, best, json } => train_cmd::eval_command(&run, best, json),
         Command::Bench { json, reps } => bench::run(json, reps),
+        Command::Optimal(args) => cmd_baseline::optimal(args),
+        Command::Simulate(args) => cmd_baseline::simulate(args),
     }
 }
 

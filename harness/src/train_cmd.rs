@@ -10,7 +10,7 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use pireward::train::{evaluate, RoundEvents, Stepper, Trainer};
-use pireward::{Config, Env, Metrics, RewardKind, Trajectory};
+use pireward::{Config, Env, Metrics, RewardKind};
 use serde::Serialize;
 use sha2::{Digest, Sha256};
 
@@ -38,7 +38,9 @@ pub fn interrupted() -> bool {
 
 /// The error a run returns when Ctrl-C stopped it; `main` maps it to exit code 130.
 #[derive(Debug, thiserror::Error)]
-#[error("interrupted after round {round} ({episodes} episodes); checkpoint written to {checkpoint}; continue with --resume")]
+#[error(
+    "interrupted after round {round} ({episodes} episodes); checkpoint written to {checkpoint}; continue with --resume"
+)]
 pub struct Interrupted {
     pub round: u64,
     pub episodes: u64,
@@ -107,27 +109,6 @@ pub struct Summary {
     pub updates_per_second: f64,
 }
 
-/// Write the per-step trajectory CSV: t, the state components, action, rate, base cost.
-pub fn write_trajectory_csv(path: &Path, env: &Env, traj: &Trajectory) -> Result<()> {
-    let names: &[&str] = match env.kind {
-        pireward::EnvKind::Acc => &["e", "e_v", "a_r"],
-        pireward::EnvKind::Lane => &["y", "phi", "u", "v", "omega", "delta_old"],
-    };
-    let mut s = format!("t,{},action,rate,base_cost\n", names.join(","));
-    for (t, st) in traj.states.iter().enumerate() {
-        s.push_str(&t.to_string());
-        for v in &st[..env.dim()] {
-            s.push_str(&format!(",{v:e}"));
-        }
-        if t < traj.actions.len() {
-            s.push_str(&format!(",{:e},{:e},{:e}\n", traj.actions[t], traj.rates[t], traj.base_costs[t]));
-        } else {
-            s.push_str(",,,\n");
-        }
-    }
-    fs::write(path, s).with_context(|| format!("cannot write {}", path.display()))
-}
-
 /// Write `curve.csv`: one row per evaluation.
 pub fn write_curve_csv(path: &Path, trainer: &Trainer) -> Result<()> {
     let mut s = String::from(
@@ -189,9 +170,17 @@ pub fn run(spec: &RunSpec, resume: bool, progress: Progress, make_stepper: Stepp
         Trainer::new(cfg, &env, spec.kind, spec.seed)
     };
     if trainer.kind != spec.kind || trainer.seed != spec.seed {
-        bail!("checkpoint in {} is for reward {} seed {}, not {} seed {}", dir.display(), trainer.kind.name(), trainer.seed, spec.kind.name(), spec.seed);
+        bail!(
+            "checkpoint in {} is for reward {} seed {}, not {} seed {}",
+            dir.display(),
+            trainer.kind.name(),
+            trainer.seed,
+            spec.kind.name(),
+            spec.seed
+        );
     }
-    fs::write(dir.join("config.toml"), crate::config::to_text(cfg)).with_context(|| format!("cannot write {}/config.toml", dir.display()))?;
+    fs::write(dir.join("config.toml"), crate::config::to_text(cfg))
+        .with_context(|| format!("cannot write {}/config.toml", dir.display()))?;
     let mut stepper = make_stepper(spec, &env, &trainer)?;
     let updates_before = trainer.learner.updates;
 
@@ -199,9 +188,11 @@ pub fn run(spec: &RunSpec, resume: bool, progress: Progress, make_stepper: Stepp
         Progress::Auto if std::io::stderr().is_terminal() => {
             let b = indicatif::ProgressBar::new(cfg.train.episodes);
             b.set_style(
-                indicatif::ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} episodes {elapsed_precise} eta {eta} {msg}")
-                    .expect("valid template")
-                    .progress_chars("=> "),
+                indicatif::ProgressStyle::with_template(
+                    "{prefix} [{bar:30}] {pos}/{len} episodes {elapsed_precise} eta {eta} {msg}",
+                )
+                .expect("valid template")
+                .progress_chars("=> "),
             );
             b.set_prefix(format!("{} {} seed {}", cfg.env.name(), spec.kind.name(), spec.seed));
             b.set_position(trainer.episodes_done);
@@ -216,11 +207,15 @@ pub fn run(spec: &RunSpec, resume: bool, progress: Progress, make_stepper: Stepp
     };
 
     while !trainer.is_done(cfg) {
-        let events = trainer.run_round(cfg, &env, stepper.as_mut()).with_context(|| format!("training {}", dir.display()))?;
+        let events =
+            trainer.run_round(cfg, &env, stepper.as_mut()).with_context(|| format!("training {}", dir.display()))?;
         if let Some(b) = &bar {
             b.set_position(trainer.episodes_done.min(cfg.train.episodes));
             if let Some(p) = &events.evaluation {
-                b.set_message(format!("eval: reward {:.3} sse {:.2e}", p.metrics.episodic_reward, p.metrics.steady_state_error));
+                b.set_message(format!(
+                    "eval: reward {:.3} sse {:.2e}",
+                    p.metrics.episodic_reward, p.metrics.steady_state_error
+                ));
             }
         }
         if plain_lines {
@@ -268,10 +263,10 @@ fn finish(spec: &RunSpec, env: &Env, trainer: &Trainer, wall_seconds: f64, updat
     let cfg = &spec.cfg;
     let dir = &spec.out;
     let (traj, m) = evaluate(cfg, env, spec.kind, &trainer.learner.actor);
-    write_trajectory_csv(&dir.join("trajectory.csv"), env, &traj)?;
+    crate::output::write_trajectory_csv(&dir.join("trajectory.csv"), env, &traj)?;
     if trainer.best.is_some() {
         let (best_traj, _) = evaluate(cfg, env, spec.kind, &trainer.best_actor());
-        write_trajectory_csv(&dir.join("trajectory_best.csv"), env, &best_traj)?;
+        crate::output::write_trajectory_csv(&dir.join("trajectory_best.csv"), env, &best_traj)?;
     }
     write_curve_csv(&dir.join("curve.csv"), trainer)?;
     let summary = Summary {
@@ -298,7 +293,8 @@ fn finish(spec: &RunSpec, env: &Env, trainer: &Trainer, wall_seconds: f64, updat
         updates_per_second: if wall_seconds > 0.0 { updates_now as f64 / wall_seconds } else { 0.0 },
     };
     let json = serde_json::to_string_pretty(&summary).expect("a summary serialises");
-    fs::write(dir.join("summary.json"), json + "\n").with_context(|| format!("cannot write {}/summary.json", dir.display()))?;
+    fs::write(dir.join("summary.json"), json + "\n")
+        .with_context(|| format!("cannot write {}/summary.json", dir.display()))?;
     Ok(summary)
 }
 
@@ -310,7 +306,8 @@ pub fn local_stepper(spec: &RunSpec, env: &Env, trainer: &Trainer) -> Result<Box
 /// `pireward eval --run DIR`: the run's own config (DIR/config.toml) and its checkpoint.
 pub fn eval_command(dir: &Path, best: bool, json: bool) -> Result<()> {
     let cfg_path = dir.join("config.toml");
-    let text = fs::read_to_string(&cfg_path).with_context(|| format!("cannot read {} (is {} a run directory?)", cfg_path.display(), dir.display()))?;
+    let text = fs::read_to_string(&cfg_path)
+        .with_context(|| format!("cannot read {} (is {} a run directory?)", cfg_path.display(), dir.display()))?;
     let cfg = crate::config::parse(&text, &cfg_path.display().to_string())?;
     let path = checkpoint_path(dir);
     let bytes = fs::read(&path).with_context(|| format!("cannot read checkpoint {}", path.display()))?;
