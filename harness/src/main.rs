@@ -2,6 +2,7 @@
 //! it to the core or to the harness modules that do I/O.
 
 mod config;
+mod shm;
 
 use std::process::ExitCode;
 
@@ -41,6 +42,8 @@ enum Command {
         #[arg(long, value_enum)]
         env: EnvArg,
     },
+    #[command(flatten)]
+    Shm(shm::ShmCommand),
 }
 
 fn run(cli: Cli) -> anyhow::Result<()> {
@@ -49,6 +52,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             print!("{}", config::default_text(env.into()));
             Ok(())
         }
+        Command::Shm(c) => shm::run_command(c),
     }
 }
 
