@@ -186,13 +186,10 @@ pub fn binary_version() -> String {
 fn check_run_id(run_id: &str) -> Result<()> {
     if run_id.is_empty()
         || run_id.len() > MAX_RUN_ID_LEN
-        || !run_id
-            .bytes()
-            .all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_')
+        || !run_id.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'-')
     {
-        bail!(
-            "invalid run id {run_id:?}: use 1 to {MAX_RUN_ID_LEN} characters from [A-Za-z0-9_-]"
-        );
+        // No '_': the prefix `pw_<id>_` must not be a prefix of another run's prefix.
+        bail!("invalid run id {run_id:?}: use 1 to {MAX_RUN_ID_LEN} characters from [A-Za-z0-9-]");
     }
     Ok(())
 }
@@ -207,6 +204,33 @@ fn run_config(run_id: &str) -> Result<Config> {
         &Path::new(IOX_ROOT.as_bytes()).map_err(|e| anyhow!("bad iceoryx2 root: {e:?}"))?,
     );
     Ok(cfg)
+}
+
+/// Removes what iceoryx2 leaves behind for good once every node of run `run_id` is gone: one
+/// 16-byte management file per prefix in `/dev/shm`. Call it after the last link of the run was
+/// dropped; it does nothing (and returns `Ok(false)`) while any node of the run still exists.
+pub fn remove_run_leftovers(run_id: &str) -> Result<bool> {
+    let cfg = run_config(run_id)?;
+    let mut any = false;
+    Node::<Ipc>::list(&cfg, |_| {
+        any = true;
+        CallbackProgression::Stop
+    })
+    .map_err(|e| anyhow!("cannot list iceoryx2 nodes: {e:?}"))?;
+    if any {
+        return Ok(false);
+    }
+    let prefix = format!("pw_{run_id}_");
+    if let Ok(dir) = std::fs::read_dir("/dev/shm") {
+        for entry in dir.flatten() {
+            let name = entry.file_name();
+            let name = name.to_string_lossy();
+            if name.starts_with(&prefix) && name.ends_with("global_mgmt") {
+                let _ = std::fs::remove_file(entry.path());
+            }
+        }
+    }
+    Ok(true)
 }
 
 fn learner_node_name(run_id: &str) -> String {
@@ -392,6 +416,74 @@ impl<T: Transition> LearnerLink<T> {
         let n = n_workers;
         let ctx = |what: &str| format!("cannot create service {what} of run {run_id:?} (is a run with this id still alive?)");
 
+        // Order matters: workers open `params` first and retry until it exists, so it is created
+        // last, after every port the workers talk to is in place (a hello sent to a service
+        // without its subscriber would be lost).
+        let batch_svc = node
+            .service_builder(&service_name(run_id, "batches")?)
+            .publish_subscribe::<[T]>()
+            .user_header::<BatchHeader>()
+            .enable_safe_overflow(false)
+            .history_size(0)
+            .subscriber_max_buffer_size(4)
+            .subscriber_max_borrowed_samples(n + 2)
+            .max_publishers(n)
+            .max_subscribers(1)
+            .max_nodes(n + 3)
+            .create_with_attributes(&attrs(&[(ATTR_MAX_ITEMS, max_items)])?)
+            .map_err(|e| anyhow!("{e:?}"))
+            .with_context(|| ctx("batches"))?;
+        let batch_sub = batch_svc
+            .subscriber_builder()
+            .buffer_size(4)
+            .create()
+            .map_err(|e| anyhow!("cannot create batch subscriber: {e:?}"))?;
+        let batch_ev = node
+            .service_builder(&service_name(run_id, "batches!")?)
+            .event()
+            .max_notifiers(n + 1)
+            .max_listeners(2)
+            .max_nodes(n + 3)
+            .create()
+            .map_err(|e| anyhow!("{e:?}"))
+            .with_context(|| ctx("batches!"))?;
+        let batch_listener = batch_ev
+            .listener_builder()
+            .create()
+            .map_err(|e| anyhow!("cannot create batch listener: {e:?}"))?;
+
+        let hello_svc = node
+            .service_builder(&service_name(run_id, "hello")?)
+            .publish_subscribe::<Hello>()
+            .enable_safe_overflow(false)
+            .history_size(0)
+            .subscriber_max_buffer_size(2)
+            .subscriber_max_borrowed_samples(2)
+            .max_publishers(n)
+            .max_subscribers(1)
+            .max_nodes(n + 3)
+            .create()
+            .map_err(|e| anyhow!("{e:?}"))
+            .with_context(|| ctx("hello"))?;
+
+        let hello_sub = hello_svc
+            .subscriber_builder()
+            .buffer_size(2)
+            .create()
+            .map_err(|e| anyhow!("cannot create hello subscriber: {e:?}"))?;
+        let params_ev = node
+            .service_builder(&service_name(run_id, "params!")?)
+            .event()
+            .max_notifiers(2)
+            .max_listeners(n + 1)
+            .max_nodes(n + 3)
+            .create()
+            .map_err(|e| anyhow!("{e:?}"))
+            .with_context(|| ctx("params!"))?;
+        let params_notifier = params_ev
+            .notifier_builder()
+            .create()
+            .map_err(|e| anyhow!("cannot create params notifier: {e:?}"))?;
         let params_svc = node
             .service_builder(&service_name(run_id, "params")?)
             .publish_subscribe::<[f64]>()
@@ -409,52 +501,6 @@ impl<T: Transition> LearnerLink<T> {
             ])?)
             .map_err(|e| anyhow!("{e:?}"))
             .with_context(|| ctx("params"))?;
-        let params_ev = node
-            .service_builder(&service_name(run_id, "params!")?)
-            .event()
-            .max_notifiers(2)
-            .max_listeners(n + 1)
-            .max_nodes(n + 3)
-            .create()
-            .map_err(|e| anyhow!("{e:?}"))
-            .with_context(|| ctx("params!"))?;
-        let batch_svc = node
-            .service_builder(&service_name(run_id, "batches")?)
-            .publish_subscribe::<[T]>()
-            .user_header::<BatchHeader>()
-            .enable_safe_overflow(false)
-            .history_size(0)
-            .subscriber_max_buffer_size(4)
-            .subscriber_max_borrowed_samples(n + 2)
-            .max_publishers(n)
-            .max_subscribers(1)
-            .max_nodes(n + 3)
-            .create_with_attributes(&attrs(&[(ATTR_MAX_ITEMS, max_items)])?)
-            .map_err(|e| anyhow!("{e:?}"))
-            .with_context(|| ctx("batches"))?;
-        let batch_ev = node
-            .service_builder(&service_name(run_id, "batches!")?)
-            .event()
-            .max_notifiers(n + 1)
-            .max_listeners(2)
-            .max_nodes(n + 3)
-            .create()
-            .map_err(|e| anyhow!("{e:?}"))
-            .with_context(|| ctx("batches!"))?;
-        let hello_svc = node
-            .service_builder(&service_name(run_id, "hello")?)
-            .publish_subscribe::<Hello>()
-            .enable_safe_overflow(false)
-            .history_size(0)
-            .subscriber_max_buffer_size(2)
-            .subscriber_max_borrowed_samples(2)
-            .max_publishers(n)
-            .max_subscribers(1)
-            .max_nodes(n + 3)
-            .create()
-            .map_err(|e| anyhow!("{e:?}"))
-            .with_context(|| ctx("hello"))?;
-
         let params_pub = params_svc
             .publisher_builder()
             .initial_max_slice_len(max_params_len)
@@ -463,25 +509,6 @@ impl<T: Transition> LearnerLink<T> {
             .max_loaned_samples(1)
             .create()
             .map_err(|e| anyhow!("cannot create params publisher: {e:?}"))?;
-        let params_notifier = params_ev
-            .notifier_builder()
-            .create()
-            .map_err(|e| anyhow!("cannot create params notifier: {e:?}"))?;
-        let batch_sub = batch_svc
-            .subscriber_builder()
-            .buffer_size(4)
-            .create()
-            .map_err(|e| anyhow!("cannot create batch subscriber: {e:?}"))?;
-        let hello_sub = hello_svc
-            .subscriber_builder()
-            .buffer_size(2)
-            .create()
-            .map_err(|e| anyhow!("cannot create hello subscriber: {e:?}"))?;
-        let batch_listener = batch_ev
-            .listener_builder()
-            .create()
-            .map_err(|e| anyhow!("cannot create batch listener: {e:?}"))?;
-
         Ok(Self {
             run_id: run_id.to_owned(),
             run_hash: fnv1a64(run_id.as_bytes()),
@@ -1391,6 +1418,7 @@ fn echo_learner(a: EchoLearnerArgs) -> Result<()> {
         }
     }
     link.shutdown(Duration::from_secs(5))?;
+    remove_run_leftovers(&a.run_id)?;
     writeln!(out, "done rounds={} checksum={checksum:016x}", a.rounds)?;
     Ok(())
 }
@@ -1545,6 +1573,8 @@ mod bench {
         }
         std::hint::black_box(sink);
         link.shutdown(Duration::from_secs(5))?;
+        drop(_w);
+        remove_run_leftovers(run_id)?;
         Ok(us)
     }
 
