@@ -186,7 +186,9 @@ pub fn binary_version() -> String {
 fn check_run_id(run_id: &str) -> Result<()> {
     if run_id.is_empty()
         || run_id.len() > MAX_RUN_ID_LEN
-        || !run_id.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'-')
+        || !run_id
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || b == b'-')
     {
         // No '_': the prefix `pw_<id>_` must not be a prefix of another run's prefix.
         bail!("invalid run id {run_id:?}: use 1 to {MAX_RUN_ID_LEN} characters from [A-Za-z0-9-]");
@@ -320,7 +322,9 @@ fn wait_notified(listener: &Listener<Ipc>, wait: Duration) -> Result<bool> {
 }
 
 fn attr_usize(attrs: &AttributeSet, key: &str) -> Result<usize> {
-    let k = key.try_into().map_err(|e| anyhow!("attribute key {key}: {e:?}"))?;
+    let k = key
+        .try_into()
+        .map_err(|e| anyhow!("attribute key {key}: {e:?}"))?;
     let v = attrs
         .key_value(&k, 0)
         .ok_or_else(|| anyhow!("service lacks attribute {key}"))?;
@@ -332,7 +336,9 @@ fn attr_usize(attrs: &AttributeSet, key: &str) -> Result<usize> {
 fn attrs(pairs: &[(&str, usize)]) -> Result<AttributeSpecifier> {
     let mut spec = AttributeSpecifier::new();
     for (k, v) in pairs {
-        let key = (*k).try_into().map_err(|e| anyhow!("attribute key {k}: {e:?}"))?;
+        let key = (*k)
+            .try_into()
+            .map_err(|e| anyhow!("attribute key {k}: {e:?}"))?;
         let val = v
             .to_string()
             .as_str()
@@ -414,7 +420,9 @@ impl<T: Transition> LearnerLink<T> {
         let cfg = run_config(run_id)?;
         let node = create_node(&cfg, &learner_node_name(run_id))?;
         let n = n_workers;
-        let ctx = |what: &str| format!("cannot create service {what} of run {run_id:?} (is a run with this id still alive?)");
+        let ctx = |what: &str| {
+            format!("cannot create service {what} of run {run_id:?} (is a run with this id still alive?)")
+        };
 
         // Order matters: workers open `params` first and retry until it exists, so it is created
         // last, after every port the workers talk to is in place (a hello sent to a service
@@ -518,9 +526,7 @@ impl<T: Transition> LearnerLink<T> {
             max_items,
             config_hash,
             version: version.to_owned(),
-            worker_names: (0..n as u32)
-                .map(|w| worker_node_name(run_id, w))
-                .collect(),
+            worker_names: (0..n as u32).map(|w| worker_node_name(run_id, w)).collect(),
             workers_ready: false,
             shut_down: false,
             params_pub,
@@ -555,7 +561,11 @@ impl<T: Transition> LearnerLink<T> {
             {
                 let h = *s.payload();
                 if h.run_id_hash != self.run_hash {
-                    bail!("a worker of another run (run id hash {:#x}) joined run {:?}", h.run_id_hash, self.run_id);
+                    bail!(
+                        "a worker of another run (run id hash {:#x}) joined run {:?}",
+                        h.run_id_hash,
+                        self.run_id
+                    );
                 }
                 let w = h.worker_id as usize;
                 if w >= self.n_workers {
@@ -567,7 +577,11 @@ impl<T: Transition> LearnerLink<T> {
                     );
                 }
                 if let Some(prev) = &hellos[w] {
-                    bail!("worker id {w} announced twice (pids {} and {})", prev.pid, h.pid);
+                    bail!(
+                        "worker id {w} announced twice (pids {} and {})",
+                        prev.pid,
+                        h.pid
+                    );
                 }
                 hellos[w] = Some(h);
             }
@@ -853,6 +867,7 @@ pub struct WorkerLink<T: Transition> {
     n_workers: usize,
     max_items: usize,
     config_hash: u64,
+    version: String,
     learner_name: Vec<String>,
     current_round: Option<u64>,
     batch_pub: Publisher<Ipc, [T], BatchHeader>,
@@ -1039,6 +1054,7 @@ impl<T: Transition> WorkerLink<T> {
             n_workers,
             max_items,
             config_hash,
+            version: version.to_owned(),
             learner_name: vec![learner_node_name(run_id)],
             current_round: None,
             batch_pub,
@@ -1132,7 +1148,7 @@ impl<T: Transition> WorkerLink<T> {
                         self.worker_id,
                         h.config_hash,
                         self.config_hash,
-                        binary_version()
+                        self.version
                     ),
                     k => bail!("worker {}: unknown params kind {k}", self.worker_id),
                 }
@@ -1158,7 +1174,13 @@ impl<T: Transition> WorkerLink<T> {
     }
 
     /// Sends this worker's batch for `round` (the round of the last params received).
-    pub fn send_batch(&mut self, round: u64, env_start: u32, env_end: u32, items: &[T]) -> Result<()> {
+    pub fn send_batch(
+        &mut self,
+        round: u64,
+        env_start: u32,
+        env_end: u32,
+        items: &[T],
+    ) -> Result<()> {
         self.send_batch_with(round, env_start, env_end, items.len(), |i| items[i])
     }
 
@@ -1186,10 +1208,12 @@ impl<T: Transition> WorkerLink<T> {
                 self.max_items
             );
         }
-        let mut s = self
-            .batch_pub
-            .loan_slice_uninit(len)
-            .map_err(|e| anyhow!("worker {}, round {round}: loan failed: {e:?}", self.worker_id))?;
+        let mut s = self.batch_pub.loan_slice_uninit(len).map_err(|e| {
+            anyhow!(
+                "worker {}, round {round}: loan failed: {e:?}",
+                self.worker_id
+            )
+        })?;
         *s.user_header_mut() = BatchHeader {
             run_id_hash: self.run_hash,
             round,
@@ -1199,9 +1223,12 @@ impl<T: Transition> WorkerLink<T> {
             reserved: 0,
         };
         let s = s.write_from_fn(f);
-        let n = s
-            .send()
-            .map_err(|e| anyhow!("worker {}, round {round}: send failed: {e:?}", self.worker_id))?;
+        let n = s.send().map_err(|e| {
+            anyhow!(
+                "worker {}, round {round}: send failed: {e:?}",
+                self.worker_id
+            )
+        })?;
         if n != 1 {
             self.check_learner()?;
             bail!(
@@ -1320,7 +1347,13 @@ pub fn echo_batch(worker: u32, params: &[f64]) -> (u32, u32, usize) {
 }
 
 /// Transition `j` of the echo worker's batch.
-pub fn echo_item(worker: u32, round: u64, version: u64, params: &[f64], j: usize) -> EchoTransition {
+pub fn echo_item(
+    worker: u32,
+    round: u64,
+    version: u64,
+    params: &[f64],
+    j: usize,
+) -> EchoTransition {
     let n = params.first().copied().unwrap_or(0.0) as u32;
     let len = params.len();
     let obs: [f64; 4] = std::array::from_fn(|k| params[(1 + j * 4 + k) % len]);
@@ -1396,7 +1429,11 @@ fn echo_learner(a: EchoLearnerArgs) -> Result<()> {
         link.publish_params(round, version, &params)?;
         let batches = link.collect(round, timeout)?;
         if batches.len() != a.workers {
-            bail!("round {round}: {} batches for {} workers", batches.len(), a.workers);
+            bail!(
+                "round {round}: {} batches for {} workers",
+                batches.len(),
+                a.workers
+            );
         }
         for (w, b) in batches.iter().enumerate() {
             let (s, e, n) = echo_batch(w as u32, &params);
@@ -1405,10 +1442,15 @@ fn echo_learner(a: EchoLearnerArgs) -> Result<()> {
                 .collect();
             if b.worker_id != w as u32 || b.env_start != s || b.env_end != e || b.items != expected
             {
-                bail!("round {round}: batch {w} differs from the expected echo: {:?}", b.items.first());
+                bail!(
+                    "round {round}: batch {w} differs from the expected echo: {:?}",
+                    b.items.first()
+                );
             }
             for it in &b.items {
-                checksum = checksum.wrapping_mul(31).wrapping_add(it.reward.to_bits() ^ it.env as u64);
+                checksum = checksum
+                    .wrapping_mul(31)
+                    .wrapping_add(it.reward.to_bits() ^ it.env as u64);
             }
         }
         writeln!(out, "round {round} ok")?;
@@ -1458,7 +1500,10 @@ mod bench {
         Ok(())
     }
 
-    fn read_frame<'a, T: serde::Deserialize<'a>>(s: &mut UnixStream, buf: &'a mut Vec<u8>) -> Result<T> {
+    fn read_frame<'a, T: serde::Deserialize<'a>>(
+        s: &mut UnixStream,
+        buf: &'a mut Vec<u8>,
+    ) -> Result<T> {
         let mut len = [0u8; 4];
         s.read_exact(&mut len)?;
         buf.resize(u32::from_le_bytes(len) as usize, 0);
@@ -1467,7 +1512,8 @@ mod bench {
     }
 
     pub(super) fn uds_worker(path: &std::path::Path, worker: u32) -> Result<()> {
-        let mut s = UnixStream::connect(path).with_context(|| format!("connect {}", path.display()))?;
+        let mut s =
+            UnixStream::connect(path).with_context(|| format!("connect {}", path.display()))?;
         let mut rbuf = Vec::new();
         let mut wbuf = Vec::new();
         loop {
@@ -1550,8 +1596,7 @@ mod bench {
     }
 
     fn bench_shm(run_id: &str, batch: usize, params_len: usize, rounds: u64) -> Result<Vec<f64>> {
-        let mut link =
-            LearnerLink::<EchoTransition>::create(run_id, 1, params_len, batch, 1)?;
+        let mut link = LearnerLink::<EchoTransition>::create(run_id, 1, params_len, batch, 1)?;
         let _w = spawn_worker(&["--run-id", run_id, "--worker", "0"])?;
         link.wait_for_workers(Duration::from_secs(20))?;
         let params = echo_params(0, batch, params_len);
@@ -1578,10 +1623,17 @@ mod bench {
         Ok(us)
     }
 
-    fn bench_uds(path: &std::path::Path, batch: usize, params_len: usize, rounds: u64) -> Result<Vec<f64>> {
+    fn bench_uds(
+        path: &std::path::Path,
+        batch: usize,
+        params_len: usize,
+        rounds: u64,
+    ) -> Result<Vec<f64>> {
         let _ = std::fs::remove_file(path);
         let listener = UnixListener::bind(path)?;
-        let ps = path.to_str().ok_or_else(|| anyhow!("non-UTF-8 socket path"))?;
+        let ps = path
+            .to_str()
+            .ok_or_else(|| anyhow!("non-UTF-8 socket path"))?;
         let _w = spawn_worker(&["--uds", ps, "--worker", "0"])?;
         let (mut s, _) = listener.accept()?;
         let params = echo_params(0, batch, params_len);
@@ -1631,7 +1683,11 @@ mod bench {
         let mut rows = Vec::new();
         for (i, &batch) in [1usize, 64, 4096].iter().enumerate() {
             // Fewer rounds for the big batch keeps the run short without losing the median.
-            let r = if batch >= 4096 { (rounds / 4).max(50) } else { rounds };
+            let r = if batch >= 4096 {
+                (rounds / 4).max(50)
+            } else {
+                rounds
+            };
             let us = bench_shm(&format!("bench{pid}x{i}"), batch, params_len, r)?;
             rows.push(row("shm (iceoryx2)", batch, params_len, us));
             let path = std::env::temp_dir().join(format!("pireward-bench-{pid}-{i}.sock"));
@@ -1643,7 +1699,14 @@ mod bench {
         } else {
             println!(
                 "{:<16} {:>6} {:>7} {:>7} {:>12} {:>12} {:>16} {:>10}",
-                "transport", "batch", "params", "rounds", "median µs", "p90 µs", "transitions/s", "bytes"
+                "transport",
+                "batch",
+                "params",
+                "rounds",
+                "median µs",
+                "p90 µs",
+                "transitions/s",
+                "bytes"
             );
             for r in &rows {
                 println!(
@@ -1660,5 +1723,65 @@ mod bench {
             }
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn run_ids_are_checked() {
+        assert!(check_run_id("p123-s7-0").is_ok());
+        assert!(check_run_id("").is_err());
+        assert!(check_run_id("a_b").is_err()); // '_' would make one prefix a prefix of another
+        assert!(check_run_id("a/b").is_err());
+        assert!(check_run_id(&"x".repeat(MAX_RUN_ID_LEN + 1)).is_err());
+        // Longest root + prefix + event socket name stays well inside a Unix socket path.
+        let longest = IOX_ROOT.len() + "pw_".len() + MAX_RUN_ID_LEN + 1 + 30 + ".event".len();
+        assert!(longest < 108, "{longest}");
+    }
+
+    /// Learner and worker in one process, one thread each (ports are not `Send`, so each thread
+    /// builds its own link).
+    #[test]
+    fn in_process_round_trip() {
+        let run = format!("u{}-inproc", std::process::id());
+        let mut learner = LearnerLink::<EchoTransition>::create(&run, 1, 8, 3, 7).unwrap();
+        let r2 = run.clone();
+        let worker = std::thread::spawn(move || {
+            let mut link =
+                WorkerLink::<EchoTransition>::open(&r2, 0, 7, Duration::from_secs(5)).unwrap();
+            let mut p = Vec::new();
+            let mut rounds = 0;
+            while let Some((round, version)) =
+                link.recv_params(Duration::from_secs(5), &mut p).unwrap()
+            {
+                let (s, e, n) = echo_batch(0, &p);
+                link.send_batch_with(round, s, e, n, |j| echo_item(0, round, version, &p, j))
+                    .unwrap();
+                rounds += 1;
+            }
+            rounds
+        });
+        learner.wait_for_workers(Duration::from_secs(5)).unwrap();
+        for round in 0..10 {
+            let params = echo_params(round, 3, 8);
+            learner.publish_params(round, round + 1, &params).unwrap();
+            let b = learner.collect(round, Duration::from_secs(5)).unwrap();
+            assert_eq!(b.len(), 1);
+            assert_eq!((b[0].worker_id, b[0].env_start, b[0].env_end), (0, 0, 3));
+            let expect: Vec<_> = (0..3)
+                .map(|j| echo_item(0, round, round + 1, &params, j))
+                .collect();
+            assert_eq!(b[0].items, expect);
+        }
+        assert!(
+            learner.publish_params(10, 11, &[0.0; 9]).is_err(),
+            "too many params accepted"
+        );
+        learner.shutdown(Duration::from_secs(5)).unwrap();
+        assert_eq!(worker.join().unwrap(), 10);
+        assert!(remove_run_leftovers(&run).unwrap());
     }
 }

@@ -44,7 +44,12 @@ impl Proc {
 
     fn stderr(&mut self) -> String {
         let mut s = String::new();
-        self.child.stderr.take().unwrap().read_to_string(&mut s).unwrap();
+        self.child
+            .stderr
+            .take()
+            .unwrap()
+            .read_to_string(&mut s)
+            .unwrap();
         s
     }
 
@@ -84,7 +89,10 @@ fn read_until(lines: &mut BufReader<ChildStdout>, want: &str) {
     let mut line = String::new();
     loop {
         line.clear();
-        assert!(lines.read_line(&mut line).unwrap() > 0, "learner stdout ended before {want:?}");
+        assert!(
+            lines.read_line(&mut line).unwrap() > 0,
+            "learner stdout ended before {want:?}"
+        );
         if line.trim_end() == want {
             return;
         }
@@ -110,12 +118,20 @@ fn two_workers_hundred_rounds_in_worker_order() {
     // Workers first: they wait for the learner to create the services.
     let mut w0 = worker(&run, 0, &[]);
     let mut w1 = worker(&run, 1, &[]);
-    let mut l = learner(&run, &["--workers", "2", "--rounds", "100", "--items", "37"]);
+    let mut l = learner(
+        &run,
+        &["--workers", "2", "--rounds", "100", "--items", "37"],
+    );
     let (st, _) = l.wait_within(LONG);
     let err = l.stderr();
     assert!(st.success(), "learner failed: {err}");
     let mut out = String::new();
-    l.child.stdout.take().unwrap().read_to_string(&mut out).unwrap();
+    l.child
+        .stdout
+        .take()
+        .unwrap()
+        .read_to_string(&mut out)
+        .unwrap();
     // The learner compares every batch with the expected echo, in worker order.
     let ok = out.lines().filter(|x| x.ends_with(" ok")).count();
     assert_eq!(ok, 100, "{out}");
@@ -133,7 +149,14 @@ fn killed_worker_is_reported_with_worker_and_round() {
     let run = run_id("b");
     let mut l = learner(
         &run,
-        &["--workers", "2", "--rounds", "1000000", "--round-delay-ms", "2"],
+        &[
+            "--workers",
+            "2",
+            "--rounds",
+            "1000000",
+            "--round-delay-ms",
+            "2",
+        ],
     );
     let mut w0 = worker(&run, 0, &[]);
     let mut w1 = worker(&run, 1, &[]);
@@ -144,9 +167,15 @@ fn killed_worker_is_reported_with_worker_and_round() {
     let (st, took) = l.wait_within(Duration::from_secs(10));
     let err = l.stderr();
     assert!(!st.success());
-    eprintln!("learner reported the killed worker after {took:?}: {}", err.trim());
+    eprintln!(
+        "learner reported the killed worker after {took:?}: {}",
+        err.trim()
+    );
     assert!(took < Duration::from_secs(2), "learner needed {took:?}");
-    assert!(err.contains("worker 1") && err.contains("died in round"), "{err}");
+    assert!(
+        err.contains("worker 1") && err.contains("died in round"),
+        "{err}"
+    );
     let round: u64 = err
         .split("died in round ")
         .nth(1)
@@ -165,7 +194,14 @@ fn workers_exit_when_learner_is_killed() {
     let run = run_id("c");
     let mut l = learner(
         &run,
-        &["--workers", "2", "--rounds", "1000000", "--round-delay-ms", "2"],
+        &[
+            "--workers",
+            "2",
+            "--rounds",
+            "1000000",
+            "--round-delay-ms",
+            "2",
+        ],
     );
     let mut ws = [worker(&run, 0, &[]), worker(&run, 1, &[])];
     let mut out = l.stdout_lines();
@@ -175,8 +211,16 @@ fn workers_exit_when_learner_is_killed() {
     for w in ws.iter_mut() {
         let (st, took) = w.wait_within(Duration::from_secs(10));
         let err = w.stderr();
-        eprintln!("{} exited {took:?} after the learner was killed: {}", w.name, err.trim());
-        assert!(took < Duration::from_secs(2), "{} needed {took:?}: {err}", w.name);
+        eprintln!(
+            "{} exited {took:?} after the learner was killed: {}",
+            w.name,
+            err.trim()
+        );
+        assert!(
+            took < Duration::from_secs(2),
+            "{} needed {took:?}: {err}",
+            w.name
+        );
         assert!(!st.success(), "{} exited successfully", w.name);
         assert!(err.contains("learner"), "{err}");
     }
@@ -186,9 +230,33 @@ fn workers_exit_when_learner_is_killed() {
 #[test]
 fn concurrent_runs_do_not_interfere() {
     let (r1, r2) = (run_id("d1"), run_id("d2"));
-    let mut l1 = learner(&r1, &["--workers", "2", "--rounds", "300", "--items", "5", "--params-len", "33"]);
-    let mut l2 = learner(&r2, &["--workers", "2", "--rounds", "300", "--items", "9", "--params-len", "70"]);
-    let mut ws = vec![
+    let mut l1 = learner(
+        &r1,
+        &[
+            "--workers",
+            "2",
+            "--rounds",
+            "300",
+            "--items",
+            "5",
+            "--params-len",
+            "33",
+        ],
+    );
+    let mut l2 = learner(
+        &r2,
+        &[
+            "--workers",
+            "2",
+            "--rounds",
+            "300",
+            "--items",
+            "9",
+            "--params-len",
+            "70",
+        ],
+    );
+    let mut ws = [
         worker(&r1, 0, &[]),
         worker(&r2, 0, &[]),
         worker(&r1, 1, &[]),
@@ -236,6 +304,9 @@ fn binary_version_mismatch_is_refused_naming_both_values() {
     let err = l.stderr();
     assert!(!st.success());
     assert!(err.contains("\"9.9.9+feedface\""), "{err}");
-    assert!(err.contains(&format!("\"{}+", env!("CARGO_PKG_VERSION"))), "{err}");
+    assert!(
+        err.contains(&format!("\"{}+", env!("CARGO_PKG_VERSION"))),
+        "{err}"
+    );
     let _ = w0.wait_within(Duration::from_secs(5));
 }
