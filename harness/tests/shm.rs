@@ -310,3 +310,41 @@ fn binary_version_mismatch_is_refused_naming_both_values() {
     );
     let _ = w0.wait_within(Duration::from_secs(5));
 }
+
+#[test]
+fn hung_worker_times_out_naming_worker_and_round() {
+    let run = run_id("g");
+    let mut l = learner(
+        &run,
+        &[
+            "--workers",
+            "2",
+            "--rounds",
+            "1000000",
+            "--round-delay-ms",
+            "2",
+            "--timeout-ms",
+            "500",
+        ],
+    );
+    let _w0 = worker(&run, 0, &[]);
+    let mut w1 = worker(&run, 1, &[]);
+    let mut out = l.stdout_lines();
+    read_until(&mut out, "round 5 ok");
+    let pid = w1.child.id().to_string();
+    assert!(Command::new("kill")
+        .args(["-STOP", &pid])
+        .status()
+        .unwrap()
+        .success());
+    let (st, took) = l.wait_within(Duration::from_secs(10));
+    let err = l.stderr();
+    let _ = Command::new("kill").args(["-CONT", &pid]).status();
+    assert!(!st.success());
+    assert!(took < Duration::from_secs(2), "learner needed {took:?}");
+    assert!(
+        err.contains("worker(s) 1 sent no batch within 500ms"),
+        "{err}"
+    );
+    assert!(err.contains("round "), "{err}");
+}
