@@ -829,19 +829,18 @@ impl<T: Transition> LearnerLink<T> {
         self.send_control(KIND_SHUTDOWN, 0)?;
         let deadline = Instant::now() + timeout;
         loop {
-            let left = self.params_svc.dynamic_config().number_of_subscribers();
-            if left == 0 {
+            // Wait for the worker nodes to be gone, not just their ports: a worker killed while
+            // tearing down would otherwise leave a stale node behind.
+            let states = peer_states(&self.cfg, &self.worker_names)?;
+            let alive = states.iter().filter(|s| **s == Peer::Alive).count();
+            if alive == 0 {
                 return Ok(());
             }
             if Instant::now() >= deadline {
-                bail!("{left} worker(s) still connected {timeout:?} after shutdown");
+                bail!("{alive} worker(s) still running {timeout:?} after shutdown");
             }
             // Workers do not notify on exit; this is a bounded, low-rate poll at the very end.
             std::thread::sleep(Duration::from_millis(5));
-            let states = peer_states(&self.cfg, &self.worker_names)?;
-            if states.iter().all(|s| *s != Peer::Alive) {
-                return Ok(());
-            }
         }
     }
 }
@@ -1539,8 +1538,14 @@ mod bench {
     struct KillOnDrop(Child);
     impl Drop for KillOnDrop {
         fn drop(&mut self) {
-            if let Ok(None) = self.0.try_wait() {
-                let _ = self.0.kill();
+            // Give the worker time to tear down its node (a kill mid-teardown leaves stale files).
+            let t = Instant::now();
+            while let Ok(None) = self.0.try_wait() {
+                if t.elapsed() > Duration::from_secs(2) {
+                    let _ = self.0.kill();
+                    break;
+                }
+                std::thread::sleep(Duration::from_millis(5));
             }
             let _ = self.0.wait();
         }

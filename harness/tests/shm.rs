@@ -110,11 +110,29 @@ fn shm_leftovers(run: &str) -> Vec<String> {
         .collect()
 }
 
+/// Test hygiene: iceoryx2 keeps one management file per prefix; remove it once a run is over.
+struct RunFiles(Vec<String>);
+
+impl Drop for RunFiles {
+    fn drop(&mut self) {
+        for run in &self.0 {
+            let prefix = format!("pw_{run}_");
+            for e in std::fs::read_dir("/dev/shm").unwrap().flatten() {
+                let n = e.file_name().to_string_lossy().into_owned();
+                if n.starts_with(&prefix) && n.ends_with("global_mgmt") {
+                    let _ = std::fs::remove_file(e.path());
+                }
+            }
+        }
+    }
+}
+
 const LONG: Duration = Duration::from_secs(60);
 
 #[test]
 fn two_workers_hundred_rounds_in_worker_order() {
     let run = run_id("a");
+    let _files = RunFiles(vec![run.clone()]);
     // Workers first: they wait for the learner to create the services.
     let mut w0 = worker(&run, 0, &[]);
     let mut w1 = worker(&run, 1, &[]);
@@ -147,6 +165,7 @@ fn two_workers_hundred_rounds_in_worker_order() {
 #[test]
 fn killed_worker_is_reported_with_worker_and_round() {
     let run = run_id("b");
+    let _files = RunFiles(vec![run.clone()]);
     let mut l = learner(
         &run,
         &[
@@ -192,6 +211,7 @@ fn killed_worker_is_reported_with_worker_and_round() {
 #[test]
 fn workers_exit_when_learner_is_killed() {
     let run = run_id("c");
+    let _files = RunFiles(vec![run.clone()]);
     let mut l = learner(
         &run,
         &[
@@ -230,6 +250,7 @@ fn workers_exit_when_learner_is_killed() {
 #[test]
 fn concurrent_runs_do_not_interfere() {
     let (r1, r2) = (run_id("d1"), run_id("d2"));
+    let _files = RunFiles(vec![r1.clone(), r2.clone()]);
     let mut l1 = learner(
         &r1,
         &[
@@ -276,6 +297,7 @@ fn concurrent_runs_do_not_interfere() {
 #[test]
 fn config_hash_mismatch_is_refused_naming_both_values() {
     let run = run_id("e");
+    let _files = RunFiles(vec![run.clone()]);
     let mut l = learner(&run, &["--workers", "2", "--config-hash", "4660"]);
     let mut w0 = worker(&run, 0, &["--config-hash", "4660"]);
     let mut w1 = worker(&run, 1, &["--config-hash", "48879"]);
@@ -298,6 +320,7 @@ fn config_hash_mismatch_is_refused_naming_both_values() {
 #[test]
 fn binary_version_mismatch_is_refused_naming_both_values() {
     let run = run_id("f");
+    let _files = RunFiles(vec![run.clone()]);
     let mut l = learner(&run, &["--workers", "1"]);
     let mut w0 = worker(&run, 0, &["--fake-version", "9.9.9+feedface"]);
     let (st, _) = l.wait_within(LONG);
@@ -314,6 +337,7 @@ fn binary_version_mismatch_is_refused_naming_both_values() {
 #[test]
 fn hung_worker_times_out_naming_worker_and_round() {
     let run = run_id("g");
+    let _files = RunFiles(vec![run.clone()]);
     let mut l = learner(
         &run,
         &[
@@ -340,6 +364,14 @@ fn hung_worker_times_out_naming_worker_and_round() {
     let (st, took) = l.wait_within(Duration::from_secs(10));
     let err = l.stderr();
     let _ = Command::new("kill").args(["-CONT", &pid]).status();
+    // Resumed, it either finds the shutdown the learner sent on its way out or (if it was stopped
+    // holding params) finds the learner gone when it sends; either way it leaves by itself.
+    let (wst, _) = w1.wait_within(Duration::from_secs(5));
+    let werr = w1.stderr();
+    assert!(
+        wst.success() || werr.contains("learner"),
+        "worker 1: {werr}"
+    );
     assert!(!st.success());
     assert!(took < Duration::from_secs(2), "learner needed {took:?}");
     assert!(
