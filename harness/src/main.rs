@@ -6,6 +6,7 @@ mod checkpoint;
 mod cmd_baseline;
 mod config;
 mod output;
+mod shm;
 mod train_cmd;
 
 use std::process::ExitCode;
@@ -118,6 +119,8 @@ enum Command {
     Optimal(cmd_baseline::OptimalArgs),
     /// Replay an action sequence from a file and print its metrics.
     Simulate(cmd_baseline::SimulateArgs),
+    #[command(flatten)]
+    Shm(shm::ShmCommand),
 }
 
 fn run(cli: Cli) -> anyhow::Result<()> {
@@ -158,6 +161,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Bench { json, reps } => bench::run(json, reps),
         Command::Optimal(args) => cmd_baseline::optimal(args),
         Command::Simulate(args) => cmd_baseline::simulate(args),
+        Command::Shm(c) => shm::run_command(c),
     }
 }
 
