@@ -5,8 +5,10 @@ mod bench;
 mod checkpoint;
 mod cmd_baseline;
 mod config;
+mod jobs;
 mod output;
 mod shm;
+mod sweep;
 mod train_cmd;
 
 use std::process::ExitCode;
@@ -88,6 +90,36 @@ enum Command {
         #[arg(long)]
         resume: bool,
     },
+    /// Train a grid of configuration values over seeds (child processes, `--jobs` at a time) and
+    /// write DIR/sweep.csv (one row per run) and DIR/sweep.md (per combination, sorted by median
+    /// final episodic reward). Finished runs are skipped on a second call.
+    Sweep {
+        /// Which model.
+        #[arg(long, value_enum)]
+        env: EnvArg,
+        /// Reward variant the learner sees.
+        #[arg(long, value_enum)]
+        reward: RewardArg,
+        /// Seeds 0..S for every combination.
+        #[arg(long, default_value_t = 3)]
+        seeds: u64,
+        /// One grid axis, `KEY=V1,V2,...` with a dotted config key (repeatable; commas inside
+        /// brackets do not split: `ddpg.hidden=[64,64],[128,128]`). None: the defaults alone.
+        #[arg(long = "set", value_name = "KEY=V1,V2,...")]
+        set: Vec<String>,
+        /// Runs at a time (default: available cores).
+        #[arg(long)]
+        jobs: Option<usize>,
+        /// Sweep directory.
+        #[arg(long, value_name = "DIR", default_value = "runs/sweep")]
+        out: PathBuf,
+        /// Base configuration file (default: the built-in one).
+        #[arg(long, value_name = "FILE")]
+        config: Option<PathBuf>,
+        /// Episode budget of every run (replaces train.episodes).
+        #[arg(long)]
+        episodes: Option<u64>,
+    },
     /// Re-run the deterministic evaluation of a run directory's checkpoint and print its metrics.
     Eval {
         /// Run directory written by `pireward train`.
@@ -156,6 +188,20 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             );
             println!("params_digest {}\ncurve_digest  {}", s.params_digest, s.curve_digest);
             Ok(())
+        }
+        Command::Sweep { env, reward, seeds, set, jobs, out, config, episodes } => {
+            let axes = set.iter().map(|a| sweep::parse_axis(a)).collect::<anyhow::Result<Vec<_>>>()?;
+            let jobs = jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+            sweep::run(sweep::SweepArgs {
+                env: env.into(),
+                reward: reward.into(),
+                seeds,
+                axes,
+                jobs,
+                out,
+                config,
+                episodes,
+            })
         }
         Command::Eval { run, best, json } => train_cmd::eval_command(&run, best, json),
         Command::Bench { json, reps } => bench::run(json, reps),
