@@ -8,3 +8,5 @@ mod env;
 mod reward;
 // The optimal-control baseline against SPEC section 6, and the lane Jacobians against finite differences.
 mod optimal;
+// insta snapshots of every model × reward variant on the smoke configs, and the baseline rows.
+mod snapshots;

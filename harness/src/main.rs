@@ -10,6 +10,7 @@ mod output;
 mod shm;
 mod sweep;
 mod train_cmd;
+mod verify;
 
 use std::process::ExitCode;
 
@@ -120,6 +121,23 @@ enum Command {
         #[arg(long)]
         episodes: Option<u64>,
     },
+    /// The reproducibility gate: train every smoke case in-process, with 2 worker processes and
+    /// stopped-then-resumed, compare all digests with each other and with the committed
+    /// snapshots, print one table, exit non-zero on any mismatch.
+    Verify {
+        /// Only these cases (`acc-qua`, …, `lane-pi2`; repeatable). Default: all eight.
+        #[arg(long = "case")]
+        cases: Vec<String>,
+        /// Which ways to run (repeatable). Default: all three.
+        #[arg(long = "way", value_enum)]
+        ways: Vec<verify::Way>,
+        /// Perturb the smoke configs (`KEY=VALUE`, repeatable): the gate must then fail.
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        set: Vec<String>,
+        /// Keep the runs in this directory instead of a temporary one.
+        #[arg(long, value_name = "DIR")]
+        work_dir: Option<PathBuf>,
+    },
     /// Re-run the deterministic evaluation of a run directory's checkpoint and print its metrics.
     Eval {
         /// Run directory written by `pireward train`.
@@ -202,6 +220,14 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 config,
                 episodes,
             })
+        }
+        Command::Verify { cases, ways, set, work_dir } => {
+            let ways = if ways.is_empty() {
+                vec![verify::Way::InProcess, verify::Way::Workers, verify::Way::Resume]
+            } else {
+                ways
+            };
+            verify::run(verify::VerifyArgs { cases, ways, sets: set, work_dir })
         }
         Command::Eval { run, best, json } => train_cmd::eval_command(&run, best, json),
         Command::Bench { json, reps } => bench::run(json, reps),

@@ -1,0 +1,178 @@
+//! The snapshot suite: for each model × reward variant, a short training run from the committed
+//! smoke configuration (`configs/smoke/*.toml`), pinned in `snapshots/` as its learning curve and
+//! final metrics rounded to 6 significant digits (for a reviewer) beside its exact
+//! `params_digest` and `curve_digest` (so nothing drifts unseen); plus the optimal-baseline rows.
+//!
+//! A changed snapshot is either an intended change of numerics (name it in the commit message and
+//! accept it with `cargo insta review`) or a bug (a broken determinism contract): never accept
+//! one you cannot explain. `pireward verify` checks the same digests in-process, across worker
+//! processes and across resume.
+
+use pireward::train::{evaluate, Trainer};
+use pireward::{Config, Env, EnvKind, RewardKind};
+use serde::Serialize;
+
+/// The smoke configuration of a model.
+pub fn smoke_config(env: EnvKind) -> Config {
+    let text = match env {
+        EnvKind::Acc => include_str!("../configs/smoke/acc.toml"),
+        EnvKind::Lane => include_str!("../configs/smoke/lane.toml"),
+    };
+    let cfg: Config = toml::from_str(text).expect("the smoke config parses");
+    cfg.validate().expect("the smoke config is valid");
+    cfg
+}
+
+/// Round to 6 significant digits, so a snapshot shows the numbers a reviewer can read.
+fn sig6(x: f64) -> f64 {
+    if x == 0.0 || !x.is_finite() {
+        return x;
+    }
+    format!("{x:.5e}").parse().expect("a formatted float parses")
+}
+
+#[derive(Serialize)]
+struct PointSnap {
+    episode: u64,
+    env_steps: u64,
+    steady_state_error: f64,
+    episodic_reward: f64,
+    training_return: f64,
+    rate_peak: f64,
+}
+
+#[derive(Serialize)]
+struct RunSnap {
+    env: &'static str,
+    reward: &'static str,
+    seed: u64,
+    episodes: u64,
+    env_steps: u64,
+    updates: u64,
+    final_steady_state_error: f64,
+    final_steady_state_error_tail: f64,
+    final_episodic_reward: f64,
+    final_training_return: f64,
+    final_rate_peak: f64,
+    curve: Vec<PointSnap>,
+    params_digest: String,
+    curve_digest: String,
+}
+
+fn train_smoke(env_kind: EnvKind, kind: RewardKind, seed: u64) -> (Trainer, Config, Env) {
+    let cfg = smoke_config(env_kind);
+    let env = Env::from_config(&cfg).expect("valid env");
+    let mut trainer = Trainer::new(&cfg, &env, kind, seed);
+    let mut stepper = trainer.local_stepper(&cfg, &env);
+    while !trainer.is_done(&cfg) {
+        trainer.run_round(&cfg, &env, &mut stepper).expect("a smoke round runs");
+    }
+    (trainer, cfg, env)
+}
+
+fn settings() -> insta::Settings {
+    let mut s = insta::Settings::clone_current();
+    s.set_snapshot_path("../snapshots");
+    s.set_prepend_module_to_snapshot(false);
+    s.set_sort_maps(true);
+    s
+}
+
+#[track_caller]
+fn check(env_kind: EnvKind, kind: RewardKind) {
+    let seed = 0;
+    let (trainer, cfg, env) = train_smoke(env_kind, kind, seed);
+    let (_, m) = evaluate(&cfg, &env, kind, &trainer.learner.actor);
+    let snap = RunSnap {
+        env: env_kind.name(),
+        reward: kind.name(),
+        seed,
+        episodes: trainer.episodes_done,
+        env_steps: trainer.env_steps,
+        updates: trainer.learner.updates,
+        final_steady_state_error: sig6(m.steady_state_error),
+        final_steady_state_error_tail: sig6(m.steady_state_error_tail),
+        final_episodic_reward: sig6(m.episodic_reward),
+        final_training_return: sig6(m.training_return),
+        final_rate_peak: sig6(m.rate_peak),
+        curve: trainer
+            .curve
+            .iter()
+            .map(|p| PointSnap {
+                episode: p.episode,
+                env_steps: p.env_steps,
+                steady_state_error: sig6(p.metrics.steady_state_error),
+                episodic_reward: sig6(p.metrics.episodic_reward),
+                training_return: sig6(p.metrics.training_return),
+                rate_peak: sig6(p.metrics.rate_peak),
+            })
+            .collect(),
+        params_digest: trainer.params_digest(),
+        curve_digest: trainer.curve_digest(),
+    };
+    assert!(snap.updates > 0, "the smoke run must reach the learning phase");
+    settings().bind(|| insta::assert_yaml_snapshot!(format!("smoke-{}-{}", env_kind.name(), kind.name()), snap));
+}
+
+#[test]
+fn smoke_acc_qua() {
+    check(EnvKind::Acc, RewardKind::Qua);
+}
+#[test]
+fn smoke_acc_abs() {
+    check(EnvKind::Acc, RewardKind::Abs);
+}
+#[test]
+fn smoke_acc_pi1() {
+    check(EnvKind::Acc, RewardKind::Pi1);
+}
+#[test]
+fn smoke_acc_pi2() {
+    check(EnvKind::Acc, RewardKind::Pi2);
+}
+#[test]
+fn smoke_lane_qua() {
+    check(EnvKind::Lane, RewardKind::Qua);
+}
+#[test]
+fn smoke_lane_abs() {
+    check(EnvKind::Lane, RewardKind::Abs);
+}
+#[test]
+fn smoke_lane_pi1() {
+    check(EnvKind::Lane, RewardKind::Pi1);
+}
+#[test]
+fn smoke_lane_pi2() {
+    check(EnvKind::Lane, RewardKind::Pi2);
+}
+
+#[derive(Serialize)]
+struct OptimalRow {
+    env: &'static str,
+    reward: &'static str,
+    episodic_reward: f64,
+    steady_state_error_below_1e_4: bool,
+    rate_peak: f64,
+}
+
+/// The optimal baseline's SPEC §6 rows (rounded: the solver's last digits are not the contract;
+/// `tests/optimal.rs` checks the tolerances).
+#[test]
+fn optimal_baseline_rows() {
+    let mut rows = Vec::new();
+    for env_kind in [EnvKind::Acc, EnvKind::Lane] {
+        for kind in [RewardKind::Qua, RewardKind::Abs] {
+            let cfg = crate::common::config(env_kind);
+            let sol = pireward::optimal::solve(&cfg, kind).expect("the baseline solves");
+            rows.push(OptimalRow {
+                env: env_kind.name(),
+                reward: kind.name(),
+                episodic_reward: format!("{:.4}", sol.metrics.episodic_reward).parse().unwrap(),
+                steady_state_error_below_1e_4: sol.metrics.steady_state_error < 1e-4,
+                rate_peak: format!("{:.3}", sol.metrics.rate_peak).parse().unwrap(),
+            });
+        }
+    }
+    settings().bind(|| insta::assert_yaml_snapshot!("optimal-baseline", rows));
+}
