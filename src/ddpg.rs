@@ -49,6 +49,12 @@ pub struct UpdateStats {
     pub actor_loss: Option<f64>,
 }
 
+/// TD3's target-policy smoothing noise: `clip(σ·N(0, 1), −c, c)`, drawn from the learner's own
+/// TD3 stream (`rng::STREAM_TD3_TARGET`).
+pub fn target_policy_noise(rng: &mut Stream, sigma: f64, clip: f64) -> f64 {
+    (sigma * rng.normal()).clamp(-clip, clip)
+}
+
 /// `[obs; a]` per sample: `(d + 1) × batch` column-major.
 fn concat_obs_action(obs: &[f64], action: &[f64], d: usize) -> Vec<f64> {
     let batch = action.len();
@@ -148,7 +154,7 @@ impl Learner {
         let mut a_next = self.actor_target.forward(&batch.next_obs, n).output().to_vec();
         if cfg.learner == LearnerKind::Td3 {
             for a in &mut a_next {
-                let eps = (cfg.td3_target_noise * self.td3_rng.normal()).clamp(-cfg.td3_noise_clip, cfg.td3_noise_clip);
+                let eps = target_policy_noise(&mut self.td3_rng, cfg.td3_target_noise, cfg.td3_noise_clip);
                 *a = (*a + eps).clamp(-1.0, 1.0);
             }
         }

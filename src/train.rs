@@ -310,8 +310,10 @@ impl Trainer {
         (self.episodes_done as f64 / cfg.train.episodes as f64).min(1.0)
     }
 
-    /// Linear decay from 1 to `final_fraction` over the budget.
-    fn decay(&self, cfg: &Config, final_fraction: f64) -> f64 {
+    /// The schedules' factor: linear from 1 at episode 0 to `final_fraction` at the end of the
+    /// episode budget (`train.episodes`), constant after. Learning rates use
+    /// `ddpg.lr_final_fraction`, the exploration noise `ddpg.noise_final_fraction`.
+    pub fn schedule_factor(&self, cfg: &Config, final_fraction: f64) -> f64 {
         1.0 - (1.0 - final_fraction) * self.progress(cfg)
     }
 
@@ -320,7 +322,7 @@ impl Trainer {
         RoundCommand {
             round: self.round,
             warmup: self.env_steps < cfg.ddpg.warmup_steps,
-            noise_sigma: cfg.ddpg.noise_sigma * self.decay(cfg, cfg.ddpg.noise_final_fraction),
+            noise_sigma: cfg.ddpg.noise_sigma * self.schedule_factor(cfg, cfg.ddpg.noise_final_fraction),
         }
     }
 
@@ -362,7 +364,7 @@ impl Trainer {
         self.env_snapshots.clone_from(&out.snapshots);
         self.scratch = out;
         if !cmd.warmup && self.learner.can_update() {
-            let lr_factor = self.decay(cfg, cfg.ddpg.lr_final_fraction);
+            let lr_factor = self.schedule_factor(cfg, cfg.ddpg.lr_final_fraction);
             for _ in 0..cfg.updates_per_round() {
                 self.learner.update(cfg.ddpg.actor_lr * lr_factor, cfg.ddpg.critic_lr * lr_factor, self.round)?;
             }

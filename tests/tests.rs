@@ -10,3 +10,5 @@ mod reward;
 mod optimal;
 // insta snapshots of every model × reward variant on the smoke configs, and the baseline rows.
 mod snapshots;
+// The optional stabilisers: schedules, TD3's smoothing noise and policy delay.
+mod stabilisers;
