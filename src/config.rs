@@ -125,6 +125,21 @@ pub struct EnvelopeConfig {
     pub enabled: bool,
     /// Largest allowed `|s_i|` per state component; `inf` leaves a component unbounded.
     pub max_abs: Vec<f64>,
+    /// The terminal penalty: "base" (SPEC §8) or "variant".
+    pub penalty: EnvelopePenalty,
+}
+
+/// What the terminal transition of an envelope exit is charged.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum EnvelopePenalty {
+    /// `(T − t − 1)·C_base(s_{t+1}, u = 0, rate = 0)`, as SPEC §8 prints it.
+    Base,
+    /// The variant's own cost of staying at `s_{t+1}` with `u = 0`, rate 0 for the rest of the
+    /// episode: for qua and abs the same as `base`; for pi1/pi2 it includes the integral term,
+    /// which keeps growing while the error stays (else leaving the envelope is cheaper than
+    /// staying, and the PI variants learn to leave).
+    Variant,
 }
 
 /// Stage-cost weights and normalisers (SPEC sections 2 and 3).

@@ -106,6 +106,14 @@ impl Reward {
         self.c_integral = 0.0;
     }
 
+    /// What staying at a state with error `err` and stage costs `cost` for `steps` more steps,
+    /// starting at transition `t`, would cost under this variant (positive); the accumulator
+    /// itself is left unchanged.
+    pub fn cost_of_staying(&self, t: usize, err: f64, cost: StageCost, steps: usize) -> f64 {
+        let mut r = self.clone();
+        (t..t + steps).map(|k| -r.step(k, err, cost).reward).sum()
+    }
+
     /// Restore the accumulator (from an environment snapshot).
     pub fn set_integral(&mut self, c_integral: f64) {
         self.c_integral = c_integral;

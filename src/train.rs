@@ -7,7 +7,7 @@
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
-use crate::config::Config;
+use crate::config::{Config, EnvelopePenalty};
 use crate::ddpg::Learner;
 use crate::env::{Env, State, MAX_STATE};
 use crate::error::{Error, Result};
@@ -73,6 +73,7 @@ pub struct EnvRunner {
     t: usize,
     episode_return: f64,
     extra_step_work: u64,
+    penalty: EnvelopePenalty,
 }
 
 impl EnvRunner {
@@ -87,6 +88,7 @@ impl EnvRunner {
             t: 0,
             episode_return: 0.0,
             extra_step_work: cfg.train.extra_step_work,
+            penalty: cfg.envelope.penalty,
         }
     }
 
@@ -140,9 +142,12 @@ impl EnvRunner {
         if terminal {
             // The cost of staying at the exit state for the rest of the episode (SPEC §8),
             // so that leaving the envelope is never rewarded.
-            let remaining = (env.horizon - self.t) as f64;
-            let stay = self.reward.kind.base_cost(env.stage_cost(env.error(&next), 0.0, 0.0));
-            reward -= remaining * stay;
+            let remaining = env.horizon - self.t;
+            let stay = env.stage_cost(env.error(&next), 0.0, 0.0);
+            reward -= match self.penalty {
+                EnvelopePenalty::Base => remaining as f64 * self.reward.kind.base_cost(stay),
+                EnvelopePenalty::Variant => self.reward.cost_of_staying(self.t, env.error(&next), stay, remaining),
+            };
         }
         self.episode_return += reward;
         let mut tr = Transition {

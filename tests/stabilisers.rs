@@ -88,3 +88,32 @@ fn td3_delays_the_actor_and_ddpg_ignores_td3_keys() {
     assert_eq!(x.actor.params, y.actor.params);
     assert!(x.critic2.is_none());
 }
+
+#[test]
+fn envelope_penalty_variant_charges_the_growing_integral() {
+    use pireward::Reward;
+    let cfg = config(EnvKind::Acc);
+    let env = Env::from_config(&cfg).unwrap();
+    let (t, err, steps) = (200usize, 31.0, 399usize);
+    let cost = env.stage_cost(err, 0.0, 0.0);
+    // qua and abs: the variant's own cost of staying is SPEC's base penalty.
+    for kind in [RewardKind::Qua, RewardKind::Abs] {
+        let r = Reward::new(kind, &cfg);
+        let got = r.cost_of_staying(t, err, cost, steps);
+        let want = steps as f64 * kind.base_cost(cost);
+        assert!((got - want).abs() <= 1e-9 * want, "{kind:?}: {got} vs {want}");
+    }
+    // pi1: the integral keeps growing while the error stays: Σ_k [C_qua + ω4·((c0 + (k+1)·|e|)/c_nmax)²].
+    let mut r = Reward::new(RewardKind::Pi1, &cfg);
+    r.set_integral(100.0);
+    let got = r.cost_of_staying(t, err, cost, steps);
+    let want: f64 = (0..steps)
+        .map(|k| {
+            let c = 100.0 + (k + 1) as f64 * err;
+            cost.qua + cfg.pi1.omega4 * (c / cfg.pi1.c_nmax).powi(2)
+        })
+        .sum();
+    assert!((got - want).abs() <= 1e-9 * want, "pi1: {got} vs {want}");
+    assert!(got > 100.0 * steps as f64 * cost.qua, "the integral term dominates a long stay");
+    assert_eq!(r.integral(), 100.0, "cost_of_staying leaves the accumulator alone");
+}
