@@ -8,3 +8,9 @@ mod env;
 mod reward;
 // The optimal-control baseline against SPEC section 6, and the lane Jacobians against finite differences.
 mod optimal;
+// The network's tiled kernels bit for bit against naive loops, and its gradients against finite differences.
+mod nn;
+// Adam against a numpy transcription of PyTorch's formula, and gradient-norm clipping.
+mod adam;
+// DDPG's critic and actor gradients against finite differences of the losses, and run determinism.
+mod ddpg;

@@ -1,0 +1,204 @@
+//! Adam against a reference implementation of PyTorch's formula, and gradient-norm clipping.
+
+use nalgebra::DVector;
+use pireward::adam::{clip_grad_norm, Adam};
+
+// The reference values below were produced by this numpy script (numpy 2.4.6, float64) with
+// `python3 adam_ref.py`; its output is pasted underneath.
+//
+// # PyTorch's Adam (torch.optim.Adam, single-tensor path, amsgrad=False, weight_decay=0,
+// # maximize=False) written out in numpy float64, one operation per PyTorch call:
+// #   exp_avg.mul_(beta1).add_(grad, alpha=1 - beta1)
+// #   exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
+// #   step_size = lr / (1 - beta1 ** t); bias_correction2_sqrt = sqrt(1 - beta2 ** t)
+// #   denom = (exp_avg_sq.sqrt() / bias_correction2_sqrt).add_(eps)
+// #   param.addcdiv_(exp_avg, denom, value=-step_size)
+// import numpy as np
+//
+// def adam(p, grads, lr, beta1=0.9, beta2=0.999, eps=1e-8):
+//     p = np.array(p, dtype=np.float64)
+//     m = np.zeros_like(p)
+//     v = np.zeros_like(p)
+//     for t, g in enumerate(grads, start=1):
+//         g = np.array(g, dtype=np.float64)
+//         m = m * beta1 + (1 - beta1) * g
+//         v = v * beta2 + (1 - beta2) * (g * g)
+//         step_size = lr / (1 - beta1 ** t)
+//         bc2_sqrt = np.sqrt(1 - beta2 ** t)
+//         denom = np.sqrt(v) / bc2_sqrt + eps
+//         p = p + (-step_size) * (m / denom)
+//     return p, m, v
+//
+// # Gradients exactly representable in binary: g_t[i] = ((7 i + 3 t) mod 11 - 5) / 4.
+// def grads(n, steps):
+//     return [[((7 * i + 3 * t) % 11 - 5) / 4 for i in range(n)] for t in range(1, steps + 1)]
+//
+// p0 = [0.5, -1.25, 2.0, 0.0, 3.75, -0.125]
+// for (lr, b1, b2, eps, steps) in [(1e-3, 0.9, 0.999, 1e-8, 5), (0.1, 0.8, 0.99, 1e-6, 20)]:
+//     p, m, v = adam(p0, grads(len(p0), steps), lr, b1, b2, eps)
+//     print(f"lr={lr} beta1={b1} beta2={b2} eps={eps} steps={steps}")
+//     print("p =", [repr(float(x)) for x in p])
+//     print("m =", [repr(float(x)) for x in m])
+//     print("v =", [repr(float(x)) for x in v])
+//
+// Output:
+// lr=0.001 beta1=0.9 beta2=0.999 eps=1e-08 steps=5
+// p = ['0.5010812740519811', '-1.251633579185995', '1.9980060837392644', '0.0024628585908035056', '3.74873461515663', '-0.12487537342027775']
+// m = ['-0.04858', '-0.03016249999999998', '0.03580249999999999', '-0.15095749999999997', '0.14245999999999998', '-0.066575']
+// v = ['0.002370815186437752', '0.004241511055689066', '0.002369691873750064', '0.002932566435250565', '0.003867634057501003', '0.002432440749437502']
+// lr=0.1 beta1=0.8 beta2=0.99 eps=1e-06 steps=20
+// p = ['0.5269424157662624', '-1.3546967875614806', '1.6984895109073284', '0.3188110309951609', '3.5851304075537627', '-0.08182381665773955']
+// m = ['0.03828150924133531', '-0.10266766604453803', '0.18177812889767506', '-0.13501643659714754', '-0.1051539576341633', '-0.006283767020807782']
+// v = ['0.10602147743824683', '0.1221751598752521', '0.10854149531987127', '0.10879861237654286', '0.12256988853067431', '0.105609899728793']
+
+/// The gradient of step `t` (1-based): `((7 i + 3 t) mod 11 − 5) / 4`, exact in binary.
+fn grad(n: usize, t: usize) -> Vec<f64> {
+    (0..n).map(|i| ((7 * i + 3 * t) % 11) as f64 / 4.0 - 1.25).collect()
+}
+
+const P0: [f64; 6] = [0.5, -1.25, 2.0, 0.0, 3.75, -0.125];
+
+fn run(lr: f64, beta1: f64, beta2: f64, eps: f64, steps: usize) -> (Vec<f64>, Adam) {
+    let mut opt = Adam::new(P0.len());
+    opt.beta1 = beta1;
+    opt.beta2 = beta2;
+    opt.eps = eps;
+    let mut p = DVector::from_column_slice(&P0);
+    for t in 1..=steps {
+        opt.step(&mut p, &grad(P0.len(), t), lr);
+    }
+    assert_eq!(opt.step, steps as u64);
+    (p.as_slice().to_vec(), opt)
+}
+
+fn assert_rel(what: &str, got: &[f64], want: &[f64], tol: f64) {
+    for (i, (g, w)) in got.iter().zip(want).enumerate() {
+        let rel = (g - w).abs() / w.abs().max(1e-300);
+        assert!(rel <= tol, "{what}[{i}]: {g:e} vs reference {w:e} (relative {rel:.1e})");
+    }
+}
+
+#[test]
+fn gradient_formula_matches_the_script() {
+    // `(7 i + 3 t) mod 11 / 4 − 1.25` is the script's `((7 i + 3 t) mod 11 − 5) / 4`, exactly.
+    assert_eq!(grad(6, 1), vec![-0.5, 1.25, 0.25, -0.75, 1.0, 0.0]);
+}
+
+#[test]
+fn adam_defaults_match_pytorch_reference() {
+    let (p, opt) = run(1e-3, 0.9, 0.999, 1e-8, 5);
+    let fresh = Adam::new(1);
+    assert_eq!((fresh.beta1, fresh.beta2, fresh.eps), (0.9, 0.999, 1e-8), "PyTorch's defaults");
+    assert_rel(
+        "p",
+        &p,
+        &[
+            0.5010812740519811,
+            -1.251633579185995,
+            1.9980060837392644,
+            0.0024628585908035056,
+            3.74873461515663,
+            -0.12487537342027775,
+        ],
+        1e-15,
+    );
+    assert_rel(
+        "m",
+        &opt.m,
+        &[-0.04858, -0.03016249999999998, 0.03580249999999999, -0.15095749999999997, 0.14245999999999998, -0.066575],
+        1e-15,
+    );
+    assert_rel(
+        "v",
+        &opt.v,
+        &[
+            0.002370815186437752,
+            0.004241511055689066,
+            0.002369691873750064,
+            0.002932566435250565,
+            0.003867634057501003,
+            0.002432440749437502,
+        ],
+        1e-15,
+    );
+}
+
+#[test]
+fn adam_other_hyperparameters_match_pytorch_reference() {
+    let (p, opt) = run(0.1, 0.8, 0.99, 1e-6, 20);
+    assert_rel(
+        "p",
+        &p,
+        &[
+            0.5269424157662624,
+            -1.3546967875614806,
+            1.6984895109073284,
+            0.3188110309951609,
+            3.5851304075537627,
+            -0.08182381665773955,
+        ],
+        1e-15,
+    );
+    assert_rel(
+        "m",
+        &opt.m,
+        &[
+            0.03828150924133531,
+            -0.10266766604453803,
+            0.18177812889767506,
+            -0.13501643659714754,
+            -0.1051539576341633,
+            -0.006283767020807782,
+        ],
+        1e-15,
+    );
+    assert_rel(
+        "v",
+        &opt.v,
+        &[
+            0.10602147743824683,
+            0.1221751598752521,
+            0.10854149531987127,
+            0.10879861237654286,
+            0.12256988853067431,
+            0.105609899728793,
+        ],
+        1e-15,
+    );
+}
+
+fn norm(g: &[f64]) -> f64 {
+    g.iter().map(|x| x * x).sum::<f64>().sqrt()
+}
+
+#[test]
+fn clipping_caps_the_norm_and_keeps_the_direction() {
+    let g0: Vec<f64> = (0..50).map(|i| (i as f64 * 0.37).sin() * 3.0).collect();
+    let n0 = norm(&g0);
+    assert!(n0 > 10.0);
+    for max in [0.5, 1.0, 7.5] {
+        let mut g = g0.clone();
+        let before = clip_grad_norm(&mut g, max);
+        assert_eq!(before.to_bits(), libm::sqrt(g0.iter().map(|x| x * x).sum::<f64>()).to_bits());
+        let after = norm(&g);
+        assert!(after <= max, "max {max}: norm {after} after clipping");
+        assert!(after > max * (1.0 - 1e-9), "max {max}: clipped to {after}, far below the cap");
+        for (a, b) in g.iter().zip(&g0) {
+            assert!((a - b * max / n0).abs() <= 1e-12 * b.abs().max(1.0), "direction changed: {a} vs {b}");
+        }
+    }
+}
+
+#[test]
+fn clipping_leaves_small_gradients_alone_and_zero_means_off() {
+    let g0: Vec<f64> = (0..20).map(|i| i as f64 * 0.01 - 0.1).collect();
+    for max in [0.0, norm(&g0) * 1.01, 1e6] {
+        let mut g = g0.clone();
+        let before = clip_grad_norm(&mut g, max);
+        assert!((before - norm(&g0)).abs() < 1e-15);
+        assert_eq!(g, g0, "max {max} must not touch a gradient of norm {before}");
+    }
+    let mut big = vec![1e3; 4];
+    clip_grad_norm(&mut big, 0.0);
+    assert_eq!(big, vec![1e3; 4], "0 = clipping off");
+}

@@ -1,0 +1,254 @@
+//! The network: the three tiled kernels bit for bit against naive loops in the documented
+//! summation order, and backpropagation (parameter and input gradients, tanh and identity
+//! outputs) against central finite differences.
+
+use pireward::nn::{dense_backward_input, dense_backward_params, dense_forward, Mlp, OutputActivation};
+use pireward::rng::Stream;
+
+/// Values of mixed sign and magnitude (so that a different summation order changes bits).
+fn random_vec(rng: &mut Stream, n: usize) -> Vec<f64> {
+    (0..n).map(|_| rng.uniform_in(-1.0, 1.0) * libm::exp2(rng.uniform_in(-6.0, 6.0).round())).collect()
+}
+
+/// `y[j, s] = b[j] + x[0, s]·W[j, 0] + x[1, s]·W[j, 1] + …`, left to right.
+fn naive_forward(w: &[f64], b: &[f64], x: &[f64], n_in: usize, n_out: usize, batch: usize) -> Vec<f64> {
+    let mut y = vec![0.0; n_out * batch];
+    for s in 0..batch {
+        for j in 0..n_out {
+            let mut a = b[j];
+            for k in 0..n_in {
+                a += x[s * n_in + k] * w[k * n_out + j];
+            }
+            y[s * n_out + j] = a;
+        }
+    }
+    y
+}
+
+/// `dW[j, k] = dW[j, k] + x[k, 0]·dy[j, 0] + x[k, 1]·dy[j, 1] + …`, `db[j] = db[j] + dy[j, 0] + …`.
+fn naive_backward_params(
+    x: &[f64],
+    dy: &[f64],
+    dw: &mut [f64],
+    db: &mut [f64],
+    n_in: usize,
+    n_out: usize,
+    batch: usize,
+) {
+    for k in 0..n_in {
+        for j in 0..n_out {
+            let mut a = dw[k * n_out + j];
+            for s in 0..batch {
+                a += x[s * n_in + k] * dy[s * n_out + j];
+            }
+            dw[k * n_out + j] = a;
+        }
+    }
+    for j in 0..n_out {
+        let mut a = db[j];
+        for s in 0..batch {
+            a += dy[s * n_out + j];
+        }
+        db[j] = a;
+    }
+}
+
+/// `dx[k, s] = 0 + dy[0, s]·W[0, k] + dy[1, s]·W[1, k] + …` with `W` itself (not transposed).
+fn naive_backward_input(w: &[f64], dy: &[f64], n_in: usize, n_out: usize, batch: usize) -> Vec<f64> {
+    let mut dx = vec![0.0; n_in * batch];
+    for s in 0..batch {
+        for k in 0..n_in {
+            let mut a = 0.0;
+            for j in 0..n_out {
+                a += dy[s * n_out + j] * w[k * n_out + j];
+            }
+            dx[s * n_in + k] = a;
+        }
+    }
+    dx
+}
+
+fn transpose(w: &[f64], n_in: usize, n_out: usize) -> Vec<f64> {
+    let mut wt = vec![0.0; n_in * n_out];
+    for k in 0..n_in {
+        for j in 0..n_out {
+            wt[j * n_in + k] = w[k * n_out + j];
+        }
+    }
+    wt
+}
+
+fn assert_bits(what: &str, got: &[f64], want: &[f64], shape: (usize, usize, usize)) {
+    assert_eq!(got.len(), want.len(), "{what} {shape:?}: length");
+    for (i, (g, w)) in got.iter().zip(want).enumerate() {
+        assert_eq!(g.to_bits(), w.to_bits(), "{what} (n_in, n_out, batch) = {shape:?}: element {i}: {g:e} vs {w:e}");
+    }
+}
+
+const DIMS: [usize; 11] = [1, 2, 3, 4, 5, 7, 8, 15, 16, 17, 64];
+const BATCHES: [usize; 7] = [1, 3, 4, 5, 8, 9, 128];
+
+#[test]
+fn kernels_equal_the_naive_order_bit_for_bit() {
+    let mut rng = Stream::new(7, 1000);
+    let mut shapes = 0;
+    for &n_in in &DIMS {
+        for &n_out in &DIMS {
+            for &batch in &BATCHES {
+                let shape = (n_in, n_out, batch);
+                let w = random_vec(&mut rng, n_in * n_out);
+                let b = random_vec(&mut rng, n_out);
+                let x = random_vec(&mut rng, n_in * batch);
+                let dy = random_vec(&mut rng, n_out * batch);
+
+                let mut y = vec![f64::NAN; n_out * batch];
+                dense_forward(&w, &b, &x, &mut y, n_in, n_out, batch);
+                assert_bits("dense_forward", &y, &naive_forward(&w, &b, &x, n_in, n_out, batch), shape);
+
+                // The parameter gradient adds to what the buffers hold.
+                let dw0 = random_vec(&mut rng, n_in * n_out);
+                let db0 = random_vec(&mut rng, n_out);
+                let (mut dw, mut db) = (dw0.clone(), db0.clone());
+                dense_backward_params(&x, &dy, &mut dw, &mut db, n_in, n_out, batch);
+                let (mut dw_ref, mut db_ref) = (dw0, db0);
+                naive_backward_params(&x, &dy, &mut dw_ref, &mut db_ref, n_in, n_out, batch);
+                assert_bits("dense_backward_params dW", &dw, &dw_ref, shape);
+                assert_bits("dense_backward_params db", &db, &db_ref, shape);
+
+                let mut dx = vec![f64::NAN; n_in * batch];
+                dense_backward_input(&transpose(&w, n_in, n_out), &dy, &mut dx, n_in, n_out, batch);
+                assert_bits("dense_backward_input", &dx, &naive_backward_input(&w, &dy, n_in, n_out, batch), shape);
+                shapes += 1;
+            }
+        }
+    }
+    assert_eq!(shapes, DIMS.len() * DIMS.len() * BATCHES.len());
+}
+
+/// The reference is order-sensitive on these data: summing the same terms in descending `k`
+/// changes bits somewhere, so the bit-for-bit test above would notice a reordered kernel.
+#[test]
+fn the_bit_test_data_are_order_sensitive() {
+    let mut rng = Stream::new(7, 1001);
+    let (n_in, n_out, batch) = (64, 64, 8);
+    let w = random_vec(&mut rng, n_in * n_out);
+    let b = random_vec(&mut rng, n_out);
+    let x = random_vec(&mut rng, n_in * batch);
+    let y = naive_forward(&w, &b, &x, n_in, n_out, batch);
+    let mut differ = 0;
+    for s in 0..batch {
+        for j in 0..n_out {
+            let mut a = b[j];
+            for k in (0..n_in).rev() {
+                a += x[s * n_in + k] * w[k * n_out + j];
+            }
+            differ += usize::from(a.to_bits() != y[s * n_out + j].to_bits());
+        }
+    }
+    assert!(differ > n_out * batch / 4, "only {differ} of {} sums depend on the order", n_out * batch);
+}
+
+/// A network with every parameter `U(±scale)`: larger than the default output-layer init, so
+/// that `tanh` is well inside its non-linear range and the test sees its derivative.
+fn random_net(sizes: &[usize], output: OutputActivation, seed: u64, scale: f64) -> Mlp {
+    let mut rng = Stream::new(seed, 2000);
+    let mut net = Mlp::new(sizes.to_vec(), output, &mut rng);
+    for p in net.params.iter_mut() {
+        *p = rng.uniform_in(-scale, scale);
+    }
+    net
+}
+
+/// `L = Σ_{j,s} c[j, s]·out[j, s]`, so `dL/d out = c`.
+fn weighted_output(net: &Mlp, x: &[f64], batch: usize, c: &[f64]) -> f64 {
+    net.forward(x, batch).output().iter().zip(c).map(|(o, c)| o * c).sum()
+}
+
+fn assert_close(what: &str, analytic: &[f64], numeric: &[f64], tol: f64) {
+    assert_eq!(analytic.len(), numeric.len());
+    let mut worst = 0.0f64;
+    for (i, (a, n)) in analytic.iter().zip(numeric).enumerate() {
+        let err = (a - n).abs() / (1.0 + a.abs().max(n.abs()));
+        assert!(err < tol, "{what}: component {i}: backprop {a:e}, finite difference {n:e}");
+        worst = worst.max(err);
+    }
+    assert!(analytic.iter().any(|a| a.abs() > 1e-3), "{what}: a gradient this small tests nothing");
+    eprintln!("{what}: worst relative error {worst:.2e} over {} components", analytic.len());
+}
+
+/// Backprop against central differences for parameters and inputs.
+fn check_gradients(sizes: &[usize], output: OutputActivation, batch: usize, seed: u64) {
+    let what = format!("{sizes:?} {output:?} batch {batch}");
+    let net = random_net(sizes, output, seed, 0.8);
+    let mut rng = Stream::new(seed, 2001);
+    let n_in = sizes[0];
+    let n_out = *sizes.last().unwrap();
+    let x: Vec<f64> = (0..n_in * batch).map(|_| rng.uniform_in(-1.5, 1.5)).collect();
+    let c: Vec<f64> = (0..n_out * batch).map(|_| rng.uniform_in(-1.0, 1.0)).collect();
+
+    let tape = net.forward(&x, batch);
+    // `backward` adds to the gradient buffer: start from a known offset and subtract it.
+    let offset: Vec<f64> = (0..net.params.len()).map(|i| i as f64 * 0.25).collect();
+    let mut grad = offset.clone();
+    let dx = net.backward(&tape, &c, Some(&mut grad), true).expect("input gradient requested");
+    let grad: Vec<f64> = grad.iter().zip(&offset).map(|(g, o)| g - o).collect();
+
+    let h = 1e-6;
+    let numeric: Vec<f64> = (0..net.params.len())
+        .map(|i| {
+            let mut plus = net.clone();
+            plus.params[i] += h;
+            let mut minus = net.clone();
+            minus.params[i] -= h;
+            (weighted_output(&plus, &x, batch, &c) - weighted_output(&minus, &x, batch, &c)) / (2.0 * h)
+        })
+        .collect();
+    assert_close(&format!("{what}: parameter gradient"), &grad, &numeric, 1e-6);
+
+    let numeric_x: Vec<f64> = (0..x.len())
+        .map(|i| {
+            let mut xp = x.clone();
+            xp[i] += h;
+            let mut xm = x.clone();
+            xm[i] -= h;
+            (weighted_output(&net, &xp, batch, &c) - weighted_output(&net, &xm, batch, &c)) / (2.0 * h)
+        })
+        .collect();
+    assert_close(&format!("{what}: input gradient"), &dx, &numeric_x, 1e-6);
+
+    // Without the input gradient the parameter gradient is the same, bit for bit.
+    let mut grad2 = offset.clone();
+    assert!(net.backward(&tape, &c, Some(&mut grad2), false).is_none());
+    let grad2: Vec<f64> = grad2.iter().zip(&offset).map(|(g, o)| g - o).collect();
+    assert_eq!(
+        grad.iter().map(|g| g.to_bits()).collect::<Vec<_>>(),
+        grad2.iter().map(|g| g.to_bits()).collect::<Vec<_>>()
+    );
+}
+
+#[test]
+fn small_odd_network_gradients_match_finite_differences() {
+    for output in [OutputActivation::Tanh, OutputActivation::Identity] {
+        check_gradients(&[3, 5, 7, 1], output, 5, 11);
+        check_gradients(&[3, 5, 7, 2], output, 3, 12);
+    }
+}
+
+#[test]
+fn default_size_network_gradients_match_finite_differences() {
+    for output in [OutputActivation::Tanh, OutputActivation::Identity] {
+        check_gradients(&[4, 64, 64, 1], output, 6, 13);
+    }
+}
+
+#[test]
+fn batched_forward_equals_one_sample_at_a_time() {
+    let net = random_net(&[7, 17, 64, 1], OutputActivation::Tanh, 14, 0.5);
+    let mut rng = Stream::new(14, 2002);
+    let batch = 37;
+    let x: Vec<f64> = (0..7 * batch).map(|_| rng.uniform_in(-1.0, 1.0)).collect();
+    let out = net.forward(&x, batch).output().to_vec();
+    for s in 0..batch {
+        assert_eq!(out[s].to_bits(), net.forward_one(&x[s * 7..(s + 1) * 7]).to_bits(), "sample {s}");
+    }
+}
