@@ -1,0 +1,217 @@
+//! `pireward train` end to end: a run split by a checkpoint (or by Ctrl-C) and resumed equals
+//! the uninterrupted run bit for bit (summary digests, checkpoint bytes, curve and trajectory
+//! files), and damaged checkpoints, changed configurations and reused run directories are
+//! refused with their messages.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+const BIN: &str = env!("CARGO_BIN_EXE_pireward");
+
+/// A fresh scratch directory under the system temp dir, unique per process and test.
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("pireward-train-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// A small ACC run: narrow networks, short warm-up, an evaluation and a checkpoint every episode.
+fn train_args(out: &Path, episodes: u64, extra: &[&str]) -> Vec<String> {
+    let mut a: Vec<String> = [
+        "train",
+        "--env",
+        "acc",
+        "--reward",
+        "pi2",
+        "--seed",
+        "7",
+        "--set",
+        "ddpg.hidden=[8, 8]",
+        "--set",
+        "ddpg.batch_size=16",
+        "--set",
+        "ddpg.warmup_steps=100",
+        "--set",
+        "train.eval_every=1",
+        "--set",
+        "train.checkpoint_every=1",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    a.extend(["--episodes".to_string(), episodes.to_string(), "--out".to_string(), out.display().to_string()]);
+    a.extend(extra.iter().map(|s| s.to_string()));
+    a
+}
+
+fn run(args: &[String]) -> Output {
+    Command::new(BIN).args(args).output().expect("the pireward binary runs")
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+fn train_ok(out: &Path, episodes: u64, extra: &[&str]) {
+    let o = run(&train_args(out, episodes, extra));
+    assert!(o.status.success(), "train {episodes} {extra:?} failed: {}", stderr(&o));
+}
+
+fn summary(dir: &Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(dir.join("summary.json")).unwrap();
+    let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    // The only fields that depend on the clock.
+    let m = v.as_object_mut().unwrap();
+    assert!(m.remove("wall_seconds").is_some() && m.remove("updates_per_second").is_some());
+    v
+}
+
+/// Everything deterministic a run directory holds must be equal, byte for byte.
+fn assert_same_run(a: &Path, b: &Path) {
+    let (sa, sb) = (summary(a), summary(b));
+    assert_eq!(sa["params_digest"], sb["params_digest"]);
+    assert_eq!(sa["curve_digest"], sb["curve_digest"]);
+    assert_eq!(sa, sb, "summary.json (without the wall-clock fields)");
+    assert!(sa["updates"].as_u64().unwrap() > 100, "the run must train: {sa}");
+    for f in ["checkpoint.bin", "curve.csv", "trajectory.csv", "trajectory_best.csv", "config.toml"] {
+        let (x, y) = (std::fs::read(a.join(f)).unwrap(), std::fs::read(b.join(f)).unwrap());
+        assert!(x == y, "{f} differs between {} and {}", a.display(), b.display());
+    }
+}
+
+#[test]
+fn resumed_run_equals_the_uninterrupted_run() {
+    let root = scratch("resume");
+    let (whole, split) = (root.join("whole"), root.join("split"));
+    train_ok(&whole, 6, &[]);
+    train_ok(&split, 3, &[]);
+    let half = summary(&split);
+    assert_eq!(half["episodes"], 3);
+    assert_ne!(half["params_digest"], summary(&whole)["params_digest"]);
+    train_ok(&split, 6, &["--resume"]);
+    assert_same_run(&whole, &split);
+    let curve = std::fs::read_to_string(whole.join("curve.csv")).unwrap();
+    assert_eq!(curve.lines().count(), 1 + 6, "a header and one row per episode:\n{curve}");
+}
+
+#[test]
+fn ctrl_c_checkpoints_exits_130_and_resume_is_bit_identical() {
+    let root = scratch("sigint");
+    let (interrupted, whole) = (root.join("interrupted"), root.join("whole"));
+    let mut child = Command::new(BIN)
+        .args(train_args(&interrupted, 1_000_000, &[]))
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Wait for the first checkpoint (end of episode 1): the handler is installed and training runs.
+    let started = Instant::now();
+    while !interrupted.join("checkpoint.bin").exists() {
+        assert!(started.elapsed() < Duration::from_secs(60), "no checkpoint after a minute");
+        assert!(child.try_wait().unwrap().is_none(), "train ended before it was interrupted");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    // SAFETY: kill(2) on the pid of a child we spawned and have not reaped.
+    assert_eq!(unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGINT) }, 0);
+    let o = child.wait_with_output().unwrap();
+    let err = stderr(&o);
+    assert_eq!(o.status.code(), Some(130), "stderr: {err}");
+    assert!(err.contains("interrupted after round") && err.contains("continue with --resume"), "{err}");
+    // "interrupted after round R (E episodes)": resume to E + 3 and compare with a run of E + 3.
+    let episodes: u64 = err
+        .split("interrupted after round ")
+        .nth(1)
+        .and_then(|s| s.split(" episodes)").next())
+        .and_then(|s| s.split('(').nth(1))
+        .and_then(|s| s.parse().ok())
+        .unwrap_or_else(|| panic!("no episode count in: {err}"));
+    assert!(episodes >= 1 && episodes < 1_000_000);
+    assert!(interrupted.join("checkpoint.bin").exists());
+    assert!(!interrupted.join("summary.json").exists(), "an interrupted run writes no summary");
+    let total = episodes + 3;
+    train_ok(&interrupted, total, &["--resume"]);
+    train_ok(&whole, total, &[]);
+    assert_same_run(&whole, &interrupted);
+}
+
+/// Run and expect failure; every `needles` entry must appear in stderr.
+fn refused(args: &[String], needles: &[&str]) {
+    let o = run(args);
+    let err = stderr(&o);
+    assert!(!o.status.success(), "{args:?} must fail");
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    for n in needles {
+        assert!(err.contains(n), "stderr lacks `{n}`:\n{err}");
+    }
+}
+
+/// A copy of run directory `src` at `dst` whose checkpoint is `damage(bytes)`.
+fn damaged_copy(src: &Path, dst: &Path, damage: impl FnOnce(&mut Vec<u8>)) {
+    std::fs::create_dir_all(dst).unwrap();
+    std::fs::copy(src.join("config.toml"), dst.join("config.toml")).unwrap();
+    let mut bytes = std::fs::read(src.join("checkpoint.bin")).unwrap();
+    damage(&mut bytes);
+    std::fs::write(dst.join("checkpoint.bin"), bytes).unwrap();
+}
+
+#[test]
+fn damaged_checkpoints_are_refused() {
+    let root = scratch("damaged");
+    let good = root.join("good");
+    train_ok(&good, 2, &[]);
+    let len = std::fs::read(good.join("checkpoint.bin")).unwrap().len();
+    assert!(len > 84 + 100);
+    let cases: Vec<(&str, Box<dyn FnOnce(&mut Vec<u8>)>, Vec<String>)> = vec![
+        (
+            "short",
+            Box::new(|b: &mut Vec<u8>| b.truncate(50)),
+            vec!["truncated (50 bytes, the header alone is 84)".into()],
+        ),
+        (
+            "truncated",
+            Box::new(|b: &mut Vec<u8>| b.truncate(b.len() - 17)),
+            vec![format!("truncated or padded (payload is {} bytes, the header says {})", len - 84 - 17, len - 84)],
+        ),
+        ("flipped", Box::new(|b: &mut Vec<u8>| b[84 + 40] ^= 0x10), vec!["checksum mismatch".into()]),
+        ("magic", Box::new(|b: &mut Vec<u8>| b[0..8].copy_from_slice(b"NOTACKPT")), vec!["wrong magic number".into()]),
+        (
+            "version",
+            Box::new(|b: &mut Vec<u8>| b[8..12].copy_from_slice(&2u32.to_le_bytes())),
+            vec!["format version 2, this build reads version 1".into()],
+        ),
+        ("hash", Box::new(|b: &mut Vec<u8>| b[20] ^= 1), vec!["written with a different configuration".into()]),
+    ];
+    for (name, damage, needles) in cases {
+        let dir = root.join(name);
+        damaged_copy(&good, &dir, damage);
+        let needles: Vec<&str> = needles.iter().map(String::as_str).chain(["checkpoint", "checkpoint.bin"]).collect();
+        refused(&train_args(&dir, 3, &["--resume"]), &needles);
+        // The refused checkpoint is left as it was.
+        assert!(dir.join("checkpoint.bin").exists());
+    }
+    // The undamaged original still resumes.
+    train_ok(&good, 3, &["--resume"]);
+}
+
+#[test]
+fn changed_config_reused_directory_and_missing_checkpoint_are_refused() {
+    let root = scratch("refusals");
+    let run_dir = root.join("run");
+    train_ok(&run_dir, 1, &[]);
+    let before = std::fs::read(run_dir.join("checkpoint.bin")).unwrap();
+    refused(
+        &train_args(&run_dir, 2, &["--resume", "--set", "ddpg.actor_lr=5e-4"]),
+        &["written with a different configuration", "only train.episodes may change on --resume"],
+    );
+    let mut other_seed = train_args(&run_dir, 2, &["--resume"]);
+    let i = other_seed.iter().position(|a| a == "--seed").unwrap();
+    other_seed[i + 1] = "8".into();
+    refused(&other_seed, &["written with a different configuration"]);
+    refused(&train_args(&run_dir, 2, &[]), &["already holds a run; pass --resume"]);
+    assert_eq!(std::fs::read(run_dir.join("checkpoint.bin")).unwrap(), before, "refusals leave the run alone");
+    let empty = root.join("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    refused(&train_args(&empty, 2, &["--resume"]), &["holds no checkpoint.bin to resume from"]);
+}
