@@ -7,7 +7,7 @@ use serde::{Deserialize, Serialize};
 use crate::adam::{clip_grad_norm, Adam};
 use crate::config::{DdpgConfig, LearnerKind};
 use crate::error::{Error, Result};
-use crate::nn::{Mlp, OutputActivation};
+use crate::nn::{BackwardScratch, Mlp, OutputActivation, Tape};
 use crate::replay::{Batch, Replay};
 use crate::rng::{
     Stream, STREAM_ACTOR_INIT, STREAM_CRITIC2_INIT, STREAM_CRITIC_INIT, STREAM_REPLAY, STREAM_TD3_TARGET,
@@ -39,6 +39,24 @@ pub struct Learner {
     pub updates: u64,
     #[serde(skip)]
     batch: Batch,
+    /// Buffers reused from update to update (no numbers survive an update in them).
+    #[serde(skip)]
+    scratch: Scratch,
+}
+
+/// The working buffers of one update, kept so that an update allocates nothing.
+#[derive(Clone, Debug, Default)]
+struct Scratch {
+    tape_a: Tape,
+    tape_q: Tape,
+    x: Vec<f64>,
+    a_next: Vec<f64>,
+    q_next: Vec<f64>,
+    y: Vec<f64>,
+    dq: Vec<f64>,
+    da: Vec<f64>,
+    grad: Vec<f64>,
+    backward: BackwardScratch,
 }
 
 /// Losses of one update, for progress reports.
@@ -49,15 +67,13 @@ pub struct UpdateStats {
     pub actor_loss: Option<f64>,
 }
 
-/// `[obs; a]` per sample: `(d + 1) × batch` column-major.
-fn concat_obs_action(obs: &[f64], action: &[f64], d: usize) -> Vec<f64> {
-    let batch = action.len();
-    let mut x = Vec::with_capacity((d + 1) * batch);
-    for s in 0..batch {
-        x.extend_from_slice(&obs[s * d..(s + 1) * d]);
-        x.push(action[s]);
+/// `[obs; a]` per sample into `x`: `(d + 1) × batch` column-major.
+fn concat_obs_action(obs: &[f64], action: &[f64], d: usize, x: &mut Vec<f64>) {
+    x.clear();
+    for (o, &a) in obs.chunks_exact(d).zip(action) {
+        x.extend_from_slice(o);
+        x.push(a);
     }
-    x
 }
 
 fn check_finite(what: &str, v: &[f64], round: u64) -> Result<()> {
@@ -75,25 +91,36 @@ impl Critic {
     }
 
     /// One regression step of `Q(s, a)` towards `y`; returns the mean squared error.
-    fn regress(&mut self, x: &[f64], y: &[f64], lr: f64, clip: f64, round: u64, name: &str) -> Result<f64> {
+    #[allow(clippy::too_many_arguments)]
+    fn regress(
+        &mut self,
+        x: &[f64],
+        y: &[f64],
+        lr: f64,
+        clip: f64,
+        round: u64,
+        name: &str,
+        sc: &mut Scratch,
+    ) -> Result<f64> {
         let batch = y.len();
-        let tape = self.net.forward(x, batch);
-        let q = tape.output();
+        self.net.forward_into(x, batch, &mut sc.tape_q);
+        let q = sc.tape_q.output();
         let mut loss = 0.0;
-        let mut dq = vec![0.0; batch];
+        sc.dq.clear();
         for s in 0..batch {
             let diff = q[s] - y[s];
             loss += diff * diff;
-            dq[s] = 2.0 * diff / batch as f64;
+            sc.dq.push(2.0 * diff / batch as f64);
         }
         loss /= batch as f64;
         if !loss.is_finite() {
             return Err(Error::NonFinite { round, what: format!("{name} loss") });
         }
-        let mut grad = vec![0.0; self.net.params.len()];
-        self.net.backward(&tape, &dq, Some(&mut grad), false);
-        clip_grad_norm(&mut grad, clip);
-        self.opt.step(&mut self.net.params, &grad, lr);
+        sc.grad.clear();
+        sc.grad.resize(self.net.params.len(), 0.0);
+        self.net.backward_into(&sc.tape_q, &sc.dq, Some(&mut sc.grad), false, &mut sc.backward);
+        clip_grad_norm(&mut sc.grad, clip);
+        self.opt.step(&mut self.net.params, &sc.grad, lr);
         check_finite(&format!("{name} parameters"), self.net.params.as_slice(), round)?;
         Ok(loss)
     }
@@ -127,6 +154,7 @@ impl Learner {
             td3_rng: Stream::new(seed, STREAM_TD3_TARGET),
             updates: 0,
             batch: Batch::default(),
+            scratch: Scratch::default(),
         }
     }
 
@@ -137,69 +165,100 @@ impl Learner {
 
     /// One gradient update on a fresh minibatch. `round` only labels errors.
     pub fn update(&mut self, actor_lr: f64, critic_lr: f64, round: u64) -> Result<UpdateStats> {
-        let d = self.obs_dim;
-        let cfg = self.cfg.clone();
         let mut batch = std::mem::take(&mut self.batch);
-        self.replay.sample(cfg.batch_size, &mut self.replay_rng, &mut batch);
+        let mut sc = std::mem::take(&mut self.scratch);
+        let stats = self.update_with(actor_lr, critic_lr, round, &mut batch, &mut sc);
+        self.batch = batch;
+        self.scratch = sc;
+        stats
+    }
+
+    fn update_with(
+        &mut self,
+        actor_lr: f64,
+        critic_lr: f64,
+        round: u64,
+        batch: &mut Batch,
+        sc: &mut Scratch,
+    ) -> Result<UpdateStats> {
+        let d = self.obs_dim;
+        let cfg = &self.cfg;
+        self.replay.sample(cfg.batch_size, &mut self.replay_rng, batch);
         let n = batch.size;
 
         // Critic target y = scale·r + γ·(1 − terminal)·Q'(s', μ'(s')); time-limit truncations
         // are not terminal, so they bootstrap (SPEC section 1).
-        let mut a_next = self.actor_target.forward(&batch.next_obs, n).output().to_vec();
+        self.actor_target.forward_into(&batch.next_obs, n, &mut sc.tape_a);
+        sc.a_next.clear();
+        sc.a_next.extend_from_slice(sc.tape_a.output());
         if cfg.learner == LearnerKind::Td3 {
-            for a in &mut a_next {
+            for a in &mut sc.a_next {
                 let eps = (cfg.td3_target_noise * self.td3_rng.normal()).clamp(-cfg.td3_noise_clip, cfg.td3_noise_clip);
                 *a = (*a + eps).clamp(-1.0, 1.0);
             }
         }
-        let x_next = concat_obs_action(&batch.next_obs, &a_next, d);
-        let mut q_next = self.critic.target.forward(&x_next, n).output().to_vec();
+        concat_obs_action(&batch.next_obs, &sc.a_next, d, &mut sc.x);
+        self.critic.target.forward_into(&sc.x, n, &mut sc.tape_q);
+        sc.q_next.clear();
+        sc.q_next.extend_from_slice(sc.tape_q.output());
         if let Some(c2) = &self.critic2 {
-            let q2 = c2.target.forward(&x_next, n);
-            for (q, &q2) in q_next.iter_mut().zip(q2.output()) {
+            c2.target.forward_into(&sc.x, n, &mut sc.tape_q);
+            for (q, &q2) in sc.q_next.iter_mut().zip(sc.tape_q.output()) {
                 *q = q.min(q2);
             }
         }
-        let y: Vec<f64> = (0..n)
-            .map(|s| cfg.reward_scale * batch.reward[s] + cfg.gamma * (1.0 - batch.terminal[s]) * q_next[s])
-            .collect();
+        sc.y.clear();
+        sc.y.extend(
+            (0..n).map(|s| cfg.reward_scale * batch.reward[s] + cfg.gamma * (1.0 - batch.terminal[s]) * sc.q_next[s]),
+        );
 
-        let x = concat_obs_action(&batch.obs, &batch.action, d);
-        let critic_loss = self.critic.regress(&x, &y, critic_lr, cfg.grad_clip_norm, round, "critic")?;
-        if let Some(c2) = &mut self.critic2 {
-            c2.regress(&x, &y, critic_lr, cfg.grad_clip_norm, round, "second critic")?;
-        }
+        concat_obs_action(&batch.obs, &batch.action, d, &mut sc.x);
+        let (x, y) = (std::mem::take(&mut sc.x), std::mem::take(&mut sc.y));
+        let (clip, tau) = (cfg.grad_clip_norm, cfg.tau_polyak);
+        let critic_loss = self.critic.regress(&x, &y, critic_lr, clip, round, "critic", sc);
+        let critic_loss = match (critic_loss, &mut self.critic2) {
+            (Ok(l), Some(c2)) => c2.regress(&x, &y, critic_lr, clip, round, "second critic", sc).map(|_| l),
+            (r, _) => r,
+        };
+        (sc.x, sc.y) = (x, y);
+        let critic_loss = critic_loss?;
         self.updates += 1;
 
+        let cfg = &self.cfg;
         let actor_due = cfg.learner == LearnerKind::Ddpg || self.updates % cfg.td3_policy_delay == 0;
         let mut actor_loss = None;
         if actor_due {
             // Deterministic policy gradient: ∇θ −mean Q(s, μθ(s)).
-            let tape_a = self.actor.forward(&batch.obs, n);
-            let x_pi = concat_obs_action(&batch.obs, tape_a.output(), d);
-            let tape_q = self.critic.net.forward(&x_pi, n);
-            let loss = -tape_q.output().iter().sum::<f64>() / n as f64;
+            self.actor.forward_into(&batch.obs, n, &mut sc.tape_a);
+            concat_obs_action(&batch.obs, sc.tape_a.output(), d, &mut sc.x);
+            self.critic.net.forward_into(&sc.x, n, &mut sc.tape_q);
+            let loss = -sc.tape_q.output().iter().sum::<f64>() / n as f64;
             if !loss.is_finite() {
                 return Err(Error::NonFinite { round, what: "actor loss".into() });
             }
-            let dq = vec![-1.0 / n as f64; n];
-            let dx = self.critic.net.backward(&tape_q, &dq, None, true).expect("input gradient requested");
-            let da: Vec<f64> = (0..n).map(|s| dx[s * (d + 1) + d]).collect();
-            let mut grad = vec![0.0; self.actor.params.len()];
-            self.actor.backward(&tape_a, &da, Some(&mut grad), false);
-            clip_grad_norm(&mut grad, cfg.grad_clip_norm);
-            self.actor_opt.step(&mut self.actor.params, &grad, actor_lr);
+            sc.dq.clear();
+            sc.dq.resize(n, -1.0 / n as f64);
+            let dx = self
+                .critic
+                .net
+                .backward_into(&sc.tape_q, &sc.dq, None, true, &mut sc.backward)
+                .expect("input gradient requested");
+            sc.da.clear();
+            sc.da.extend(dx.chunks_exact(d + 1).map(|c| c[d]));
+            sc.grad.clear();
+            sc.grad.resize(self.actor.params.len(), 0.0);
+            self.actor.backward_into(&sc.tape_a, &sc.da, Some(&mut sc.grad), false, &mut sc.backward);
+            clip_grad_norm(&mut sc.grad, cfg.grad_clip_norm);
+            self.actor_opt.step(&mut self.actor.params, &sc.grad, actor_lr);
             check_finite("actor parameters", self.actor.params.as_slice(), round)?;
             actor_loss = Some(loss);
 
-            let tau = cfg.tau_polyak;
             self.actor_target.polyak_from(&self.actor, tau);
             self.critic.target.polyak_from(&self.critic.net, tau);
             if let Some(c2) = &mut self.critic2 {
                 c2.target.polyak_from(&c2.net, tau);
             }
         }
-        self.batch = batch;
         Ok(UpdateStats { critic_loss, actor_loss })
     }
 

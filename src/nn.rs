@@ -34,7 +34,7 @@ pub struct Mlp {
 }
 
 /// The forward pass's record: the input and every layer's post-activation output.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, Default)]
 pub struct Tape {
     pub batch: usize,
     /// `acts[0]` is the input, `acts[l + 1]` the output of layer `l`; each `features × batch`.
@@ -46,6 +46,14 @@ impl Tape {
     pub fn output(&self) -> &[f64] {
         self.acts.last().expect("a tape has at least the input")
     }
+}
+
+/// Buffers of one backward pass, kept between calls so that repeated passes allocate nothing.
+#[derive(Clone, Debug, Default)]
+pub struct BackwardScratch {
+    dy: Vec<f64>,
+    dx: Vec<f64>,
+    wt: Vec<f64>,
 }
 
 /// Output elements per tile (two AVX-512 registers of f64, four AVX2 registers).
@@ -132,6 +140,39 @@ pub fn dense_forward(w: &[f64], b: &[f64], x: &[f64], y: &mut [f64], n_in: usize
     product_kernel(w, Some(b), x, y, n_in, n_out, batch);
 }
 
+/// One `R × TILE_OUT` block of the weight gradient: input rows `k0..k0 + R`, outputs
+/// `j0..j0 + TILE_OUT`, each element starting from what `dw` holds and adding the samples in
+/// ascending `s`.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn params_tile<const R: usize>(
+    x: &[f64],
+    dy: &[f64],
+    dw: &mut [f64],
+    k0: usize,
+    j0: usize,
+    n_in: usize,
+    n_out: usize,
+    batch: usize,
+) {
+    let mut acc = [[0.0f64; TILE_OUT]; R];
+    for (r, row) in acc.iter_mut().enumerate() {
+        row.copy_from_slice(&dw[(k0 + r) * n_out + j0..(k0 + r) * n_out + j0 + TILE_OUT]);
+    }
+    for s in 0..batch {
+        let d: &[f64; TILE_OUT] = dy[s * n_out + j0..s * n_out + j0 + TILE_OUT].try_into().expect("tile");
+        let xs: &[f64; R] = x[s * n_in + k0..s * n_in + k0 + R].try_into().expect("tile");
+        for (row, &xv) in acc.iter_mut().zip(xs) {
+            for (a, &dv) in row.iter_mut().zip(d) {
+                *a += xv * dv;
+            }
+        }
+    }
+    for (r, row) in acc.iter().enumerate() {
+        dw[(k0 + r) * n_out + j0..(k0 + r) * n_out + j0 + TILE_OUT].copy_from_slice(row);
+    }
+}
+
 /// Weight and bias gradients: `dW[j, k] += Σ_s x[k, s]·dy[j, s]`, `db += Σ_s dy[:, s]`, each
 /// sum starting from what `dw`/`db` hold and adding the samples in ascending `s`.
 pub fn dense_backward_params(
@@ -143,43 +184,56 @@ pub fn dense_backward_params(
     n_out: usize,
     batch: usize,
 ) {
+    assert_eq!(x.len(), n_in * batch);
+    assert_eq!(dy.len(), n_out * batch);
+    assert_eq!(dw.len(), n_in * n_out);
+    assert_eq!(db.len(), n_out);
+    let full_j = n_out - n_out % TILE_OUT;
+    // Full output tiles, TILE_ROWS input rows at a time (fewer for the last rows).
     let mut k0 = 0;
     while k0 < n_in {
         let nk = TILE_ROWS.min(n_in - k0);
-        let mut j0 = 0;
-        while j0 < n_out {
-            let nj = TILE_OUT.min(n_out - j0);
-            if nk == TILE_ROWS && nj == TILE_OUT {
-                let mut acc = [[0.0f64; TILE_OUT]; TILE_ROWS];
-                for (r, row) in acc.iter_mut().enumerate() {
-                    row.copy_from_slice(&dw[(k0 + r) * n_out + j0..(k0 + r) * n_out + j0 + TILE_OUT]);
-                }
+        for j0 in (0..full_j).step_by(TILE_OUT) {
+            match nk {
+                4 => params_tile::<4>(x, dy, dw, k0, j0, n_in, n_out, batch),
+                3 => params_tile::<3>(x, dy, dw, k0, j0, n_in, n_out, batch),
+                2 => params_tile::<2>(x, dy, dw, k0, j0, n_in, n_out, batch),
+                _ => params_tile::<1>(x, dy, dw, k0, j0, n_in, n_out, batch),
+            }
+        }
+        k0 += nk;
+    }
+    // The outputs past the last full tile (all of them for a narrow layer): computed together
+    // across up to TILE_OUT input rows, whose values are contiguous within a sample.
+    for j in full_j..n_out {
+        let mut k0 = 0;
+        while k0 < n_in {
+            let nk = TILE_OUT.min(n_in - k0);
+            let mut acc = [0.0f64; TILE_OUT];
+            for (r, a) in acc[..nk].iter_mut().enumerate() {
+                *a = dw[(k0 + r) * n_out + j];
+            }
+            if nk == TILE_OUT {
                 for s in 0..batch {
-                    let d: &[f64; TILE_OUT] = dy[s * n_out + j0..s * n_out + j0 + TILE_OUT].try_into().expect("tile");
-                    for (r, row) in acc.iter_mut().enumerate() {
-                        let xv = x[s * n_in + k0 + r];
-                        for (a, &dv) in row.iter_mut().zip(d) {
-                            *a += xv * dv;
-                        }
+                    let dv = dy[s * n_out + j];
+                    let xs: &[f64; TILE_OUT] = x[s * n_in + k0..s * n_in + k0 + TILE_OUT].try_into().expect("tile");
+                    for (a, &xv) in acc.iter_mut().zip(xs) {
+                        *a += xv * dv;
                     }
                 }
-                for (r, row) in acc.iter().enumerate() {
-                    dw[(k0 + r) * n_out + j0..(k0 + r) * n_out + j0 + TILE_OUT].copy_from_slice(row);
-                }
             } else {
-                for k in k0..k0 + nk {
-                    for j in j0..j0 + nj {
-                        let mut a = dw[k * n_out + j];
-                        for s in 0..batch {
-                            a += x[s * n_in + k] * dy[s * n_out + j];
-                        }
-                        dw[k * n_out + j] = a;
+                for s in 0..batch {
+                    let dv = dy[s * n_out + j];
+                    for (a, &xv) in acc[..nk].iter_mut().zip(&x[s * n_in + k0..s * n_in + k0 + nk]) {
+                        *a += xv * dv;
                     }
                 }
             }
-            j0 += nj;
+            for (r, a) in acc[..nk].iter().enumerate() {
+                dw[(k0 + r) * n_out + j] = *a;
+            }
+            k0 += nk;
         }
-        k0 += nk;
     }
     for s in 0..batch {
         for (g, &d) in db.iter_mut().zip(&dy[s * n_out..(s + 1) * n_out]) {
@@ -238,30 +292,40 @@ impl Mlp {
 
     /// Forward a batch (`n_in × batch` column-major) and keep the tape for backward.
     pub fn forward(&self, x: &[f64], batch: usize) -> Tape {
+        let mut tape = Tape::default();
+        self.forward_into(x, batch, &mut tape);
+        tape
+    }
+
+    /// [`Mlp::forward`] into an existing tape, reusing its buffers (the same numbers).
+    pub fn forward_into(&self, x: &[f64], batch: usize, tape: &mut Tape) {
         let p = self.params.as_slice();
         let n_layers = self.sizes.len() - 1;
-        let mut acts = Vec::with_capacity(n_layers + 1);
-        acts.push(x.to_vec());
+        tape.batch = batch;
+        tape.acts.resize_with(n_layers + 1, Vec::new);
+        tape.acts[0].clear();
+        tape.acts[0].extend_from_slice(x);
         let mut off = 0;
         for l in 0..n_layers {
             let (n_in, n_out) = (self.sizes[l], self.sizes[l + 1]);
             let w = &p[off..off + n_in * n_out];
             let b = &p[off + n_in * n_out..off + n_in * n_out + n_out];
             off += n_in * n_out + n_out;
-            let mut y = vec![0.0; n_out * batch];
-            dense_forward(w, b, &acts[l], &mut y, n_in, n_out, batch);
+            let (done, rest) = tape.acts.split_at_mut(l + 1);
+            let y = &mut rest[0];
+            // Every element is overwritten by the kernel.
+            y.resize(n_out * batch, 0.0);
+            dense_forward(w, b, &done[l], y, n_in, n_out, batch);
             if l + 1 < n_layers {
-                for v in &mut y {
+                for v in y.iter_mut() {
                     *v = v.max(0.0);
                 }
             } else if self.output == OutputActivation::Tanh {
-                for v in &mut y {
+                for v in y.iter_mut() {
                     *v = libm::tanh(*v);
                 }
             }
-            acts.push(y);
         }
-        Tape { batch, acts }
     }
 
     /// Forward one observation and return the first output.
@@ -276,39 +340,53 @@ impl Mlp {
         &self,
         tape: &Tape,
         d_out: &[f64],
-        mut grad: Option<&mut [f64]>,
+        grad: Option<&mut [f64]>,
         want_input_grad: bool,
     ) -> Option<Vec<f64>> {
+        let mut scratch = BackwardScratch::default();
+        self.backward_into(tape, d_out, grad, want_input_grad, &mut scratch).map(<[f64]>::to_vec)
+    }
+
+    /// [`Mlp::backward`] with reused buffers; the input gradient, if asked, lives in `scratch`.
+    pub fn backward_into<'s>(
+        &self,
+        tape: &Tape,
+        d_out: &[f64],
+        mut grad: Option<&mut [f64]>,
+        want_input_grad: bool,
+        scratch: &'s mut BackwardScratch,
+    ) -> Option<&'s [f64]> {
         let p = self.params.as_slice();
         let n_layers = self.sizes.len() - 1;
         let batch = tape.batch;
-        let mut dy = d_out.to_vec();
+        let BackwardScratch { dy, dx, wt } = scratch;
+        dy.clear();
+        dy.extend_from_slice(d_out);
         if self.output == OutputActivation::Tanh {
             for (d, &y) in dy.iter_mut().zip(tape.output()) {
                 *d *= 1.0 - y * y;
             }
         }
-        let mut wt = Vec::new();
         for l in (0..n_layers).rev() {
             let (n_in, n_out) = (self.sizes[l], self.sizes[l + 1]);
             let off = self.offset(l);
             if let Some(g) = grad.as_deref_mut() {
                 let (gw, gb) = g[off..off + n_in * n_out + n_out].split_at_mut(n_in * n_out);
-                dense_backward_params(&tape.acts[l], &dy, gw, gb, n_in, n_out, batch);
+                dense_backward_params(&tape.acts[l], dy, gw, gb, n_in, n_out, batch);
             }
             if l == 0 && !want_input_grad {
                 return None;
             }
             let w = &p[off..off + n_in * n_out];
-            wt.clear();
             wt.resize(n_in * n_out, 0.0);
-            for k in 0..n_in {
-                for j in 0..n_out {
-                    wt[j * n_in + k] = w[k * n_out + j];
+            for (k, col) in w.chunks_exact(n_out).enumerate() {
+                for (j, &v) in col.iter().enumerate() {
+                    wt[j * n_in + k] = v;
                 }
             }
-            let mut dx = vec![0.0; n_in * batch];
-            dense_backward_input(&wt, &dy, &mut dx, n_in, n_out, batch);
+            // Every element is overwritten by the kernel.
+            dx.resize(n_in * batch, 0.0);
+            dense_backward_input(wt, dy, dx, n_in, n_out, batch);
             if l > 0 {
                 // Through the ReLU of the layer below: its output is this layer's input.
                 for (d, &a) in dx.iter_mut().zip(&tape.acts[l]) {
@@ -317,9 +395,9 @@ impl Mlp {
                     }
                 }
             }
-            dy = dx;
+            std::mem::swap(dy, dx);
         }
-        Some(dy)
+        Some(&scratch.dy)
     }
 
     /// `self ← (1 − τ)·self + τ·source`, element by element.
