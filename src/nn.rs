@@ -7,8 +7,10 @@
 //!
 //! Every product goes through the three kernels below. Each output element is a sum in one fixed
 //! order (bias first, then the input index ascending, or the batch index ascending for weight
-//! gradients); the inner loops run over *output* elements, which the compiler may vectorise at
-//! any width without changing a bit. No `mul_add`, no runtime CPU-feature dispatch (SPEC §9).
+//! gradients); the inner loops run over independent output elements (outputs, samples or input
+//! rows of one tile), which the compiler may vectorise at any width without changing a bit.
+//! No `mul_add`, no runtime CPU-feature dispatch (SPEC §9). `tests/nn.rs` checks every kernel
+//! bit for bit against naive loops in this order.
 
 use nalgebra::{DMatrix, DMatrixView, DVector};
 use serde::{Deserialize, Serialize};
@@ -60,8 +62,46 @@ pub struct BackwardScratch {
 const TILE_OUT: usize = 16;
 /// Samples (or input rows) per tile: each loaded weight vector is used this many times.
 const TILE_ROWS: usize = 4;
-/// Samples computed together where the output is narrower than a tile (the critic's last layer).
-const TILE_SAMPLES: usize = 8;
+
+/// Samples computed together for the outputs past the last full tile (all outputs of a narrow
+/// layer such as the critic's last): enough independent sums to hide the adder's latency.
+const NARROW_SAMPLES: usize = 32;
+/// Inputs transposed at a time for those samples (a stack buffer of `NARROW_K × NARROW_SAMPLES`).
+const NARROW_K: usize = 64;
+
+/// One `R × TILE_OUT` block of the product: samples `s0..s0 + R`, outputs `j0..j0 + TILE_OUT`.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn product_tile<const R: usize>(
+    m: &[f64],
+    init: Option<&[f64]>,
+    x: &[f64],
+    y: &mut [f64],
+    s0: usize,
+    j0: usize,
+    n_in: usize,
+    n_out: usize,
+) {
+    let xr: [&[f64]; R] = std::array::from_fn(|r| &x[(s0 + r) * n_in..(s0 + r + 1) * n_in]);
+    let mut acc = [[0.0f64; TILE_OUT]; R];
+    if let Some(b) = init {
+        for row in acc.iter_mut() {
+            row.copy_from_slice(&b[j0..j0 + TILE_OUT]);
+        }
+    }
+    for (k, col) in m.chunks_exact(n_out).enumerate() {
+        let w: &[f64; TILE_OUT] = col[j0..j0 + TILE_OUT].try_into().expect("tile");
+        for (row, xs) in acc.iter_mut().zip(&xr) {
+            let xv = xs[k];
+            for (a, &wv) in row.iter_mut().zip(w) {
+                *a += xv * wv;
+            }
+        }
+    }
+    for (r, row) in acc.iter().enumerate() {
+        y[(s0 + r) * n_out + j0..(s0 + r) * n_out + j0 + TILE_OUT].copy_from_slice(row);
+    }
+}
 
 /// The one product kernel: `y[:, s] = init + Σ_k x[k, s]·m[:, k]` for each sample `s`, with
 /// `m` an `n_out × n_in` column-major matrix and `init` the bias (or zero). Each output element
@@ -71,67 +111,65 @@ fn product_kernel(m: &[f64], init: Option<&[f64]>, x: &[f64], y: &mut [f64], n_i
     assert_eq!(m.len(), n_in * n_out);
     assert_eq!(x.len(), n_in * batch);
     assert_eq!(y.len(), n_out * batch);
-    let full_j = n_out - n_out % TILE_OUT;
-    let mut s0 = 0;
-    while s0 + TILE_ROWS <= batch && full_j > 0 {
-        let xr: [&[f64]; TILE_ROWS] = std::array::from_fn(|r| &x[(s0 + r) * n_in..(s0 + r + 1) * n_in]);
-        for j0 in (0..full_j).step_by(TILE_OUT) {
-            let mut acc = [[0.0f64; TILE_OUT]; TILE_ROWS];
-            if let Some(b) = init {
-                for row in acc.iter_mut() {
-                    row.copy_from_slice(&b[j0..j0 + TILE_OUT]);
-                }
-            }
-            for (k, col) in m.chunks_exact(n_out).enumerate() {
-                let w: &[f64; TILE_OUT] = col[j0..j0 + TILE_OUT].try_into().expect("tile");
-                for (row, xs) in acc.iter_mut().zip(&xr) {
-                    let xv = xs[k];
-                    for (a, &wv) in row.iter_mut().zip(w) {
-                        *a += xv * wv;
-                    }
-                }
-            }
-            for (r, row) in acc.iter().enumerate() {
-                y[(s0 + r) * n_out + j0..(s0 + r) * n_out + j0 + TILE_OUT].copy_from_slice(row);
-            }
-        }
-        s0 += TILE_ROWS;
+    if let Some(b) = init {
+        assert_eq!(b.len(), n_out);
     }
-    // What the tiles left: the last samples (all outputs) and, for the others, the outputs past
-    // the last full tile. Several samples at a time keep independent sums in flight.
-    let rest_from = |s: usize| if s < s0 { full_j } else { 0 };
-    let mut s = 0;
-    while s < batch {
-        let ns = TILE_SAMPLES.min(batch - s);
-        let j_start = rest_from(s);
-        // The block must not straddle s0, where the first output to compute changes.
-        let ns = if s < s0 { ns.min(s0 - s) } else { ns };
-        for j in j_start..n_out {
-            if ns == TILE_SAMPLES {
-                // A fixed-size block, so the sums stay in registers.
-                let mut acc = [init.map_or(0.0, |b| b[j]); TILE_SAMPLES];
-                let xb = &x[s * n_in..(s + TILE_SAMPLES) * n_in];
-                for (k, col) in m.chunks_exact(n_out).enumerate() {
-                    let wv = col[j];
-                    for (r, a) in acc.iter_mut().enumerate() {
-                        *a += xb[r * n_in + k] * wv;
-                    }
-                }
-                for (r, a) in acc.iter().enumerate() {
-                    y[(s + r) * n_out + j] = *a;
-                }
-            } else {
-                for r in 0..ns {
-                    let xs = &x[(s + r) * n_in..(s + r + 1) * n_in];
-                    let mut a = init.map_or(0.0, |b| b[j]);
-                    for (k, col) in m.chunks_exact(n_out).enumerate() {
-                        a += xs[k] * col[j];
-                    }
-                    y[(s + r) * n_out + j] = a;
+    let full_j = n_out - n_out % TILE_OUT;
+    if full_j > 0 {
+        let mut s0 = 0;
+        while s0 < batch {
+            let ns = TILE_ROWS.min(batch - s0);
+            for j0 in (0..full_j).step_by(TILE_OUT) {
+                match ns {
+                    4 => product_tile::<4>(m, init, x, y, s0, j0, n_in, n_out),
+                    3 => product_tile::<3>(m, init, x, y, s0, j0, n_in, n_out),
+                    2 => product_tile::<2>(m, init, x, y, s0, j0, n_in, n_out),
+                    _ => product_tile::<1>(m, init, x, y, s0, j0, n_in, n_out),
                 }
             }
+            s0 += ns;
         }
-        s += ns;
+    }
+    // The outputs past the last full tile, NARROW_SAMPLES samples at a time: their inputs are
+    // transposed into a stack buffer so that one weight multiplies a vector of samples. Lanes
+    // past the last sample compute on stale values and are never stored.
+    let nj = n_out - full_j;
+    if nj == 0 {
+        return;
+    }
+    let mut xt = [[0.0f64; NARROW_SAMPLES]; NARROW_K];
+    let mut s0 = 0;
+    while s0 < batch {
+        let ns = NARROW_SAMPLES.min(batch - s0);
+        let mut acc = [[0.0f64; NARROW_SAMPLES]; TILE_OUT];
+        for (jj, a) in acc[..nj].iter_mut().enumerate() {
+            *a = [init.map_or(0.0, |b| b[full_j + jj]); NARROW_SAMPLES];
+        }
+        let mut k0 = 0;
+        while k0 < n_in {
+            let nk = NARROW_K.min(n_in - k0);
+            for r in 0..ns {
+                let xs = &x[(s0 + r) * n_in + k0..(s0 + r) * n_in + k0 + nk];
+                for (row, &v) in xt.iter_mut().zip(xs) {
+                    row[r] = v;
+                }
+            }
+            for (jj, a) in acc[..nj].iter_mut().enumerate() {
+                for (kk, xs) in xt[..nk].iter().enumerate() {
+                    let wv = m[(k0 + kk) * n_out + full_j + jj];
+                    for (av, &xv) in a.iter_mut().zip(xs) {
+                        *av += xv * wv;
+                    }
+                }
+            }
+            k0 += nk;
+        }
+        for (jj, a) in acc[..nj].iter().enumerate() {
+            for (r, &v) in a[..ns].iter().enumerate() {
+                y[(s0 + r) * n_out + full_j + jj] = v;
+            }
+        }
+        s0 += ns;
     }
 }
 

@@ -123,6 +123,30 @@ fn kernels_equal_the_naive_order_bit_for_bit() {
         }
     }
     assert_eq!(shapes, DIMS.len() * DIMS.len() * BATCHES.len());
+    // Inputs longer than the narrow path's transposition chunk (64) and sample counts that are
+    // not multiples of its sample block.
+    for (n_in, n_out, batch) in [(65, 1, 37), (130, 3, 64), (200, 17, 33), (129, 16, 70)] {
+        let shape = (n_in, n_out, batch);
+        let w = random_vec(&mut rng, n_in * n_out);
+        let b = random_vec(&mut rng, n_out);
+        let x = random_vec(&mut rng, n_in * batch);
+        let mut y = vec![f64::NAN; n_out * batch];
+        dense_forward(&w, &b, &x, &mut y, n_in, n_out, batch);
+        assert_bits("dense_forward", &y, &naive_forward(&w, &b, &x, n_in, n_out, batch), shape);
+        let dy = random_vec(&mut rng, n_out * batch);
+        let (mut dw, mut db) = (vec![0.5; n_in * n_out], vec![-0.25; n_out]);
+        dense_backward_params(&x, &dy, &mut dw, &mut db, n_in, n_out, batch);
+        let (mut dw_ref, mut db_ref) = (vec![0.5; n_in * n_out], vec![-0.25; n_out]);
+        naive_backward_params(&x, &dy, &mut dw_ref, &mut db_ref, n_in, n_out, batch);
+        assert_bits("dense_backward_params dW", &dw, &dw_ref, shape);
+        assert_bits("dense_backward_params db", &db, &db_ref, shape);
+        // Input gradient with the roles swapped: n_out inputs of the transposed product.
+        let dy2 = random_vec(&mut rng, n_in * batch);
+        let w2 = random_vec(&mut rng, n_out * n_in);
+        let mut dx = vec![f64::NAN; n_out * batch];
+        dense_backward_input(&transpose(&w2, n_out, n_in), &dy2, &mut dx, n_out, n_in, batch);
+        assert_bits("dense_backward_input", &dx, &naive_backward_input(&w2, &dy2, n_out, n_in, batch), shape);
+    }
 }
 
 /// The reference is order-sensitive on these data: summing the same terms in descending `k`
