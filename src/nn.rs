@@ -199,8 +199,8 @@ fn params_tile<const R: usize>(
     }
     for s in 0..batch {
         let d: &[f64; TILE_OUT] = dy[s * n_out + j0..s * n_out + j0 + TILE_OUT].try_into().expect("tile");
-        let xs: &[f64; R] = x[s * n_in + k0..s * n_in + k0 + R].try_into().expect("tile");
-        for (row, &xv) in acc.iter_mut().zip(xs) {
+        for (r, row) in acc.iter_mut().enumerate() {
+            let xv = x[s * n_in + k0 + r];
             for (a, &dv) in row.iter_mut().zip(d) {
                 *a += xv * dv;
             }

@@ -103,7 +103,7 @@ fn critic_and_actor_gradients_match_finite_differences_of_the_losses() {
     // The minibatch the update will draw: the same stream from the same position.
     let mut b = Batch::default();
     l.replay.sample(cfg.batch_size, &mut l.replay_rng.clone(), &mut b);
-    assert!(b.terminal.iter().any(|&t| t == 1.0) && b.terminal.iter().any(|&t| t == 0.0), "{:?}", b.terminal);
+    assert!(b.terminal.contains(&1.0) && b.terminal.contains(&0.0), "{:?}", b.terminal);
     let y = targets(&cfg, &actor_t0, &critic_t0, &b);
 
     let stats = l.update(1e-3, 1e-3, 0).unwrap();

@@ -70,14 +70,19 @@ impl RunSpec {
     }
 }
 
-/// How a run reports progress.
+/// A progress callback, called after every round.
+pub type RoundCallback = Box<dyn FnMut(&Trainer, &RoundEvents)>;
+
+/// How a run reports progress. `Silent` and `Callback` have no caller in the binary yet (they
+/// are for drivers that show their own progress).
+#[allow(dead_code)]
 pub enum Progress {
     /// An indicatif bar on stderr (when stderr is a terminal), else plain lines.
     Auto,
     /// Nothing (the caller shows its own progress).
     Silent,
     /// Call back after every round.
-    Callback(Box<dyn FnMut(&Trainer, &RoundEvents)>),
+    Callback(RoundCallback),
 }
 
 /// `summary.json`.

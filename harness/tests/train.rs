@@ -127,7 +127,7 @@ fn ctrl_c_checkpoints_exits_130_and_resume_is_bit_identical() {
         .and_then(|s| s.split('(').nth(1))
         .and_then(|s| s.parse().ok())
         .unwrap_or_else(|| panic!("no episode count in: {err}"));
-    assert!(episodes >= 1 && episodes < 1_000_000);
+    assert!((1..1_000_000).contains(&episodes));
     assert!(interrupted.join("checkpoint.bin").exists());
     assert!(!interrupted.join("summary.json").exists(), "an interrupted run writes no summary");
     let total = episodes + 3;
@@ -147,6 +147,9 @@ fn refused(args: &[String], needles: &[&str]) {
     }
 }
 
+/// A change applied to a checkpoint's bytes.
+type Damage = Box<dyn FnOnce(&mut Vec<u8>)>;
+
 /// A copy of run directory `src` at `dst` whose checkpoint is `damage(bytes)`.
 fn damaged_copy(src: &Path, dst: &Path, damage: impl FnOnce(&mut Vec<u8>)) {
     std::fs::create_dir_all(dst).unwrap();
@@ -163,7 +166,7 @@ fn damaged_checkpoints_are_refused() {
     train_ok(&good, 2, &[]);
     let len = std::fs::read(good.join("checkpoint.bin")).unwrap().len();
     assert!(len > 84 + 100);
-    let cases: Vec<(&str, Box<dyn FnOnce(&mut Vec<u8>)>, Vec<String>)> = vec![
+    let cases: Vec<(&str, Damage, Vec<String>)> = vec![
         (
             "short",
             Box::new(|b: &mut Vec<u8>| b.truncate(50)),
