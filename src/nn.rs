@@ -7,8 +7,10 @@
 //!
 //! Every product goes through the three kernels below. Each output element is a sum in one fixed
 //! order (bias first, then the input index ascending, or the batch index ascending for weight
-//! gradients); the inner loops run over *output* elements, which the compiler may vectorise at
-//! any width without changing a bit. No `mul_add`, no runtime CPU-feature dispatch (SPEC §9).
+//! gradients); the inner loops run over independent output elements (outputs, samples or input
+//! rows of one tile), which the compiler may vectorise at any width without changing a bit.
+//! No `mul_add`, no runtime CPU-feature dispatch (SPEC §9). `tests/nn.rs` checks every kernel
+//! bit for bit against naive loops in this order.
 
 use nalgebra::{DMatrix, DMatrixView, DVector};
 use serde::{Deserialize, Serialize};
@@ -34,7 +36,7 @@ pub struct Mlp {
 }
 
 /// The forward pass's record: the input and every layer's post-activation output.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, Default)]
 pub struct Tape {
     pub batch: usize,
     /// `acts[0]` is the input, `acts[l + 1]` the output of layer `l`; each `features × batch`.
@@ -48,12 +50,58 @@ impl Tape {
     }
 }
 
+/// Buffers of one backward pass, kept between calls so that repeated passes allocate nothing.
+#[derive(Clone, Debug, Default)]
+pub struct BackwardScratch {
+    dy: Vec<f64>,
+    dx: Vec<f64>,
+    wt: Vec<f64>,
+}
+
 /// Output elements per tile (two AVX-512 registers of f64, four AVX2 registers).
 const TILE_OUT: usize = 16;
 /// Samples (or input rows) per tile: each loaded weight vector is used this many times.
 const TILE_ROWS: usize = 4;
-/// Samples computed together where the output is narrower than a tile (the critic's last layer).
-const TILE_SAMPLES: usize = 8;
+
+/// Samples computed together for the outputs past the last full tile (all outputs of a narrow
+/// layer such as the critic's last): enough independent sums to hide the adder's latency.
+const NARROW_SAMPLES: usize = 32;
+/// Inputs transposed at a time for those samples (a stack buffer of `NARROW_K × NARROW_SAMPLES`).
+const NARROW_K: usize = 64;
+
+/// One `R × TILE_OUT` block of the product: samples `s0..s0 + R`, outputs `j0..j0 + TILE_OUT`.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn product_tile<const R: usize>(
+    m: &[f64],
+    init: Option<&[f64]>,
+    x: &[f64],
+    y: &mut [f64],
+    s0: usize,
+    j0: usize,
+    n_in: usize,
+    n_out: usize,
+) {
+    let xr: [&[f64]; R] = std::array::from_fn(|r| &x[(s0 + r) * n_in..(s0 + r + 1) * n_in]);
+    let mut acc = [[0.0f64; TILE_OUT]; R];
+    if let Some(b) = init {
+        for row in acc.iter_mut() {
+            row.copy_from_slice(&b[j0..j0 + TILE_OUT]);
+        }
+    }
+    for (k, col) in m.chunks_exact(n_out).enumerate() {
+        let w: &[f64; TILE_OUT] = col[j0..j0 + TILE_OUT].try_into().expect("tile");
+        for (row, xs) in acc.iter_mut().zip(&xr) {
+            let xv = xs[k];
+            for (a, &wv) in row.iter_mut().zip(w) {
+                *a += xv * wv;
+            }
+        }
+    }
+    for (r, row) in acc.iter().enumerate() {
+        y[(s0 + r) * n_out + j0..(s0 + r) * n_out + j0 + TILE_OUT].copy_from_slice(row);
+    }
+}
 
 /// The one product kernel: `y[:, s] = init + Σ_k x[k, s]·m[:, k]` for each sample `s`, with
 /// `m` an `n_out × n_in` column-major matrix and `init` the bias (or zero). Each output element
@@ -63,73 +111,104 @@ fn product_kernel(m: &[f64], init: Option<&[f64]>, x: &[f64], y: &mut [f64], n_i
     assert_eq!(m.len(), n_in * n_out);
     assert_eq!(x.len(), n_in * batch);
     assert_eq!(y.len(), n_out * batch);
-    let full_j = n_out - n_out % TILE_OUT;
-    let mut s0 = 0;
-    while s0 + TILE_ROWS <= batch && full_j > 0 {
-        let xr: [&[f64]; TILE_ROWS] = std::array::from_fn(|r| &x[(s0 + r) * n_in..(s0 + r + 1) * n_in]);
-        for j0 in (0..full_j).step_by(TILE_OUT) {
-            let mut acc = [[0.0f64; TILE_OUT]; TILE_ROWS];
-            if let Some(b) = init {
-                for row in acc.iter_mut() {
-                    row.copy_from_slice(&b[j0..j0 + TILE_OUT]);
-                }
-            }
-            for (k, col) in m.chunks_exact(n_out).enumerate() {
-                let w: &[f64; TILE_OUT] = col[j0..j0 + TILE_OUT].try_into().expect("tile");
-                for (row, xs) in acc.iter_mut().zip(&xr) {
-                    let xv = xs[k];
-                    for (a, &wv) in row.iter_mut().zip(w) {
-                        *a += xv * wv;
-                    }
-                }
-            }
-            for (r, row) in acc.iter().enumerate() {
-                y[(s0 + r) * n_out + j0..(s0 + r) * n_out + j0 + TILE_OUT].copy_from_slice(row);
-            }
-        }
-        s0 += TILE_ROWS;
+    if let Some(b) = init {
+        assert_eq!(b.len(), n_out);
     }
-    // What the tiles left: the last samples (all outputs) and, for the others, the outputs past
-    // the last full tile. Several samples at a time keep independent sums in flight.
-    let rest_from = |s: usize| if s < s0 { full_j } else { 0 };
-    let mut s = 0;
-    while s < batch {
-        let ns = TILE_SAMPLES.min(batch - s);
-        let j_start = rest_from(s);
-        // The block must not straddle s0, where the first output to compute changes.
-        let ns = if s < s0 { ns.min(s0 - s) } else { ns };
-        for j in j_start..n_out {
-            if ns == TILE_SAMPLES {
-                // A fixed-size block, so the sums stay in registers.
-                let mut acc = [init.map_or(0.0, |b| b[j]); TILE_SAMPLES];
-                let xb = &x[s * n_in..(s + TILE_SAMPLES) * n_in];
-                for (k, col) in m.chunks_exact(n_out).enumerate() {
-                    let wv = col[j];
-                    for (r, a) in acc.iter_mut().enumerate() {
-                        *a += xb[r * n_in + k] * wv;
-                    }
-                }
-                for (r, a) in acc.iter().enumerate() {
-                    y[(s + r) * n_out + j] = *a;
-                }
-            } else {
-                for r in 0..ns {
-                    let xs = &x[(s + r) * n_in..(s + r + 1) * n_in];
-                    let mut a = init.map_or(0.0, |b| b[j]);
-                    for (k, col) in m.chunks_exact(n_out).enumerate() {
-                        a += xs[k] * col[j];
-                    }
-                    y[(s + r) * n_out + j] = a;
+    let full_j = n_out - n_out % TILE_OUT;
+    if full_j > 0 {
+        let mut s0 = 0;
+        while s0 < batch {
+            let ns = TILE_ROWS.min(batch - s0);
+            for j0 in (0..full_j).step_by(TILE_OUT) {
+                match ns {
+                    4 => product_tile::<4>(m, init, x, y, s0, j0, n_in, n_out),
+                    3 => product_tile::<3>(m, init, x, y, s0, j0, n_in, n_out),
+                    2 => product_tile::<2>(m, init, x, y, s0, j0, n_in, n_out),
+                    _ => product_tile::<1>(m, init, x, y, s0, j0, n_in, n_out),
                 }
             }
+            s0 += ns;
         }
-        s += ns;
+    }
+    // The outputs past the last full tile, NARROW_SAMPLES samples at a time: their inputs are
+    // transposed into a stack buffer so that one weight multiplies a vector of samples. Lanes
+    // past the last sample compute on stale values and are never stored.
+    let nj = n_out - full_j;
+    if nj == 0 {
+        return;
+    }
+    let mut xt = [[0.0f64; NARROW_SAMPLES]; NARROW_K];
+    let mut s0 = 0;
+    while s0 < batch {
+        let ns = NARROW_SAMPLES.min(batch - s0);
+        let mut acc = [[0.0f64; NARROW_SAMPLES]; TILE_OUT];
+        for (jj, a) in acc[..nj].iter_mut().enumerate() {
+            *a = [init.map_or(0.0, |b| b[full_j + jj]); NARROW_SAMPLES];
+        }
+        let mut k0 = 0;
+        while k0 < n_in {
+            let nk = NARROW_K.min(n_in - k0);
+            for r in 0..ns {
+                let xs = &x[(s0 + r) * n_in + k0..(s0 + r) * n_in + k0 + nk];
+                for (row, &v) in xt.iter_mut().zip(xs) {
+                    row[r] = v;
+                }
+            }
+            for (jj, a) in acc[..nj].iter_mut().enumerate() {
+                for (kk, xs) in xt[..nk].iter().enumerate() {
+                    let wv = m[(k0 + kk) * n_out + full_j + jj];
+                    for (av, &xv) in a.iter_mut().zip(xs) {
+                        *av += xv * wv;
+                    }
+                }
+            }
+            k0 += nk;
+        }
+        for (jj, a) in acc[..nj].iter().enumerate() {
+            for (r, &v) in a[..ns].iter().enumerate() {
+                y[(s0 + r) * n_out + full_j + jj] = v;
+            }
+        }
+        s0 += ns;
     }
 }
 
 /// `y[:, s] = b + Σ_k x[k, s]·W[:, k]` for each sample `s`, the sum in ascending `k`.
 pub fn dense_forward(w: &[f64], b: &[f64], x: &[f64], y: &mut [f64], n_in: usize, n_out: usize, batch: usize) {
     product_kernel(w, Some(b), x, y, n_in, n_out, batch);
+}
+
+/// One `R × TILE_OUT` block of the weight gradient: input rows `k0..k0 + R`, outputs
+/// `j0..j0 + TILE_OUT`, each element starting from what `dw` holds and adding the samples in
+/// ascending `s`.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn params_tile<const R: usize>(
+    x: &[f64],
+    dy: &[f64],
+    dw: &mut [f64],
+    k0: usize,
+    j0: usize,
+    n_in: usize,
+    n_out: usize,
+    batch: usize,
+) {
+    let mut acc = [[0.0f64; TILE_OUT]; R];
+    for (r, row) in acc.iter_mut().enumerate() {
+        row.copy_from_slice(&dw[(k0 + r) * n_out + j0..(k0 + r) * n_out + j0 + TILE_OUT]);
+    }
+    for s in 0..batch {
+        let d: &[f64; TILE_OUT] = dy[s * n_out + j0..s * n_out + j0 + TILE_OUT].try_into().expect("tile");
+        for (r, row) in acc.iter_mut().enumerate() {
+            let xv = x[s * n_in + k0 + r];
+            for (a, &dv) in row.iter_mut().zip(d) {
+                *a += xv * dv;
+            }
+        }
+    }
+    for (r, row) in acc.iter().enumerate() {
+        dw[(k0 + r) * n_out + j0..(k0 + r) * n_out + j0 + TILE_OUT].copy_from_slice(row);
+    }
 }
 
 /// Weight and bias gradients: `dW[j, k] += Σ_s x[k, s]·dy[j, s]`, `db += Σ_s dy[:, s]`, each
@@ -143,43 +222,56 @@ pub fn dense_backward_params(
     n_out: usize,
     batch: usize,
 ) {
+    assert_eq!(x.len(), n_in * batch);
+    assert_eq!(dy.len(), n_out * batch);
+    assert_eq!(dw.len(), n_in * n_out);
+    assert_eq!(db.len(), n_out);
+    let full_j = n_out - n_out % TILE_OUT;
+    // Full output tiles, TILE_ROWS input rows at a time (fewer for the last rows).
     let mut k0 = 0;
     while k0 < n_in {
         let nk = TILE_ROWS.min(n_in - k0);
-        let mut j0 = 0;
-        while j0 < n_out {
-            let nj = TILE_OUT.min(n_out - j0);
-            if nk == TILE_ROWS && nj == TILE_OUT {
-                let mut acc = [[0.0f64; TILE_OUT]; TILE_ROWS];
-                for (r, row) in acc.iter_mut().enumerate() {
-                    row.copy_from_slice(&dw[(k0 + r) * n_out + j0..(k0 + r) * n_out + j0 + TILE_OUT]);
-                }
+        for j0 in (0..full_j).step_by(TILE_OUT) {
+            match nk {
+                4 => params_tile::<4>(x, dy, dw, k0, j0, n_in, n_out, batch),
+                3 => params_tile::<3>(x, dy, dw, k0, j0, n_in, n_out, batch),
+                2 => params_tile::<2>(x, dy, dw, k0, j0, n_in, n_out, batch),
+                _ => params_tile::<1>(x, dy, dw, k0, j0, n_in, n_out, batch),
+            }
+        }
+        k0 += nk;
+    }
+    // The outputs past the last full tile (all of them for a narrow layer): computed together
+    // across up to TILE_OUT input rows, whose values are contiguous within a sample.
+    for j in full_j..n_out {
+        let mut k0 = 0;
+        while k0 < n_in {
+            let nk = TILE_OUT.min(n_in - k0);
+            let mut acc = [0.0f64; TILE_OUT];
+            for (r, a) in acc[..nk].iter_mut().enumerate() {
+                *a = dw[(k0 + r) * n_out + j];
+            }
+            if nk == TILE_OUT {
                 for s in 0..batch {
-                    let d: &[f64; TILE_OUT] = dy[s * n_out + j0..s * n_out + j0 + TILE_OUT].try_into().expect("tile");
-                    for (r, row) in acc.iter_mut().enumerate() {
-                        let xv = x[s * n_in + k0 + r];
-                        for (a, &dv) in row.iter_mut().zip(d) {
-                            *a += xv * dv;
-                        }
+                    let dv = dy[s * n_out + j];
+                    let xs: &[f64; TILE_OUT] = x[s * n_in + k0..s * n_in + k0 + TILE_OUT].try_into().expect("tile");
+                    for (a, &xv) in acc.iter_mut().zip(xs) {
+                        *a += xv * dv;
                     }
                 }
-                for (r, row) in acc.iter().enumerate() {
-                    dw[(k0 + r) * n_out + j0..(k0 + r) * n_out + j0 + TILE_OUT].copy_from_slice(row);
-                }
             } else {
-                for k in k0..k0 + nk {
-                    for j in j0..j0 + nj {
-                        let mut a = dw[k * n_out + j];
-                        for s in 0..batch {
-                            a += x[s * n_in + k] * dy[s * n_out + j];
-                        }
-                        dw[k * n_out + j] = a;
+                for s in 0..batch {
+                    let dv = dy[s * n_out + j];
+                    for (a, &xv) in acc[..nk].iter_mut().zip(&x[s * n_in + k0..s * n_in + k0 + nk]) {
+                        *a += xv * dv;
                     }
                 }
             }
-            j0 += nj;
+            for (r, a) in acc[..nk].iter().enumerate() {
+                dw[(k0 + r) * n_out + j] = *a;
+            }
+            k0 += nk;
         }
-        k0 += nk;
     }
     for s in 0..batch {
         for (g, &d) in db.iter_mut().zip(&dy[s * n_out..(s + 1) * n_out]) {
@@ -238,30 +330,40 @@ impl Mlp {
 
     /// Forward a batch (`n_in × batch` column-major) and keep the tape for backward.
     pub fn forward(&self, x: &[f64], batch: usize) -> Tape {
+        let mut tape = Tape::default();
+        self.forward_into(x, batch, &mut tape);
+        tape
+    }
+
+    /// [`Mlp::forward`] into an existing tape, reusing its buffers (the same numbers).
+    pub fn forward_into(&self, x: &[f64], batch: usize, tape: &mut Tape) {
         let p = self.params.as_slice();
         let n_layers = self.sizes.len() - 1;
-        let mut acts = Vec::with_capacity(n_layers + 1);
-        acts.push(x.to_vec());
+        tape.batch = batch;
+        tape.acts.resize_with(n_layers + 1, Vec::new);
+        tape.acts[0].clear();
+        tape.acts[0].extend_from_slice(x);
         let mut off = 0;
         for l in 0..n_layers {
             let (n_in, n_out) = (self.sizes[l], self.sizes[l + 1]);
             let w = &p[off..off + n_in * n_out];
             let b = &p[off + n_in * n_out..off + n_in * n_out + n_out];
             off += n_in * n_out + n_out;
-            let mut y = vec![0.0; n_out * batch];
-            dense_forward(w, b, &acts[l], &mut y, n_in, n_out, batch);
+            let (done, rest) = tape.acts.split_at_mut(l + 1);
+            let y = &mut rest[0];
+            // Every element is overwritten by the kernel.
+            y.resize(n_out * batch, 0.0);
+            dense_forward(w, b, &done[l], y, n_in, n_out, batch);
             if l + 1 < n_layers {
-                for v in &mut y {
+                for v in y.iter_mut() {
                     *v = v.max(0.0);
                 }
             } else if self.output == OutputActivation::Tanh {
-                for v in &mut y {
+                for v in y.iter_mut() {
                     *v = libm::tanh(*v);
                 }
             }
-            acts.push(y);
         }
-        Tape { batch, acts }
     }
 
     /// Forward one observation and return the first output.
@@ -276,39 +378,53 @@ impl Mlp {
         &self,
         tape: &Tape,
         d_out: &[f64],
-        mut grad: Option<&mut [f64]>,
+        grad: Option<&mut [f64]>,
         want_input_grad: bool,
     ) -> Option<Vec<f64>> {
+        let mut scratch = BackwardScratch::default();
+        self.backward_into(tape, d_out, grad, want_input_grad, &mut scratch).map(<[f64]>::to_vec)
+    }
+
+    /// [`Mlp::backward`] with reused buffers; the input gradient, if asked, lives in `scratch`.
+    pub fn backward_into<'s>(
+        &self,
+        tape: &Tape,
+        d_out: &[f64],
+        mut grad: Option<&mut [f64]>,
+        want_input_grad: bool,
+        scratch: &'s mut BackwardScratch,
+    ) -> Option<&'s [f64]> {
         let p = self.params.as_slice();
         let n_layers = self.sizes.len() - 1;
         let batch = tape.batch;
-        let mut dy = d_out.to_vec();
+        let BackwardScratch { dy, dx, wt } = scratch;
+        dy.clear();
+        dy.extend_from_slice(d_out);
         if self.output == OutputActivation::Tanh {
             for (d, &y) in dy.iter_mut().zip(tape.output()) {
                 *d *= 1.0 - y * y;
             }
         }
-        let mut wt = Vec::new();
         for l in (0..n_layers).rev() {
             let (n_in, n_out) = (self.sizes[l], self.sizes[l + 1]);
             let off = self.offset(l);
             if let Some(g) = grad.as_deref_mut() {
                 let (gw, gb) = g[off..off + n_in * n_out + n_out].split_at_mut(n_in * n_out);
-                dense_backward_params(&tape.acts[l], &dy, gw, gb, n_in, n_out, batch);
+                dense_backward_params(&tape.acts[l], dy, gw, gb, n_in, n_out, batch);
             }
             if l == 0 && !want_input_grad {
                 return None;
             }
             let w = &p[off..off + n_in * n_out];
-            wt.clear();
             wt.resize(n_in * n_out, 0.0);
-            for k in 0..n_in {
-                for j in 0..n_out {
-                    wt[j * n_in + k] = w[k * n_out + j];
+            for (k, col) in w.chunks_exact(n_out).enumerate() {
+                for (j, &v) in col.iter().enumerate() {
+                    wt[j * n_in + k] = v;
                 }
             }
-            let mut dx = vec![0.0; n_in * batch];
-            dense_backward_input(&wt, &dy, &mut dx, n_in, n_out, batch);
+            // Every element is overwritten by the kernel.
+            dx.resize(n_in * batch, 0.0);
+            dense_backward_input(wt, dy, dx, n_in, n_out, batch);
             if l > 0 {
                 // Through the ReLU of the layer below: its output is this layer's input.
                 for (d, &a) in dx.iter_mut().zip(&tape.acts[l]) {
@@ -317,9 +433,9 @@ impl Mlp {
                     }
                 }
             }
-            dy = dx;
+            std::mem::swap(dy, dx);
         }
-        Some(dy)
+        Some(&scratch.dy)
     }
 
     /// `self ← (1 − τ)·self + τ·source`, element by element.

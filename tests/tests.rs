@@ -12,3 +12,9 @@ mod optimal;
 mod snapshots;
 // The optional stabilisers: schedules, TD3's smoothing noise and policy delay.
 mod stabilisers;
+// The network's tiled kernels bit for bit against naive loops, and its gradients against finite differences.
+mod nn;
+// Adam against a numpy transcription of PyTorch's formula, and gradient-norm clipping.
+mod adam;
+// DDPG's critic and actor gradients against finite differences of the losses, and run determinism.
+mod ddpg;
