@@ -21,6 +21,9 @@ pub enum Error {
     /// A snapshot of learner state cannot be restored.
     #[error("restore: {0}")]
     Restore(String),
+    /// Whoever steps the environments failed (a worker process died, hung or misbehaved).
+    #[error("{0}")]
+    Stepper(String),
 }
 
 pub type Result<T> = std::result::Result<T, Error>;

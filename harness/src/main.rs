@@ -5,6 +5,7 @@ mod bench;
 mod checkpoint;
 mod cmd_baseline;
 mod config;
+mod mp;
 mod output;
 mod shm;
 mod train_cmd;
@@ -87,7 +88,14 @@ enum Command {
         /// Continue the run in DIR from its checkpoint.
         #[arg(long)]
         resume: bool,
+        /// Worker processes stepping the environments over shared memory (0 = in-process).
+        /// Results are bit-identical for every count; at most --envs.
+        #[arg(long, default_value_t = 0)]
+        workers: usize,
     },
+    /// (internal) A worker process of `train --workers N`.
+    #[command(hide = true)]
+    TrainWorker(mp::TrainWorkerArgs),
     /// Re-run the deterministic evaluation of a run directory's checkpoint and print its metrics.
     Eval {
         /// Run directory written by `pireward train`.
@@ -129,7 +137,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             print!("{}", config::default_text(env.into()));
             Ok(())
         }
-        Command::Train { config, reward, seed, episodes, envs, out, resume } => {
+        Command::Train { config, reward, seed, episodes, envs, out, resume, workers } => {
             let mut cfg = config.load()?;
             if let Some(e) = episodes {
                 cfg.train.episodes = e;
@@ -138,9 +146,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 cfg.train.n_envs = n;
             }
             cfg.validate().map_err(|e| anyhow::anyhow!("command line: {e}"))?;
+            mp::check_worker_count(workers, &cfg)?;
             let spec = train_cmd::RunSpec { cfg, kind: reward.into(), seed, out };
             train_cmd::install_sigint_handler();
-            let s = train_cmd::run(&spec, resume, train_cmd::Progress::Auto, &mut train_cmd::local_stepper)?;
+            let s = train_cmd::run(&spec, resume, train_cmd::Progress::Auto, &mut mp::stepper_factory(workers))?;
             println!(
                 "{} {} seed {}: {} episodes, {} updates in {:.1} s; final reward {:.4}, steady-state error {:.3e}, rate peak {:.3}; best {}",
                 s.env,
@@ -162,6 +171,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Optimal(args) => cmd_baseline::optimal(args),
         Command::Simulate(args) => cmd_baseline::simulate(args),
         Command::Shm(c) => shm::run_command(c),
+        Command::TrainWorker(a) => mp::run_worker(a),
     }
 }
 

@@ -231,6 +231,51 @@ pub fn remove_run_leftovers(run_id: &str) -> Result<bool> {
     Ok(true)
 }
 
+/// Start-of-run hygiene across runs: finds every pireward run id with files under [`IOX_ROOT`]
+/// or in `/dev/shm`, removes the stale resources of its crashed (`Dead`) nodes, and, where
+/// `is_over(run_id)` says no process of that run can still be running, the run's leftover
+/// management file once no node of it remains. Live nodes are never touched, so runs in progress
+/// are safe. Returns the number of dead nodes cleaned up.
+pub fn cleanup_stale_runs(is_over: impl Fn(&str) -> bool) -> Result<usize> {
+    let mut ids = std::collections::BTreeSet::new();
+    let nodes_dir = std::path::Path::new(IOX_ROOT).join("nodes");
+    for dir in [nodes_dir.as_path(), std::path::Path::new("/dev/shm")] {
+        if let Ok(entries) = std::fs::read_dir(dir) {
+            for e in entries.flatten() {
+                let name = e.file_name().to_string_lossy().into_owned();
+                if let Some(rest) = name.strip_prefix("pw_") {
+                    if let Some((id, _)) = rest.split_once('_') {
+                        if check_run_id(id).is_ok() {
+                            ids.insert(id.to_owned());
+                        }
+                    }
+                }
+            }
+        }
+    }
+    let mut cleaned = 0;
+    for id in &ids {
+        let cfg = run_config(id)?;
+        let mut dead = Vec::new();
+        Node::<Ipc>::list(&cfg, |state| {
+            if let NodeState::Dead(v) = state {
+                dead.push(v);
+            }
+            CallbackProgression::Continue
+        })
+        .map_err(|e| anyhow!("cannot list iceoryx2 nodes of run {id:?}: {e:?}"))?;
+        for v in dead {
+            if v.try_remove_stale_resources().is_ok() {
+                cleaned += 1;
+            }
+        }
+        if is_over(id) {
+            remove_run_leftovers(id)?;
+        }
+    }
+    Ok(cleaned)
+}
+
 fn learner_node_name(run_id: &str) -> String {
     format!("pw-{run_id}-learner")
 }

@@ -147,6 +147,25 @@ fn save_checkpoint(spec: &RunSpec, trainer: &Trainer) -> Result<()> {
     checkpoint::write_atomic(&checkpoint_path(&spec.out), &bytes)
 }
 
+/// Records whether the stepper itself failed (as opposed to the learner's own checks).
+struct Watched<'a> {
+    inner: &'a mut dyn Stepper,
+    failed: bool,
+}
+
+impl Stepper for Watched<'_> {
+    fn step_round(
+        &mut self,
+        cmd: &pireward::train::RoundCommand,
+        actor: &pireward::nn::Mlp,
+        out: &mut pireward::train::RoundOutput,
+    ) -> pireward::Result<()> {
+        let r = self.inner.step_round(cmd, actor, out);
+        self.failed = r.is_err();
+        r
+    }
+}
+
 /// Something that makes the stepper of a run (in-process, or worker processes).
 pub type StepperFactory<'a> = &'a mut dyn FnMut(&RunSpec, &Env, &Trainer) -> Result<Box<dyn Stepper>>;
 
@@ -207,8 +226,28 @@ pub fn run(spec: &RunSpec, resume: bool, progress: Progress, make_stepper: Stepp
     };
 
     while !trainer.is_done(cfg) {
-        let events =
-            trainer.run_round(cfg, &env, stepper.as_mut()).with_context(|| format!("training {}", dir.display()))?;
+        let mut watched = Watched { inner: stepper.as_mut(), failed: false };
+        let events = match trainer.run_round(cfg, &env, &mut watched) {
+            Ok(e) => e,
+            // The stepper runs before `run_round` changes anything, so the trainer still holds
+            // the last completed round: that is the checkpoint to resume from.
+            Err(e) if watched.failed => {
+                drop(stepper);
+                save_checkpoint(spec, &trainer)?;
+                if let Some(b) = &bar {
+                    b.abandon();
+                }
+                bail!(
+                    "training {}: {e}; checkpoint of the last complete round ({} rounds, {} episodes) written to {}; \
+                     continue with --resume",
+                    dir.display(),
+                    trainer.round,
+                    trainer.episodes_done,
+                    checkpoint_path(dir).display()
+                );
+            }
+            Err(e) => return Err(e).with_context(|| format!("training {}", dir.display())),
+        };
         if let Some(b) = &bar {
             b.set_position(trainer.episodes_done.min(cfg.train.episodes));
             if let Some(p) = &events.evaluation {
