@@ -39,7 +39,8 @@
 //!
 //! # Faults
 //! A worker that dies is noticed within about 50 ms (`Node::list` reports it `Dead`), one that
-//! hangs after the round timeout: `max(1.5 s, 8 × the slowest round so far)`, or
+//! hangs after the round timeout: `max(1.5 s, 8 × the typical round time)` (an exponentially
+//! weighted mean, so one scheduling hiccup does not stretch it, a slow configuration does), or
 //! `PIREWARD_MP_TIMEOUT_MS`. Either way `step_round` fails naming the worker and the round, the
 //! trainer's state is that of the last completed round, and `train_cmd::run` writes it as the
 //! checkpoint. Workers notice a dead learner within about 50 ms and exit on their own. At start
@@ -301,7 +302,8 @@ pub struct ShmStepper {
     run_id: String,
     /// Encoded snapshots of all environments, sent with the first round.
     initial: Option<Vec<u64>>,
-    slowest: Duration,
+    /// Exponentially weighted mean round time (weight 1/10 per round), for the hang timeout.
+    typical: Duration,
     failed: bool,
 }
 
@@ -350,7 +352,7 @@ impl ShmStepper {
             steps_per_round: spr,
             run_id,
             initial: Some(initial),
-            slowest: Duration::ZERO,
+            typical: Duration::ZERO,
             failed: false,
         };
         let exe = std::env::current_exe().context("cannot find the pireward executable for the workers")?;
@@ -394,7 +396,7 @@ impl ShmStepper {
         if let Some(ms) = std::env::var("PIREWARD_MP_TIMEOUT_MS").ok().and_then(|v| v.parse().ok()) {
             return Duration::from_millis(ms);
         }
-        MIN_ROUND_TIMEOUT.max(self.slowest * 8)
+        MIN_ROUND_TIMEOUT.max(self.typical * 8)
     }
 
     fn round(&mut self, cmd: &RoundCommand, actor: &Mlp, out: &mut RoundOutput) -> Result<()> {
@@ -429,7 +431,8 @@ impl ShmStepper {
         if let Some(e) = bad {
             return Err(e);
         }
-        self.slowest = self.slowest.max(t0.elapsed());
+        let took = t0.elapsed();
+        self.typical = if cmd.round == 0 || self.typical.is_zero() { took } else { (self.typical * 9 + took) / 10 };
         Ok(())
     }
 
@@ -437,9 +440,11 @@ impl ShmStepper {
     /// (a hung one), and removes the run's leftovers.
     fn stop(&mut self) {
         if let Some(link) = self.link.take() {
-            let _ = link.shutdown(Duration::from_millis(1000));
+            // Healthy workers leave within milliseconds; after a failure one may be hung.
+            let grace = if self.failed { Duration::from_millis(300) } else { Duration::from_secs(2) };
+            let _ = link.shutdown(grace);
         }
-        let deadline = Instant::now() + Duration::from_millis(500);
+        let deadline = Instant::now() + Duration::from_millis(200);
         for c in &mut self.children {
             loop {
                 match c.try_wait() {
@@ -503,9 +508,9 @@ impl Stepper for ShmStepper {
         if self.failed {
             return Err(pireward::Error::Stepper("the worker processes failed in an earlier round".into()));
         }
+        // The workers are stopped when the stepper is dropped, after the caller checkpointed.
         self.round(cmd, actor, out).map_err(|e| {
             self.failed = true;
-            self.stop();
             pireward::Error::Stepper(format!("{e:#}"))
         })
     }

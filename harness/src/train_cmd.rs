@@ -232,8 +232,8 @@ pub fn run(spec: &RunSpec, resume: bool, progress: Progress, make_stepper: Stepp
             // The stepper runs before `run_round` changes anything, so the trainer still holds
             // the last completed round: that is the checkpoint to resume from.
             Err(e) if watched.failed => {
-                drop(stepper);
                 save_checkpoint(spec, &trainer)?;
+                drop(stepper);
                 if let Some(b) = &bar {
                     b.abandon();
                 }
