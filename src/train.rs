@@ -192,6 +192,10 @@ pub struct RoundOutput {
 pub trait Stepper {
     /// Step every environment `steps_per_round` times with the actor of this round.
     fn step_round(&mut self, cmd: &RoundCommand, actor: &Mlp, out: &mut RoundOutput) -> Result<()>;
+
+    /// No more rounds will follow: a stepper may start releasing its resources (worker processes)
+    /// while the caller writes its outputs. Nothing to do by default.
+    fn finish(&mut self) {}
 }
 
 /// Steps a contiguous range of environment instances in this process.

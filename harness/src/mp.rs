@@ -331,13 +331,6 @@ impl ShmStepper {
         }
         let max_share = ranges.iter().map(|(a, b)| b - a).max().unwrap_or(0);
         let run_id = new_run_id(spec.seed);
-        let link = LearnerLink::<Record>::create(
-            &run_id,
-            n_workers,
-            PARAMS_HEAD + p + m * SNAPSHOT_WORDS,
-            max_share * (spr + 1),
-            config_hash64(spec),
-        )?;
         let mut initial = vec![0u64; m * SNAPSHOT_WORDS];
         for (i, s) in trainer.env_snapshots.iter().enumerate() {
             if s.env_index != i as u64 {
@@ -346,7 +339,7 @@ impl ShmStepper {
             encode_snapshot(s, &mut initial[i * SNAPSHOT_WORDS..]);
         }
         let mut me = ShmStepper {
-            link: Some(link),
+            link: None,
             children: Vec::new(),
             ranges,
             steps_per_round: spr,
@@ -376,8 +369,21 @@ impl ShmStepper {
             eprintln!("pireward: worker {w} (pid {}) steps environments {a}..{b} of run {}", child.id(), me.run_id);
             me.children.push(child);
         }
-        let hs = me.link.as_mut().expect("link").wait_for_workers(HANDSHAKE_TIMEOUT);
+        // The workers start while the learner creates the services (they retry opening them).
+        let created = LearnerLink::<Record>::create(
+            &me.run_id,
+            n_workers,
+            PARAMS_HEAD + p + m * SNAPSHOT_WORDS,
+            max_share * (spr + 1),
+            config_hash64(spec),
+        );
+        let hs = match created {
+            Ok(link) => me.link.insert(link).wait_for_workers(HANDSHAKE_TIMEOUT),
+            Err(e) => Err(e),
+        };
         if let Err(e) = hs {
+            // Dropping `me` stops the workers without the long grace period.
+            me.failed = true;
             let mut exited = Vec::new();
             for (w, c) in me.children.iter_mut().enumerate() {
                 if let Ok(Some(st)) = c.try_wait() {
@@ -436,19 +442,19 @@ impl ShmStepper {
         Ok(())
     }
 
-    /// Stops the workers: the shutdown message, a short grace period, then SIGKILL for any left
-    /// (a hung one), and removes the run's leftovers.
+    /// Stops the workers: the shutdown message, a grace period (2 s, or 300 ms after a failure,
+    /// when one may be hung), then SIGKILL for any left; drops the services and removes the run's
+    /// leftovers.
     fn stop(&mut self) {
-        if let Some(link) = self.link.take() {
-            // Healthy workers leave within milliseconds; after a failure one may be hung.
-            let grace = if self.failed { Duration::from_millis(300) } else { Duration::from_secs(2) };
-            let _ = link.shutdown(grace);
+        if let Some(link) = self.link.as_mut() {
+            let _ = link.request_shutdown();
         }
-        let deadline = Instant::now() + Duration::from_millis(200);
+        let grace = if self.failed { Duration::from_millis(300) } else { Duration::from_secs(2) };
+        let deadline = Instant::now() + grace;
         for c in &mut self.children {
             loop {
                 match c.try_wait() {
-                    Ok(None) if Instant::now() < deadline => std::thread::sleep(Duration::from_millis(5)),
+                    Ok(None) if Instant::now() < deadline => std::thread::sleep(Duration::from_millis(1)),
                     Ok(None) => {
                         let _ = c.kill();
                         let _ = c.wait();
@@ -459,6 +465,7 @@ impl ShmStepper {
             }
         }
         self.children.clear();
+        self.link = None;
         let _ = shm::cleanup_stale_runs(|id| id == self.run_id);
     }
 }
@@ -513,6 +520,13 @@ impl Stepper for ShmStepper {
             self.failed = true;
             pireward::Error::Stepper(format!("{e:#}"))
         })
+    }
+
+    fn finish(&mut self) {
+        // Workers exit while the learner evaluates and writes its files; `Drop` reaps them.
+        if let Some(link) = self.link.as_mut() {
+            let _ = link.request_shutdown();
+        }
     }
 }
 

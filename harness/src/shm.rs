@@ -59,8 +59,10 @@ use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenError;
 use iceoryx2::service::port_factory::event::PortFactory as EventFactory;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
 
-/// Root directory of all iceoryx2 files of pireward runs (node records, event sockets).
-pub const IOX_ROOT: &str = "/tmp/pireward-iox2/";
+/// Root directory of all iceoryx2 files of pireward runs (node records, event sockets). On a
+/// tmpfs: iceoryx2 fsyncs every node and port record it writes, which on a disk filesystem cost
+/// 5–15 ms each and about 100 ms per learner/worker start-up.
+pub const IOX_ROOT: &str = "/dev/shm/pw-iox2/";
 /// Longest accepted run id: root + prefix must stay under ~70 bytes because event sockets are
 /// named `<root><prefix><30 digits>.event` and a Unix socket path holds at most 108 bytes.
 pub const MAX_RUN_ID_LEN: usize = 40;
@@ -797,6 +799,16 @@ impl<T: Transition> LearnerLink<T> {
         Ok(out)
     }
 
+    /// Tells every worker to exit (`recv_params` returns `None`) without waiting for them (a
+    /// caller that owns the worker processes waits for those instead). Idempotent.
+    pub fn request_shutdown(&mut self) -> Result<()> {
+        if !self.shut_down {
+            self.shut_down = true;
+            self.send_control(KIND_SHUTDOWN, 0)?;
+        }
+        Ok(())
+    }
+
     /// Tells every worker to exit (`recv_params` returns `None`) and waits up to `timeout` for
     /// them to disconnect. Dropping the link without calling this sends the message too, but does
     /// not wait.
@@ -869,7 +881,8 @@ fn open_retry<R, E: Debug>(
         match open() {
             Ok(r) => return Ok(r),
             Err(e) if retryable(&e) && Instant::now() < deadline => {
-                std::thread::sleep(Duration::from_millis(10));
+                // Start-up only: the learner creates its services within a few milliseconds.
+                std::thread::sleep(Duration::from_millis(2));
             }
             Err(e) => bail!("cannot open service {what}: {e:?}"),
         }

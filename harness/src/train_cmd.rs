@@ -293,6 +293,7 @@ pub fn run(spec: &RunSpec, resume: bool, progress: Progress, make_stepper: Stepp
     if let Some(b) = &bar {
         b.finish();
     }
+    stepper.finish();
     save_checkpoint(spec, &trainer)?;
     finish(spec, &env, &trainer, started.elapsed().as_secs_f64(), trainer.learner.updates - updates_before)
 }

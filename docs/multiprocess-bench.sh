@@ -1,0 +1,38 @@
+#!/usr/bin/env bash
+# Wall-time benchmark of `pireward train --workers N` (docs/multiprocess.md).
+# Usage: docs/multiprocess-bench.sh [REPS] [EPISODES]   (PIREWARD=path/to/pireward to choose a binary)
+# Runs are interleaved (N=0, N=1, N=0, ...) so that load from other processes hits both alike;
+# the figure is the median of summary.json's wall_seconds (the whole run: worker start-up,
+# handshake, training, final evaluation and output files).
+set -euo pipefail
+REPS=${1:-7}
+EPISODES=${2:-40}
+BIN=${PIREWARD:-target/release/pireward}
+TMP=$(mktemp -d)
+trap 'rm -rf "$TMP"' EXIT
+
+median() { python3 -c 'import sys,statistics; print("%.3f" % statistics.median(float(x) for x in sys.argv[1:]))' "$@"; }
+
+bench() { # label, workers list, train args...
+  local label=$1 workers=$2; shift 2
+  declare -A t
+  for r in $(seq 1 "$REPS"); do
+    for w in $workers; do
+      local out="$TMP/$label-$w-$r"
+      "$BIN" train --env acc --reward qua --episodes "$EPISODES" --workers "$w" --out "$out" "$@" >/dev/null 2>&1
+      t[$w]="${t[$w]:-} $(python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["wall_seconds"])' "$out/summary.json")"
+      rm -rf "$out"
+    done
+  done
+  local base=""
+  for w in $workers; do
+    local m; m=$(median ${t[$w]})
+    [ -z "$base" ] && base=$m
+    printf '%-34s workers=%s  median %7.3f s  (x%.3f of workers=%s)  all:%s\n' "$label" "$w" "$m" \
+      "$(python3 -c "print($m/$base)")" "${workers%% *}" "${t[$w]}"
+  done
+}
+
+bench "acc default, steps_per_round=1" "0 1"
+bench "acc default, steps_per_round=16" "0 1" --set train.steps_per_round=16
+bench "extra_step_work=50, envs=4, spr=16" "0 1 2" --envs 4 --set train.steps_per_round=16 --set train.extra_step_work=50
