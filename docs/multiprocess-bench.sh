@@ -35,4 +35,4 @@ bench() { # label, workers list, train args...
 
 bench "acc default, steps_per_round=1" "0 1"
 bench "acc default, steps_per_round=16" "0 1" --set train.steps_per_round=16
-bench "extra_step_work=50, envs=4, spr=16" "0 1 2" --envs 4 --set train.steps_per_round=16 --set train.extra_step_work=50
+bench "extra_step_work=200, envs=4, spr=16" "0 1 2" --envs 4 --set train.steps_per_round=16 --set train.extra_step_work=200 --set train.updates_per_round=4

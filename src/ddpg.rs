@@ -171,7 +171,7 @@ impl Learner {
         }
         self.updates += 1;
 
-        let actor_due = cfg.learner == LearnerKind::Ddpg || self.updates % cfg.td3_policy_delay == 0;
+        let actor_due = cfg.learner == LearnerKind::Ddpg || self.updates.is_multiple_of(cfg.td3_policy_delay);
         let mut actor_loss = None;
         if actor_due {
             // Deterministic policy gradient: ∇θ −mean Q(s, μθ(s)).

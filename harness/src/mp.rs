@@ -75,7 +75,9 @@ pub const TRANSITION_WORDS: usize = std::mem::size_of::<Transition>() / 8;
 /// 64-bit words of an encoded [`EnvSnapshot`].
 pub const SNAPSHOT_WORDS: usize = std::mem::size_of::<EnvSnapshot>() / 8;
 const RECORD_WORDS: usize = if TRANSITION_WORDS > SNAPSHOT_WORDS { TRANSITION_WORDS } else { SNAPSHOT_WORDS };
-const _: () = assert!(std::mem::size_of::<Transition>() % 8 == 0 && std::mem::size_of::<EnvSnapshot>() % 8 == 0);
+const _: () = assert!(
+    std::mem::size_of::<Transition>().is_multiple_of(8) && std::mem::size_of::<EnvSnapshot>().is_multiple_of(8)
+);
 
 pub const KIND_TRANSITION: u64 = 1;
 pub const KIND_SNAPSHOT: u64 = 2;

@@ -70,14 +70,18 @@ impl RunSpec {
     }
 }
 
+/// A per-round progress callback.
+pub type RoundCallback = Box<dyn FnMut(&Trainer, &RoundEvents)>;
+
 /// How a run reports progress.
+#[allow(dead_code)] // `Silent` and `Callback` are for library callers (sweeps), not `pireward train`
 pub enum Progress {
     /// An indicatif bar on stderr (when stderr is a terminal), else plain lines.
     Auto,
     /// Nothing (the caller shows its own progress).
     Silent,
     /// Call back after every round.
-    Callback(Box<dyn FnMut(&Trainer, &RoundEvents)>),
+    Callback(RoundCallback),
 }
 
 /// `summary.json`.
