@@ -59,8 +59,10 @@ use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenError;
 use iceoryx2::service::port_factory::event::PortFactory as EventFactory;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
 
-/// Root directory of all iceoryx2 files of pireward runs (node records, event sockets).
-pub const IOX_ROOT: &str = "/tmp/pireward-iox2/";
+/// Root directory of all iceoryx2 files of pireward runs (node records, event sockets). On a
+/// tmpfs: iceoryx2 fsyncs every node and port record it writes, which on a disk filesystem cost
+/// 5–15 ms each and about 100 ms per learner/worker start-up.
+pub const IOX_ROOT: &str = "/dev/shm/pw-iox2/";
 /// Longest accepted run id: root + prefix must stay under ~70 bytes because event sockets are
 /// named `<root><prefix><30 digits>.event` and a Unix socket path holds at most 108 bytes.
 pub const MAX_RUN_ID_LEN: usize = 40;
@@ -229,6 +231,51 @@ pub fn remove_run_leftovers(run_id: &str) -> Result<bool> {
         }
     }
     Ok(true)
+}
+
+/// Start-of-run hygiene across runs: finds every pireward run id with files under [`IOX_ROOT`]
+/// or in `/dev/shm`, removes the stale resources of its crashed (`Dead`) nodes, and, where
+/// `is_over(run_id)` says no process of that run can still be running, the run's leftover
+/// management file once no node of it remains. Live nodes are never touched, so runs in progress
+/// are safe. Returns the number of dead nodes cleaned up.
+pub fn cleanup_stale_runs(is_over: impl Fn(&str) -> bool) -> Result<usize> {
+    let mut ids = std::collections::BTreeSet::new();
+    let nodes_dir = std::path::Path::new(IOX_ROOT).join("nodes");
+    for dir in [nodes_dir.as_path(), std::path::Path::new("/dev/shm")] {
+        if let Ok(entries) = std::fs::read_dir(dir) {
+            for e in entries.flatten() {
+                let name = e.file_name().to_string_lossy().into_owned();
+                if let Some(rest) = name.strip_prefix("pw_") {
+                    if let Some((id, _)) = rest.split_once('_') {
+                        if check_run_id(id).is_ok() {
+                            ids.insert(id.to_owned());
+                        }
+                    }
+                }
+            }
+        }
+    }
+    let mut cleaned = 0;
+    for id in &ids {
+        let cfg = run_config(id)?;
+        let mut dead = Vec::new();
+        Node::<Ipc>::list(&cfg, |state| {
+            if let NodeState::Dead(v) = state {
+                dead.push(v);
+            }
+            CallbackProgression::Continue
+        })
+        .map_err(|e| anyhow!("cannot list iceoryx2 nodes of run {id:?}: {e:?}"))?;
+        for v in dead {
+            if v.try_remove_stale_resources().is_ok() {
+                cleaned += 1;
+            }
+        }
+        if is_over(id) {
+            remove_run_leftovers(id)?;
+        }
+    }
+    Ok(cleaned)
 }
 
 fn learner_node_name(run_id: &str) -> String {
@@ -752,6 +799,16 @@ impl<T: Transition> LearnerLink<T> {
         Ok(out)
     }
 
+    /// Tells every worker to exit (`recv_params` returns `None`) without waiting for them (a
+    /// caller that owns the worker processes waits for those instead). Idempotent.
+    pub fn request_shutdown(&mut self) -> Result<()> {
+        if !self.shut_down {
+            self.shut_down = true;
+            self.send_control(KIND_SHUTDOWN, 0)?;
+        }
+        Ok(())
+    }
+
     /// Tells every worker to exit (`recv_params` returns `None`) and waits up to `timeout` for
     /// them to disconnect. Dropping the link without calling this sends the message too, but does
     /// not wait.
@@ -824,7 +881,8 @@ fn open_retry<R, E: Debug>(
         match open() {
             Ok(r) => return Ok(r),
             Err(e) if retryable(&e) && Instant::now() < deadline => {
-                std::thread::sleep(Duration::from_millis(10));
+                // Start-up only: the learner creates its services within a few milliseconds.
+                std::thread::sleep(Duration::from_millis(2));
             }
             Err(e) => bail!("cannot open service {what}: {e:?}"),
         }

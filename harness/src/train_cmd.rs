@@ -70,12 +70,11 @@ impl RunSpec {
     }
 }
 
-/// A progress callback, called after every round.
+/// A per-round progress callback.
 pub type RoundCallback = Box<dyn FnMut(&Trainer, &RoundEvents)>;
 
-/// How a run reports progress. `Silent` and `Callback` have no caller in the binary yet (they
-/// are for drivers that show their own progress).
-#[allow(dead_code)]
+/// How a run reports progress.
+#[allow(dead_code)] // `Silent` and `Callback` are for library callers (sweeps), not `pireward train`
 pub enum Progress {
     /// An indicatif bar on stderr (when stderr is a terminal), else plain lines.
     Auto,
@@ -152,6 +151,25 @@ fn save_checkpoint(spec: &RunSpec, trainer: &Trainer) -> Result<()> {
     checkpoint::write_atomic(&checkpoint_path(&spec.out), &bytes)
 }
 
+/// Records whether the stepper itself failed (as opposed to the learner's own checks).
+struct Watched<'a> {
+    inner: &'a mut dyn Stepper,
+    failed: bool,
+}
+
+impl Stepper for Watched<'_> {
+    fn step_round(
+        &mut self,
+        cmd: &pireward::train::RoundCommand,
+        actor: &pireward::nn::Mlp,
+        out: &mut pireward::train::RoundOutput,
+    ) -> pireward::Result<()> {
+        let r = self.inner.step_round(cmd, actor, out);
+        self.failed = r.is_err();
+        r
+    }
+}
+
 /// Something that makes the stepper of a run (in-process, or worker processes).
 pub type StepperFactory<'a> = &'a mut dyn FnMut(&RunSpec, &Env, &Trainer) -> Result<Box<dyn Stepper>>;
 
@@ -212,8 +230,28 @@ pub fn run(spec: &RunSpec, resume: bool, progress: Progress, make_stepper: Stepp
     };
 
     while !trainer.is_done(cfg) {
-        let events =
-            trainer.run_round(cfg, &env, stepper.as_mut()).with_context(|| format!("training {}", dir.display()))?;
+        let mut watched = Watched { inner: stepper.as_mut(), failed: false };
+        let events = match trainer.run_round(cfg, &env, &mut watched) {
+            Ok(e) => e,
+            // The stepper runs before `run_round` changes anything, so the trainer still holds
+            // the last completed round: that is the checkpoint to resume from.
+            Err(e) if watched.failed => {
+                save_checkpoint(spec, &trainer)?;
+                drop(stepper);
+                if let Some(b) = &bar {
+                    b.abandon();
+                }
+                bail!(
+                    "training {}: {e}; checkpoint of the last complete round ({} rounds, {} episodes) written to {}; \
+                     continue with --resume",
+                    dir.display(),
+                    trainer.round,
+                    trainer.episodes_done,
+                    checkpoint_path(dir).display()
+                );
+            }
+            Err(e) => return Err(e).with_context(|| format!("training {}", dir.display())),
+        };
         if let Some(b) = &bar {
             b.set_position(trainer.episodes_done.min(cfg.train.episodes));
             if let Some(p) = &events.evaluation {
@@ -259,6 +297,7 @@ pub fn run(spec: &RunSpec, resume: bool, progress: Progress, make_stepper: Stepp
     if let Some(b) = &bar {
         b.finish();
     }
+    stepper.finish();
     save_checkpoint(spec, &trainer)?;
     finish(spec, &env, &trainer, started.elapsed().as_secs_f64(), trainer.learner.updates - updates_before)
 }
