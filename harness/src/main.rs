@@ -5,7 +5,10 @@ mod bench;
 mod checkpoint;
 mod cmd_baseline;
 mod config;
+mod figures;
 mod output;
+mod report;
+mod reproduce;
 mod shm;
 mod train_cmd;
 
@@ -119,6 +122,9 @@ enum Command {
     Optimal(cmd_baseline::OptimalArgs),
     /// Replay an action sequence from a file and print its metrics.
     Simulate(cmd_baseline::SimulateArgs),
+    /// Reproduce the paper: the optimal baseline and every reward variant on both models over
+    /// several seeds, then DIR/report.md (Tables III and IV), DIR/table.csv and the figures.
+    Reproduce(reproduce::ReproduceArgs),
     #[command(flatten)]
     Shm(shm::ShmCommand),
 }
@@ -161,6 +167,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Bench { json, reps } => bench::run(json, reps),
         Command::Optimal(args) => cmd_baseline::optimal(args),
         Command::Simulate(args) => cmd_baseline::simulate(args),
+        Command::Reproduce(args) => reproduce::run(args),
         Command::Shm(c) => shm::run_command(c),
     }
 }
@@ -171,7 +178,9 @@ fn main() -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e:#}");
-            if e.downcast_ref::<train_cmd::Interrupted>().is_some() {
+            if e.downcast_ref::<train_cmd::Interrupted>().is_some()
+                || e.downcast_ref::<reproduce::SweepInterrupted>().is_some()
+            {
                 ExitCode::from(130)
             } else {
                 ExitCode::from(1)

@@ -1,0 +1,408 @@
+//! The sweep's figures as SVG (plotters' SVG backend writes text as `<text>` elements, so no font
+//! files are needed): the paper's Figs. 3–6 (error and rate over time, every variant and the
+//! optimal baseline on one chart, the median seed's curve with a band over seeds) and a learning
+//! curve per model.
+
+use std::path::Path;
+
+use anyhow::{anyhow, Result};
+use pireward::{EnvKind, RewardKind};
+use plotters::coord::ranged1d::{AsRangedCoord, Ranged, ValueFormatter};
+use plotters::prelude::*;
+
+use crate::report::{method_label, model_title, rate_unit, Policy, Series, SweepData};
+use crate::reproduce::VARIANTS;
+
+/// One figure written for the report.
+pub struct Figure {
+    /// File name inside the figures directory.
+    pub file: String,
+    /// Which policies' trajectories it shows (learning curves: `Final`).
+    pub policy: Policy,
+    pub caption: String,
+}
+
+/// One drawn curve with its optional band (min and max per point over seeds).
+struct Line {
+    label: String,
+    color: RGBColor,
+    xs: Vec<f64>,
+    ys: Vec<f64>,
+    band: Option<(Vec<f64>, Vec<f64>)>,
+    dashed: bool,
+}
+
+fn variant_color(kind: RewardKind) -> RGBColor {
+    match kind {
+        RewardKind::Qua => RGBColor(31, 119, 180),
+        RewardKind::Pi1 => RGBColor(44, 160, 44),
+        RewardKind::Pi2 => RGBColor(255, 127, 14),
+        RewardKind::Abs => RGBColor(214, 39, 40),
+    }
+}
+const OPTIMAL_QUA: RGBColor = RGBColor(0, 0, 0);
+const OPTIMAL_ABS: RGBColor = RGBColor(130, 130, 130);
+
+/// Which per-step quantity a time-series figure shows.
+#[derive(Clone, Copy)]
+enum Quantity {
+    Error,
+    Rate,
+}
+
+fn pick(series: &Series, q: Quantity) -> &[f64] {
+    match q {
+        Quantity::Error => &series.error,
+        Quantity::Rate => &series.rate,
+    }
+}
+
+/// Per-index min and max over several sequences (up to the shortest one's length).
+fn band_of(seqs: &[&[f64]], len: usize) -> Option<(Vec<f64>, Vec<f64>)> {
+    if seqs.len() < 2 {
+        return None;
+    }
+    let n = seqs.iter().map(|s| s.len()).min().unwrap_or(0).min(len);
+    let lo = (0..n).map(|i| seqs.iter().map(|s| s[i]).fold(f64::INFINITY, f64::min)).collect();
+    let hi = (0..n).map(|i| seqs.iter().map(|s| s[i]).fold(f64::NEG_INFINITY, f64::max)).collect();
+    Some((lo, hi))
+}
+
+/// The lines of one time-series figure: each variant's median seed with its band, and the
+/// optimal baselines.
+fn trajectory_lines(sweep: &SweepData, env: EnvKind, policy: Policy, q: Quantity, steps: usize, dt: f64) -> Vec<Line> {
+    let mut lines = Vec::new();
+    for (kind, color) in [(RewardKind::Qua, OPTIMAL_QUA), (RewardKind::Abs, OPTIMAL_ABS)] {
+        if let Some(o) = sweep.optimal_of(env, kind) {
+            let ys: Vec<f64> = pick(&o.traj, q).iter().take(steps).copied().collect();
+            lines.push(Line {
+                label: format!("IPO-{} (optimal)", kind.name()),
+                color,
+                xs: (0..ys.len()).map(|i| i as f64 * dt).collect(),
+                ys,
+                band: None,
+                dashed: kind == RewardKind::Abs,
+            });
+        }
+    }
+    for kind in VARIANTS {
+        let Some(median) = sweep.median_run(env, kind, policy) else { continue };
+        let Some(median_traj) = median.traj(policy) else { continue };
+        let runs = sweep.runs_of(env, kind);
+        let seqs: Vec<&[f64]> = runs.iter().filter_map(|r| r.traj(policy)).map(|t| pick(t, q)).collect();
+        let ys: Vec<f64> = pick(median_traj, q).iter().take(steps).copied().collect();
+        lines.push(Line {
+            label: format!("{} (seed {})", method_label(kind), median.seed),
+            color: variant_color(kind),
+            xs: (0..ys.len()).map(|i| i as f64 * dt).collect(),
+            band: band_of(&seqs, steps),
+            ys,
+            dashed: false,
+        });
+    }
+    lines
+}
+
+/// The learning-curve lines of one model: `f` picks the plotted value of an evaluation.
+fn curve_lines(sweep: &SweepData, env: EnvKind, f: fn(&crate::report::CurveRow) -> f64) -> Vec<Line> {
+    let mut lines = Vec::new();
+    for kind in VARIANTS {
+        let Some(median) = sweep.median_run(env, kind, Policy::Final) else { continue };
+        let runs = sweep.runs_of(env, kind);
+        let values: Vec<Vec<f64>> = runs.iter().map(|r| r.curve.iter().map(f).collect()).collect();
+        let seqs: Vec<&[f64]> = values.iter().map(Vec::as_slice).collect();
+        lines.push(Line {
+            label: format!("{} (seed {})", method_label(kind), median.seed),
+            color: variant_color(kind),
+            xs: median.curve.iter().map(|c| c.episode as f64).collect(),
+            ys: median.curve.iter().map(f).collect(),
+            band: band_of(&seqs, median.curve.len()),
+            dashed: false,
+        });
+    }
+    lines
+}
+
+/// Every finite value a panel draws (after `tf`), for its axis range.
+fn values(lines: &[Line], tf: fn(f64) -> f64) -> impl Iterator<Item = f64> + '_ {
+    lines
+        .iter()
+        .flat_map(|l| {
+            let band = l.band.iter().flat_map(|(lo, hi)| lo.iter().chain(hi));
+            l.ys.iter().chain(band)
+        })
+        .map(move |&v| tf(v))
+        .filter(|v| v.is_finite())
+}
+
+fn x_range(lines: &[Line], fallback: f64) -> (f64, f64) {
+    let hi = lines.iter().flat_map(|l| l.xs.iter().copied()).fold(0.0f64, f64::max);
+    (0.0, if hi > 0.0 { hi } else { fallback })
+}
+
+fn identity(v: f64) -> f64 {
+    v
+}
+
+/// Magnitudes for a log axis; zero is mapped onto the floor.
+const LOG_FLOOR: f64 = 1e-12;
+fn magnitude(v: f64) -> f64 {
+    v.abs().max(LOG_FLOOR)
+}
+
+fn linear_y(lines: &[Line]) -> (f64, f64) {
+    let (lo, hi) = values(lines, identity).fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| (a.min(v), b.max(v)));
+    if !lo.is_finite() {
+        return (-1.0, 1.0);
+    }
+    let pad = ((hi - lo) * 0.05).max(1e-9);
+    (lo - pad, hi + pad)
+}
+
+fn log_y(lines: &[Line], tf: fn(f64) -> f64) -> (f64, f64) {
+    let (lo, hi) = values(lines, tf).fold((f64::INFINITY, 0.0f64), |(a, b), v| (a.min(v), b.max(v)));
+    if !lo.is_finite() || hi <= 0.0 {
+        return (1e-3, 1.0);
+    }
+    (lo / 2.0, (hi * 2.0).max(lo * 10.0))
+}
+
+/// Draw one panel. `tf` maps data onto the y axis (identity, or magnitude for a log axis).
+#[allow(clippy::too_many_arguments)]
+fn panel<Y>(
+    area: &DrawingArea<SVGBackend, plotters::coord::Shift>,
+    title: &str,
+    x_label: &str,
+    y_label: &str,
+    x: (f64, f64),
+    y: Y,
+    lines: &[Line],
+    tf: fn(f64) -> f64,
+    log: bool,
+) -> Result<()>
+where
+    Y: AsRangedCoord<Value = f64>,
+    Y::CoordDescType: ValueFormatter<f64>,
+    <Y::CoordDescType as Ranged>::ValueType: From<f64>,
+{
+    let err = |e: &dyn std::fmt::Display| anyhow!("drawing `{title}`: {e}");
+    let mut chart = ChartBuilder::on(area)
+        .caption(title, ("sans-serif", 20))
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(70)
+        .build_cartesian_2d(x.0..x.1, y)
+        .map_err(|e| err(&e))?;
+    let decade = |v: &f64| format!("{v:.0e}");
+    let mut mesh = chart.configure_mesh();
+    mesh.x_desc(x_label).y_desc(y_label).light_line_style(RGBColor(235, 235, 235));
+    if log {
+        mesh.y_label_formatter(&decade);
+    }
+    mesh.draw().map_err(|e| err(&e))?;
+    let finite = |xs: &[f64], ys: &[f64]| -> Vec<(f64, f64)> {
+        xs.iter().zip(ys).map(|(&x, &y)| (x, tf(y))).filter(|(_, y)| y.is_finite()).collect()
+    };
+    for l in lines {
+        if let Some((lo, hi)) = &l.band {
+            let n = lo.len().min(l.xs.len());
+            let mut pts = finite(&l.xs[..n], &hi[..n]);
+            let mut lower = finite(&l.xs[..n], &lo[..n]);
+            lower.reverse();
+            pts.extend(lower);
+            if pts.len() >= 3 {
+                chart
+                    .draw_series(std::iter::once(Polygon::new(pts, l.color.mix(0.15).filled())))
+                    .map_err(|e| err(&e))?;
+            }
+        }
+    }
+    for l in lines {
+        let pts = finite(&l.xs, &l.ys);
+        let color = l.color;
+        let style = color.stroke_width(2);
+        let anno = if l.dashed {
+            chart.draw_series(DashedLineSeries::new(pts, 8, 5, style)).map_err(|e| err(&e))?
+        } else {
+            chart.draw_series(LineSeries::new(pts, style)).map_err(|e| err(&e))?
+        };
+        anno.label(l.label.clone())
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 22, y)], color.stroke_width(2)));
+    }
+    if lines.iter().all(|l| l.xs.is_empty()) {
+        area.draw_text("no data", &("sans-serif", 18).into_text_style(area), (120, 80)).map_err(|e| err(&e))?;
+    } else {
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::UpperRight)
+            .background_style(WHITE.mix(0.85))
+            .border_style(RGBColor(160, 160, 160))
+            .label_font(("sans-serif", 14))
+            .draw()
+            .map_err(|e| err(&e))?;
+    }
+    Ok(())
+}
+
+/// A time-series figure: a linear panel, and below it |value| on a log axis when `log_panel`
+/// (the steady-state error spans decades and is invisible on the linear axis).
+#[allow(clippy::too_many_arguments)]
+fn time_series(
+    path: &Path,
+    title: &str,
+    log_title: &str,
+    y_label: &str,
+    lines: &[Line],
+    log_panel: bool,
+    steps: usize,
+    dt: f64,
+) -> Result<()> {
+    let height = if log_panel { 860 } else { 480 };
+    let root = SVGBackend::new(path, (960, height)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| anyhow!("{}: {e}", path.display()))?;
+    let x = x_range(lines, steps as f64 * dt);
+    let x_label = format!("time [s] (first {steps} steps, dt = {dt} s)");
+    if log_panel {
+        let (top, bottom) = root.split_vertically(height / 2);
+        let (lo, hi) = linear_y(lines);
+        panel(&top, title, &x_label, y_label, x, lo..hi, lines, identity, false)?;
+        let (lo, hi) = log_y(lines, magnitude);
+        panel(
+            &bottom,
+            &format!("{log_title} (log scale)"),
+            &x_label,
+            &format!("{log_title} [m]"),
+            x,
+            (lo..hi).log_scale(),
+            lines,
+            magnitude,
+            true,
+        )?;
+    } else {
+        let (lo, hi) = linear_y(lines);
+        panel(&root, title, &x_label, y_label, x, lo..hi, lines, identity, false)?;
+    }
+    root.present().map_err(|e| anyhow!("{}: {e}", path.display()))
+}
+
+fn cost(v: f64) -> f64 {
+    (-v).max(LOG_FLOOR)
+}
+
+/// The learning curves of one model: steady-state error and episodic cost against episodes.
+fn learning_curves(path: &Path, sweep: &SweepData, env: EnvKind) -> Result<()> {
+    let root = SVGBackend::new(path, (960, 860)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| anyhow!("{}: {e}", path.display()))?;
+    let (top, bottom) = root.split_vertically(430);
+    let episodes = sweep.config(env).train.episodes as f64;
+    let sse_lines = curve_lines(sweep, env, |c| c.steady_state_error);
+    let (lo, hi) = log_y(&sse_lines, magnitude);
+    panel(
+        &top,
+        &format!("{}: steady-state error of the evaluated policy", model_title(env)),
+        "episode",
+        "steady-state error |err_T| [m] (log)",
+        x_range(&sse_lines, episodes),
+        (lo..hi).log_scale(),
+        &sse_lines,
+        magnitude,
+        true,
+    )?;
+    let mut cost_lines = curve_lines(sweep, env, |c| c.episodic_reward);
+    let x = x_range(&cost_lines, episodes);
+    for (kind, color) in [(RewardKind::Qua, OPTIMAL_QUA), (RewardKind::Abs, OPTIMAL_ABS)] {
+        if let Some(o) = sweep.optimal_of(env, kind) {
+            cost_lines.push(Line {
+                label: format!("IPO-{} (optimal)", kind.name()),
+                color,
+                xs: vec![x.0, x.1],
+                ys: vec![o.metrics.episodic_reward; 2],
+                band: None,
+                dashed: true,
+            });
+        }
+    }
+    let (lo, hi) = log_y(&cost_lines, cost);
+    panel(
+        &bottom,
+        &format!("{}: episodic cost of the evaluated policy", model_title(env)),
+        "episode",
+        "episodic cost −Σ C_base (log)",
+        x,
+        (lo..hi).log_scale(),
+        &cost_lines,
+        cost,
+        true,
+    )?;
+    root.present().map_err(|e| anyhow!("{}: {e}", path.display()))
+}
+
+/// Write every figure of the sweep into `dir`; returns them in report order. The time-series
+/// figures exist for the final policies (`fig*.svg`, embedded in the report) and for the best
+/// ones (`fig*_best.svg`); the learning curves are one per model.
+pub fn write_all(sweep: &SweepData, dir: &Path) -> Result<Vec<Figure>> {
+    let mut figs = Vec::new();
+    for env in sweep.envs() {
+        let dt = sweep.config(env).model.dt_s;
+        let (steps, err_stem, rate_stem, err_title, rate_title, err_label, rate_label, paper_figs) = match env {
+            EnvKind::Acc => (
+                400,
+                "fig3_acc_spacing_error",
+                "fig4_acc_jerk",
+                "ACC: spacing error e",
+                "ACC: jerk (u − a_r)/τ",
+                "spacing error e [m]".to_string(),
+                format!("jerk [{}]", rate_unit(env)),
+                (3, 4),
+            ),
+            EnvKind::Lane => (
+                100,
+                "fig5_lane_lateral_offset",
+                "fig6_lane_wheel_angle_rate",
+                "lane change: lateral offset y",
+                "lane change: wheel-angle rate (δ − δ_old)/τ",
+                "lateral offset y [m]".to_string(),
+                format!("wheel-angle rate [{}]", rate_unit(env)),
+                (5, 6),
+            ),
+        };
+        for policy in [Policy::Final, Policy::Best] {
+            let suffix = if policy == Policy::Best { "_best" } else { "" };
+            let which = format!("{} policies", policy.name());
+            let file = format!("{err_stem}{suffix}.svg");
+            let title = format!("{err_title} ({which})");
+            let lines = trajectory_lines(sweep, env, policy, Quantity::Error, steps + 1, dt);
+            let log_title = format!("|{}|", err_label.trim_end_matches(" [m]"));
+            time_series(&dir.join(&file), &title, &log_title, &err_label, &lines, true, steps, dt)?;
+            figs.push(Figure {
+                file,
+                policy,
+                caption: format!(
+                    "{title}, the paper's Fig. {}: first {steps} steps; below, its magnitude on a log axis.",
+                    paper_figs.0
+                ),
+            });
+            let file = format!("{rate_stem}{suffix}.svg");
+            let title = format!("{rate_title} ({which})");
+            let lines = trajectory_lines(sweep, env, policy, Quantity::Rate, steps, dt);
+            time_series(&dir.join(&file), &title, "", &rate_label, &lines, false, steps, dt)?;
+            figs.push(Figure {
+                file,
+                policy,
+                caption: format!("{title}, the paper's Fig. {}: first {steps} steps.", paper_figs.1),
+            });
+        }
+        let file = format!("learning_{}.svg", env.name());
+        learning_curves(&dir.join(&file), sweep, env)?;
+        figs.push(Figure {
+            file,
+            policy: Policy::Final,
+            caption: format!(
+                "{}: learning curves (deterministic evaluations every {} episodes); the line is the seed whose final episodic reward is the median, the band spans all seeds.",
+                model_title(env),
+                sweep.config(env).train.eval_every
+            ),
+        });
+    }
+    Ok(figs)
+}

@@ -1,0 +1,767 @@
+//! The sweep's results as the paper shows them: loading run directories, the statistics over
+//! seeds, `table.csv` (every number, one row per model, method and seed) and `report.md` (the
+//! paper's Tables III and IV beside ours, per-seed values, rate peaks, wall time and a verdict
+//! computed from the numbers).
+
+use std::fmt::Write as _;
+use std::fs;
+use std::path::Path;
+
+use anyhow::{bail, Context, Result};
+use pireward::{Config, Env, EnvKind, Metrics, RewardKind, Trajectory};
+
+use crate::figures::Figure;
+use crate::reproduce::VARIANTS;
+use crate::train_cmd::Summary;
+
+/// The paper's DDPG rows (Tables III and IV; SPEC section 7): steady-state error [m], episodic reward.
+pub fn paper_ddpg(env: EnvKind, kind: RewardKind) -> (f64, f64) {
+    match (env, kind) {
+        (EnvKind::Acc, RewardKind::Qua) => (2.7e-1, -9.24),
+        (EnvKind::Acc, RewardKind::Pi1) => (7.3e-3, -9.30),
+        (EnvKind::Acc, RewardKind::Pi2) => (9.2e-3, -9.44),
+        (EnvKind::Acc, RewardKind::Abs) => (2.9e-3, -20.30),
+        (EnvKind::Lane, RewardKind::Qua) => (2.3e-2, -3.81),
+        (EnvKind::Lane, RewardKind::Pi1) => (1.8e-4, -3.86),
+        (EnvKind::Lane, RewardKind::Pi2) => (4.9e-4, -3.92),
+        (EnvKind::Lane, RewardKind::Abs) => (5.5e-5, -6.26),
+    }
+}
+
+/// The paper's IPO (optimal baseline) rows, for `qua` and `abs` (SPEC section 6).
+pub fn paper_ipo(env: EnvKind, kind: RewardKind) -> Option<(f64, f64)> {
+    match (env, kind) {
+        (EnvKind::Acc, RewardKind::Qua) => Some((4.5e-7, -9.12)),
+        (EnvKind::Acc, RewardKind::Abs) => Some((1.1e-9, -19.79)),
+        (EnvKind::Lane, RewardKind::Qua) => Some((2.4e-6, -3.80)),
+        (EnvKind::Lane, RewardKind::Abs) => Some((4.5e-7, -6.24)),
+        _ => None,
+    }
+}
+
+/// The paper's label of a DDPG row.
+pub fn method_label(kind: RewardKind) -> &'static str {
+    match kind {
+        RewardKind::Qua => "DDPG-qua",
+        RewardKind::Pi1 => "DDPG-qua-pi1",
+        RewardKind::Pi2 => "DDPG-qua-pi2",
+        RewardKind::Abs => "DDPG-abs",
+    }
+}
+
+pub fn model_title(env: EnvKind) -> &'static str {
+    match env {
+        EnvKind::Acc => "ACC",
+        EnvKind::Lane => "lane change",
+    }
+}
+
+/// Unit of the rate term (SPEC section 5).
+pub fn rate_unit(env: EnvKind) -> &'static str {
+    match env {
+        EnvKind::Acc => "m/s³",
+        EnvKind::Lane => "rad/s",
+    }
+}
+
+/// The two quantities the paper's figures plot, per step.
+#[derive(Clone, Debug, Default)]
+pub struct Series {
+    /// The tracked error (`e` or `y`) of states `s_0 … s_T` [m].
+    pub error: Vec<f64>,
+    /// The rate term of steps `0 … T-1` (jerk m/s³ or wheel-angle rate rad/s).
+    pub rate: Vec<f64>,
+}
+
+impl Series {
+    pub fn from_trajectory(env: &Env, traj: &Trajectory) -> Series {
+        Series { error: traj.states.iter().map(|s| env.error(s)).collect(), rate: traj.rates.clone() }
+    }
+
+    /// Read a trajectory CSV as `output::write_trajectory_csv` writes it.
+    pub fn read_csv(path: &Path, env: EnvKind) -> Result<Series> {
+        let text = fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+        let mut lines = text.lines();
+        let header: Vec<&str> = lines.next().unwrap_or("").split(',').collect();
+        let col = |name: &str| header.iter().position(|h| *h == name);
+        let err_name = crate::output::state_names(env)[0];
+        let (Some(ei), Some(ri)) = (col(err_name), col("rate")) else {
+            bail!("{}: header lacks `{err_name}` or `rate`", path.display());
+        };
+        let mut s = Series::default();
+        for (n, line) in lines.enumerate() {
+            let cells: Vec<&str> = line.split(',').collect();
+            let num = |i: usize| -> Result<Option<f64>> {
+                match cells.get(i).map(|c| c.trim()) {
+                    None | Some("") => Ok(None),
+                    Some(c) => c.parse().map(Some).with_context(|| format!("{}: line {}", path.display(), n + 2)),
+                }
+            };
+            if let Some(e) = num(ei)? {
+                s.error.push(e);
+            }
+            if let Some(r) = num(ri)? {
+                s.rate.push(r);
+            }
+        }
+        Ok(s)
+    }
+}
+
+/// One evaluation of a learning curve.
+#[derive(Clone, Copy, Debug)]
+pub struct CurveRow {
+    pub episode: u64,
+    pub steady_state_error: f64,
+    pub episodic_reward: f64,
+}
+
+fn read_curve(path: &Path) -> Result<Vec<CurveRow>> {
+    let text = fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap_or("").split(',').collect();
+    let col = |name: &str| header.iter().position(|h| *h == name);
+    let (Some(ep), Some(sse), Some(rew)) = (col("episode"), col("steady_state_error"), col("episodic_reward")) else {
+        bail!("{}: unexpected header", path.display());
+    };
+    let mut rows = Vec::new();
+    for (n, line) in lines.enumerate() {
+        let c: Vec<&str> = line.split(',').collect();
+        let bad = || format!("{}: line {}", path.display(), n + 2);
+        let get = |i: usize| c.get(i).copied().unwrap_or("");
+        rows.push(CurveRow {
+            episode: get(ep).parse().with_context(bad)?,
+            steady_state_error: get(sse).parse().with_context(bad)?,
+            episodic_reward: get(rew).parse().with_context(bad)?,
+        });
+    }
+    Ok(rows)
+}
+
+/// Which policy of a run a number belongs to (SPEC section 8, "Which policy is reported").
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Policy {
+    /// The actor at the end of training (the headline tables).
+    Final,
+    /// The actor with the best base episodic reward seen by evaluation.
+    Best,
+}
+
+impl Policy {
+    pub fn name(self) -> &'static str {
+        match self {
+            Policy::Final => "final",
+            Policy::Best => "best",
+        }
+    }
+}
+
+/// One complete training run of the sweep.
+#[derive(Clone, Debug)]
+pub struct RunData {
+    pub env: EnvKind,
+    pub kind: RewardKind,
+    pub seed: u64,
+    pub summary: Summary,
+    pub curve: Vec<CurveRow>,
+    pub final_traj: Series,
+    pub best_traj: Option<Series>,
+}
+
+impl RunData {
+    /// Load a finished run directory; it must hold `episodes` episodes.
+    pub fn load(env: EnvKind, kind: RewardKind, seed: u64, dir: &Path, episodes: u64) -> Result<RunData> {
+        let summary = crate::reproduce::read_summary(dir)?;
+        if summary.episodes != episodes {
+            bail!("{} has {} episodes, not {episodes}", dir.display(), summary.episodes);
+        }
+        let best_path = dir.join("trajectory_best.csv");
+        Ok(RunData {
+            env,
+            kind,
+            seed,
+            curve: read_curve(&dir.join("curve.csv"))?,
+            final_traj: Series::read_csv(&dir.join("trajectory.csv"), env)?,
+            best_traj: if best_path.exists() { Some(Series::read_csv(&best_path, env)?) } else { None },
+            summary,
+        })
+    }
+
+    pub fn metrics(&self, policy: Policy) -> Option<Metrics> {
+        let s = &self.summary;
+        match policy {
+            Policy::Final => Some(Metrics {
+                steady_state_error: s.steady_state_error,
+                steady_state_error_tail: s.steady_state_error_tail,
+                episodic_reward: s.episodic_reward,
+                training_return: s.training_return,
+                rate_peak: s.rate_peak,
+                rate_rms: s.rate_rms,
+            }),
+            Policy::Best => s.best,
+        }
+    }
+
+    pub fn traj(&self, policy: Policy) -> Option<&Series> {
+        match policy {
+            Policy::Final => Some(&self.final_traj),
+            Policy::Best => self.best_traj.as_ref(),
+        }
+    }
+}
+
+/// One solved optimal-baseline problem.
+#[derive(Clone, Debug)]
+pub struct OptimalData {
+    pub env: EnvKind,
+    pub kind: RewardKind,
+    pub metrics: Metrics,
+    pub converged: bool,
+    pub traj: Series,
+}
+
+/// What the sweep's invocation did and how long it took.
+#[derive(Clone, Debug, Default)]
+pub struct SweepTiming {
+    /// Wall time of this invocation, planning to report [s].
+    pub wall_seconds: f64,
+    pub trained: usize,
+    pub resumed: usize,
+    pub skipped: usize,
+    pub failed: Vec<String>,
+    pub interrupted: bool,
+}
+
+/// Everything the report and the figures are made of.
+pub struct SweepData {
+    pub seeds: u64,
+    pub jobs: usize,
+    pub configs: Vec<(EnvKind, Config)>,
+    pub overrides: Vec<String>,
+    pub runs: Vec<RunData>,
+    pub optimal: Vec<OptimalData>,
+    pub missing: Vec<String>,
+    pub timing: SweepTiming,
+}
+
+impl SweepData {
+    pub fn envs(&self) -> impl Iterator<Item = EnvKind> + '_ {
+        self.configs.iter().map(|(e, _)| *e)
+    }
+
+    pub fn config(&self, env: EnvKind) -> &Config {
+        &self.configs.iter().find(|(e, _)| *e == env).expect("a configured model").1
+    }
+
+    /// The runs of one variant, in seed order.
+    pub fn runs_of(&self, env: EnvKind, kind: RewardKind) -> Vec<&RunData> {
+        let mut v: Vec<&RunData> = self.runs.iter().filter(|r| r.env == env && r.kind == kind).collect();
+        v.sort_by_key(|r| r.seed);
+        v
+    }
+
+    pub fn optimal_of(&self, env: EnvKind, kind: RewardKind) -> Option<&OptimalData> {
+        self.optimal.iter().find(|o| o.env == env && o.kind == kind)
+    }
+
+    /// The run whose episodic reward (of `policy`) is the median over seeds (the lower middle
+    /// one for an even count): the curve a figure draws.
+    pub fn median_run(&self, env: EnvKind, kind: RewardKind, policy: Policy) -> Option<&RunData> {
+        let mut v: Vec<(&RunData, f64)> =
+            self.runs_of(env, kind).into_iter().filter_map(|r| Some((r, r.metrics(policy)?.episodic_reward))).collect();
+        if v.is_empty() {
+            return None;
+        }
+        v.sort_by(|a, b| a.1.total_cmp(&b.1).then(a.0.seed.cmp(&b.0.seed)));
+        Some(v[(v.len() - 1) / 2].0)
+    }
+
+    /// Statistics over seeds of one metric of one variant.
+    pub fn stats(&self, env: EnvKind, kind: RewardKind, policy: Policy, f: fn(&Metrics) -> f64) -> Option<Stats> {
+        Stats::of(self.runs_of(env, kind).iter().filter_map(|r| r.metrics(policy).map(|m| f(&m))).collect())
+    }
+}
+
+/// Median, minimum and maximum over seeds.
+#[derive(Clone, Copy, Debug)]
+pub struct Stats {
+    pub median: f64,
+    pub min: f64,
+    pub max: f64,
+    pub n: usize,
+}
+
+impl Stats {
+    pub fn of(mut v: Vec<f64>) -> Option<Stats> {
+        if v.is_empty() {
+            return None;
+        }
+        v.sort_by(f64::total_cmp);
+        let n = v.len();
+        let median = if n % 2 == 1 { v[n / 2] } else { 0.5 * (v[n / 2 - 1] + v[n / 2]) };
+        Some(Stats { median, min: v[0], max: v[n - 1], n })
+    }
+}
+
+fn sse(m: &Metrics) -> f64 {
+    m.steady_state_error
+}
+fn reward(m: &Metrics) -> f64 {
+    m.episodic_reward
+}
+fn peak(m: &Metrics) -> f64 {
+    m.rate_peak
+}
+
+/// Steady-state errors as the paper prints them (`2.7e-1`).
+fn fmt_e(x: f64) -> String {
+    format!("{x:.1e}")
+}
+fn fmt_r(x: f64) -> String {
+    format!("{x:.3}")
+}
+fn fmt_stats(s: Option<Stats>, f: fn(f64) -> String) -> String {
+    match s {
+        None => "—".into(),
+        Some(s) if s.n == 1 => f(s.median),
+        Some(s) => format!("{} ({} – {})", f(s.median), f(s.min), f(s.max)),
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// table.csv
+
+/// Shortest round-trip form, so the file's numbers read back as the same `f64`; empty if absent.
+fn num(x: Option<f64>) -> String {
+    x.map(|v| format!("{v:?}")).unwrap_or_default()
+}
+
+const CSV_HEADER: &str = "env,method,seed,episodes,config_hash,final_steady_state_error,final_steady_state_error_tail,final_episodic_reward,final_training_return,final_rate_peak,final_rate_rms,best_episode,best_steady_state_error,best_steady_state_error_tail,best_episodic_reward,best_training_return,best_rate_peak,best_rate_rms,wall_seconds,paper_steady_state_error,paper_episodic_reward";
+
+fn metric_cells(m: Option<Metrics>) -> String {
+    [
+        m.map(|m| m.steady_state_error),
+        m.map(|m| m.steady_state_error_tail),
+        m.map(|m| m.episodic_reward),
+        m.map(|m| m.training_return),
+        m.map(|m| m.rate_peak),
+        m.map(|m| m.rate_rms),
+    ]
+    .map(num)
+    .join(",")
+}
+
+/// Write `table.csv`: one row per (model, method, seed); the optimal baseline's rows have method
+/// `optimal-qua` / `optimal-abs`, no seed, and only the `final_*` columns.
+pub fn write_table_csv(sweep: &SweepData, path: &Path) -> Result<()> {
+    let mut s = String::from(CSV_HEADER);
+    s.push('\n');
+    for env in sweep.envs() {
+        for o in &sweep.optimal {
+            if o.env != env {
+                continue;
+            }
+            let paper = paper_ipo(env, o.kind);
+            let _ = writeln!(
+                s,
+                "{},optimal-{},,,,{},,{},,{},{}",
+                env.name(),
+                o.kind.name(),
+                metric_cells(Some(o.metrics)),
+                metric_cells(None),
+                num(paper.map(|p| p.0)),
+                num(paper.map(|p| p.1)),
+            );
+        }
+        for kind in VARIANTS {
+            let paper = paper_ddpg(env, kind);
+            for r in sweep.runs_of(env, kind) {
+                let sm = &r.summary;
+                let _ = writeln!(
+                    s,
+                    "{},{},{},{},{},{},{},{},{},{},{}",
+                    env.name(),
+                    kind.name(),
+                    r.seed,
+                    sm.episodes,
+                    sm.config_hash,
+                    metric_cells(r.metrics(Policy::Final)),
+                    sm.best_episode.map(|e| e.to_string()).unwrap_or_default(),
+                    metric_cells(r.metrics(Policy::Best)),
+                    num(Some(sm.wall_seconds)),
+                    num(Some(paper.0)),
+                    num(Some(paper.1)),
+                );
+            }
+        }
+    }
+    fs::write(path, s).with_context(|| format!("cannot write {}", path.display()))
+}
+
+// ---------------------------------------------------------------------------------------------
+// report.md
+
+fn paper_table(out: &mut String, sweep: &SweepData, env: EnvKind, policy: Policy) {
+    let _ = writeln!(
+        out,
+        "| Method | Steady-state error [m], ours | paper | Undiscounted episodic reward, ours | paper | seeds |"
+    );
+    let _ = writeln!(out, "| --- | --- | --- | --- | --- | --- |");
+    let ipo_row = |out: &mut String, kind: RewardKind| {
+        let (pe, pr) = paper_ipo(env, kind).expect("qua and abs have a paper IPO row");
+        let (e, r) = match sweep.optimal_of(env, kind) {
+            Some(o) => (fmt_e(o.metrics.steady_state_error), fmt_r(o.metrics.episodic_reward)),
+            None => ("—".into(), "—".into()),
+        };
+        let _ = writeln!(out, "| IPO-{} (optimal) | {e} | {} | {r} | {:.2} | — |", kind.name(), fmt_e(pe), pr);
+    };
+    let ddpg_row = |out: &mut String, kind: RewardKind| {
+        let (pe, pr) = paper_ddpg(env, kind);
+        let n = sweep.runs_of(env, kind).iter().filter(|r| r.metrics(policy).is_some()).count();
+        let _ = writeln!(
+            out,
+            "| {} | {} | {} | {} | {:.2} | {n} |",
+            method_label(kind),
+            fmt_stats(sweep.stats(env, kind, policy, sse), fmt_e),
+            fmt_e(pe),
+            fmt_stats(sweep.stats(env, kind, policy, reward), fmt_r),
+            pr
+        );
+    };
+    ipo_row(out, RewardKind::Qua);
+    for k in [RewardKind::Qua, RewardKind::Pi1, RewardKind::Pi2] {
+        ddpg_row(out, k);
+    }
+    ipo_row(out, RewardKind::Abs);
+    ddpg_row(out, RewardKind::Abs);
+    out.push('\n');
+}
+
+/// "larger/smaller" wording of a ratio.
+fn times(f: f64) -> String {
+    if f >= 100.0 {
+        format!("{f:.0}×")
+    } else if f >= 10.0 {
+        format!("{f:.1}×")
+    } else {
+        format!("{f:.2}×")
+    }
+}
+
+fn pct(x: f64) -> String {
+    format!("{x:+.1} %")
+}
+
+/// The verdict of one model and policy; returns its summary word too.
+fn verdict(out: &mut String, sweep: &SweepData, env: EnvKind, policy: Policy) -> &'static str {
+    let q_sse = sweep.stats(env, RewardKind::Qua, policy, sse);
+    let q_rew = sweep.stats(env, RewardKind::Qua, policy, reward);
+    let (Some(q_sse), Some(q_rew)) = (q_sse, q_rew) else {
+        let _ = writeln!(out, "- no {} DDPG-qua results: nothing to compare", policy.name());
+        return "not assessable";
+    };
+    let (paper_q_sse, paper_q_rew) = paper_ddpg(env, RewardKind::Qua);
+    if let Some(o) = sweep.optimal_of(env, RewardKind::Qua) {
+        let gap = (q_rew.median - o.metrics.episodic_reward) / o.metrics.episodic_reward.abs() * 100.0;
+        let paper_gap =
+            paper_ipo(env, RewardKind::Qua).map_or(0.0, |(_, ipo_rew)| (paper_q_rew - ipo_rew) / ipo_rew.abs() * 100.0);
+        let quality = if gap > -10.0 {
+            "close to the optimum"
+        } else if gap > -50.0 {
+            "clearly short of the optimum"
+        } else {
+            "far from the optimum: DDPG did not learn this model well, so the comparisons below are between poorly trained policies"
+        };
+        let _ = writeln!(
+            out,
+            "- Learning: DDPG-qua's median episodic reward is {} against the optimum's {} ({}; paper: {}) — {quality}.",
+            fmt_r(q_rew.median),
+            fmt_r(o.metrics.episodic_reward),
+            pct(gap),
+            pct(paper_gap)
+        );
+    }
+    let mut cuts = 0;
+    let mut big_cuts = 0;
+    let mut cheap = 0;
+    for kind in [RewardKind::Pi1, RewardKind::Pi2] {
+        let (Some(p_sse), Some(p_rew)) = (sweep.stats(env, kind, policy, sse), sweep.stats(env, kind, policy, reward))
+        else {
+            let _ = writeln!(out, "- {}: no results.", method_label(kind));
+            continue;
+        };
+        let (paper_sse, paper_rew) = paper_ddpg(env, kind);
+        let factor = q_sse.median / p_sse.median;
+        let paper_factor = paper_q_sse / paper_sse;
+        let d_rew = (p_rew.median - q_rew.median) / q_rew.median.abs() * 100.0;
+        let paper_d_rew = (paper_rew - paper_q_rew) / paper_q_rew.abs() * 100.0;
+        // Seed-by-seed: the same seed of qua and of the PI variant.
+        let qua_runs = sweep.runs_of(env, RewardKind::Qua);
+        let mut pairs = 0;
+        let mut lower = 0;
+        for r in sweep.runs_of(env, kind) {
+            let (Some(m), Some(qm)) =
+                (r.metrics(policy), qua_runs.iter().find(|q| q.seed == r.seed).and_then(|q| q.metrics(policy)))
+            else {
+                continue;
+            };
+            pairs += 1;
+            if m.steady_state_error < qm.steady_state_error {
+                lower += 1;
+            }
+        }
+        let effect = if factor >= 10.0 {
+            big_cuts += 1;
+            cuts += 1;
+            format!("yes, by a factor of {}", times(factor))
+        } else if factor > 1.0 {
+            cuts += 1;
+            format!("only by a factor of {} (less than the paper's one to two orders)", times(factor))
+        } else {
+            format!("no: its median steady-state error is {} that of DDPG-qua", times(1.0 / factor))
+        };
+        if d_rew.abs() <= 2.5 {
+            cheap += 1;
+        }
+        let _ = writeln!(
+            out,
+            "- Does {} cut DDPG-qua's steady-state error? {effect} (median {} vs {}; paper: {} vs {}, a factor of {}); lower than qua's in {lower} of {pairs} seeds. Episodic reward change: {} (median {} vs {}; paper: {}).",
+            method_label(kind),
+            fmt_e(p_sse.median),
+            fmt_e(q_sse.median),
+            fmt_e(paper_sse),
+            fmt_e(paper_q_sse),
+            times(paper_factor),
+            pct(d_rew),
+            fmt_r(p_rew.median),
+            fmt_r(q_rew.median),
+            pct(paper_d_rew),
+        );
+    }
+    let mut abs_spikes = false;
+    if let (Some(a), Some(q)) =
+        (sweep.stats(env, RewardKind::Abs, policy, peak), sweep.stats(env, RewardKind::Qua, policy, peak))
+    {
+        let g = a.median / q.median;
+        abs_spikes = g > 1.0;
+        let word = if g >= 1.5 {
+            format!("yes, {} larger", times(g))
+        } else if g > 1.0 {
+            format!("slightly, {} larger", times(g))
+        } else {
+            format!("no: {} of qua's", times(g))
+        };
+        let ipo = match (sweep.optimal_of(env, RewardKind::Abs), sweep.optimal_of(env, RewardKind::Qua)) {
+            (Some(oa), Some(oq)) => format!(
+                "; for the optimal baseline IPO-abs's peak is {} IPO-qua's ({:.3} vs {:.3})",
+                times(oa.metrics.rate_peak / oq.metrics.rate_peak),
+                oa.metrics.rate_peak,
+                oq.metrics.rate_peak
+            ),
+            _ => String::new(),
+        };
+        let _ = writeln!(
+            out,
+            "- Is DDPG-abs's rate peak larger than DDPG-qua's? {word} (median {:.3} vs {:.3} {}){ipo}.",
+            a.median,
+            q.median,
+            rate_unit(env)
+        );
+    }
+    let overall = if big_cuts == 2 && cheap == 2 && abs_spikes {
+        "reproduced"
+    } else if cuts > 0 || abs_spikes {
+        "partly reproduced"
+    } else {
+        "not reproduced"
+    };
+    let single = if sweep.seeds == 1 { " (a single seed: not conclusive)" } else { "" };
+    let _ = writeln!(
+        out,
+        "- **{} ({} policy): the paper's effect is {overall}{single}.** Criteria: both PI variants cut the median steady-state error at least 10× with the median episodic reward within 2.5 % of DDPG-qua's, and DDPG-abs has the larger median rate peak; \"partly\" when any PI variant cuts it at all or only the rate-peak effect shows.",
+        model_title(env),
+        policy.name()
+    );
+    overall
+}
+
+/// Write `report.md`.
+pub fn write_report(sweep: &SweepData, figures: &[Figure], path: &Path) -> Result<()> {
+    let mut o = String::new();
+    let envs: Vec<EnvKind> = sweep.envs().collect();
+    let _ = writeln!(o, "# Reproduction of the paper's Tables III and IV\n");
+    let _ = writeln!(
+        o,
+        "Written by `pireward reproduce`; every number below is computed from the run directories under `runs/` and the optimal baseline under `optimal/` (also in `table.csv`). Nothing here is written by hand.\n"
+    );
+    let _ = writeln!(o, "- Models: {}", envs.iter().map(|e| model_title(*e)).collect::<Vec<_>>().join(", "));
+    let _ = writeln!(
+        o,
+        "- Seeds: 0–{} ({} per variant), {} training runs at a time",
+        sweep.seeds - 1,
+        sweep.seeds,
+        sweep.jobs
+    );
+    for env in &envs {
+        let c = sweep.config(*env);
+        let _ = writeln!(
+            o,
+            "- {}: {} episodes per run (default: {}), evaluation every {} episodes, actor lr {:e}, critic lr {:e}",
+            model_title(*env),
+            c.train.episodes,
+            if *env == EnvKind::Acc { 200 } else { 400 },
+            c.train.eval_every,
+            c.ddpg.actor_lr,
+            c.ddpg.critic_lr
+        );
+    }
+    if !sweep.overrides.is_empty() {
+        let _ = writeln!(o, "- Overrides: `{}`", sweep.overrides.join("`, `"));
+    }
+    let _ = writeln!(
+        o,
+        "- DDPG cells: median over seeds with (min – max); the paper reports a single run. Steady-state error = |err_T| of the final state; episodic reward = −Σ C_base (C_qua for qua/pi1/pi2, C_abs for abs).\n- **Policy shown:** the headline tables use the **final** policy (the actor at the end of training). A second pair of tables shows the **best** policy (the actor with the best base episodic reward over the evaluations; selected by reward only, never by steady-state error, so it is fair across variants).\n"
+    );
+
+    for env in &envs {
+        let n = if *env == EnvKind::Acc { "III" } else { "IV" };
+        let _ = writeln!(o, "## Table {n} — {} (final policy)\n", model_title(*env));
+        paper_table(&mut o, sweep, *env, Policy::Final);
+    }
+    for env in &envs {
+        let n = if *env == EnvKind::Acc { "III" } else { "IV" };
+        let _ = writeln!(o, "## Table {n} — {} (best policy)\n", model_title(*env));
+        paper_table(&mut o, sweep, *env, Policy::Best);
+    }
+
+    let _ = writeln!(o, "## Verdict (computed from the data)\n");
+    for env in &envs {
+        for policy in [Policy::Final, Policy::Best] {
+            let _ = writeln!(o, "### {} — {} policy\n", model_title(*env), policy.name());
+            verdict(&mut o, sweep, *env, policy);
+            o.push('\n');
+        }
+    }
+
+    let _ = writeln!(o, "## Rate peaks\n");
+    let _ = writeln!(o, "max |jerk| (ACC, m/s³) and max |wheel-angle rate| (lane change, rad/s) of the evaluation episode; median (min – max) over seeds.\n");
+    let _ = writeln!(o, "| Model | Method | final policy | best policy |");
+    let _ = writeln!(o, "| --- | --- | --- | --- |");
+    let f3 = |x: f64| format!("{x:.3}");
+    for env in &envs {
+        for kind in [RewardKind::Qua, RewardKind::Abs] {
+            if let Some(opt) = sweep.optimal_of(*env, kind) {
+                let _ =
+                    writeln!(o, "| {} | IPO-{} | {:.3} | — |", model_title(*env), kind.name(), opt.metrics.rate_peak);
+            }
+        }
+        for kind in VARIANTS {
+            let _ = writeln!(
+                o,
+                "| {} | {} | {} | {} |",
+                model_title(*env),
+                method_label(kind),
+                fmt_stats(sweep.stats(*env, kind, Policy::Final, peak), f3),
+                fmt_stats(sweep.stats(*env, kind, Policy::Best, peak), f3)
+            );
+        }
+    }
+    o.push('\n');
+
+    let _ = writeln!(o, "## Figures\n");
+    let _ = writeln!(
+        o,
+        "Each variant's line is its median seed (the seed whose episodic reward is the median, lower middle for an even count); the shaded band spans all seeds (min to max per step). The optimal baselines are the black (IPO-qua) and dashed grey (IPO-abs) lines. The embedded figures show the final policies; the best policies' versions are linked below them.\n"
+    );
+    for f in figures.iter().filter(|f| f.policy == Policy::Final) {
+        let _ = writeln!(o, "![{}](figures/{})\n\n*{}*\n", f.caption, f.file, f.caption);
+    }
+    let best: Vec<String> = figures
+        .iter()
+        .filter(|f| f.policy == Policy::Best)
+        .map(|f| format!("[{}](figures/{})", f.file, f.file))
+        .collect();
+    if !best.is_empty() {
+        let _ = writeln!(o, "Best policies: {}\n", best.join(", "));
+    }
+
+    let _ = writeln!(o, "## Per-seed values\n");
+    let _ = writeln!(
+        o,
+        "| Model | Method | seed | sse final [m] | reward final | rate peak final | best episode | sse best [m] | reward best | rate peak best | run wall [s] |"
+    );
+    let _ = writeln!(o, "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |");
+    for env in &envs {
+        for kind in VARIANTS {
+            for r in sweep.runs_of(*env, kind) {
+                let f = r.metrics(Policy::Final).expect("a final policy always exists");
+                let b = r.metrics(Policy::Best);
+                let _ = writeln!(
+                    o,
+                    "| {} | {} | {} | {:.3e} | {:.4} | {:.3} | {} | {} | {} | {} | {:.1} |",
+                    model_title(*env),
+                    method_label(kind),
+                    r.seed,
+                    f.steady_state_error,
+                    f.episodic_reward,
+                    f.rate_peak,
+                    r.summary.best_episode.map_or("—".into(), |e| e.to_string()),
+                    b.map_or("—".into(), |b| format!("{:.3e}", b.steady_state_error)),
+                    b.map_or("—".into(), |b| format!("{:.4}", b.episodic_reward)),
+                    b.map_or("—".into(), |b| format!("{:.3}", b.rate_peak)),
+                    r.summary.wall_seconds
+                );
+            }
+        }
+    }
+    o.push('\n');
+
+    let t = &sweep.timing;
+    let run_seconds: f64 = sweep.runs.iter().map(|r| r.summary.wall_seconds).sum();
+    let _ = writeln!(o, "## Wall time\n");
+    let _ = writeln!(
+        o,
+        "- This invocation: **{:.1} s ({:.1} min)** with {} runs at a time on {} cores: {} runs trained from scratch, {} resumed, {} skipped as complete{}.",
+        t.wall_seconds,
+        t.wall_seconds / 60.0,
+        sweep.jobs,
+        std::thread::available_parallelism().map_or(1, |n| n.get()),
+        t.trained,
+        t.resumed,
+        t.skipped,
+        if t.interrupted { "; interrupted" } else { "" }
+    );
+    let _ = writeln!(
+        o,
+        "- Sum of the runs' own wall times (summary.json `wall_seconds`, the last invocation of each run): {:.1} s ({:.1} core-minutes).",
+        run_seconds,
+        run_seconds / 60.0
+    );
+    if t.skipped > 0 {
+        let _ = writeln!(o, "- Runs were skipped, so this invocation's wall time is not the cost of the whole sweep.");
+    }
+    o.push('\n');
+
+    if !sweep.missing.is_empty() || !t.failed.is_empty() {
+        let _ = writeln!(o, "## Missing or failed runs\n");
+        for m in sweep.missing.iter().chain(&t.failed) {
+            let _ = writeln!(o, "- {m}");
+        }
+        o.push('\n');
+    }
+    let _ = writeln!(o, "## Optimal baseline\n");
+    for opt in &sweep.optimal {
+        let _ = writeln!(
+            o,
+            "- {} IPO-{}: episodic reward {:.4}, steady-state error {:.2e}, solver converged: {} (`optimal/{}-{}/`)",
+            model_title(opt.env),
+            opt.kind.name(),
+            opt.metrics.episodic_reward,
+            opt.metrics.steady_state_error,
+            opt.converged,
+            opt.env.name(),
+            opt.kind.name()
+        );
+    }
+    fs::write(path, o).with_context(|| format!("cannot write {}", path.display()))
+}

@@ -1,0 +1,178 @@
+//! `pireward reproduce` end to end on a reduced sweep (1 seed, 3 episodes, both models): the
+//! report, the CSV and every figure are written; the CSV's numbers are the runs' `summary.json`
+//! values bit for bit; a sweep's run equals the same run trained alone; a second invocation skips
+//! every finished run, and a run with a checkpoint but no summary is resumed.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+const BIN: &str = env!("CARGO_BIN_EXE_pireward");
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("pireward-reproduce-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+fn run(args: &[&str]) -> Output {
+    Command::new(BIN).args(args).output().expect("the pireward binary runs")
+}
+
+fn ok(o: Output) -> String {
+    let err = String::from_utf8_lossy(&o.stderr).into_owned();
+    assert!(o.status.success(), "failed:\n{err}\nstdout:\n{}", String::from_utf8_lossy(&o.stdout));
+    err
+}
+
+fn reproduce(out: &Path) -> String {
+    let out = out.to_str().unwrap();
+    ok(run(&[
+        "reproduce",
+        "--seeds",
+        "1",
+        "--episodes",
+        "3",
+        "--env",
+        "all",
+        "--jobs",
+        "2",
+        "--set",
+        "train.eval_every=1",
+        "--out",
+        out,
+    ]))
+}
+
+fn json(path: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+/// A CSV cell as f64 bits (empty cells are `None`).
+fn cell(row: &[&str], header: &[&str], name: &str) -> Option<u64> {
+    let i = header.iter().position(|h| *h == name).unwrap_or_else(|| panic!("no column {name}"));
+    let c = row[i];
+    (!c.is_empty()).then(|| c.parse::<f64>().unwrap().to_bits())
+}
+
+fn bits(v: &serde_json::Value) -> Option<u64> {
+    v.as_f64().map(f64::to_bits)
+}
+
+const FIGURES: [&str; 6] = [
+    "fig3_acc_spacing_error.svg",
+    "fig4_acc_jerk.svg",
+    "learning_acc.svg",
+    "fig5_lane_lateral_offset.svg",
+    "fig6_lane_wheel_angle_rate.svg",
+    "learning_lane.svg",
+];
+const METRICS: [&str; 6] =
+    ["steady_state_error", "steady_state_error_tail", "episodic_reward", "training_return", "rate_peak", "rate_rms"];
+
+#[test]
+fn reduced_sweep_writes_everything_and_skips_on_rerun() {
+    let out = scratch("sweep");
+    let first = reproduce(&out);
+    assert!(first.contains("8 trained"), "{first}");
+
+    let report = std::fs::read_to_string(out.join("report.md")).unwrap();
+    for needle in ["Table III", "Table IV", "IPO-qua", "DDPG-qua-pi1", "DDPG-abs", "Verdict", "Wall time", "Per-seed"] {
+        assert!(report.contains(needle), "report.md lacks `{needle}`");
+    }
+    for f in FIGURES {
+        let svg = std::fs::read_to_string(out.join("figures").join(f)).unwrap();
+        assert!(svg.starts_with("<svg") && svg.contains("<text") && svg.contains("<polyline"), "{f} is no chart");
+        assert!(!svg.contains("NaN"), "{f} has NaN coordinates");
+        assert!(report.contains(&format!("(figures/{f})")), "report.md does not embed {f}");
+    }
+
+    // Every number of table.csv is the runs' own summary.json (or the baseline's metrics.json).
+    let csv = std::fs::read_to_string(out.join("table.csv")).unwrap();
+    let mut lines = csv.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let mut n_runs = 0;
+    let mut n_optimal = 0;
+    for line in lines {
+        let row: Vec<&str> = line.split(',').collect();
+        assert_eq!(row.len(), header.len(), "{line}");
+        let (env, method, seed) = (row[0], row[1], row[2]);
+        if let Some(kind) = method.strip_prefix("optimal-") {
+            n_optimal += 1;
+            let m = json(&out.join("optimal").join(format!("{env}-{kind}")).join("metrics.json"));
+            for k in METRICS {
+                assert_eq!(cell(&row, &header, &format!("final_{k}")), bits(&m[k]), "{env} {method} {k}");
+            }
+            continue;
+        }
+        n_runs += 1;
+        let s = json(&out.join("runs").join(format!("{env}-{method}-seed{seed}")).join("summary.json"));
+        for k in METRICS {
+            assert_eq!(cell(&row, &header, &format!("final_{k}")), bits(&s[k]), "{env} {method} {k}");
+            assert_eq!(cell(&row, &header, &format!("best_{k}")), bits(&s["best"][k]), "{env} {method} best {k}");
+        }
+        assert_eq!(cell(&row, &header, "wall_seconds"), bits(&s["wall_seconds"]));
+        assert_eq!(row[header.iter().position(|h| *h == "config_hash").unwrap()], s["config_hash"].as_str().unwrap());
+    }
+    assert_eq!((n_runs, n_optimal), (8, 4));
+
+    // A sweep's run is the run trained alone.
+    let alone = out.join("alone");
+    ok(run(&[
+        "train",
+        "--env",
+        "acc",
+        "--reward",
+        "pi1",
+        "--seed",
+        "0",
+        "--episodes",
+        "3",
+        "--set",
+        "train.eval_every=1",
+        "--out",
+        alone.to_str().unwrap(),
+    ]));
+    let swept = json(&out.join("runs/acc-pi1-seed0/summary.json"));
+    let single = json(&alone.join("summary.json"));
+    for k in ["params_digest", "curve_digest", "config_hash"] {
+        assert_eq!(swept[k], single[k], "{k}");
+    }
+
+    // Second invocation: nothing to train. Then a run without summary.json is resumed.
+    let digest = |p: &str| json(&out.join("runs").join(p).join("summary.json"))["params_digest"].clone();
+    let before = digest("lane-abs-seed0");
+    let second = reproduce(&out);
+    assert!(second.contains("skipping 8 complete run(s)") && second.contains("0 trained"), "{second}");
+    std::fs::remove_file(out.join("runs/lane-abs-seed0/summary.json")).unwrap();
+    let third = reproduce(&out);
+    assert!(third.contains("1 resumed") && third.contains("7 skipped"), "{third}");
+    assert_eq!(digest("lane-abs-seed0"), before);
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+#[test]
+fn a_foreign_run_directory_is_refused_before_anything_starts() {
+    let out = scratch("foreign");
+    let dir = out.join("runs/lane-qua-seed0");
+    ok(run(&["train", "--env", "lane", "--reward", "qua", "--episodes", "1", "--out", dir.to_str().unwrap()]));
+    // The sweep asks for another configuration (eval_every differs) in the same directory.
+    let o = run(&[
+        "reproduce",
+        "--env",
+        "lane",
+        "--seeds",
+        "1",
+        "--episodes",
+        "1",
+        "--set",
+        "train.eval_every=1",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success());
+    assert!(err.contains("holds a run of another configuration") && err.contains("lane-qua-seed0"), "{err}");
+    assert!(!out.join("runs/lane-pi1-seed0").exists(), "nothing may start");
+    let _ = std::fs::remove_dir_all(&out);
+}
