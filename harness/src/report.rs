@@ -452,13 +452,13 @@ fn pct(x: f64) -> String {
     format!("{x:+.1} %")
 }
 
-/// The verdict of one model and policy; returns its summary word too.
-fn verdict(out: &mut String, sweep: &SweepData, env: EnvKind, policy: Policy) -> &'static str {
+/// The verdict of one model and policy; returns the outcome of the PI claim and of the abs claim.
+fn verdict(out: &mut String, sweep: &SweepData, env: EnvKind, policy: Policy) -> (&'static str, &'static str) {
     let q_sse = sweep.stats(env, RewardKind::Qua, policy, sse);
     let q_rew = sweep.stats(env, RewardKind::Qua, policy, reward);
     let (Some(q_sse), Some(q_rew)) = (q_sse, q_rew) else {
         let _ = writeln!(out, "- no {} DDPG-qua results: nothing to compare", policy.name());
-        return "not assessable";
+        return ("not assessable", "not assessable");
     };
     let (paper_q_sse, paper_q_rew) = paper_ddpg(env, RewardKind::Qua);
     if let Some(o) = sweep.optimal_of(env, RewardKind::Qua) {
@@ -481,9 +481,10 @@ fn verdict(out: &mut String, sweep: &SweepData, env: EnvKind, policy: Policy) ->
             pct(paper_gap)
         );
     }
-    let mut cuts = 0;
-    let mut big_cuts = 0;
-    let mut cheap = 0;
+    // Per PI variant: the paper's effect in full (≥ 10× lower error, reward within 2.5 %), or in
+    // part (≥ 2× lower error, reward at most 10 % worse).
+    let mut full = 0;
+    let mut partial = 0;
     for kind in [RewardKind::Pi1, RewardKind::Pi2] {
         let (Some(p_sse), Some(p_rew)) = (sweep.stats(env, kind, policy, sse), sweep.stats(env, kind, policy, reward))
         else {
@@ -511,17 +512,17 @@ fn verdict(out: &mut String, sweep: &SweepData, env: EnvKind, policy: Policy) ->
             }
         }
         let effect = if factor >= 10.0 {
-            big_cuts += 1;
-            cuts += 1;
             format!("yes, by a factor of {}", times(factor))
         } else if factor > 1.0 {
-            cuts += 1;
             format!("only by a factor of {} (less than the paper's one to two orders)", times(factor))
         } else {
             format!("no: its median steady-state error is {} that of DDPG-qua", times(1.0 / factor))
         };
-        if d_rew.abs() <= 2.5 {
-            cheap += 1;
+        if factor >= 10.0 && d_rew.abs() <= 2.5 {
+            full += 1;
+        }
+        if factor >= 2.0 && d_rew >= -10.0 {
+            partial += 1;
         }
         let _ = writeln!(
             out,
@@ -539,11 +540,13 @@ fn verdict(out: &mut String, sweep: &SweepData, env: EnvKind, policy: Policy) ->
         );
     }
     let mut abs_spikes = false;
+    let mut abs_clear_spikes = false;
     if let (Some(a), Some(q)) =
         (sweep.stats(env, RewardKind::Abs, policy, peak), sweep.stats(env, RewardKind::Qua, policy, peak))
     {
         let g = a.median / q.median;
         abs_spikes = g > 1.0;
+        abs_clear_spikes = g >= 1.5;
         let word = if g >= 1.5 {
             format!("yes, {} larger", times(g))
         } else if g > 1.0 {
@@ -568,21 +571,28 @@ fn verdict(out: &mut String, sweep: &SweepData, env: EnvKind, policy: Policy) ->
             rate_unit(env)
         );
     }
-    let overall = if big_cuts == 2 && cheap == 2 && abs_spikes {
+    let pi_outcome = if full == 2 {
         "reproduced"
-    } else if cuts > 0 || abs_spikes {
+    } else if partial > 0 {
         "partly reproduced"
+    } else {
+        "not reproduced"
+    };
+    let abs_outcome = if abs_clear_spikes {
+        "reproduced"
+    } else if abs_spikes {
+        "weak"
     } else {
         "not reproduced"
     };
     let single = if sweep.seeds == 1 { " (a single seed: not conclusive)" } else { "" };
     let _ = writeln!(
         out,
-        "- **{} ({} policy): the paper's effect is {overall}{single}.** Criteria: both PI variants cut the median steady-state error at least 10× with the median episodic reward within 2.5 % of DDPG-qua's, and DDPG-abs has the larger median rate peak; \"partly\" when any PI variant cuts it at all or only the rate-peak effect shows.",
+        "- **{} ({} policy): PI cuts the steady-state error at little cost — {pi_outcome}; abs has larger rate peaks — {abs_outcome}{single}.** Criteria: PI \"reproduced\" when both PI variants cut the median steady-state error at least 10× with the median episodic reward within 2.5 % of DDPG-qua's, \"partly\" when one cuts it at least 2× at a reward at most 10 % worse; abs \"reproduced\" when its median rate peak is at least 1.5× DDPG-qua's, \"weak\" when merely larger.",
         model_title(env),
         policy.name()
     );
-    overall
+    (pi_outcome, abs_outcome)
 }
 
 /// Write `report.md`.
@@ -623,6 +633,30 @@ pub fn write_report(sweep: &SweepData, figures: &[Figure], path: &Path) -> Resul
         "- DDPG cells: median over seeds with (min – max); the paper reports a single run. Steady-state error = |err_T| of the final state; episodic reward = −Σ C_base (C_qua for qua/pi1/pi2, C_abs for abs).\n- **Policy shown:** the headline tables use the **final** policy (the actor at the end of training). A second pair of tables shows the **best** policy (the actor with the best base episodic reward over the evaluations; selected by reward only, never by steady-state error, so it is fair across variants).\n"
     );
 
+    // The verdicts are computed first so their one-word outcomes can lead the report.
+    let mut verdicts = String::from("## Verdict (computed from the data)\n\n");
+    let mut outcomes = Vec::new();
+    for env in &envs {
+        for policy in [Policy::Final, Policy::Best] {
+            let _ = writeln!(verdicts, "### {} — {} policy\n", model_title(*env), policy.name());
+            outcomes.push((*env, policy, verdict(&mut verdicts, sweep, *env, policy)));
+            verdicts.push('\n');
+        }
+    }
+    let _ = writeln!(o, "**Outcome** (details in the Verdict section):\n");
+    for (env, policy, (pi, abs)) in &outcomes {
+        let _ = writeln!(
+            o,
+            "- {}, {} policy: PI cuts qua's steady-state error at little reward cost — **{pi}**; abs shows larger rate peaks than qua — **{abs}**",
+            model_title(*env),
+            policy.name()
+        );
+    }
+    if sweep.seeds == 1 {
+        let _ = writeln!(o, "- a single seed per variant: not conclusive");
+    }
+    o.push('\n');
+
     for env in &envs {
         let n = if *env == EnvKind::Acc { "III" } else { "IV" };
         let _ = writeln!(o, "## Table {n} — {} (final policy)\n", model_title(*env));
@@ -634,14 +668,7 @@ pub fn write_report(sweep: &SweepData, figures: &[Figure], path: &Path) -> Resul
         paper_table(&mut o, sweep, *env, Policy::Best);
     }
 
-    let _ = writeln!(o, "## Verdict (computed from the data)\n");
-    for env in &envs {
-        for policy in [Policy::Final, Policy::Best] {
-            let _ = writeln!(o, "### {} — {} policy\n", model_title(*env), policy.name());
-            verdict(&mut o, sweep, *env, policy);
-            o.push('\n');
-        }
-    }
+    o.push_str(&verdicts);
 
     let _ = writeln!(o, "## Rate peaks\n");
     let _ = writeln!(o, "max |jerk| (ACC, m/s³) and max |wheel-angle rate| (lane change, rad/s) of the evaluation episode; median (min – max) over seeds.\n");
@@ -737,8 +764,20 @@ pub fn write_report(sweep: &SweepData, figures: &[Figure], path: &Path) -> Resul
         run_seconds,
         run_seconds / 60.0
     );
-    if t.skipped > 0 {
-        let _ = writeln!(o, "- Runs were skipped, so this invocation's wall time is not the cost of the whole sweep.");
+    let is_default = envs.len() == 2
+        && sweep.seeds == 5
+        && sweep.overrides.is_empty()
+        && envs.iter().all(|e| sweep.config(*e).train.episodes == if *e == EnvKind::Acc { 200 } else { 400 });
+    if t.skipped > 0 || t.resumed > 0 {
+        let _ = writeln!(
+            o,
+            "- Runs were skipped or resumed, so this invocation's wall time is not the cost of the whole sweep; from scratch it would take about Σ run wall / jobs ≈ {:.1} min at {} jobs (if the runs pack evenly).",
+            run_seconds / 60.0 / sweep.jobs as f64,
+            sweep.jobs
+        );
+    } else if is_default {
+        let met = if t.wall_seconds <= 900.0 { "met" } else { "**not met**" };
+        let _ = writeln!(o, "- Target for this default sweep: at most 15 min on a 2-core machine — {met}.");
     }
     o.push('\n');
 

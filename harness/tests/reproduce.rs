@@ -39,6 +39,10 @@ fn reproduce(out: &Path) -> String {
         "2",
         "--set",
         "train.eval_every=1",
+        "--set",
+        "ddpg.warmup_steps=20",
+        "--set",
+        "ddpg.batch_size=16",
         "--out",
         out,
     ]))
@@ -130,14 +134,19 @@ fn reduced_sweep_writes_everything_and_skips_on_rerun() {
         "3",
         "--set",
         "train.eval_every=1",
+        "--set",
+        "ddpg.warmup_steps=20",
+        "--set",
+        "ddpg.batch_size=16",
         "--out",
         alone.to_str().unwrap(),
     ]));
     let swept = json(&out.join("runs/acc-pi1-seed0/summary.json"));
     let single = json(&alone.join("summary.json"));
-    for k in ["params_digest", "curve_digest", "config_hash"] {
+    for k in ["params_digest", "curve_digest", "config_hash", "updates"] {
         assert_eq!(swept[k], single[k], "{k}");
     }
+    assert!(single["updates"].as_u64().unwrap() > 0, "the compared run must have learned something");
 
     // Second invocation: nothing to train. Then a run without summary.json is resumed.
     let digest = |p: &str| json(&out.join("runs").join(p).join("summary.json"))["params_digest"].clone();
