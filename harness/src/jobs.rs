@@ -76,7 +76,7 @@ fn run_child(job: &Job) -> Result<Summary> {
         std::fs::remove_dir_all(&job.out).with_context(|| format!("cannot clear {}", job.out.display()))?;
     }
     std::fs::create_dir_all(job.out.parent().unwrap_or(Path::new("."))).ok();
-    let log_path = job.out.with_extension("log");
+    let log_path = PathBuf::from(format!("{}.log", job.out.display()));
     let log = std::fs::File::create(&log_path).with_context(|| format!("cannot create {}", log_path.display()))?;
     let status = cmd
         .stdin(Stdio::null())

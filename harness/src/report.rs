@@ -171,7 +171,7 @@ pub struct RunData {
 impl RunData {
     /// Load a finished run directory; it must hold `episodes` episodes.
     pub fn load(env: EnvKind, kind: RewardKind, seed: u64, dir: &Path, episodes: u64) -> Result<RunData> {
-        let summary = crate::reproduce::read_summary(dir)?;
+        let summary = crate::jobs::read_summary(dir)?;
         if summary.episodes != episodes {
             bail!("{} has {} episodes, not {episodes}", dir.display(), summary.episodes);
         }

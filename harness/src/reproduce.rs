@@ -22,7 +22,7 @@ use pireward::{optimal, Config, Env, EnvKind, RewardKind};
 use serde_json::json;
 
 use crate::report::{self, OptimalData, RunData, SweepData, SweepTiming};
-use crate::train_cmd::{self, RunSpec, Summary};
+use crate::train_cmd::{self, RunSpec};
 use crate::{config, output};
 
 /// Which models a sweep covers.
@@ -122,11 +122,7 @@ pub fn run_name(env: EnvKind, kind: RewardKind, seed: u64) -> String {
 }
 
 /// Read and parse a run directory's `summary.json`.
-pub fn read_summary(dir: &Path) -> Result<Summary> {
-    let path = dir.join("summary.json");
-    let text = fs::read_to_string(&path).with_context(|| format!("cannot read {}", path.display()))?;
-    serde_json::from_str(&text).with_context(|| format!("{}: not a run summary", path.display()))
-}
+use crate::jobs::read_summary;
 
 /// Decide what to do with one run directory; refuse one that holds another configuration.
 fn plan_one(spec: &RunSpec) -> Result<Action> {

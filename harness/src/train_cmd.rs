@@ -57,11 +57,15 @@ pub struct RunSpec {
 }
 
 impl RunSpec {
-    /// SHA-256 over what a run is a function of, except the episode budget: the canonical
-    /// config text with `train.episodes` zeroed, the reward variant and the seed.
+    /// SHA-256 over what a run is a function of: the canonical config text, the reward variant
+    /// and the seed. The episode budget is left out (so `--resume` may extend a run) unless a
+    /// learning-rate or noise schedule is on: the schedules are laid over the budget, so a run
+    /// with another budget is another run.
     pub fn config_hash(&self) -> [u8; 32] {
         let mut c = self.cfg.clone();
-        c.train.episodes = 0;
+        if c.ddpg.lr_final_fraction == 1.0 && c.ddpg.noise_final_fraction == 1.0 {
+            c.train.episodes = 0;
+        }
         let mut h = Sha256::new();
         h.update(crate::config::to_text(&c).as_bytes());
         h.update(self.kind.name().as_bytes());

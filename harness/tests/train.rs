@@ -37,6 +37,11 @@ fn train_args(out: &Path, episodes: u64, extra: &[&str]) -> Vec<String> {
         "train.eval_every=1",
         "--set",
         "train.checkpoint_every=1",
+        // Constant rates: only then may --resume extend the budget (schedules span it).
+        "--set",
+        "ddpg.lr_final_fraction=1.0",
+        "--set",
+        "ddpg.noise_final_fraction=1.0",
     ]
     .iter()
     .map(|s| s.to_string())
@@ -213,6 +218,13 @@ fn changed_config_reused_directory_and_missing_checkpoint_are_refused() {
     other_seed[i + 1] = "8".into();
     refused(&other_seed, &["written with a different configuration"]);
     refused(&train_args(&run_dir, 2, &[]), &["already holds a run; pass --resume"]);
+    // With a schedule on, the budget is part of the run: extending it is refused.
+    let sched = root.join("scheduled");
+    train_ok(&sched, 2, &["--set", "ddpg.lr_final_fraction=0.5"]);
+    refused(
+        &train_args(&sched, 4, &["--resume", "--set", "ddpg.lr_final_fraction=0.5"]),
+        &["written with a different configuration", "no learning-rate or noise schedule"],
+    );
     assert_eq!(std::fs::read(run_dir.join("checkpoint.bin")).unwrap(), before, "refusals leave the run alone");
     let empty = root.join("empty");
     std::fs::create_dir_all(&empty).unwrap();
