@@ -110,8 +110,14 @@ impl Reward {
     /// starting at transition `t`, would cost under this variant (positive); the accumulator
     /// itself is left unchanged.
     pub fn cost_of_staying(&self, t: usize, err: f64, cost: StageCost, steps: usize) -> f64 {
-        let mut r = self.clone();
-        (t..t + steps).map(|k| -r.step(k, err, cost).reward).sum()
+        match self.kind {
+            // The same expression as SPEC's base penalty, so "variant" and "base" agree to the bit.
+            RewardKind::Qua | RewardKind::Abs => steps as f64 * self.kind.base_cost(cost),
+            RewardKind::Pi1 | RewardKind::Pi2 => {
+                let mut r = self.clone();
+                (t..t + steps).map(|k| -r.step(k, err, cost).reward).sum()
+            }
+        }
     }
 
     /// Restore the accumulator (from an environment snapshot).

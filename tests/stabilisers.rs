@@ -101,7 +101,7 @@ fn envelope_penalty_variant_charges_the_growing_integral() {
         let r = Reward::new(kind, &cfg);
         let got = r.cost_of_staying(t, err, cost, steps);
         let want = steps as f64 * kind.base_cost(cost);
-        assert!((got - want).abs() <= 1e-9 * want, "{kind:?}: {got} vs {want}");
+        assert_eq!(got.to_bits(), want.to_bits(), "{kind:?}: the variant penalty is SPEC's, bit for bit");
     }
     // pi1: the integral keeps growing while the error stays: Σ_k [C_qua + ω4·((c0 + (k+1)·|e|)/c_nmax)²].
     let mut r = Reward::new(RewardKind::Pi1, &cfg);
