@@ -12,6 +12,12 @@ use pireward::{EnvKind, RewardKind};
 use crate::jobs::{self, Job, Outcome};
 use crate::train_cmd::{RunSpec, Summary};
 
+/// One combination of the grid: `(key, value)` per axis.
+type Combo = Vec<(String, String)>;
+
+/// A finished run: its combination, seed and summary.
+type Row = (Combo, u64, Summary);
+
 /// One `--set KEY=V1,V2,...` axis of the grid.
 #[derive(Clone, Debug)]
 pub struct Axis {
@@ -50,7 +56,7 @@ pub fn parse_axis(arg: &str) -> Result<Axis> {
 }
 
 /// Every combination, the first axis varying slowest.
-fn combinations(axes: &[Axis]) -> Vec<Vec<(String, String)>> {
+fn combinations(axes: &[Axis]) -> Vec<Combo> {
     let mut combos = vec![vec![]];
     for a in axes {
         combos = combos
@@ -157,7 +163,7 @@ pub fn run(a: SweepArgs) -> Result<()> {
     });
     bar.finish();
     let mut failures = Vec::new();
-    let mut rows: Vec<(Vec<(String, String)>, u64, Summary)> = Vec::new();
+    let mut rows: Vec<Row> = Vec::new();
     for ((combo, job), o) in list.iter().zip(outcomes) {
         match o {
             Outcome::Skipped(s) | Outcome::Trained(s) => rows.push((combo.clone(), job.seed, s)),
@@ -178,11 +184,7 @@ pub fn run(a: SweepArgs) -> Result<()> {
     Ok(())
 }
 
-fn write_outputs(
-    a: &SweepArgs,
-    combos: &[Vec<(String, String)>],
-    rows: &[(Vec<(String, String)>, u64, Summary)],
-) -> Result<()> {
+fn write_outputs(a: &SweepArgs, combos: &[Combo], rows: &[Row]) -> Result<()> {
     let keys: Vec<&str> = a.axes.iter().map(|x| x.key.as_str()).collect();
     let mut csv = String::new();
     for k in &keys {
