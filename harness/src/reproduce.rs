@@ -67,7 +67,7 @@ pub struct ReproduceArgs {
     /// Episode budget of every run (replaces train.episodes; default: each model's config).
     #[arg(long)]
     pub episodes: Option<u64>,
-    /// Worker processes per run, passed to `pireward train --workers` (only if that build has it).
+    /// Worker processes per run, passed to `pireward train --workers`.
     #[arg(long)]
     pub workers: Option<usize>,
     /// Override a configuration value of every run, e.g. `--set ddpg.critic_lr=3e-4`; prefix
@@ -199,15 +199,6 @@ fn parse_progress(line: &str) -> Option<(u64, String)> {
     Some((p, tail.to_string()))
 }
 
-/// Does this binary's `train` take `--workers`? (Worker-process stepping lives on another branch.)
-fn train_has_workers_flag(exe: &Path) -> bool {
-    Command::new(exe)
-        .args(["train", "--help"])
-        .output()
-        .map(|o| String::from_utf8_lossy(&o.stdout).contains("--workers"))
-        .unwrap_or(false)
-}
-
 fn spawn(exe: &Path, run: &PlannedRun, args: &ReproduceArgs, episodes: u64, logs: &Path) -> Result<(Child, PathBuf)> {
     let mut cmd = Command::new(exe);
     cmd.arg("train")
@@ -259,9 +250,6 @@ pub fn run(args: ReproduceArgs) -> Result<()> {
     }
     let jobs = args.jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())).max(1);
     let exe = std::env::current_exe().context("cannot locate the pireward binary")?;
-    if args.workers.is_some() && !train_has_workers_flag(&exe) {
-        bail!("--workers: this build's `pireward train` has no --workers flag (worker-process stepping is not in this build); run without --workers");
-    }
     let out = &args.out;
     let envs = args.env.envs();
     let mut configs = Vec::new();
