@@ -1,12 +1,14 @@
 #!/usr/bin/env bash
 # Wall-time benchmark of `pireward train --workers N` (docs/multiprocess.md).
-# Usage: docs/multiprocess-bench.sh [REPS] [EPISODES]   (PIREWARD=path/to/pireward to choose a binary)
+# Usage: docs/multiprocess-bench.sh [REPS] [EPISODES] [EPISODES_EXPENSIVE]
+#   (PIREWARD=path/to/pireward to choose a binary; EPISODES=200 is the default ACC config)
 # Runs are interleaved (N=0, N=1, N=0, ...) so that load from other processes hits both alike;
 # the figure is the median of summary.json's wall_seconds (the whole run: worker start-up,
 # handshake, training, final evaluation and output files).
 set -euo pipefail
 REPS=${1:-7}
-EPISODES=${2:-40}
+EPISODES=${2:-200}
+EPISODES_X=${3:-40}
 BIN=${PIREWARD:-target/release/pireward}
 TMP=$(mktemp -d)
 trap 'rm -rf "$TMP"' EXIT
@@ -14,12 +16,12 @@ trap 'rm -rf "$TMP"' EXIT
 median() { python3 -c 'import sys,statistics; print("%.3f" % statistics.median(float(x) for x in sys.argv[1:]))' "$@"; }
 
 bench() { # label, workers list, train args...
-  local label=$1 workers=$2; shift 2
+  local label=$1 workers=$2 episodes=$3; shift 3
   declare -A t
   for r in $(seq 1 "$REPS"); do
     for w in $workers; do
       local out="$TMP/$label-$w-$r"
-      "$BIN" train --env acc --reward qua --episodes "$EPISODES" --workers "$w" --out "$out" "$@" >/dev/null 2>&1
+      "$BIN" train --env acc --reward qua --episodes "$episodes" --workers "$w" --out "$out" "$@" >/dev/null 2>&1
       t[$w]="${t[$w]:-} $(python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["wall_seconds"])' "$out/summary.json")"
       rm -rf "$out"
     done
@@ -33,6 +35,6 @@ bench() { # label, workers list, train args...
   done
 }
 
-bench "acc default, steps_per_round=1" "0 1"
-bench "acc default, steps_per_round=16" "0 1" --set train.steps_per_round=16
-bench "extra_step_work=200, envs=4, spr=16" "0 1 2" --envs 4 --set train.steps_per_round=16 --set train.extra_step_work=200 --set train.updates_per_round=4
+bench "acc default, steps_per_round=1" "0 1" "$EPISODES"
+bench "acc default, steps_per_round=16" "0 1" "$EPISODES" --set train.steps_per_round=16
+bench "extra_step_work=200, envs=4, spr=16" "0 1 2" "$EPISODES_X" --envs 4 --set train.steps_per_round=16 --set train.extra_step_work=200 --set train.updates_per_round=4

@@ -417,13 +417,9 @@ impl ShmStepper {
         let n_snap = snaps.len() / SNAPSHOT_WORDS;
         let warm = if cmd.warmup { 1.0 } else { 0.0 };
         let t0 = Instant::now();
-        link.publish_params_with(cmd.round, cmd.round, PARAMS_HEAD + p.len() + snaps.len(), |i| match i {
-            0 => warm,
-            1 => cmd.noise_sigma,
-            2 => n_snap as f64,
-            i if i < PARAMS_HEAD + p.len() => p[i - PARAMS_HEAD],
-            i => f64::from_bits(snaps[i - PARAMS_HEAD - p.len()]),
-        })?;
+        let head = [warm, cmd.noise_sigma, n_snap as f64];
+        let snaps: Vec<f64> = snaps.iter().map(|&w| f64::from_bits(w)).collect();
+        link.publish_params_parts(cmd.round, cmd.round, &[&head, p, &snaps])?;
         out.transitions.clear();
         out.snapshots.clear();
         let mut next_worker = 0usize;

@@ -33,6 +33,18 @@
 //! turns the learner's `collect` into an error naming the worker and round within about 100 ms,
 //! and a worker notices a crashed learner just as fast.
 //!
+//! # Waiting
+//! A wait for the peer's sample first polls the subscriber for a short budget ([`LEARNER_POLL`],
+//! [`WORKER_POLL`]), with pause hints and a `sched_yield` every few looks, and only then blocks
+//! on the listener. On these virtual machines a process that blocks lets its vCPU halt, and
+//! waking it costs tens of microseconds per hop; at one environment step per round (one round
+//! trip per ~0.5 ms update) that was most of the `--workers 1` overhead (docs/multiprocess.md).
+//! A worker must not poll through the learner's whole update either (the two vCPUs share a
+//! physical core, so a spinning worker slows the learner): it first sleeps until shortly before
+//! the params are due, judged by the learner's send stamps of the last 16 rounds
+//! ([`ParamsHeader::sent_ns`]), with its timer slack set to 1 ns. Polls and sleeps are bounded;
+//! a longer wait blocks on the listener exactly as before, so liveness checks are unchanged.
+//!
 //! # Signals
 //! Nodes are created with [`SignalHandlingMode::Disabled`]: iceoryx2 installs no SIGINT/SIGTERM
 //! handler, so Ctrl-C and `kill` keep their default action and end the process at once. The peers
@@ -68,6 +80,15 @@ pub const IOX_ROOT: &str = "/dev/shm/pw-iox2/";
 pub const MAX_RUN_ID_LEN: usize = 40;
 /// How long a wait runs before the waiting side checks that its peers are still alive.
 pub const LIVENESS_SLICE: Duration = Duration::from_millis(50);
+/// How long the learner polls for the workers' batches before it blocks on the listener
+/// (`PIREWARD_MP_LEARNER_POLL_US` overrides; 0 = block at once). See "Waiting" above.
+pub const LEARNER_POLL: Duration = Duration::from_micros(200);
+/// How long a worker polls for the next parameters before it blocks on the listener
+/// (`PIREWARD_MP_WORKER_POLL_US` overrides; 0 = block at once).
+pub const WORKER_POLL: Duration = Duration::from_micros(2000);
+/// A worker blocks until this long (or a quarter of the gap, if more) before the params are
+/// due by the learner's usual update time, then polls.
+const PREDICT_MARGIN: Duration = Duration::from_micros(150);
 
 const KIND_PARAMS: u32 = 1;
 const KIND_SHUTDOWN: u32 = 2;
@@ -100,6 +121,9 @@ pub struct ParamsHeader {
     pub kind: u32,
     /// Number of workers of the run.
     pub n_workers: u32,
+    /// `CLOCK_MONOTONIC` in ns when the learner sent this sample (workers time their polling
+    /// with it; it never reaches a result).
+    pub sent_ns: u64,
 }
 
 /// User header of a batch sample (worker → learner).
@@ -353,6 +377,53 @@ fn peer_states(cfg: &Config, names: &[String]) -> Result<Vec<Peer>> {
     Ok(states)
 }
 
+/// `CLOCK_MONOTONIC` in nanoseconds: one clock for all processes of the machine.
+fn mono_ns() -> u64 {
+    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: `ts` is a valid, writable timespec; CLOCK_MONOTONIC always exists on Linux.
+    unsafe {
+        libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts);
+    }
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
+
+/// The poll budget of one side: `var` in microseconds if set and valid, else `default`.
+fn poll_budget(var: &str, default: Duration) -> Duration {
+    std::env::var(var).ok().and_then(|v| v.trim().parse().ok()).map_or(default, Duration::from_micros)
+}
+
+/// Polls `ready` for at most `budget`, with a pause hint between looks and a `sched_yield`
+/// every 16 looks (so a process that shares the core runs first). `true` as soon as `ready()` holds. Waking a blocked process costs
+/// tens of microseconds on these virtual machines (the idle vCPU halts); a round trip that ends
+/// within the budget never pays it.
+fn poll_briefly(budget: Duration, mut ready: impl FnMut() -> bool) -> bool {
+    if budget.is_zero() {
+        return false;
+    }
+    let start = Instant::now();
+    for i in 0u32.. {
+        if ready() {
+            return true;
+        }
+        for _ in 0..16 {
+            std::hint::spin_loop();
+        }
+        if i % 16 == 15 {
+            if start.elapsed() >= budget {
+                return false;
+            }
+            std::thread::yield_now();
+        }
+    }
+    false
+}
+
+/// Consumes the notifications already pending on `listener` without waiting. Used after a poll
+/// found the sample: every notification is sent after its sample, so none is lost by this.
+fn drain(listener: &Listener<Ipc>) {
+    let _ = listener.try_wait(|_| {});
+}
+
 /// Waits on a listener for at most `wait`; `Ok(true)` if at least one notification arrived.
 fn wait_notified(listener: &Listener<Ipc>, wait: Duration) -> Result<bool> {
     use iceoryx2::port::listener::ListenerWaitError;
@@ -404,6 +475,7 @@ pub struct LearnerLink<T: Transition> {
     params_notifier: Notifier<Ipc>,
     batch_sub: Subscriber<Ipc, [T], BatchHeader>,
     batch_listener: Listener<Ipc>,
+    poll: Duration,
     hello_sub: Subscriber<Ipc, Hello, ()>,
     params_svc: PubSubFactory<Ipc, [f64], ParamsHeader>,
     params_ev: EventFactory<Ipc>,
@@ -555,6 +627,7 @@ impl<T: Transition> LearnerLink<T> {
             params_notifier,
             batch_sub,
             batch_listener,
+            poll: poll_budget("PIREWARD_MP_LEARNER_POLL_US", LEARNER_POLL),
             hello_sub,
             params_svc,
             params_ev,
@@ -660,6 +733,7 @@ impl<T: Transition> LearnerLink<T> {
             config_hash: self.config_hash,
             kind,
             n_workers: self.n_workers as u32,
+            sent_ns: mono_ns(),
         };
         let s = s.write_from_slice(&[]);
         let n = s.send().map_err(|e| anyhow!("send failed: {e:?}"))?;
@@ -670,18 +744,13 @@ impl<T: Transition> LearnerLink<T> {
     /// Publishes parameters of `version` for `round`, copied straight into the shared-memory
     /// sample. Errors if any worker did not get them.
     pub fn publish_params(&mut self, round: u64, version: u64, params: &[f64]) -> Result<()> {
-        self.publish_params_with(round, version, params.len(), |i| params[i])
+        self.publish_params_parts(round, version, &[params])
     }
 
-    /// Like [`LearnerLink::publish_params`], but element `i` is produced by `f(i)` and written
-    /// into shared memory directly (no intermediate vector).
-    pub fn publish_params_with(
-        &mut self,
-        round: u64,
-        version: u64,
-        len: usize,
-        f: impl FnMut(usize) -> f64,
-    ) -> Result<()> {
+    /// Like [`LearnerLink::publish_params`] for the concatenation of `parts`, each copied into
+    /// the shared-memory sample in turn (no intermediate vector).
+    pub fn publish_params_parts(&mut self, round: u64, version: u64, parts: &[&[f64]]) -> Result<()> {
+        let len = parts.iter().map(|p| p.len()).sum();
         if !self.workers_ready {
             bail!("publish_params before wait_for_workers succeeded");
         }
@@ -699,8 +768,18 @@ impl<T: Transition> LearnerLink<T> {
             config_hash: self.config_hash,
             kind: KIND_PARAMS,
             n_workers: self.n_workers as u32,
+            sent_ns: 0,
         };
-        let s = s.write_from_fn(f);
+        let mut at = 0;
+        for part in parts {
+            for (dst, &x) in s.payload_mut()[at..at + part.len()].iter_mut().zip(part.iter()) {
+                dst.write(x);
+            }
+            at += part.len();
+        }
+        // SAFETY: the loop above wrote all `len` elements (the parts' lengths sum to `len`).
+        let mut s = unsafe { s.assume_init() };
+        s.user_header_mut().sent_ns = mono_ns();
         let n = s.send().map_err(|e| anyhow!("round {round}: params send failed: {e:?}"))?;
         if n != self.n_workers {
             self.check_workers(round, &(0..self.n_workers).collect::<Vec<_>>())?;
@@ -767,6 +846,10 @@ impl<T: Transition> LearnerLink<T> {
                     "round {round}: worker(s) {} sent no batch within {timeout:?} (alive but hung?)",
                     list.join(", ")
                 );
+            }
+            if poll_briefly(self.poll.min(deadline - now), || self.batch_sub.has_samples().unwrap_or(false)) {
+                drain(&self.batch_listener);
+                continue;
             }
             let notified = wait_notified(&self.batch_listener, LIVENESS_SLICE.min(deadline - now))?;
             if !notified || last_check.elapsed() >= LIVENESS_SLICE {
@@ -861,6 +944,13 @@ pub struct WorkerLink<T: Transition> {
     batch_notifier: Notifier<Ipc>,
     hello_pub: Publisher<Ipc, Hello, ()>,
     params_listener: Listener<Ipc>,
+    poll: Duration,
+    /// When this worker's last batch went out, and the last 16 times from then until the next
+    /// params arrived: the learner's update time.
+    sent_at: Option<u64>,
+    params_sent_ns: u64,
+    gaps: [Duration; 16],
+    n_gaps: usize,
     params_sub: Subscriber<Ipc, [f64], ParamsHeader>,
     params_svc: PubSubFactory<Ipc, [f64], ParamsHeader>,
     params_ev: EventFactory<Ipc>,
@@ -928,6 +1018,12 @@ impl<T: Transition> WorkerLink<T> {
             bail!("version string longer than {HELLO_VERSION_CAP} bytes: {version:?}");
         }
         let cfg = run_config(run_id)?;
+        // The worker sleeps through the learner's update and must wake on time (`recv_params`);
+        // Linux's default timer slack (50 µs) would make every such sleep late.
+        // SAFETY: PR_SET_TIMERSLACK takes one integer argument and affects only this thread.
+        unsafe {
+            libc::prctl(libc::PR_SET_TIMERSLACK, 1 as libc::c_ulong);
+        }
         let node = create_node(&cfg, &worker_node_name(run_id, worker_id))?;
         let deadline = Instant::now() + open_timeout;
         let ctx = |what: &str| format!("worker {worker_id}, run {run_id:?}: {what}");
@@ -1021,10 +1117,15 @@ impl<T: Transition> WorkerLink<T> {
             version: version.to_owned(),
             learner_name: vec![learner_node_name(run_id)],
             current_round: None,
+            sent_at: None,
+            params_sent_ns: 0,
+            gaps: [Duration::ZERO; 16],
+            n_gaps: 0,
             batch_pub,
             batch_notifier,
             hello_pub,
             params_listener,
+            poll: poll_budget("PIREWARD_MP_WORKER_POLL_US", WORKER_POLL),
             params_sub,
             params_svc,
             params_ev,
@@ -1061,12 +1162,49 @@ impl<T: Transition> WorkerLink<T> {
         }
     }
 
+    /// The learner's expected time from this worker's batch to the next params: the shortest
+    /// of the last 16 (zero before the first).
+    pub fn expected_gap(&self) -> Duration {
+        self.gaps[..self.n_gaps.min(16)].iter().min().copied().unwrap_or_default()
+    }
+
     /// Waits for the next params sample and copies it into `params`. `Ok(Some((round, version)))`
     /// for parameters, `Ok(None)` when the learner shuts the run down. Errors if the learner died
     /// or left (noticed within about [`LIVENESS_SLICE`]), refused this worker at the handshake, or
     /// sent nothing within `timeout`.
     pub fn recv_params(&mut self, timeout: Duration, params: &mut Vec<f64>) -> Result<Option<(u64, u64)>> {
         let deadline = Instant::now() + timeout;
+        // Sleep through most of the learner's usual update time (at most one liveness slice), so
+        // that the poll that follows neither takes CPU from the learner nor starts long before
+        // the params. A plain sleep: iceoryx2's timed wait overshoots by ~200 µs here.
+        let sent = self.sent_at.take();
+        if let Some(sent) = sent {
+            // The shortest of the last 16 gaps: evaluations and episode ends make single rounds
+            // long, and waking late costs more than polling a little longer.
+            let gap = self.expected_gap();
+            let early = gap.saturating_sub(PREDICT_MARGIN.max(gap / 4));
+            let since = Duration::from_nanos(mono_ns().saturating_sub(sent));
+            let left = early.saturating_sub(since).min(timeout).min(LIVENESS_SLICE);
+            if !left.is_zero() && !self.params_sub.has_samples().unwrap_or(false) {
+                std::thread::sleep(left);
+            }
+        }
+        let result = self.recv_params_until(deadline, timeout, params);
+        if let (Ok(Some(_)), Some(sent)) = (&result, sent) {
+            // The learner's own time between this batch and the params (its send stamp), not
+            // when this worker noticed them: a late wake-up must not lengthen the estimate.
+            self.gaps[self.n_gaps % 16] = Duration::from_nanos(self.params_sent_ns.saturating_sub(sent));
+            self.n_gaps += 1;
+        }
+        result
+    }
+
+    fn recv_params_until(
+        &mut self,
+        deadline: Instant,
+        timeout: Duration,
+        params: &mut Vec<f64>,
+    ) -> Result<Option<(u64, u64)>> {
         let mut last_check = Instant::now();
         loop {
             if let Some(s) = self.params_sub.receive().map_err(|e| anyhow!("params receive failed: {e:?}"))? {
@@ -1081,6 +1219,7 @@ impl<T: Transition> WorkerLink<T> {
                         }
                         params.clear();
                         params.extend_from_slice(s.payload());
+                        self.params_sent_ns = h.sent_ns;
                         self.current_round = Some(h.round);
                         return Ok(Some((h.round, h.version)));
                     }
@@ -1099,6 +1238,10 @@ impl<T: Transition> WorkerLink<T> {
             if now >= deadline {
                 self.check_learner()?;
                 bail!("worker {}: no parameters from the learner within {timeout:?}", self.worker_id);
+            }
+            if poll_briefly(self.poll.min(deadline - now), || self.params_sub.has_samples().unwrap_or(false)) {
+                drain(&self.params_listener);
+                continue;
             }
             let notified = wait_notified(&self.params_listener, LIVENESS_SLICE.min(deadline - now))?;
             if !notified || last_check.elapsed() >= LIVENESS_SLICE {
@@ -1156,6 +1299,7 @@ impl<T: Transition> WorkerLink<T> {
         }
         self.current_round = None;
         self.batch_notifier.notify().map_err(|e| anyhow!("worker {}: notify failed: {e:?}", self.worker_id))?;
+        self.sent_at = Some(mono_ns());
         Ok(())
     }
 }
@@ -1619,6 +1763,56 @@ mod tests {
         assert!(learner.publish_params(10, 11, &[0.0; 9]).is_err(), "too many params accepted");
         learner.shutdown(Duration::from_secs(5)).unwrap();
         assert_eq!(worker.join().unwrap(), 10);
+        assert!(remove_run_leftovers(&run).unwrap());
+    }
+
+    #[test]
+    fn poll_stops_when_ready_or_after_its_budget() {
+        let mut calls = 0;
+        assert!(!poll_briefly(Duration::ZERO, || true), "a zero budget never polls");
+        assert!(poll_briefly(Duration::from_secs(5), || {
+            calls += 1;
+            calls == 100
+        }));
+        assert_eq!(calls, 100);
+        let t = Instant::now();
+        assert!(!poll_briefly(Duration::from_millis(3), || false));
+        let took = t.elapsed();
+        assert!(took >= Duration::from_millis(3) && took < Duration::from_millis(200), "{took:?}");
+    }
+
+    /// Params published in parts arrive as their concatenation, and the worker learns the
+    /// learner's update time from the send stamps (here a 4 ms "update" between rounds), not
+    /// from when it happened to notice the params.
+    #[test]
+    fn parts_concatenate_and_the_worker_learns_the_update_time() {
+        let run = format!("u{}-parts", std::process::id());
+        let mut learner = LearnerLink::<EchoTransition>::create(&run, 1, 16, 3, 7).unwrap();
+        let r2 = run.clone();
+        let worker = std::thread::spawn(move || {
+            let mut link = WorkerLink::<EchoTransition>::open(&r2, 0, 7, Duration::from_secs(5)).unwrap();
+            let mut p = Vec::new();
+            let mut got = Vec::new();
+            while let Some((round, version)) = link.recv_params(Duration::from_secs(5), &mut p).unwrap() {
+                got.push(p.clone());
+                let (s, e, n) = echo_batch(0, &p);
+                link.send_batch_with(round, s, e, n, |j| echo_item(0, round, version, &p, j)).unwrap();
+            }
+            (got, link.expected_gap())
+        });
+        learner.wait_for_workers(Duration::from_secs(5)).unwrap();
+        let mut sent = Vec::new();
+        for round in 0..12 {
+            let params = echo_params(round, 3, 11);
+            learner.publish_params_parts(round, round, &[&params[..2], &[], &params[2..]]).unwrap();
+            learner.collect(round, Duration::from_secs(5)).unwrap();
+            sent.push(params);
+            std::thread::sleep(Duration::from_millis(4));
+        }
+        learner.shutdown(Duration::from_secs(5)).unwrap();
+        let (got, gap) = worker.join().unwrap();
+        assert_eq!(got, sent);
+        assert!(gap >= Duration::from_millis(4) && gap < Duration::from_millis(100), "expected gap {gap:?}");
         assert!(remove_run_leftovers(&run).unwrap());
     }
 }
