@@ -306,6 +306,10 @@ pub struct ShmStepper {
     initial: Option<Vec<u64>>,
     /// Exponentially weighted mean round time (weight 1/10 per round), for the hang timeout.
     typical: Duration,
+    /// Rounds stepped and their summed duration (publish to last batch), for
+    /// `PIREWARD_MP_STATS=1`.
+    rounds: u64,
+    round_time: Duration,
     failed: bool,
 }
 
@@ -348,6 +352,8 @@ impl ShmStepper {
             run_id,
             initial: Some(initial),
             typical: Duration::ZERO,
+            rounds: 0,
+            round_time: Duration::ZERO,
             failed: false,
         };
         let exe = std::env::current_exe().context("cannot find the pireward executable for the workers")?;
@@ -436,6 +442,8 @@ impl ShmStepper {
             return Err(e);
         }
         let took = t0.elapsed();
+        self.rounds += 1;
+        self.round_time += took;
         self.typical = if cmd.round == 0 || self.typical.is_zero() { took } else { (self.typical * 9 + took) / 10 };
         Ok(())
     }
@@ -444,6 +452,15 @@ impl ShmStepper {
     /// when one may be hung), then SIGKILL for any left; drops the services and removes the run's
     /// leftovers.
     fn stop(&mut self) {
+        if self.rounds > 0 && std::env::var_os("PIREWARD_MP_STATS").is_some() {
+            eprintln!(
+                "pireward: {} rounds over {} worker(s), {:.3} s in rounds, {:.1} µs per round (publish to last batch)",
+                self.rounds,
+                self.ranges.len(),
+                self.round_time.as_secs_f64(),
+                self.round_time.as_secs_f64() * 1e6 / self.rounds as f64
+            );
+        }
         if let Some(link) = self.link.as_mut() {
             let _ = link.request_shutdown();
         }

@@ -86,9 +86,10 @@ pub const LEARNER_POLL: Duration = Duration::from_micros(200);
 /// How long a worker polls for the next parameters before it blocks on the listener
 /// (`PIREWARD_MP_WORKER_POLL_US` overrides; 0 = block at once).
 pub const WORKER_POLL: Duration = Duration::from_micros(2000);
-/// A worker blocks until this long (or a quarter of the gap, if more) before the params are
-/// due by the learner's usual update time, then polls.
-const PREDICT_MARGIN: Duration = Duration::from_micros(150);
+/// A worker sleeps until this long (or 1/16 of the gap, if more) before the params are due by
+/// the learner's usual update time, then polls (`PIREWARD_MP_WORKER_MARGIN_US` overrides). Its
+/// sleeps end 15–50 µs late here even with 1 ns timer slack.
+const PREDICT_MARGIN: Duration = Duration::from_micros(50);
 
 const KIND_PARAMS: u32 = 1;
 const KIND_SHUTDOWN: u32 = 2;
@@ -1182,7 +1183,8 @@ impl<T: Transition> WorkerLink<T> {
             // The shortest of the last 16 gaps: evaluations and episode ends make single rounds
             // long, and waking late costs more than polling a little longer.
             let gap = self.expected_gap();
-            let early = gap.saturating_sub(PREDICT_MARGIN.max(gap / 4));
+            let margin = poll_budget("PIREWARD_MP_WORKER_MARGIN_US", PREDICT_MARGIN);
+            let early = gap.saturating_sub(margin.max(gap / 16));
             let since = Duration::from_nanos(mono_ns().saturating_sub(sent));
             let left = early.saturating_sub(since).min(timeout).min(LIVENESS_SLICE);
             if !left.is_zero() && !self.params_sub.has_samples().unwrap_or(false) {
