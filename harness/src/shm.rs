@@ -394,29 +394,30 @@ fn poll_budget(var: &str, default: Duration) -> Duration {
 }
 
 /// Polls `ready` for at most `budget`, with a pause hint between looks and a `sched_yield`
-/// every 16 looks (so a process that shares the core runs first). `true` as soon as `ready()` holds. Waking a blocked process costs
-/// tens of microseconds on these virtual machines (the idle vCPU halts); a round trip that ends
-/// within the budget never pays it.
+/// every 16 looks (so a process that shares the core runs first); `true` as soon as `ready()`
+/// holds. Waking a blocked process costs tens of microseconds on these virtual machines (the
+/// idle vCPU halts); a round trip that ends within the budget never pays it.
 fn poll_briefly(budget: Duration, mut ready: impl FnMut() -> bool) -> bool {
     if budget.is_zero() {
         return false;
     }
     let start = Instant::now();
-    for i in 0u32.. {
+    let mut looks = 0u32;
+    loop {
         if ready() {
             return true;
         }
         for _ in 0..16 {
             std::hint::spin_loop();
         }
-        if i % 16 == 15 {
+        looks = looks.wrapping_add(1);
+        if looks % 16 == 0 {
             if start.elapsed() >= budget {
                 return false;
             }
             std::thread::yield_now();
         }
     }
-    false
 }
 
 /// Consumes the notifications already pending on `listener` without waiting. Used after a poll
@@ -946,10 +947,13 @@ pub struct WorkerLink<T: Transition> {
     hello_pub: Publisher<Ipc, Hello, ()>,
     params_listener: Listener<Ipc>,
     poll: Duration,
-    /// When this worker's last batch went out, and the last 16 times from then until the next
-    /// params arrived: the learner's update time.
+    /// How long before the params are due the sleep in `recv_params` ends (at least).
+    margin: Duration,
+    /// `CLOCK_MONOTONIC` when this worker's last batch went out, and the learner's send stamp
+    /// of the params that followed.
     sent_at: Option<u64>,
     params_sent_ns: u64,
+    /// The last 16 gaps between the two: the learner's update time (ring, `n_gaps` written).
     gaps: [Duration; 16],
     n_gaps: usize,
     params_sub: Subscriber<Ipc, [f64], ParamsHeader>,
@@ -1127,6 +1131,7 @@ impl<T: Transition> WorkerLink<T> {
             hello_pub,
             params_listener,
             poll: poll_budget("PIREWARD_MP_WORKER_POLL_US", WORKER_POLL),
+            margin: poll_budget("PIREWARD_MP_WORKER_MARGIN_US", PREDICT_MARGIN),
             params_sub,
             params_svc,
             params_ev,
@@ -1183,8 +1188,7 @@ impl<T: Transition> WorkerLink<T> {
             // The shortest of the last 16 gaps: evaluations and episode ends make single rounds
             // long, and waking late costs more than polling a little longer.
             let gap = self.expected_gap();
-            let margin = poll_budget("PIREWARD_MP_WORKER_MARGIN_US", PREDICT_MARGIN);
-            let early = gap.saturating_sub(margin.max(gap / 16));
+            let early = gap.saturating_sub(self.margin.max(gap / 16));
             let since = Duration::from_nanos(mono_ns().saturating_sub(sent));
             let left = early.saturating_sub(since).min(timeout).min(LIVENESS_SLICE);
             if !left.is_zero() && !self.params_sub.has_samples().unwrap_or(false) {
