@@ -259,10 +259,11 @@ pub fn remove_run_leftovers(run_id: &str) -> Result<bool> {
 }
 
 /// Start-of-run hygiene across runs: finds every pireward run id with files under [`IOX_ROOT`]
-/// or in `/dev/shm`, removes the stale resources of its crashed (`Dead`) nodes, and, where
-/// `is_over(run_id)` says no process of that run can still be running, the run's leftover
-/// management file once no node of it remains. Live nodes are never touched, so runs in progress
-/// are safe. Returns the number of dead nodes cleaned up.
+/// or in `/dev/shm` and, where `is_over(run_id)` says no process of that run can still be
+/// running, removes the stale resources of its crashed (`Dead`) nodes and the run's leftover
+/// files. Runs in progress are not touched at all: a dead worker of a live run is its own
+/// learner's to find (it reports "died"; had another run removed the node first, the learner
+/// could only say the worker "left"). Returns the number of dead nodes cleaned up.
 pub fn cleanup_stale_runs(is_over: impl Fn(&str) -> bool) -> Result<usize> {
     let mut ids = std::collections::BTreeSet::new();
     let nodes_dir = std::path::Path::new(IOX_ROOT).join("nodes");
@@ -281,7 +282,7 @@ pub fn cleanup_stale_runs(is_over: impl Fn(&str) -> bool) -> Result<usize> {
         }
     }
     let mut cleaned = 0;
-    for id in &ids {
+    for id in ids.iter().filter(|id| is_over(id)) {
         let cfg = run_config(id)?;
         let mut dead = Vec::new();
         Node::<Ipc>::list(&cfg, |state| {
@@ -296,9 +297,7 @@ pub fn cleanup_stale_runs(is_over: impl Fn(&str) -> bool) -> Result<usize> {
                 cleaned += 1;
             }
         }
-        if is_over(id) {
-            remove_run_leftovers(id)?;
-        }
+        remove_run_leftovers(id)?;
     }
     Ok(cleaned)
 }
