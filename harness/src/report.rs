@@ -616,13 +616,14 @@ pub fn write_report(sweep: &SweepData, figures: &[Figure], path: &Path) -> Resul
         let c = sweep.config(*env);
         let _ = writeln!(
             o,
-            "- {}: {} episodes per run (default: {}), evaluation every {} episodes, actor lr {:e}, critic lr {:e}",
+            "- {}: {} episodes per run (default: {}), evaluation every {} episodes, actor lr {:e}, critic lr {:e}, γ {} (every value: each run's config.toml)",
             model_title(*env),
             c.train.episodes,
             if *env == EnvKind::Acc { 200 } else { 400 },
             c.train.eval_every,
             c.ddpg.actor_lr,
-            c.ddpg.critic_lr
+            c.ddpg.critic_lr,
+            c.ddpg.gamma
         );
     }
     if !sweep.overrides.is_empty() {
