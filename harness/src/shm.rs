@@ -410,7 +410,7 @@ fn poll_briefly(budget: Duration, mut ready: impl FnMut() -> bool) -> bool {
             std::hint::spin_loop();
         }
         looks = looks.wrapping_add(1);
-        if looks % 16 == 0 {
+        if looks.is_multiple_of(16) {
             if start.elapsed() >= budget {
                 return false;
             }
