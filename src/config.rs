@@ -276,6 +276,18 @@ fn at_least(key: &str, v: u64, min: u64) -> Result<()> {
     }
 }
 
+impl DdpgConfig {
+    /// Layer widths of the actor: observation, the hidden layers, one action.
+    pub fn actor_sizes(&self, obs_dim: usize) -> Vec<usize> {
+        [&[obs_dim][..], &self.hidden, &[1]].concat()
+    }
+
+    /// Layer widths of the critic: observation and action, the hidden layers, one value.
+    pub fn critic_sizes(&self, obs_dim: usize) -> Vec<usize> {
+        [&[obs_dim + 1][..], &self.hidden, &[1]].concat()
+    }
+}
+
 impl Config {
     /// Number of state components of the configured model.
     pub fn state_dim(&self) -> usize {

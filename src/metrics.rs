@@ -37,6 +37,47 @@ pub struct Metrics {
     pub rate_rms: f64,
 }
 
+impl Metrics {
+    /// The six metric names in declaration order: the field names, the columns of `curve.csv`
+    /// and `summary.json`, and the order in which the curve digest hashes them. Every list of
+    /// the metrics (harness reports, sweeps, summaries) derives from this one.
+    pub const NAMES: [&'static str; 6] = [
+        "steady_state_error",
+        "steady_state_error_tail",
+        "episodic_reward",
+        "training_return",
+        "rate_peak",
+        "rate_rms",
+    ];
+
+    /// Every metric NaN: the stand-in where a policy was never evaluated.
+    pub const NAN: Metrics = Metrics::from_values([f64::NAN; 6]);
+
+    /// The values in the order of [`Metrics::NAMES`].
+    pub const fn values(&self) -> [f64; 6] {
+        [
+            self.steady_state_error,
+            self.steady_state_error_tail,
+            self.episodic_reward,
+            self.training_return,
+            self.rate_peak,
+            self.rate_rms,
+        ]
+    }
+
+    /// The inverse of [`Metrics::values`].
+    pub const fn from_values(v: [f64; 6]) -> Metrics {
+        Metrics {
+            steady_state_error: v[0],
+            steady_state_error_tail: v[1],
+            episodic_reward: v[2],
+            training_return: v[3],
+            rate_peak: v[4],
+            rate_rms: v[5],
+        }
+    }
+}
+
 impl Trajectory {
     pub fn metrics(&self, env: &Env) -> Metrics {
         let n = self.states.len();

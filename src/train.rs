@@ -437,22 +437,15 @@ pub fn curve_digest(curve: &[CurvePoint]) -> String {
     for p in curve {
         h.update(p.episode.to_le_bytes());
         h.update(p.env_steps.to_le_bytes());
-        let m = &p.metrics;
-        for x in [
-            m.steady_state_error,
-            m.steady_state_error_tail,
-            m.episodic_reward,
-            m.training_return,
-            m.rate_peak,
-            m.rate_rms,
-        ] {
+        for x in p.metrics.values() {
             h.update(x.to_le_bytes());
         }
     }
     hex(&h.finalize())
 }
 
-fn hex(bytes: &[u8]) -> String {
+/// Lower-case hex of `bytes` (digests, config hashes): the one spelling the harness uses too.
+pub fn hex(bytes: &[u8]) -> String {
     bytes.iter().map(|b| format!("{b:02x}")).collect()
 }
 
