@@ -11,11 +11,6 @@ use pireward::nn::{Mlp, OutputActivation};
 use pireward::rng::Stream;
 use pireward::{Env, EnvKind};
 
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(|a, b| a.partial_cmp(b).expect("timings are finite"));
-    v[v.len() / 2]
-}
-
 /// Multiply-adds of one dense pass over `sizes`, counting 2 FLOP each, for `batch` samples;
 /// `skip_first` leaves out layer 0 (an input gradient that is not needed).
 fn pass_flops(sizes: &[usize], batch: usize, skip_first: bool) -> f64 {
@@ -28,13 +23,9 @@ fn pass_flops(sizes: &[usize], batch: usize, skip_first: bool) -> f64 {
 }
 
 /// FLOP of one DDPG update as `Learner::update` performs it.
-pub fn flops_per_update(obs_dim: usize, hidden: &[usize], batch: usize) -> f64 {
-    let mut actor = vec![obs_dim];
-    actor.extend(hidden);
-    actor.push(1);
-    let mut critic = vec![obs_dim + 1];
-    critic.extend(hidden);
-    critic.push(1);
+pub fn flops_per_update(ddpg: &pireward::config::DdpgConfig, obs_dim: usize, batch: usize) -> f64 {
+    let actor = ddpg.actor_sizes(obs_dim);
+    let critic = ddpg.critic_sizes(obs_dim);
     let fwd = |s: &[usize]| pass_flops(s, batch, false);
     // Target: actor' and critic' forward. Critic step: forward, parameter gradient, input
     // gradients of layers above the first. Actor step: actor forward, critic forward, critic input
@@ -73,12 +64,12 @@ fn time_reps(reps: usize, mut f: impl FnMut() -> u64) -> (f64, f64) {
         wall.push(n as f64 / t.elapsed().as_secs_f64());
         cpu.push(n as f64 / (thread_cpu_seconds() - c));
     }
-    (median(wall), median(cpu))
+    (crate::results::median(&wall), crate::results::median(&cpu))
 }
 
 pub fn run(json: bool, reps: usize) -> Result<()> {
     let reps = reps.max(1);
-    let cfg = crate::config::load(EnvKind::Acc, None, &[])?;
+    let cfg = crate::config::load(EnvKind::Acc, &crate::config::Source::Default(EnvKind::Acc), &[])?;
     let mut ddpg = cfg.ddpg.clone();
     ddpg.batch_size = 128;
     ddpg.hidden = vec![64, 64];
@@ -96,11 +87,11 @@ pub fn run(json: bool, reps: usize) -> Result<()> {
         }
         n_updates
     });
-    let flops = flops_per_update(3, &ddpg.hidden, 128);
+    let flops = flops_per_update(&ddpg, 3, 128);
     let gflops = updates_per_second * flops / 1e9;
 
     let env_rate = |kind: EnvKind| -> Result<f64> {
-        let cfg = crate::config::load(kind, None, &[])?;
+        let cfg = crate::config::load(kind, &crate::config::Source::Default(kind), &[])?;
         let env = Env::from_config(&cfg)?;
         let u = 0.3 * env.u_max;
         let steps = 200_000u64;

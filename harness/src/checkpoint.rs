@@ -7,7 +7,7 @@ use std::io::Write;
 use std::path::Path;
 
 use anyhow::{anyhow, bail, Context, Result};
-use pireward::train::Trainer;
+use pireward::train::{hex, Trainer};
 use sha2::{Digest, Sha256};
 
 /// The first eight bytes of every pireward checkpoint.
@@ -87,8 +87,4 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
         }
     }
     Ok(())
-}
-
-pub fn hex(bytes: &[u8]) -> String {
-    bytes.iter().map(|b| format!("{b:02x}")).collect()
 }

@@ -1,123 +1,25 @@
 //! The commands that score one fixed trajectory: `optimal` (the optimal-control baseline of SPEC
 //! section 6) and `simulate` (replay an action sequence from a file).
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::Instant;
 
 use anyhow::{anyhow, Context, Result};
-use clap::{Args, ValueEnum};
 use pireward::{optimal, rollout_actions, Config, Env, Metrics, Reward, RewardKind, Trajectory};
 use serde_json::{json, Map, Value};
 
-use crate::{config, output, EnvArg};
-
-/// A reward variant on the command line.
-#[derive(Clone, Copy, Debug, ValueEnum)]
-pub enum RewardArg {
-    /// Quadratic cost C_qua.
-    Qua,
-    /// Absolute-value cost C_abs.
-    Abs,
-    /// C_qua plus the thresholded integral term.
-    Pi1,
-    /// C_qua plus the sigmoid-weighted integral term.
-    Pi2,
-}
-
-impl From<RewardArg> for RewardKind {
-    fn from(r: RewardArg) -> Self {
-        match r {
-            RewardArg::Qua => RewardKind::Qua,
-            RewardArg::Abs => RewardKind::Abs,
-            RewardArg::Pi1 => RewardKind::Pi1,
-            RewardArg::Pi2 => RewardKind::Pi2,
-        }
-    }
-}
-
-/// A base cost on the command line (the optimal baseline exists for these only).
-#[derive(Clone, Copy, Debug, ValueEnum)]
-pub enum BaseRewardArg {
-    /// Quadratic cost C_qua (a QP on ACC).
-    Qua,
-    /// Absolute-value cost C_abs (an LP on ACC).
-    Abs,
-}
-
-impl From<BaseRewardArg> for RewardKind {
-    fn from(r: BaseRewardArg) -> Self {
-        match r {
-            BaseRewardArg::Qua => RewardKind::Qua,
-            BaseRewardArg::Abs => RewardKind::Abs,
-        }
-    }
-}
-
-/// Flags of `pireward optimal`.
-#[derive(Args, Debug)]
-pub struct OptimalArgs {
-    /// Which model.
-    #[arg(long, value_enum)]
-    pub env: EnvArg,
-    /// Which base cost to minimise (the PI variants have no baseline of their own).
-    #[arg(long, value_enum)]
-    pub reward: BaseRewardArg,
-    /// Configuration file (TOML, the format `pireward config` prints); default: the built-in one.
-    #[arg(long, value_name = "FILE")]
-    pub config: Option<PathBuf>,
-    /// Print one JSON object instead of a table row.
-    #[arg(long)]
-    pub json: bool,
-    /// Also write DIR/trajectory.csv (per-step states, action, rate, base cost), DIR/actions.csv
-    /// (the optimal actions, replayable by `simulate --actions`), DIR/metrics.json and
-    /// DIR/config.toml (the resolved configuration).
-    #[arg(long, value_name = "DIR")]
-    pub out: Option<PathBuf>,
-}
-
-/// Flags of `pireward simulate`.
-#[derive(Args, Debug)]
-pub struct SimulateArgs {
-    /// Which model.
-    #[arg(long, value_enum)]
-    pub env: EnvArg,
-    /// Which reward variant scores the episode (training_return); episodic_reward is always the
-    /// variant's base cost (C_abs for abs, else C_qua).
-    #[arg(long, value_enum)]
-    pub reward: RewardArg,
-    /// Configuration file (TOML, the format `pireward config` prints); default: the built-in one.
-    #[arg(long, value_name = "FILE")]
-    pub config: Option<PathBuf>,
-    /// The action sequence: a text file with exactly T lines (the config's model.horizon), each
-    /// one finite number in physical units (ACC: desired acceleration in m/s²; lane change:
-    /// steering angle in radians) within [model.u_min, model.u_max]. No header, no comments, no
-    /// blank lines except at the end of the file. `optimal --out DIR` writes such a file.
-    #[arg(long, value_name = "FILE.csv")]
-    pub actions: PathBuf,
-    /// Print one JSON object instead of a table row.
-    #[arg(long)]
-    pub json: bool,
-    /// Also write DIR/trajectory.csv (per-step states, action, rate, base cost), DIR/metrics.json
-    /// and DIR/config.toml (the resolved configuration).
-    #[arg(long, value_name = "DIR")]
-    pub out: Option<PathBuf>,
-}
+use crate::cli::{OptimalArgs, SimulateArgs};
+use crate::config::{self, Source};
+use crate::output;
 
 /// One result line: names and values in print order.
 struct Row(Vec<(&'static str, Value)>);
 
 impl Row {
     fn new(env: &Env, kind: RewardKind, m: &Metrics) -> Row {
-        Row(vec![
-            ("env", json!(env.kind.name())),
-            ("reward", json!(kind.name())),
-            ("episodic_reward", json!(m.episodic_reward)),
-            ("training_return", json!(m.training_return)),
-            ("steady_state_error", json!(m.steady_state_error)),
-            ("steady_state_error_tail", json!(m.steady_state_error_tail)),
-            ("rate_peak", json!(m.rate_peak)),
-            ("rate_rms", json!(m.rate_rms)),
-        ])
+        let mut row = vec![("env", json!(env.kind.name())), ("reward", json!(kind.name()))];
+        row.extend(Metrics::NAMES.iter().zip(m.values()).map(|(n, x)| (*n, json!(x))));
+        Row(row)
     }
 
     fn to_json(&self) -> Value {
@@ -176,7 +78,7 @@ fn write_outputs(dir: &Path, cfg: &Config, env: &Env, traj: &Trajectory, row: &R
 
 /// `pireward optimal`: solve the baseline and print its metrics.
 pub fn optimal(args: OptimalArgs) -> Result<()> {
-    let cfg = config::load(args.env.into(), args.config.as_deref(), &[])?;
+    let cfg = load(args.env.into(), args.config.as_deref())?;
     let kind: RewardKind = args.reward.into();
     let env = Env::from_config(&cfg)?;
     let start = Instant::now();
@@ -198,25 +100,33 @@ pub fn optimal(args: OptimalArgs) -> Result<()> {
     Ok(())
 }
 
+/// The configuration of `optimal` and `simulate`: `--config FILE` or the built-in default.
+fn load(env: pireward::EnvKind, file: Option<&Path>) -> Result<Config> {
+    crate::cli::resolve(env, &Source::file_or_default(env, file), &[], crate::cli::Budget::default())
+}
+
 /// Read an action file: one finite number per line; blank lines are allowed only at the end.
-/// Errors name the file and the line (1-based).
+/// Errors name the file and the line (1-based). Read line by line rather than with the `csv`
+/// crate: the format is not CSV (one field, no quoting), and the csv reader skips blank lines
+/// without a trustworthy line number for the record after them, which the message must name.
 pub fn read_actions(path: &Path) -> Result<Vec<f64>> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read actions file {}", path.display()))?;
-    let lines: Vec<&str> = text.split('\n').map(|l| l.strip_suffix('\r').unwrap_or(l)).collect();
-    let used = lines.iter().rposition(|l| !l.trim().is_empty()).map_or(0, |i| i + 1);
+    let p = path.display();
+    let bytes = std::fs::read(path).with_context(|| format!("cannot read actions file {p}"))?;
+    let lines: Vec<&[u8]> = bytes.split(|b| *b == b'\n').map(|l| l.strip_suffix(b"\r").unwrap_or(l)).collect();
+    let used = lines.iter().rposition(|l| !l.trim_ascii().is_empty()).map_or(0, |i| i + 1);
     let mut actions = Vec::with_capacity(used);
     for (i, raw) in lines[..used].iter().enumerate() {
         let line = i + 1;
-        let item = raw.trim();
+        let Ok(item) = std::str::from_utf8(raw.trim_ascii()) else {
+            return Err(anyhow!("{p}: line {line}: not valid UTF-8 text"));
+        };
         if item.is_empty() {
-            return Err(anyhow!(
-                "{}: line {line}: blank line (one action per line; blank lines only at the end)",
-                path.display()
-            ));
+            return Err(anyhow!("{p}: line {line}: blank line (one action per line; blank lines only at the end)"));
         }
-        let u: f64 = item.parse().map_err(|_| anyhow!("{}: line {line}: `{item}` is not a number", path.display()))?;
+        let shown: String = item.chars().take(40).collect();
+        let u: f64 = item.parse().map_err(|_| anyhow!("{p}: line {line}: `{shown}` is not a number"))?;
         if !u.is_finite() {
-            return Err(anyhow!("{}: line {line}: `{item}` is not a finite number", path.display()));
+            return Err(anyhow!("{p}: line {line}: `{shown}` is not a finite number"));
         }
         actions.push(u);
     }
@@ -225,7 +135,7 @@ pub fn read_actions(path: &Path) -> Result<Vec<f64>> {
 
 /// `pireward simulate`: replay an action file and print its metrics.
 pub fn simulate(args: SimulateArgs) -> Result<()> {
-    let cfg = config::load(args.env.into(), args.config.as_deref(), &[])?;
+    let cfg = load(args.env.into(), args.config.as_deref())?;
     let kind: RewardKind = args.reward.into();
     let env = Env::from_config(&cfg)?;
     let actions = read_actions(&args.actions)?;

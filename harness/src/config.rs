@@ -1,13 +1,17 @@
-//! Reading configuration files: the embedded defaults (`configs/*.toml`), `--config FILE`, and
-//! dotted `KEY=VALUE` overrides. Every refusal names the file, the key and what is allowed.
+//! Reading configuration text: the embedded defaults (`configs/*.toml`, `configs/smoke/*.toml`),
+//! `--config FILE`, and dotted `KEY=VALUE` overrides. Every refusal names the file, the key and
+//! what is allowed. The command line's resolver (`cli::resolve`) is the one caller that combines
+//! these with the flags.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use anyhow::{anyhow, Context, Result};
 use pireward::{Config, EnvKind};
 
 pub const ACC_DEFAULT: &str = include_str!("../../configs/acc.toml");
 pub const LANE_DEFAULT: &str = include_str!("../../configs/lane.toml");
+pub const SMOKE_ACC: &str = include_str!("../../configs/smoke/acc.toml");
+pub const SMOKE_LANE: &str = include_str!("../../configs/smoke/lane.toml");
 
 /// The embedded default configuration text of a model.
 pub fn default_text(env: EnvKind) -> &'static str {
@@ -17,11 +21,50 @@ pub fn default_text(env: EnvKind) -> &'static str {
     }
 }
 
+/// Where a configuration's text comes from.
+#[derive(Clone, Debug)]
+pub enum Source {
+    /// The built-in `configs/<env>.toml`.
+    Default(EnvKind),
+    /// The built-in `configs/smoke/<env>.toml` (the snapshot suite and `verify`).
+    Smoke(EnvKind),
+    /// A file named on the command line.
+    File(PathBuf),
+}
+
+impl Source {
+    /// `--config FILE` if given, else the built-in default of `env`.
+    pub fn file_or_default(env: EnvKind, file: Option<&Path>) -> Source {
+        file.map_or(Source::Default(env), |p| Source::File(p.to_path_buf()))
+    }
+
+    /// The text and the name that messages give it.
+    fn text(&self) -> Result<(String, String)> {
+        Ok(match self {
+            Source::Default(env) => (default_text(*env).to_string(), format!("(built-in configs/{}.toml)", env.name())),
+            Source::Smoke(env) => (
+                match env {
+                    EnvKind::Acc => SMOKE_ACC,
+                    EnvKind::Lane => SMOKE_LANE,
+                }
+                .to_string(),
+                format!("(built-in configs/smoke/{}.toml)", env.name()),
+            ),
+            Source::File(p) => (
+                std::fs::read_to_string(p).with_context(|| format!("cannot read config file {}", p.display()))?,
+                p.display().to_string(),
+            ),
+        })
+    }
+}
+
 /// Parse and validate configuration text; `origin` names the file in messages.
 pub fn parse(text: &str, origin: &str) -> Result<Config> {
-    let value: toml::Value =
-        text.parse::<toml::Value>().map_err(|e| anyhow!("{origin}: not valid TOML: {}", e.message()))?;
-    from_value(value, origin)
+    from_value(parse_toml(text, origin)?, origin)
+}
+
+fn parse_toml(text: &str, origin: &str) -> Result<toml::Value> {
+    text.parse::<toml::Value>().map_err(|e| anyhow!("{origin}: not valid TOML: {}", e.message()))
 }
 
 fn from_value(value: toml::Value, origin: &str) -> Result<Config> {
@@ -35,18 +78,11 @@ fn from_value(value: toml::Value, origin: &str) -> Result<Config> {
     Ok(cfg)
 }
 
-/// Load the configuration for `env`: `file` if given (it must describe the same model), else the
-/// embedded default; then apply `overrides` (`dotted.key=value`, value in TOML syntax).
-pub fn load(env: EnvKind, file: Option<&Path>, overrides: &[String]) -> Result<Config> {
-    let (text, origin) = match file {
-        Some(p) => (
-            std::fs::read_to_string(p).with_context(|| format!("cannot read config file {}", p.display()))?,
-            p.display().to_string(),
-        ),
-        None => (default_text(env).to_string(), format!("(built-in configs/{}.toml)", env.name())),
-    };
-    let mut value: toml::Value =
-        text.parse::<toml::Value>().map_err(|e| anyhow!("{origin}: not valid TOML: {}", e.message()))?;
+/// Load the configuration for `env` from `source`, then apply `overrides` (`dotted.key=value`,
+/// value in TOML syntax). The result must describe `env`.
+pub fn load(env: EnvKind, source: &Source, overrides: &[String]) -> Result<Config> {
+    let (text, origin) = source.text()?;
+    let mut value = parse_toml(&text, &origin)?;
     for ov in overrides {
         apply_override(&mut value, ov).with_context(|| format!("{origin}: override `{ov}`"))?;
     }
@@ -61,16 +97,27 @@ pub fn load(env: EnvKind, file: Option<&Path>, overrides: &[String]) -> Result<C
     Ok(cfg)
 }
 
+/// Read a run directory's `config.toml` (what `train` wrote there).
+pub fn read_run_config(dir: &Path) -> Result<Config> {
+    let path = dir.join("config.toml");
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("cannot read {} (is {} a run directory?)", path.display(), dir.display()))?;
+    parse(&text, &path.display().to_string())
+}
+
 /// Set `a.b.c = v` in a TOML tree; the key must already exist (no silent typos).
 pub fn apply_override(root: &mut toml::Value, assignment: &str) -> Result<()> {
     let (key, raw) = assignment.split_once('=').ok_or_else(|| anyhow!("expected KEY=VALUE"))?;
     let key = key.trim();
-    let parsed: toml::Value = format!("v = {}", raw.trim())
+    // A value that is not TOML (`--set ddpg.learner=td3`) is taken as a bare string.
+    let parsed = format!("v = {}", raw.trim())
         .parse::<toml::Table>()
-        .map(|mut t| t.remove("v").expect("just inserted"))
-        .or_else(|_| Ok::<_, anyhow::Error>(toml::Value::String(raw.trim().to_string())))?;
+        .ok()
+        .and_then(|mut t| t.remove("v"))
+        .unwrap_or_else(|| toml::Value::String(raw.trim().to_string()));
     let mut node = root;
     let parts: Vec<&str> = key.split('.').collect();
+    let last = parts.len() - 1;
     for (i, part) in parts.iter().enumerate() {
         let table =
             node.as_table_mut().ok_or_else(|| anyhow!("key `{key}`: `{}` is not a table", parts[..i].join(".")))?;
@@ -78,13 +125,13 @@ pub fn apply_override(root: &mut toml::Value, assignment: &str) -> Result<()> {
         let Some(child) = table.get_mut(*part) else {
             return Err(anyhow!("key `{key}` does not exist (known at this level: {})", known.join(", ")));
         };
-        if i + 1 == parts.len() {
+        if i == last {
             *child = parsed;
             return Ok(());
         }
         node = child;
     }
-    unreachable!("split yields at least one part")
+    Err(anyhow!("key `{key}`: empty key"))
 }
 
 /// Canonical TOML text of a resolved configuration (what a run directory's `config.toml` holds).

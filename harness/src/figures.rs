@@ -10,17 +10,9 @@ use pireward::{EnvKind, RewardKind};
 use plotters::coord::ranged1d::{AsRangedCoord, Ranged, ValueFormatter};
 use plotters::prelude::*;
 
-use crate::report::{method_label, model_title, rate_unit, Policy, Series, SweepData};
-use crate::reproduce::VARIANTS;
+use pireward::train::CurvePoint;
 
-/// One figure written for the report.
-pub struct Figure {
-    /// File name inside the figures directory.
-    pub file: String,
-    /// Which policies' trajectories it shows (learning curves: `Final`).
-    pub policy: Policy,
-    pub caption: String,
-}
+use crate::results::{method_label, model_title, rate_unit, variants, Figure, Policy, Series, SweepData};
 
 /// One drawn curve with its optional band (min and max per point over seeds).
 struct Line {
@@ -85,7 +77,7 @@ fn trajectory_lines(sweep: &SweepData, env: EnvKind, policy: Policy, q: Quantity
             });
         }
     }
-    for kind in VARIANTS {
+    for kind in variants() {
         let Some(median) = sweep.median_run(env, kind, policy) else { continue };
         let Some(median_traj) = median.traj(policy) else { continue };
         let runs = sweep.runs_of(env, kind);
@@ -104,9 +96,9 @@ fn trajectory_lines(sweep: &SweepData, env: EnvKind, policy: Policy, q: Quantity
 }
 
 /// The learning-curve lines of one model: `f` picks the plotted value of an evaluation.
-fn curve_lines(sweep: &SweepData, env: EnvKind, f: fn(&crate::report::CurveRow) -> f64) -> Vec<Line> {
+fn curve_lines(sweep: &SweepData, env: EnvKind, f: fn(&CurvePoint) -> f64) -> Vec<Line> {
     let mut lines = Vec::new();
-    for kind in VARIANTS {
+    for kind in variants() {
         let Some(median) = sweep.median_run(env, kind, Policy::Final) else { continue };
         let runs = sweep.runs_of(env, kind);
         let values: Vec<Vec<f64>> = runs.iter().map(|r| r.curve.iter().map(f).collect()).collect();
@@ -295,7 +287,7 @@ fn learning_curves(path: &Path, sweep: &SweepData, env: EnvKind) -> Result<()> {
     root.fill(&WHITE).map_err(|e| anyhow!("{}: {e}", path.display()))?;
     let (top, bottom) = root.split_vertically(430);
     let episodes = sweep.config(env).train.episodes as f64;
-    let sse_lines = curve_lines(sweep, env, |c| c.steady_state_error);
+    let sse_lines = curve_lines(sweep, env, |c| c.metrics.steady_state_error);
     let (lo, hi) = log_y(&sse_lines, magnitude);
     panel(
         &top,
@@ -308,7 +300,7 @@ fn learning_curves(path: &Path, sweep: &SweepData, env: EnvKind) -> Result<()> {
         magnitude,
         true,
     )?;
-    let mut cost_lines = curve_lines(sweep, env, |c| c.episodic_reward);
+    let mut cost_lines = curve_lines(sweep, env, |c| c.metrics.episodic_reward);
     let x = x_range(&cost_lines, episodes);
     for (kind, color) in [(RewardKind::Qua, OPTIMAL_QUA), (RewardKind::Abs, OPTIMAL_ABS)] {
         if let Some(o) = sweep.optimal_of(env, kind) {

@@ -64,9 +64,9 @@ use pireward::rng::Stream;
 use pireward::train::{EnvSnapshot, LocalStepper, RoundCommand, RoundOutput, Stepper, Trainer, Transition};
 use pireward::{Config, Env};
 
-use crate::cmd_baseline::RewardArg;
+use crate::cli::RewardArg;
+use crate::rundir::RunSpec;
 use crate::shm::{self, LearnerLink, WorkerLink};
-use crate::train_cmd::RunSpec;
 
 /// Leading f64s of a params sample before the actor parameters.
 pub const PARAMS_HEAD: usize = 3;
@@ -249,7 +249,7 @@ pub fn check_worker_count(workers: usize, cfg: &Config) -> Result<()> {
 pub fn stepper_factory(workers: usize) -> impl FnMut(&RunSpec, &Env, &Trainer) -> Result<Box<dyn Stepper>> {
     move |spec, env, trainer| {
         if workers == 0 {
-            crate::train_cmd::local_stepper(spec, env, trainer)
+            Ok(Box::new(trainer.local_stepper(spec.cfg(), env)))
         } else {
             Ok(Box::new(ShmStepper::spawn(spec, env, trainer, workers)?))
         }
@@ -257,10 +257,7 @@ pub fn stepper_factory(workers: usize) -> impl FnMut(&RunSpec, &Env, &Trainer) -
 }
 
 fn actor_sizes(cfg: &Config, env: &Env) -> Vec<usize> {
-    let mut s = vec![env.dim()];
-    s.extend(&cfg.ddpg.hidden);
-    s.push(1);
-    s
+    cfg.ddpg.actor_sizes(env.dim())
 }
 
 /// Is process `pid` still running (or a zombie nobody reaped)?
@@ -315,9 +312,9 @@ pub struct ShmStepper {
 
 impl ShmStepper {
     /// Starts `n_workers` worker processes for `spec` at the trainer's current state and waits for
-    /// their handshake. The run directory's `config.toml` must already hold `spec.cfg`.
+    /// their handshake. The run directory's `config.toml` must already hold `spec.cfg()`.
     pub fn spawn(spec: &RunSpec, env: &Env, trainer: &Trainer, n_workers: usize) -> Result<ShmStepper> {
-        let cfg = &spec.cfg;
+        let cfg = spec.cfg();
         check_worker_count(n_workers, cfg)?;
         if n_workers == 0 {
             bail!("ShmStepper needs at least one worker");
@@ -336,7 +333,7 @@ impl ShmStepper {
             );
         }
         let max_share = ranges.iter().map(|(a, b)| b - a).max().unwrap_or(0);
-        let run_id = new_run_id(spec.seed);
+        let run_id = new_run_id(spec.seed());
         let mut initial = vec![0u64; m * SNAPSHOT_WORDS];
         for (i, s) in trainer.env_snapshots.iter().enumerate() {
             if s.env_index != i as u64 {
@@ -357,14 +354,14 @@ impl ShmStepper {
             failed: false,
         };
         let exe = std::env::current_exe().context("cannot find the pireward executable for the workers")?;
-        let config_file = spec.out.join("config.toml");
+        let config_file = spec.dir().join("config.toml");
         for (w, &(a, b)) in me.ranges.iter().enumerate() {
             let mut cmd = Command::new(&exe);
             cmd.arg("train-worker")
                 .args(["--run-id", &me.run_id, "--worker", &w.to_string()])
                 .arg("--config-file")
                 .arg(&config_file)
-                .args(["--reward", spec.kind.name(), "--seed", &spec.seed.to_string()])
+                .args(["--reward", spec.kind().name(), "--seed", &spec.seed().to_string()])
                 .args(["--env-range", &format!("{a}..{b}")])
                 .args(test_args(w))
                 .stdin(Stdio::null())
@@ -610,8 +607,8 @@ pub fn run_worker(a: TrainWorkerArgs) -> Result<()> {
     let path = a.config_file.display().to_string();
     let text = std::fs::read_to_string(&a.config_file).with_context(|| format!("worker {w}: cannot read {path}"))?;
     let cfg = crate::config::parse(&text, &path)?;
-    let spec = RunSpec { cfg, kind: a.reward.into(), seed: a.seed, out: PathBuf::new() };
-    let cfg = &spec.cfg;
+    let spec = RunSpec::new(cfg, a.reward.into(), a.seed, PathBuf::new());
+    let cfg = spec.cfg();
     let env = Env::from_config(cfg)?;
     let (ea, eb) = parse_range(&a.env_range)?;
     if eb > cfg.train.n_envs {
@@ -675,7 +672,7 @@ pub fn run_worker(a: TrainWorkerArgs) -> Result<()> {
             if mine.len() != n_local || mine.iter().enumerate().any(|(k, s)| s.env_index != (ea + k) as u64) {
                 bail!("worker {w}, round {round}: the snapshots do not cover environments {ea}..{eb} in order");
             }
-            stepper = Some(LocalStepper::from_snapshots(cfg, &env, spec.kind, spec.seed, &mine));
+            stepper = Some(LocalStepper::from_snapshots(cfg, &env, spec.kind(), spec.seed(), &mine));
         }
         let st = stepper
             .as_mut()

@@ -1,12 +1,12 @@
 //! Files a run writes: the per-step trajectory CSV (shared by `optimal`, `simulate` and training
-//! evaluations), the replayable action list, and metric summaries.
+//! evaluations), the replayable action list, and metric summaries. CSV goes through the `csv`
+//! crate; numbers are written in shortest round-trip form, so reading them back gives the same
+//! `f64`.
 
-use std::fs::File;
-use std::io::{BufWriter, Write};
 use std::path::Path;
 
 use anyhow::{Context, Result};
-use pireward::{Env, EnvKind, Trajectory};
+use pireward::{Env, EnvKind, Metrics, Trajectory};
 
 /// Column names of the state components, in state order.
 pub fn state_names(env: EnvKind) -> &'static [&'static str] {
@@ -16,45 +16,42 @@ pub fn state_names(env: EnvKind) -> &'static [&'static str] {
     }
 }
 
-fn create(path: &Path) -> Result<BufWriter<File>> {
-    Ok(BufWriter::new(File::create(path).with_context(|| format!("cannot create {}", path.display()))?))
-}
-
 /// Write `traj` as CSV: a header `t,<state components>,action,rate,base_cost`, then one row per
-/// step `t = 0 … T`; the final-state row `t = T` leaves action, rate and base_cost empty. Numbers
-/// are printed in Rust's shortest round-trip form, so reading them back gives the same `f64`.
+/// step `t = 0 … T`; the final-state row `t = T` leaves action, rate and base_cost empty.
 pub fn write_trajectory_csv(path: &Path, env: &Env, traj: &Trajectory) -> Result<()> {
-    let mut w = create(path)?;
     let names = state_names(env.kind);
-    let write = |w: &mut BufWriter<File>| -> std::io::Result<()> {
-        writeln!(w, "t,{},action,rate,base_cost", names.join(","))?;
+    let write = || -> Result<()> {
+        let mut w = csv::WriterBuilder::new().has_headers(false).from_path(path)?;
+        w.write_record(std::iter::once("t").chain(names.iter().copied()).chain(["action", "rate", "base_cost"]))?;
         for (t, s) in traj.states.iter().enumerate() {
-            write!(w, "{t}")?;
-            for x in &s[..names.len()] {
-                write!(w, ",{x:?}")?;
-            }
-            if t < traj.actions.len() {
-                writeln!(w, ",{:?},{:?},{:?}", traj.actions[t], traj.rates[t], traj.base_costs[t])?;
-            } else {
-                writeln!(w, ",,,")?;
-            }
+            let step = (t < traj.actions.len()).then(|| (traj.actions[t], traj.rates[t], traj.base_costs[t]));
+            w.serialize((t, &s[..names.len()], step.map(|x| x.0), step.map(|x| x.1), step.map(|x| x.2)))?;
         }
-        w.flush()
+        w.flush()?;
+        Ok(())
     };
-    write(&mut w).with_context(|| format!("cannot write {}", path.display()))
+    write().with_context(|| format!("cannot write {}", path.display()))
 }
 
 /// Write an action sequence in the format `pireward simulate --actions` reads: one number per
-/// line, no header, shortest round-trip form.
+/// line, no header.
 pub fn write_actions(path: &Path, actions: &[f64]) -> Result<()> {
-    let mut w = create(path)?;
-    let write = |w: &mut BufWriter<File>| -> std::io::Result<()> {
+    let write = || -> Result<()> {
+        let mut w = csv::WriterBuilder::new().has_headers(false).from_path(path)?;
         for u in actions {
-            writeln!(w, "{u:?}")?;
+            w.serialize([u])?;
         }
-        w.flush()
+        w.flush()?;
+        Ok(())
     };
-    write(&mut w).with_context(|| format!("cannot write {}", path.display()))
+    write().with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// Add the six metrics under their names to a JSON object.
+pub fn add_metrics(obj: &mut serde_json::Value, m: &Metrics) {
+    for (name, x) in Metrics::NAMES.iter().zip(m.values()) {
+        obj[*name] = serde_json::json!(x);
+    }
 }
 
 /// Write a JSON value, pretty-printed, with a trailing newline.

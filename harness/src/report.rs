@@ -1,307 +1,17 @@
-//! The sweep's results as the paper shows them: loading run directories, the statistics over
-//! seeds, `table.csv` (every number, one row per model, method and seed) and `report.md` (the
-//! paper's Tables III and IV beside ours, per-seed values, rate peaks, wall time and a verdict
-//! computed from the numbers).
+//! The sweep's results as the paper shows them: `table.csv` (every number, one row per model,
+//! method and seed) and `report.md` (the paper's Tables III and IV beside ours, per-seed values,
+//! rate peaks, wall time and a verdict computed from the numbers).
 
 use std::fmt::Write as _;
 use std::fs;
 use std::path::Path;
 
-use anyhow::{bail, Context, Result};
-use pireward::{Config, Env, EnvKind, Metrics, RewardKind, Trajectory};
+use anyhow::{Context, Result};
+use pireward::{EnvKind, Metrics, RewardKind};
 
-use crate::figures::Figure;
-use crate::reproduce::VARIANTS;
-use crate::train_cmd::Summary;
-
-/// The paper's DDPG rows (Tables III and IV; SPEC section 7): steady-state error [m], episodic reward.
-pub fn paper_ddpg(env: EnvKind, kind: RewardKind) -> (f64, f64) {
-    match (env, kind) {
-        (EnvKind::Acc, RewardKind::Qua) => (2.7e-1, -9.24),
-        (EnvKind::Acc, RewardKind::Pi1) => (7.3e-3, -9.30),
-        (EnvKind::Acc, RewardKind::Pi2) => (9.2e-3, -9.44),
-        (EnvKind::Acc, RewardKind::Abs) => (2.9e-3, -20.30),
-        (EnvKind::Lane, RewardKind::Qua) => (2.3e-2, -3.81),
-        (EnvKind::Lane, RewardKind::Pi1) => (1.8e-4, -3.86),
-        (EnvKind::Lane, RewardKind::Pi2) => (4.9e-4, -3.92),
-        (EnvKind::Lane, RewardKind::Abs) => (5.5e-5, -6.26),
-    }
-}
-
-/// The paper's IPO (optimal baseline) rows, for `qua` and `abs` (SPEC section 6).
-pub fn paper_ipo(env: EnvKind, kind: RewardKind) -> Option<(f64, f64)> {
-    match (env, kind) {
-        (EnvKind::Acc, RewardKind::Qua) => Some((4.5e-7, -9.12)),
-        (EnvKind::Acc, RewardKind::Abs) => Some((1.1e-9, -19.79)),
-        (EnvKind::Lane, RewardKind::Qua) => Some((2.4e-6, -3.80)),
-        (EnvKind::Lane, RewardKind::Abs) => Some((4.5e-7, -6.24)),
-        _ => None,
-    }
-}
-
-/// The paper's label of a DDPG row.
-pub fn method_label(kind: RewardKind) -> &'static str {
-    match kind {
-        RewardKind::Qua => "DDPG-qua",
-        RewardKind::Pi1 => "DDPG-qua-pi1",
-        RewardKind::Pi2 => "DDPG-qua-pi2",
-        RewardKind::Abs => "DDPG-abs",
-    }
-}
-
-pub fn model_title(env: EnvKind) -> &'static str {
-    match env {
-        EnvKind::Acc => "ACC",
-        EnvKind::Lane => "lane change",
-    }
-}
-
-/// Unit of the rate term (SPEC section 5).
-pub fn rate_unit(env: EnvKind) -> &'static str {
-    match env {
-        EnvKind::Acc => "m/s³",
-        EnvKind::Lane => "rad/s",
-    }
-}
-
-/// The two quantities the paper's figures plot, per step.
-#[derive(Clone, Debug, Default)]
-pub struct Series {
-    /// The tracked error (`e` or `y`) of states `s_0 … s_T` [m].
-    pub error: Vec<f64>,
-    /// The rate term of steps `0 … T-1` (jerk m/s³ or wheel-angle rate rad/s).
-    pub rate: Vec<f64>,
-}
-
-impl Series {
-    pub fn from_trajectory(env: &Env, traj: &Trajectory) -> Series {
-        Series { error: traj.states.iter().map(|s| env.error(s)).collect(), rate: traj.rates.clone() }
-    }
-
-    /// Read a trajectory CSV as `output::write_trajectory_csv` writes it.
-    pub fn read_csv(path: &Path, env: EnvKind) -> Result<Series> {
-        let text = fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
-        let mut lines = text.lines();
-        let header: Vec<&str> = lines.next().unwrap_or("").split(',').collect();
-        let col = |name: &str| header.iter().position(|h| *h == name);
-        let err_name = crate::output::state_names(env)[0];
-        let (Some(ei), Some(ri)) = (col(err_name), col("rate")) else {
-            bail!("{}: header lacks `{err_name}` or `rate`", path.display());
-        };
-        let mut s = Series::default();
-        for (n, line) in lines.enumerate() {
-            let cells: Vec<&str> = line.split(',').collect();
-            let num = |i: usize| -> Result<Option<f64>> {
-                match cells.get(i).map(|c| c.trim()) {
-                    None | Some("") => Ok(None),
-                    Some(c) => c.parse().map(Some).with_context(|| format!("{}: line {}", path.display(), n + 2)),
-                }
-            };
-            if let Some(e) = num(ei)? {
-                s.error.push(e);
-            }
-            if let Some(r) = num(ri)? {
-                s.rate.push(r);
-            }
-        }
-        Ok(s)
-    }
-}
-
-/// One evaluation of a learning curve.
-#[derive(Clone, Copy, Debug)]
-pub struct CurveRow {
-    pub episode: u64,
-    pub steady_state_error: f64,
-    pub episodic_reward: f64,
-}
-
-fn read_curve(path: &Path) -> Result<Vec<CurveRow>> {
-    let text = fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
-    let mut lines = text.lines();
-    let header: Vec<&str> = lines.next().unwrap_or("").split(',').collect();
-    let col = |name: &str| header.iter().position(|h| *h == name);
-    let (Some(ep), Some(sse), Some(rew)) = (col("episode"), col("steady_state_error"), col("episodic_reward")) else {
-        bail!("{}: unexpected header", path.display());
-    };
-    let mut rows = Vec::new();
-    for (n, line) in lines.enumerate() {
-        let c: Vec<&str> = line.split(',').collect();
-        let bad = || format!("{}: line {}", path.display(), n + 2);
-        let get = |i: usize| c.get(i).copied().unwrap_or("");
-        rows.push(CurveRow {
-            episode: get(ep).parse().with_context(bad)?,
-            steady_state_error: get(sse).parse().with_context(bad)?,
-            episodic_reward: get(rew).parse().with_context(bad)?,
-        });
-    }
-    Ok(rows)
-}
-
-/// Which policy of a run a number belongs to (SPEC section 8, "Which policy is reported").
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Policy {
-    /// The actor at the end of training (the headline tables).
-    Final,
-    /// The actor with the best base episodic reward seen by evaluation.
-    Best,
-}
-
-impl Policy {
-    pub fn name(self) -> &'static str {
-        match self {
-            Policy::Final => "final",
-            Policy::Best => "best",
-        }
-    }
-}
-
-/// One complete training run of the sweep.
-#[derive(Clone, Debug)]
-pub struct RunData {
-    pub env: EnvKind,
-    pub kind: RewardKind,
-    pub seed: u64,
-    pub summary: Summary,
-    pub curve: Vec<CurveRow>,
-    pub final_traj: Series,
-    pub best_traj: Option<Series>,
-}
-
-impl RunData {
-    /// Load a finished run directory; it must hold `episodes` episodes.
-    pub fn load(env: EnvKind, kind: RewardKind, seed: u64, dir: &Path, episodes: u64) -> Result<RunData> {
-        let summary = crate::jobs::read_summary(dir)?;
-        if summary.episodes != episodes {
-            bail!("{} has {} episodes, not {episodes}", dir.display(), summary.episodes);
-        }
-        let best_path = dir.join("trajectory_best.csv");
-        Ok(RunData {
-            env,
-            kind,
-            seed,
-            curve: read_curve(&dir.join("curve.csv"))?,
-            final_traj: Series::read_csv(&dir.join("trajectory.csv"), env)?,
-            best_traj: if best_path.exists() { Some(Series::read_csv(&best_path, env)?) } else { None },
-            summary,
-        })
-    }
-
-    pub fn metrics(&self, policy: Policy) -> Option<Metrics> {
-        let s = &self.summary;
-        match policy {
-            Policy::Final => Some(Metrics {
-                steady_state_error: s.steady_state_error,
-                steady_state_error_tail: s.steady_state_error_tail,
-                episodic_reward: s.episodic_reward,
-                training_return: s.training_return,
-                rate_peak: s.rate_peak,
-                rate_rms: s.rate_rms,
-            }),
-            Policy::Best => s.best,
-        }
-    }
-
-    pub fn traj(&self, policy: Policy) -> Option<&Series> {
-        match policy {
-            Policy::Final => Some(&self.final_traj),
-            Policy::Best => self.best_traj.as_ref(),
-        }
-    }
-}
-
-/// One solved optimal-baseline problem.
-#[derive(Clone, Debug)]
-pub struct OptimalData {
-    pub env: EnvKind,
-    pub kind: RewardKind,
-    pub metrics: Metrics,
-    pub converged: bool,
-    pub traj: Series,
-}
-
-/// What the sweep's invocation did and how long it took.
-#[derive(Clone, Debug, Default)]
-pub struct SweepTiming {
-    /// Wall time of this invocation, planning to report [s].
-    pub wall_seconds: f64,
-    pub trained: usize,
-    pub resumed: usize,
-    pub skipped: usize,
-    pub failed: Vec<String>,
-    pub interrupted: bool,
-}
-
-/// Everything the report and the figures are made of.
-pub struct SweepData {
-    pub seeds: u64,
-    pub jobs: usize,
-    pub configs: Vec<(EnvKind, Config)>,
-    pub overrides: Vec<String>,
-    pub runs: Vec<RunData>,
-    pub optimal: Vec<OptimalData>,
-    pub missing: Vec<String>,
-    pub timing: SweepTiming,
-}
-
-impl SweepData {
-    pub fn envs(&self) -> impl Iterator<Item = EnvKind> + '_ {
-        self.configs.iter().map(|(e, _)| *e)
-    }
-
-    pub fn config(&self, env: EnvKind) -> &Config {
-        &self.configs.iter().find(|(e, _)| *e == env).expect("a configured model").1
-    }
-
-    /// The runs of one variant, in seed order.
-    pub fn runs_of(&self, env: EnvKind, kind: RewardKind) -> Vec<&RunData> {
-        let mut v: Vec<&RunData> = self.runs.iter().filter(|r| r.env == env && r.kind == kind).collect();
-        v.sort_by_key(|r| r.seed);
-        v
-    }
-
-    pub fn optimal_of(&self, env: EnvKind, kind: RewardKind) -> Option<&OptimalData> {
-        self.optimal.iter().find(|o| o.env == env && o.kind == kind)
-    }
-
-    /// The run whose episodic reward (of `policy`) is the median over seeds (the lower middle
-    /// one for an even count): the curve a figure draws.
-    pub fn median_run(&self, env: EnvKind, kind: RewardKind, policy: Policy) -> Option<&RunData> {
-        let mut v: Vec<(&RunData, f64)> =
-            self.runs_of(env, kind).into_iter().filter_map(|r| Some((r, r.metrics(policy)?.episodic_reward))).collect();
-        if v.is_empty() {
-            return None;
-        }
-        v.sort_by(|a, b| a.1.total_cmp(&b.1).then(a.0.seed.cmp(&b.0.seed)));
-        Some(v[(v.len() - 1) / 2].0)
-    }
-
-    /// Statistics over seeds of one metric of one variant.
-    pub fn stats(&self, env: EnvKind, kind: RewardKind, policy: Policy, f: fn(&Metrics) -> f64) -> Option<Stats> {
-        Stats::of(self.runs_of(env, kind).iter().filter_map(|r| r.metrics(policy).map(|m| f(&m))).collect())
-    }
-}
-
-/// Median, minimum and maximum over seeds.
-#[derive(Clone, Copy, Debug)]
-pub struct Stats {
-    pub median: f64,
-    pub min: f64,
-    pub max: f64,
-    pub n: usize,
-}
-
-impl Stats {
-    pub fn of(mut v: Vec<f64>) -> Option<Stats> {
-        if v.is_empty() {
-            return None;
-        }
-        v.sort_by(f64::total_cmp);
-        let n = v.len();
-        let median = if n % 2 == 1 { v[n / 2] } else { 0.5 * (v[n / 2 - 1] + v[n / 2]) };
-        Some(Stats { median, min: v[0], max: v[n - 1], n })
-    }
-}
+use crate::results::{
+    method_label, model_title, paper_ddpg, paper_ipo, rate_unit, variants, Figure, Policy, Stats, SweepData,
+};
 
 fn sse(m: &Metrics) -> f64 {
     m.steady_state_error
@@ -331,71 +41,87 @@ fn fmt_stats(s: Option<Stats>, f: fn(f64) -> String) -> String {
 // ---------------------------------------------------------------------------------------------
 // table.csv
 
-/// Shortest round-trip form, so the file's numbers read back as the same `f64`; empty if absent.
-fn num(x: Option<f64>) -> String {
-    x.map(|v| format!("{v:?}")).unwrap_or_default()
+/// The columns of `table.csv`: the run, the final policy's metrics, the best policy's, the wall
+/// time and the paper's two numbers.
+fn table_header() -> Vec<String> {
+    let mut h: Vec<String> = ["env", "method", "seed", "episodes", "config_hash"].map(String::from).to_vec();
+    h.extend(Metrics::NAMES.iter().map(|n| format!("final_{n}")));
+    h.push("best_episode".into());
+    h.extend(Metrics::NAMES.iter().map(|n| format!("best_{n}")));
+    h.extend(["wall_seconds", "paper_steady_state_error", "paper_episodic_reward"].map(String::from));
+    h
 }
 
-const CSV_HEADER: &str = "env,method,seed,episodes,config_hash,final_steady_state_error,final_steady_state_error_tail,final_episodic_reward,final_training_return,final_rate_peak,final_rate_rms,best_episode,best_steady_state_error,best_steady_state_error_tail,best_episodic_reward,best_training_return,best_rate_peak,best_rate_rms,wall_seconds,paper_steady_state_error,paper_episodic_reward";
+/// One row of `table.csv` (absent values are empty cells; numbers in shortest round-trip form,
+/// so they read back as the same `f64`).
+type TableRow<'a> = (
+    &'a str,
+    String,
+    Option<u64>,
+    Option<u64>,
+    Option<&'a str>,
+    [Option<f64>; 6],
+    Option<u64>,
+    [Option<f64>; 6],
+    Option<f64>,
+    Option<f64>,
+    Option<f64>,
+);
 
-fn metric_cells(m: Option<Metrics>) -> String {
-    [
-        m.map(|m| m.steady_state_error),
-        m.map(|m| m.steady_state_error_tail),
-        m.map(|m| m.episodic_reward),
-        m.map(|m| m.training_return),
-        m.map(|m| m.rate_peak),
-        m.map(|m| m.rate_rms),
-    ]
-    .map(num)
-    .join(",")
+/// The six cells of an optional metrics block.
+fn cells(m: Option<Metrics>) -> [Option<f64>; 6] {
+    m.map_or([None; 6], |m| m.values().map(Some))
 }
 
 /// Write `table.csv`: one row per (model, method, seed); the optimal baseline's rows have method
 /// `optimal-qua` / `optimal-abs`, no seed, and only the `final_*` columns.
 pub fn write_table_csv(sweep: &SweepData, path: &Path) -> Result<()> {
-    let mut s = String::from(CSV_HEADER);
-    s.push('\n');
-    for env in sweep.envs() {
-        for o in &sweep.optimal {
-            if o.env != env {
-                continue;
-            }
-            let paper = paper_ipo(env, o.kind);
-            let _ = writeln!(
-                s,
-                "{},optimal-{},,,,{},,{},,{},{}",
-                env.name(),
-                o.kind.name(),
-                metric_cells(Some(o.metrics)),
-                metric_cells(None),
-                num(paper.map(|p| p.0)),
-                num(paper.map(|p| p.1)),
-            );
-        }
-        for kind in VARIANTS {
-            let paper = paper_ddpg(env, kind);
-            for r in sweep.runs_of(env, kind) {
-                let sm = &r.summary;
-                let _ = writeln!(
-                    s,
-                    "{},{},{},{},{},{},{},{},{},{},{}",
+    let write = || -> Result<()> {
+        let mut w = csv::WriterBuilder::new().has_headers(false).from_path(path)?;
+        w.write_record(table_header())?;
+        for env in sweep.envs() {
+            for o in sweep.optimal.iter().filter(|o| o.env == env) {
+                let paper = paper_ipo(env, o.kind);
+                let row: TableRow = (
                     env.name(),
-                    kind.name(),
-                    r.seed,
-                    sm.episodes,
-                    sm.config_hash,
-                    metric_cells(r.metrics(Policy::Final)),
-                    sm.best_episode.map(|e| e.to_string()).unwrap_or_default(),
-                    metric_cells(r.metrics(Policy::Best)),
-                    num(Some(sm.wall_seconds)),
-                    num(Some(paper.0)),
-                    num(Some(paper.1)),
+                    format!("optimal-{}", o.kind.name()),
+                    None,
+                    None,
+                    None,
+                    cells(Some(o.metrics)),
+                    None,
+                    [None; 6],
+                    None,
+                    paper.map(|p| p.0),
+                    paper.map(|p| p.1),
                 );
+                w.serialize(row)?;
+            }
+            for kind in variants() {
+                let paper = paper_ddpg(env, kind);
+                for r in sweep.runs_of(env, kind) {
+                    let sm = &r.summary;
+                    let row: TableRow = (
+                        env.name(),
+                        kind.name().to_string(),
+                        Some(r.seed),
+                        Some(sm.episodes),
+                        Some(&sm.config_hash),
+                        cells(r.metrics(Policy::Final)),
+                        sm.best_episode,
+                        cells(r.metrics(Policy::Best)),
+                        Some(sm.wall_seconds),
+                        Some(paper.0),
+                        Some(paper.1),
+                    );
+                    w.serialize(row)?;
+                }
             }
         }
-    }
-    fs::write(path, s).with_context(|| format!("cannot write {}", path.display()))
+        w.flush()?;
+        Ok(())
+    };
+    write().with_context(|| format!("cannot write {}", path.display()))
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -683,7 +409,7 @@ pub fn write_report(sweep: &SweepData, figures: &[Figure], path: &Path) -> Resul
                     writeln!(o, "| {} | IPO-{} | {:.3} | — |", model_title(*env), kind.name(), opt.metrics.rate_peak);
             }
         }
-        for kind in VARIANTS {
+        for kind in variants() {
             let _ = writeln!(
                 o,
                 "| {} | {} | {} | {} |",
@@ -720,7 +446,7 @@ pub fn write_report(sweep: &SweepData, figures: &[Figure], path: &Path) -> Resul
     );
     let _ = writeln!(o, "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |");
     for env in &envs {
-        for kind in VARIANTS {
+        for kind in variants() {
             for r in sweep.runs_of(*env, kind) {
                 let f = r.metrics(Policy::Final).expect("a final policy always exists");
                 let b = r.metrics(Policy::Best);

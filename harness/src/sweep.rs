@@ -1,16 +1,19 @@
-//! `pireward sweep`: a grid of configuration values × seeds, run as child processes (`jobs.rs`),
+//! `pireward sweep`: a grid of configuration values × seeds, run as child processes (`scheduler`),
 //! summarised as `sweep.csv` (one row per run) and `sweep.md` (one row per combination, median
 //! and min–max over seeds, sorted by the selection rule fixed before searching: best median
 //! final base episodic reward, ties broken by the best policy's).
 
 use std::fmt::Write as _;
-use std::path::PathBuf;
+use std::path::Path;
 
-use anyhow::{anyhow, bail, Result};
-use pireward::{EnvKind, RewardKind};
+use anyhow::{anyhow, bail, Context, Result};
+use pireward::{EnvKind, Metrics, RewardKind};
 
-use crate::jobs::{self, Job, Outcome};
-use crate::train_cmd::{RunSpec, Summary};
+use crate::cli::{self, Budget, SweepArgs};
+use crate::config::Source;
+use crate::results::{median, min_max};
+use crate::rundir::{self, RunSpec, Summary};
+use crate::scheduler::{self, Job, Outcome, Plan, TrainCommand};
 
 /// One combination of the grid: `(key, value)` per axis.
 type Combo = Vec<(String, String)>;
@@ -87,136 +90,115 @@ fn dir_name(combo: &[(String, String)]) -> String {
         .collect()
 }
 
-pub struct SweepArgs {
-    pub env: EnvKind,
-    pub reward: RewardKind,
-    pub seeds: u64,
-    pub axes: Vec<Axis>,
-    pub jobs: usize,
-    pub out: PathBuf,
-    pub config: Option<PathBuf>,
-    pub episodes: Option<u64>,
+/// A resolved sweep: the model, the variant, the seeds and the grid.
+struct Sweep<'a> {
+    env: EnvKind,
+    reward: RewardKind,
+    seeds: u64,
+    axes: Vec<Axis>,
+    out: &'a Path,
 }
 
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(|a, b| a.total_cmp(b));
-    let n = v.len();
-    if n % 2 == 1 {
-        v[n / 2]
-    } else {
-        0.5 * (v[n / 2 - 1] + v[n / 2])
-    }
-}
-
-fn min_max(v: &[f64]) -> (f64, f64) {
-    v.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &x| (lo.min(x), hi.max(x)))
-}
-
-pub fn run(a: SweepArgs) -> Result<()> {
-    let combos = combinations(&a.axes);
-    let mut list = Vec::new();
+/// `pireward sweep`.
+pub fn run(a: &SweepArgs) -> Result<()> {
+    let axes = a.set.iter().map(|x| parse_axis(x)).collect::<Result<Vec<_>>>()?;
+    let sw = Sweep { env: a.env.into(), reward: a.reward.into(), seeds: a.seeds, axes, out: &a.out };
+    let source = Source::file_or_default(sw.env, a.config.as_deref());
+    let combos = combinations(&sw.axes);
+    let mut plan = Plan::new()?;
+    let mut cells = Vec::new();
     for combo in &combos {
         let sets: Vec<String> = combo.iter().map(|(k, v)| format!("{k}={v}")).collect();
         // Resolve here, so a bad key or value is refused before anything runs.
-        let mut cfg = crate::config::load(a.env, a.config.as_deref(), &sets)
+        let cfg = cli::resolve(sw.env, &source, &sets, Budget { episodes: a.episodes, envs: None })
             .map_err(|e| anyhow!("--set {}: {e:#}", sets.join(" --set ")))?;
-        if let Some(e) = a.episodes {
-            cfg.train.episodes = e;
-            cfg.validate().map_err(|e| anyhow!("--episodes: {e}"))?;
-        }
-        for seed in 0..a.seeds {
-            let out = a.out.join("runs").join(format!("{}-seed{seed}", dir_name(combo)));
-            let spec = RunSpec { cfg: cfg.clone(), kind: a.reward, seed, out: out.clone() };
-            list.push((
-                combo.clone(),
-                Job {
-                    env: a.env,
-                    reward: a.reward,
-                    seed,
-                    out,
-                    config: a.config.clone(),
-                    sets: sets.clone(),
-                    episodes: a.episodes,
-                    config_hash: crate::checkpoint::hex(&spec.config_hash()),
-                },
-            ));
+        for seed in 0..sw.seeds {
+            let name = format!("{}-seed{seed}", dir_name(combo));
+            let dir = sw.out.join("runs").join(&name);
+            let spec = RunSpec::new(cfg.clone(), sw.reward, seed, dir.clone());
+            let cmd = TrainCommand {
+                env: sw.env,
+                reward: sw.reward,
+                seed,
+                dir: dir.clone(),
+                config: a.config.clone(),
+                sets: sets.clone(),
+                episodes: a.episodes,
+                workers: None,
+            };
+            plan.jobs.push(Job::train(name.clone(), &spec, &cmd, sw.out.join("logs").join(format!("{name}.log")))?);
+            cells.push((combo.clone(), seed));
         }
     }
-    std::fs::create_dir_all(&a.out)?;
-    let bar = indicatif::ProgressBar::new(list.len() as u64);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template("sweep [{bar:30}] {pos}/{len} runs {elapsed_precise} eta {eta} {msg}")
-            .expect("valid template")
-            .progress_chars("=> "),
-    );
-    let jobs_only: Vec<Job> = list.iter().map(|(_, j)| j.clone()).collect();
-    let mut skipped = 0;
-    let outcomes = jobs::run_all(&jobs_only, a.jobs, |i, o| {
-        bar.inc(1);
-        match o {
-            Outcome::Skipped(_) => skipped += 1,
-            Outcome::Trained(s) => {
-                bar.set_message(format!("{}: final {:.3}", jobs_only[i].out.display(), s.episodic_reward))
-            }
-            Outcome::Failed(e) => bar.println(format!("failed: {e}")),
-        }
-    });
-    bar.finish();
-    let mut failures = Vec::new();
+    std::fs::create_dir_all(sw.out).with_context(|| format!("cannot create {}", sw.out.display()))?;
+    std::fs::write(sw.out.join("jobs.tsv"), plan.to_tsv())
+        .with_context(|| format!("cannot write {}/jobs.tsv", sw.out.display()))?;
+    let report =
+        scheduler::execute(&plan, &mut scheduler::Local { jobs: cli::jobs_or_cores(a.jobs), title: "sweep".into() })?;
+    let mut failures = report.failures();
     let mut rows: Vec<Row> = Vec::new();
-    for ((combo, job), o) in list.iter().zip(outcomes) {
-        match o {
-            Outcome::Skipped(s) | Outcome::Trained(s) => rows.push((combo.clone(), job.seed, s)),
-            Outcome::Failed(e) => failures.push(e),
+    for (((combo, seed), job), o) in cells.into_iter().zip(&plan.jobs).zip(&report.outcomes) {
+        if matches!(o, Outcome::Skipped | Outcome::Done) {
+            match rundir::read_summary(&job.dir) {
+                Ok(s) => rows.push((combo, seed, s)),
+                Err(e) => failures.push(format!("{e:#}")),
+            }
         }
     }
-    write_outputs(&a, &combos, &rows)?;
+    write_outputs(&sw, &combos, &rows)?;
     eprintln!(
         "sweep: {} runs ({} already complete), {} failed; wrote {}/sweep.csv and sweep.md",
-        list.len(),
-        skipped,
+        plan.jobs.len(),
+        report.skipped(),
         failures.len(),
-        a.out.display()
+        sw.out.display()
     );
+    if let Some(signal) = report.interrupted {
+        let done = rows.len();
+        return Err(scheduler::SweepInterrupted { signal, done, total: plan.jobs.len() }.into());
+    }
     if !failures.is_empty() {
         bail!("{} run(s) failed:\n{}", failures.len(), failures.join("\n"));
     }
     Ok(())
 }
 
-fn write_outputs(a: &SweepArgs, combos: &[Combo], rows: &[Row]) -> Result<()> {
-    let keys: Vec<&str> = a.axes.iter().map(|x| x.key.as_str()).collect();
-    let mut csv = String::new();
-    for k in &keys {
-        write!(csv, "{k},").ok();
-    }
-    csv.push_str("seed,final_episodic_reward,best_episodic_reward,final_steady_state_error,best_steady_state_error,final_rate_peak,best_episode,wall_seconds\n");
-    for (combo, seed, s) in rows {
-        for (_, v) in combo {
-            write!(csv, "\"{v}\",").ok();
+/// The columns of `sweep.csv` after the grid's keys.
+const SWEEP_COLUMNS: [&str; 8] = [
+    "seed",
+    "final_episodic_reward",
+    "best_episodic_reward",
+    "final_steady_state_error",
+    "best_steady_state_error",
+    "final_rate_peak",
+    "best_episode",
+    "wall_seconds",
+];
+
+fn write_outputs(a: &Sweep, combos: &[Combo], rows: &[Row]) -> Result<()> {
+    let path = a.out.join("sweep.csv");
+    let write = || -> Result<()> {
+        let mut w = csv::WriterBuilder::new().has_headers(false).from_path(&path)?;
+        w.write_record(a.axes.iter().map(|x| x.key.as_str()).chain(SWEEP_COLUMNS))?;
+        for (combo, seed, s) in rows {
+            let best = s.best.unwrap_or(Metrics::NAN);
+            let values: Vec<&str> = combo.iter().map(|(_, v)| v.as_str()).collect();
+            w.serialize((
+                values,
+                seed,
+                s.metrics.episodic_reward,
+                best.episodic_reward,
+                s.metrics.steady_state_error,
+                best.steady_state_error,
+                s.metrics.rate_peak,
+                s.best_episode,
+                s.wall_seconds,
+            ))?;
         }
-        let best = s.best.unwrap_or(pireward::Metrics {
-            steady_state_error: f64::NAN,
-            steady_state_error_tail: f64::NAN,
-            episodic_reward: f64::NAN,
-            training_return: f64::NAN,
-            rate_peak: f64::NAN,
-            rate_rms: f64::NAN,
-        });
-        writeln!(
-            csv,
-            "{seed},{:e},{:e},{:e},{:e},{:e},{},{:.3}",
-            s.episodic_reward,
-            best.episodic_reward,
-            s.steady_state_error,
-            best.steady_state_error,
-            s.rate_peak,
-            s.best_episode.map(|e| e.to_string()).unwrap_or_default(),
-            s.wall_seconds
-        )
-        .ok();
-    }
-    std::fs::write(a.out.join("sweep.csv"), csv)?;
+        w.flush()?;
+        Ok(())
+    };
+    write().with_context(|| format!("cannot write {}", path.display()))?;
 
     struct Agg {
         name: String,
@@ -234,7 +216,7 @@ fn write_outputs(a: &SweepArgs, combos: &[Combo], rows: &[Row]) -> Result<()> {
         if runs.is_empty() {
             continue;
         }
-        let fin: Vec<f64> = runs.iter().map(|s| s.episodic_reward).collect();
+        let fin: Vec<f64> = runs.iter().map(|s| s.metrics.episodic_reward).collect();
         let best: Vec<f64> = runs.iter().map(|s| s.best.map_or(f64::NEG_INFINITY, |b| b.episodic_reward)).collect();
         aggs.push(Agg {
             name: if combo.is_empty() {
@@ -243,12 +225,14 @@ fn write_outputs(a: &SweepArgs, combos: &[Combo], rows: &[Row]) -> Result<()> {
                 combo.iter().map(|(k, v)| format!("{k}={v}")).collect::<Vec<_>>().join(" ")
             },
             n: runs.len(),
-            final_med: median(fin.clone()),
+            final_med: median(&fin),
             final_mm: min_max(&fin),
-            best_med: median(best.clone()),
+            best_med: median(&best),
             best_mm: min_max(&best),
-            sse_med: median(runs.iter().map(|s| s.steady_state_error).collect()),
-            best_sse_med: median(runs.iter().map(|s| s.best.map_or(f64::NAN, |b| b.steady_state_error)).collect()),
+            sse_med: median(&runs.iter().map(|s| s.metrics.steady_state_error).collect::<Vec<_>>()),
+            best_sse_med: median(
+                &runs.iter().map(|s| s.best.map_or(f64::NAN, |b| b.steady_state_error)).collect::<Vec<_>>(),
+            ),
         });
     }
     aggs.sort_by(|x, y| y.final_med.total_cmp(&x.final_med).then(y.best_med.total_cmp(&x.best_med)));
@@ -276,6 +260,6 @@ fn write_outputs(a: &SweepArgs, combos: &[Combo], rows: &[Row]) -> Result<()> {
         )
         .ok();
     }
-    std::fs::write(a.out.join("sweep.md"), md)?;
+    std::fs::write(a.out.join("sweep.md"), md).with_context(|| format!("cannot write {}/sweep.md", a.out.display()))?;
     Ok(())
 }

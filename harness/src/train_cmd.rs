@@ -1,158 +1,27 @@
-//! Running one training run into a run directory: fresh or resumed from its checkpoint,
-//! checkpoints every `checkpoint_every` episodes and on Ctrl-C, then the outputs
-//! (`config.toml`, `summary.json`, `curve.csv`, `trajectory.csv`, `checkpoint.bin`).
+//! `pireward train` and `pireward eval`: one training run into its run directory (fresh, or
+//! resumed from its checkpoint), checkpoints every `checkpoint_every` episodes and when SIGINT or
+//! SIGTERM asks to stop, then the outputs (`config.toml`, `summary.json`, `curve.csv`,
+//! `trajectory.csv`, `checkpoint.bin`); and the re-evaluation of a finished run's checkpoint.
 
 use std::fs;
 use std::io::IsTerminal;
-use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
-use pireward::train::{evaluate, RoundEvents, Stepper, Trainer};
-use pireward::{Config, Env, Metrics, RewardKind};
-use serde::Serialize;
-use sha2::{Digest, Sha256};
+use pireward::train::{evaluate, Stepper, Trainer};
+use pireward::Env;
 
 use crate::checkpoint;
-
-/// Set by the SIGINT handler; the training loop checks it between rounds.
-static INTERRUPTED: AtomicBool = AtomicBool::new(false);
-
-extern "C" fn on_sigint(_: libc::c_int) {
-    INTERRUPTED.store(true, Ordering::SeqCst);
-}
-
-/// Route SIGINT to the flag: the current round finishes, a checkpoint is written, exit 130.
-pub fn install_sigint_handler() {
-    let handler: extern "C" fn(libc::c_int) = on_sigint;
-    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
-    unsafe {
-        libc::signal(libc::SIGINT, handler as libc::sighandler_t);
-    }
-}
-
-pub fn interrupted() -> bool {
-    INTERRUPTED.load(Ordering::SeqCst)
-}
-
-/// The error a run returns when Ctrl-C stopped it; `main` maps it to exit code 130.
-#[derive(Debug, thiserror::Error)]
-#[error(
-    "interrupted after round {round} ({episodes} episodes); checkpoint written to {checkpoint}; continue with --resume"
-)]
-pub struct Interrupted {
-    pub round: u64,
-    pub episodes: u64,
-    pub checkpoint: String,
-}
-
-/// Everything that defines one run.
-#[derive(Clone, Debug)]
-pub struct RunSpec {
-    pub cfg: Config,
-    pub kind: RewardKind,
-    pub seed: u64,
-    pub out: PathBuf,
-}
-
-impl RunSpec {
-    /// SHA-256 over what a run is a function of: the canonical config text, the reward variant
-    /// and the seed. The episode budget is left out (so `--resume` may extend a run) unless a
-    /// learning-rate or noise schedule is on: the schedules are laid over the budget, so a run
-    /// with another budget is another run.
-    pub fn config_hash(&self) -> [u8; 32] {
-        let mut c = self.cfg.clone();
-        if c.ddpg.lr_final_fraction == 1.0 && c.ddpg.noise_final_fraction == 1.0 {
-            c.train.episodes = 0;
-        }
-        let mut h = Sha256::new();
-        h.update(crate::config::to_text(&c).as_bytes());
-        h.update(self.kind.name().as_bytes());
-        h.update(self.seed.to_le_bytes());
-        h.finalize().into()
-    }
-}
-
-/// A per-round progress callback.
-pub type RoundCallback = Box<dyn FnMut(&Trainer, &RoundEvents)>;
+use crate::cli::{EvalArgs, TrainArgs};
+use crate::rundir::{self, Interrupted, RunSpec, Summary};
 
 /// How a run reports progress.
-#[allow(dead_code)] // `Silent` and `Callback` are for library callers (sweeps), not `pireward train`
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Progress {
     /// An indicatif bar on stderr (when stderr is a terminal), else plain lines.
     Auto,
     /// Nothing (the caller shows its own progress).
     Silent,
-    /// Call back after every round.
-    Callback(RoundCallback),
-}
-
-/// `summary.json`.
-#[derive(Clone, Debug, Serialize, serde::Deserialize, PartialEq)]
-pub struct Summary {
-    pub env: String,
-    pub reward: String,
-    pub learner: String,
-    pub seed: u64,
-    pub episodes: u64,
-    pub env_steps: u64,
-    pub updates: u64,
-    pub rounds: u64,
-    /// Metrics of the final policy's deterministic evaluation.
-    pub steady_state_error: f64,
-    pub steady_state_error_tail: f64,
-    pub episodic_reward: f64,
-    pub training_return: f64,
-    pub rate_peak: f64,
-    pub rate_rms: f64,
-    /// The best evaluated policy (by base episodic reward), if any evaluation ran.
-    pub best_episode: Option<u64>,
-    pub best: Option<Metrics>,
-    pub params_digest: String,
-    pub curve_digest: String,
-    pub config_hash: String,
-    /// Wall time of this invocation (the only non-deterministic fields, with the next).
-    pub wall_seconds: f64,
-    pub updates_per_second: f64,
-}
-
-/// Write `curve.csv`: one row per evaluation.
-pub fn write_curve_csv(path: &Path, trainer: &Trainer) -> Result<()> {
-    let mut s = String::from(
-        "episode,env_steps,steady_state_error,steady_state_error_tail,episodic_reward,training_return,rate_peak,rate_rms\n",
-    );
-    for p in &trainer.curve {
-        let m = &p.metrics;
-        s.push_str(&format!(
-            "{},{},{:e},{:e},{:e},{:e},{:e},{:e}\n",
-            p.episode,
-            p.env_steps,
-            m.steady_state_error,
-            m.steady_state_error_tail,
-            m.episodic_reward,
-            m.training_return,
-            m.rate_peak,
-            m.rate_rms
-        ));
-    }
-    fs::write(path, s).with_context(|| format!("cannot write {}", path.display()))
-}
-
-pub fn checkpoint_path(dir: &Path) -> PathBuf {
-    dir.join("checkpoint.bin")
-}
-
-/// Load a run directory's checkpoint for `spec` (the hash must match).
-pub fn load_checkpoint(spec: &RunSpec) -> Result<Trainer> {
-    let path = checkpoint_path(&spec.out);
-    let bytes = fs::read(&path).with_context(|| format!("cannot read checkpoint {}", path.display()))?;
-    checkpoint::decode(&bytes, &spec.config_hash(), &path)
-}
-
-fn save_checkpoint(spec: &RunSpec, trainer: &Trainer) -> Result<()> {
-    let bytes = checkpoint::encode(trainer, &spec.config_hash())?;
-    checkpoint::write_atomic(&checkpoint_path(&spec.out), &bytes)
 }
 
 /// Records whether the stepper itself failed (as opposed to the learner's own checks).
@@ -177,61 +46,84 @@ impl Stepper for Watched<'_> {
 /// Something that makes the stepper of a run (in-process, or worker processes).
 pub type StepperFactory<'a> = &'a mut dyn FnMut(&RunSpec, &Env, &Trainer) -> Result<Box<dyn Stepper>>;
 
+/// The in-process stepper factory.
+pub fn local_stepper(spec: &RunSpec, env: &Env, trainer: &Trainer) -> Result<Box<dyn Stepper>> {
+    Ok(Box::new(trainer.local_stepper(spec.cfg(), env)))
+}
+
+/// `pireward train`.
+pub fn command(args: &TrainArgs) -> Result<()> {
+    let spec = args.resolve()?;
+    crate::mp::check_worker_count(args.workers, spec.cfg())?;
+    rundir::install_stop_handlers()?;
+    let s = run(&spec, args.resume, Progress::Auto, &mut crate::mp::stepper_factory(args.workers))?;
+    let m = &s.metrics;
+    println!(
+        "{} {} seed {}: {} episodes, {} updates in {:.1} s; final reward {:.4}, steady-state error {:.3e}, rate peak {:.3}; best {}",
+        s.env,
+        s.reward,
+        s.seed,
+        s.episodes,
+        s.updates,
+        s.wall_seconds,
+        m.episodic_reward,
+        m.steady_state_error,
+        m.rate_peak,
+        s.best.map(|b| format!("reward {:.4} sse {:.3e}", b.episodic_reward, b.steady_state_error)).unwrap_or_else(|| "none".into())
+    );
+    println!("params_digest {}\ncurve_digest  {}", s.params_digest, s.curve_digest);
+    Ok(())
+}
+
 /// Train `spec` to its episode budget. `resume` continues from the directory's checkpoint;
 /// without it a directory that already holds a run is refused.
 pub fn run(spec: &RunSpec, resume: bool, progress: Progress, make_stepper: StepperFactory) -> Result<Summary> {
     let started = Instant::now();
-    let cfg = &spec.cfg;
+    let cfg = spec.cfg();
     let env = Env::from_config(cfg)?;
-    let dir = &spec.out;
+    let dir = spec.dir();
     let mut trainer = if resume {
-        if !checkpoint_path(dir).exists() {
+        if !spec.checkpoint_path().exists() {
             bail!("--resume: {} holds no checkpoint.bin to resume from", dir.display());
         }
-        load_checkpoint(spec)?
+        spec.load_checkpoint()?
     } else {
-        if checkpoint_path(dir).exists() || dir.join("config.toml").exists() {
+        if spec.checkpoint_path().exists() || dir.join("config.toml").exists() {
             bail!("{} already holds a run; pass --resume to continue it, or choose another --out", dir.display());
         }
         fs::create_dir_all(dir).with_context(|| format!("cannot create run directory {}", dir.display()))?;
-        Trainer::new(cfg, &env, spec.kind, spec.seed)
+        Trainer::new(cfg, &env, spec.kind(), spec.seed())
     };
-    if trainer.kind != spec.kind || trainer.seed != spec.seed {
+    if trainer.kind != spec.kind() || trainer.seed != spec.seed() {
         bail!(
             "checkpoint in {} is for reward {} seed {}, not {} seed {}",
             dir.display(),
             trainer.kind.name(),
             trainer.seed,
-            spec.kind.name(),
-            spec.seed
+            spec.kind().name(),
+            spec.seed()
         );
     }
     fs::write(dir.join("config.toml"), crate::config::to_text(cfg))
         .with_context(|| format!("cannot write {}/config.toml", dir.display()))?;
     let mut stepper = make_stepper(spec, &env, &trainer)?;
     let updates_before = trainer.learner.updates;
+    let label = format!("{} {} seed {}", cfg.env.name(), spec.kind().name(), spec.seed());
 
-    let bar = match progress {
-        Progress::Auto if std::io::stderr().is_terminal() => {
-            let b = indicatif::ProgressBar::new(cfg.train.episodes);
-            b.set_style(
-                indicatif::ProgressStyle::with_template(
-                    "{prefix} [{bar:30}] {pos}/{len} episodes {elapsed_precise} eta {eta} {msg}",
-                )
-                .expect("valid template")
-                .progress_chars("=> "),
-            );
-            b.set_prefix(format!("{} {} seed {}", cfg.env.name(), spec.kind.name(), spec.seed));
-            b.set_position(trainer.episodes_done);
-            Some(b)
-        }
-        _ => None,
-    };
-    let plain_lines = matches!(progress, Progress::Auto) && bar.is_none();
-    let mut callback = match progress {
-        Progress::Callback(f) => Some(f),
-        _ => None,
-    };
+    let bar = (progress == Progress::Auto && std::io::stderr().is_terminal()).then(|| {
+        let b = indicatif::ProgressBar::new(cfg.train.episodes);
+        b.set_style(
+            indicatif::ProgressStyle::with_template(
+                "{prefix} [{bar:30}] {pos}/{len} episodes {elapsed_precise} eta {eta} {msg}",
+            )
+            .expect("valid template")
+            .progress_chars("=> "),
+        );
+        b.set_prefix(label.clone());
+        b.set_position(trainer.episodes_done);
+        b
+    });
+    let plain_lines = progress == Progress::Auto && bar.is_none();
 
     while !trainer.is_done(cfg) {
         let mut watched = Watched { inner: stepper.as_mut(), failed: false };
@@ -240,7 +132,7 @@ pub fn run(spec: &RunSpec, resume: bool, progress: Progress, make_stepper: Stepp
             // The stepper runs before `run_round` changes anything, so the trainer still holds
             // the last completed round: that is the checkpoint to resume from.
             Err(e) if watched.failed => {
-                save_checkpoint(spec, &trainer)?;
+                spec.save_checkpoint(&trainer)?;
                 drop(stepper);
                 if let Some(b) = &bar {
                     b.abandon();
@@ -251,49 +143,42 @@ pub fn run(spec: &RunSpec, resume: bool, progress: Progress, make_stepper: Stepp
                     dir.display(),
                     trainer.round,
                     trainer.episodes_done,
-                    checkpoint_path(dir).display()
+                    spec.checkpoint_path().display()
                 );
             }
             Err(e) => return Err(e).with_context(|| format!("training {}", dir.display())),
         };
-        if let Some(b) = &bar {
-            b.set_position(trainer.episodes_done.min(cfg.train.episodes));
-            if let Some(p) = &events.evaluation {
+        if let Some(p) = &events.evaluation {
+            if let Some(b) = &bar {
                 b.set_message(format!(
                     "eval: reward {:.3} sse {:.2e}",
                     p.metrics.episodic_reward, p.metrics.steady_state_error
                 ));
             }
-        }
-        if plain_lines {
-            if let Some(p) = &events.evaluation {
+            // The scheduler reads these lines from a child's stderr (`scheduler::parse_progress`).
+            if plain_lines {
                 eprintln!(
-                    "{} {} seed {}: episode {}/{} reward {:.4} steady-state error {:.3e}",
-                    cfg.env.name(),
-                    spec.kind.name(),
-                    spec.seed,
-                    p.episode,
-                    cfg.train.episodes,
-                    p.metrics.episodic_reward,
-                    p.metrics.steady_state_error
+                    "{label}: episode {}/{} reward {:.4} steady-state error {:.3e}",
+                    p.episode, cfg.train.episodes, p.metrics.episodic_reward, p.metrics.steady_state_error
                 );
             }
         }
-        if let Some(f) = callback.as_mut() {
-            f(&trainer, &events);
+        if let Some(b) = &bar {
+            b.set_position(trainer.episodes_done.min(cfg.train.episodes));
         }
         if events.checkpoint_due {
-            save_checkpoint(spec, &trainer)?;
+            spec.save_checkpoint(&trainer)?;
         }
-        if interrupted() {
-            save_checkpoint(spec, &trainer)?;
+        if let Some(signal) = rundir::stop_requested() {
+            spec.save_checkpoint(&trainer)?;
             if let Some(b) = &bar {
                 b.abandon();
             }
             return Err(Interrupted {
+                signal,
                 round: trainer.round,
                 episodes: trainer.episodes_done,
-                checkpoint: checkpoint_path(dir).display().to_string(),
+                checkpoint: spec.checkpoint_path().display().to_string(),
             }
             .into());
         }
@@ -302,84 +187,70 @@ pub fn run(spec: &RunSpec, resume: bool, progress: Progress, make_stepper: Stepp
         b.finish();
     }
     stepper.finish();
-    save_checkpoint(spec, &trainer)?;
+    spec.save_checkpoint(&trainer)?;
     finish(spec, &env, &trainer, started.elapsed().as_secs_f64(), trainer.learner.updates - updates_before)
 }
 
 /// Evaluate the final (and best) policy and write the run's output files.
 fn finish(spec: &RunSpec, env: &Env, trainer: &Trainer, wall_seconds: f64, updates_now: u64) -> Result<Summary> {
-    let cfg = &spec.cfg;
-    let dir = &spec.out;
-    let (traj, m) = evaluate(cfg, env, spec.kind, &trainer.learner.actor);
+    let cfg = spec.cfg();
+    let dir = spec.dir();
+    let (traj, metrics) = evaluate(cfg, env, spec.kind(), &trainer.learner.actor);
     crate::output::write_trajectory_csv(&dir.join("trajectory.csv"), env, &traj)?;
     if trainer.best.is_some() {
-        let (best_traj, _) = evaluate(cfg, env, spec.kind, &trainer.best_actor());
+        let (best_traj, _) = evaluate(cfg, env, spec.kind(), &trainer.best_actor());
         crate::output::write_trajectory_csv(&dir.join("trajectory_best.csv"), env, &best_traj)?;
     }
-    write_curve_csv(&dir.join("curve.csv"), trainer)?;
+    rundir::write_curve_csv(&dir.join("curve.csv"), &trainer.curve)?;
     let summary = Summary {
         env: cfg.env.name().into(),
-        reward: spec.kind.name().into(),
+        reward: spec.kind().name().into(),
         learner: format!("{:?}", cfg.ddpg.learner).to_lowercase(),
-        seed: spec.seed,
+        seed: spec.seed(),
         episodes: trainer.episodes_done,
         env_steps: trainer.env_steps,
         updates: trainer.learner.updates,
         rounds: trainer.round,
-        steady_state_error: m.steady_state_error,
-        steady_state_error_tail: m.steady_state_error_tail,
-        episodic_reward: m.episodic_reward,
-        training_return: m.training_return,
-        rate_peak: m.rate_peak,
-        rate_rms: m.rate_rms,
+        metrics,
         best_episode: trainer.best.as_ref().map(|b| b.episode),
         best: trainer.best.as_ref().map(|b| b.metrics),
         params_digest: trainer.params_digest(),
         curve_digest: trainer.curve_digest(),
-        config_hash: checkpoint::hex(&spec.config_hash()),
+        config_hash: spec.config_hash_hex(),
         wall_seconds,
         updates_per_second: if wall_seconds > 0.0 { updates_now as f64 / wall_seconds } else { 0.0 },
     };
-    let json = serde_json::to_string_pretty(&summary).expect("a summary serialises");
-    fs::write(dir.join("summary.json"), json + "\n")
-        .with_context(|| format!("cannot write {}/summary.json", dir.display()))?;
+    rundir::write_summary(dir, &summary)?;
     Ok(summary)
 }
 
-/// The in-process stepper factory.
-pub fn local_stepper(spec: &RunSpec, env: &Env, trainer: &Trainer) -> Result<Box<dyn Stepper>> {
-    Ok(Box::new(trainer.local_stepper(&spec.cfg, env)))
-}
-
 /// `pireward eval --run DIR`: the run's own config (DIR/config.toml) and its checkpoint.
-pub fn eval_command(dir: &Path, best: bool, json: bool) -> Result<()> {
-    let cfg_path = dir.join("config.toml");
-    let text = fs::read_to_string(&cfg_path)
-        .with_context(|| format!("cannot read {} (is {} a run directory?)", cfg_path.display(), dir.display()))?;
-    let cfg = crate::config::parse(&text, &cfg_path.display().to_string())?;
-    let path = checkpoint_path(dir);
+pub fn eval_command(a: &EvalArgs) -> Result<()> {
+    let dir = &a.run;
+    let cfg = crate::config::read_run_config(dir)?;
+    let path = rundir::checkpoint_path(dir);
     let bytes = fs::read(&path).with_context(|| format!("cannot read checkpoint {}", path.display()))?;
     // The hash needs the reward and seed, which the checkpoint holds: decode without the
     // config check first, then verify against the hash they imply.
     let probe = checkpoint::decode_unchecked(&bytes, &path)?;
-    let spec = RunSpec { cfg, kind: probe.kind, seed: probe.seed, out: dir.to_path_buf() };
+    let spec = RunSpec::new(cfg, probe.kind, probe.seed, dir.to_path_buf());
     let trainer = checkpoint::decode(&bytes, &spec.config_hash(), &path)?;
-    let env = Env::from_config(&spec.cfg)?;
-    let actor = if best { trainer.best_actor() } else { trainer.learner.actor.clone() };
-    let (_, m) = evaluate(&spec.cfg, &env, spec.kind, &actor);
-    let which = if best { "best" } else { "final" };
-    if json {
-        let v = serde_json::json!({
-            "env": spec.cfg.env.name(), "reward": spec.kind.name(), "seed": spec.seed, "policy": which,
-            "episodes": trainer.episodes_done, "steady_state_error": m.steady_state_error,
-            "steady_state_error_tail": m.steady_state_error_tail, "episodic_reward": m.episodic_reward,
-            "training_return": m.training_return, "rate_peak": m.rate_peak, "rate_rms": m.rate_rms,
+    let env = Env::from_config(spec.cfg())?;
+    let actor = if a.best { trainer.best_actor() } else { trainer.learner.actor.clone() };
+    let (_, m) = evaluate(spec.cfg(), &env, spec.kind(), &actor);
+    let which = if a.best { "best" } else { "final" };
+    let (env_name, reward) = (spec.cfg().env.name(), spec.kind().name());
+    if a.json {
+        let mut v = serde_json::json!({
+            "env": env_name, "reward": reward, "seed": spec.seed(), "policy": which,
+            "episodes": trainer.episodes_done,
         });
+        crate::output::add_metrics(&mut v, &m);
         println!("{v}");
     } else {
         println!(
-            "{} {} seed {} ({which} policy, {} episodes): episodic reward {:.6}, steady-state error {:.3e} (tail {:.3e}), training return {:.6}, rate peak {:.4}, rate rms {:.4}",
-            spec.cfg.env.name(), spec.kind.name(), spec.seed, trainer.episodes_done, m.episodic_reward,
+            "{env_name} {reward} seed {} ({which} policy, {} episodes): episodic reward {:.6}, steady-state error {:.3e} (tail {:.3e}), training return {:.6}, rate peak {:.4}, rate rms {:.4}",
+            spec.seed(), trainer.episodes_done, m.episodic_reward,
             m.steady_state_error, m.steady_state_error_tail, m.training_return, m.rate_peak, m.rate_rms
         );
     }

@@ -5,16 +5,16 @@
 //! exit code 1 on any mismatch.
 
 use std::fmt::Write as _;
-use std::path::{Path, PathBuf};
-use std::process::Command;
+use std::path::Path;
 
-use anyhow::{anyhow, bail, Context, Result};
+use anyhow::{bail, Context, Result};
 use pireward::{EnvKind, RewardKind};
 
-use crate::train_cmd::{self, Progress, RunSpec, Summary};
-
-pub const SMOKE_ACC: &str = include_str!("../../configs/smoke/acc.toml");
-pub const SMOKE_LANE: &str = include_str!("../../configs/smoke/lane.toml");
+use crate::cli::{self, Budget, VerifyArgs, Way};
+use crate::config::Source;
+use crate::rundir::{self, RunSpec, Summary};
+use crate::scheduler::{self, Job, Outcome, Plan, TrainCommand};
+use crate::train_cmd::{self, Progress};
 
 /// The committed snapshot of a case, if any.
 fn snapshot_text(env: EnvKind, reward: RewardKind) -> Option<&'static str> {
@@ -43,89 +43,55 @@ fn snapshot_digests(text: &str) -> Option<(String, String)> {
     Some((field("params_digest")?, field("curve_digest")?))
 }
 
-/// Which ways to run.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
-pub enum Way {
-    /// In-process stepping.
-    InProcess,
-    /// Two worker processes over shared memory.
-    Workers,
-    /// Half the episodes, stop, then `--resume` to the full budget.
-    Resume,
-}
-
-impl Way {
-    fn label(self) -> &'static str {
-        match self {
-            Way::InProcess => "in-process",
-            Way::Workers => "2 workers",
-            Way::Resume => "resumed",
-        }
-    }
-}
-
-pub struct VerifyArgs {
-    /// `env-reward` names to run (empty: all eight).
-    pub cases: Vec<String>,
-    pub ways: Vec<Way>,
-    /// Overrides applied to the smoke configs (to show that a perturbation is caught).
-    pub sets: Vec<String>,
-    pub work_dir: Option<PathBuf>,
-}
-
+/// The smoke configuration of a model, with the `--set` perturbations.
 fn smoke_config(env: EnvKind, sets: &[String]) -> Result<pireward::Config> {
-    let (text, name) = match env {
-        EnvKind::Acc => (SMOKE_ACC, "(built-in configs/smoke/acc.toml)"),
-        EnvKind::Lane => (SMOKE_LANE, "(built-in configs/smoke/lane.toml)"),
-    };
-    let mut value: toml::Value = text.parse().map_err(|e| anyhow!("{name}: {e}"))?;
-    for s in sets {
-        crate::config::apply_override(&mut value, s).with_context(|| format!("{name}: override `{s}`"))?;
-    }
-    crate::config::parse(&toml::to_string(&value).expect("a TOML value serialises"), name)
+    cli::resolve(env, &Source::Smoke(env), sets, Budget::default())
 }
 
-fn run_child_train(config_file: &Path, env: EnvKind, reward: RewardKind, out: &Path, extra: &[&str]) -> Result<()> {
-    let exe = std::env::current_exe().context("cannot locate the pireward binary")?;
-    let output = Command::new(exe)
-        .args(["train", "--env", env.name(), "--reward", reward.name(), "--seed", "0", "--config"])
-        .arg(config_file)
-        .arg("--out")
-        .arg(out)
-        .args(extra)
-        .output()
-        .context("cannot start pireward train")?;
-    if !output.status.success() {
-        bail!("{}", String::from_utf8_lossy(&output.stderr).trim());
+/// Train `spec` as a `pireward train --workers 2` child through the scheduler.
+fn with_workers(spec: &RunSpec, dir: &Path) -> Result<Summary> {
+    let (env, reward) = (spec.cfg().env, spec.kind());
+    let cfg_file = dir.join(format!("{}-{}.toml", env.name(), reward.name()));
+    std::fs::write(&cfg_file, crate::config::to_text(spec.cfg()))
+        .with_context(|| format!("cannot write {}", cfg_file.display()))?;
+    let cmd = TrainCommand {
+        env,
+        reward,
+        seed: spec.seed(),
+        dir: spec.dir().to_path_buf(),
+        config: Some(cfg_file),
+        sets: Vec::new(),
+        episodes: None,
+        workers: Some(2),
+    };
+    let name = format!("{}-{}", env.name(), reward.name());
+    let log = dir.join(format!("{name}-workers.log"));
+    let mut plan = Plan::new()?;
+    plan.jobs.push(Job::train(name, spec, &cmd, log)?);
+    let report = scheduler::execute(&plan, &mut scheduler::Local { jobs: 1, title: "verify".into() })?;
+    match &report.outcomes[0] {
+        Outcome::Done | Outcome::Skipped => rundir::read_summary(spec.dir()),
+        Outcome::Failed(msg) => bail!("{msg}"),
+        Outcome::Interrupted | Outcome::NotStarted => bail!("interrupted"),
     }
-    Ok(())
 }
 
 fn one_way(way: Way, env: EnvKind, reward: RewardKind, cfg: &pireward::Config, dir: &Path) -> Result<Summary> {
     let out = dir.join(format!("{}-{}-{:?}", env.name(), reward.name(), way).to_lowercase());
     if out.exists() {
-        std::fs::remove_dir_all(&out)?;
+        std::fs::remove_dir_all(&out).with_context(|| format!("cannot clear {}", out.display()))?;
     }
+    let spec = RunSpec::new(cfg.clone(), reward, 0, out);
     match way {
-        Way::InProcess => {
-            let spec = RunSpec { cfg: cfg.clone(), kind: reward, seed: 0, out: out.clone() };
-            train_cmd::run(&spec, false, Progress::Silent, &mut train_cmd::local_stepper)
-        }
+        Way::InProcess => train_cmd::run(&spec, false, Progress::Silent, &mut train_cmd::local_stepper),
         Way::Resume => {
-            let half = (cfg.train.episodes / 2).max(1);
             let mut first = cfg.clone();
-            first.train.episodes = half;
-            let spec = RunSpec { cfg: first, kind: reward, seed: 0, out: out.clone() };
-            train_cmd::run(&spec, false, Progress::Silent, &mut train_cmd::local_stepper)?;
-            let spec = RunSpec { cfg: cfg.clone(), kind: reward, seed: 0, out: out.clone() };
+            first.train.episodes = (cfg.train.episodes / 2).max(1);
+            let half = RunSpec::new(first, reward, 0, spec.dir().to_path_buf());
+            train_cmd::run(&half, false, Progress::Silent, &mut train_cmd::local_stepper)?;
             train_cmd::run(&spec, true, Progress::Silent, &mut train_cmd::local_stepper)
         }
-        Way::Workers => {
-            let cfg_file = dir.join(format!("{}-{}.toml", env.name(), reward.name()));
-            std::fs::write(&cfg_file, crate::config::to_text(cfg))?;
-            run_child_train(&cfg_file, env, reward, &out, &["--workers", "2"])?;
-            crate::jobs::read_summary(&out)
-        }
+        Way::Workers => with_workers(&spec, dir),
     }
 }
 
@@ -133,7 +99,8 @@ fn short(d: &str) -> String {
     d.chars().take(12).collect()
 }
 
-pub fn run(a: VerifyArgs) -> Result<()> {
+pub fn run(a: &VerifyArgs) -> Result<()> {
+    let ways = a.ways();
     let dir = match &a.work_dir {
         Some(d) => d.clone(),
         None => std::env::temp_dir().join(format!("pireward-verify-{}", std::process::id())),
@@ -153,14 +120,14 @@ pub fn run(a: VerifyArgs) -> Result<()> {
     }
     let mut table = String::new();
     write!(table, "{:<10} {:<27}", "case", "expected (snapshot)").ok();
-    for w in &a.ways {
+    for w in &ways {
         write!(table, " {:<27}", w.label()).ok();
     }
     table.push_str(" verdict\n");
     let mut failures = 0;
     let mut details = String::new();
     for (name, env, reward) in &cases {
-        let cfg = smoke_config(*env, &a.sets)?;
+        let cfg = smoke_config(*env, &a.set)?;
         let expected = snapshot_text(*env, *reward).and_then(snapshot_digests);
         let cell = |p: &str, c: &str| format!("{}/{}", short(p), short(c));
         write!(
@@ -172,7 +139,7 @@ pub fn run(a: VerifyArgs) -> Result<()> {
         .ok();
         let mut ok = expected.is_some();
         let mut seen: Vec<(String, String)> = Vec::new();
-        for &w in &a.ways {
+        for &w in &ways {
             match one_way(w, *env, *reward, &cfg, &dir) {
                 Ok(s) => {
                     write!(table, " {:<27}", cell(&s.params_digest, &s.curve_digest)).ok();
@@ -192,7 +159,7 @@ pub fn run(a: VerifyArgs) -> Result<()> {
                     writeln!(
                         details,
                         "{name} {}: params_digest {} curve_digest {}\n{:>w$}  expected {} / {}",
-                        a.ways[i].label(),
+                        ways[i].label(),
                         d.0,
                         d.1,
                         "",

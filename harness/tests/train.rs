@@ -101,9 +101,10 @@ fn resumed_run_equals_the_uninterrupted_run() {
     assert_eq!(curve.lines().count(), 1 + 6, "a header and one row per episode:\n{curve}");
 }
 
-#[test]
-fn ctrl_c_checkpoints_exits_130_and_resume_is_bit_identical() {
-    let root = scratch("sigint");
+/// Stop a long run with `signal` once it has checkpointed: it must finish the round, write a
+/// checkpoint, exit with `code`, and `--resume` must end bit-identical to an uninterrupted run.
+fn stopped_by_signal_checkpoints_and_resumes_bit_identically(signal: libc::c_int, name: &str, code: i32) {
+    let root = scratch(name);
     let (interrupted, whole) = (root.join("interrupted"), root.join("whole"));
     let mut child = Command::new(BIN)
         .args(train_args(&interrupted, 1_000_000, &[]))
@@ -119,11 +120,12 @@ fn ctrl_c_checkpoints_exits_130_and_resume_is_bit_identical() {
         std::thread::sleep(Duration::from_millis(5));
     }
     // SAFETY: kill(2) on the pid of a child we spawned and have not reaped.
-    assert_eq!(unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGINT) }, 0);
+    assert_eq!(unsafe { libc::kill(child.id() as libc::pid_t, signal) }, 0);
     let o = child.wait_with_output().unwrap();
     let err = stderr(&o);
-    assert_eq!(o.status.code(), Some(130), "stderr: {err}");
+    assert_eq!(o.status.code(), Some(code), "stderr: {err}");
     assert!(err.contains("interrupted after round") && err.contains("continue with --resume"), "{err}");
+    assert!(err.contains(&format!("by {name}")), "the message names the signal: {err}");
     // "interrupted after round R (E episodes)": resume to E + 3 and compare with a run of E + 3.
     let episodes: u64 = err
         .split("interrupted after round ")
@@ -139,6 +141,16 @@ fn ctrl_c_checkpoints_exits_130_and_resume_is_bit_identical() {
     train_ok(&interrupted, total, &["--resume"]);
     train_ok(&whole, total, &[]);
     assert_same_run(&whole, &interrupted);
+}
+
+#[test]
+fn ctrl_c_checkpoints_exits_130_and_resume_is_bit_identical() {
+    stopped_by_signal_checkpoints_and_resumes_bit_identically(libc::SIGINT, "SIGINT", 130);
+}
+
+#[test]
+fn sigterm_checkpoints_exits_143_and_resume_is_bit_identical() {
+    stopped_by_signal_checkpoints_and_resumes_bit_identically(libc::SIGTERM, "SIGTERM", 143);
 }
 
 /// Run and expect failure; every `needles` entry must appear in stderr.

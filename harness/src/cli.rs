@@ -1,0 +1,473 @@
+//! The command line: every clap type of `pireward`, and the one resolver that turns flags, a
+//! configuration file, `--set` overrides and `--episodes`/`--envs` into a validated `Config`
+//! (and, for `train`, the resolved run). Commands receive resolved values, never raw flags.
+
+use std::path::PathBuf;
+
+use anyhow::{anyhow, bail, Result};
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use pireward::{Config, EnvKind, RewardKind};
+
+use crate::config::{self, Source};
+use crate::rundir::RunSpec;
+
+/// Steady-state error compensation for DDPG with quadratic rewards: rerun the paper, score
+/// trajectories, train across processes, and check that nothing drifted.
+#[derive(Parser, Debug)]
+#[command(name = "pireward", version, about, long_about = None)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum Command {
+    /// Train one DDPG run into a run directory (config.toml, summary.json, curve.csv,
+    /// trajectory.csv, checkpoint.bin). Ctrl-C or SIGTERM finishes the round, checkpoints and
+    /// exits 130 (SIGINT) or 143 (SIGTERM).
+    Train(TrainArgs),
+    /// Train a grid of configuration values over seeds (child processes, `--jobs` at a time) and
+    /// write DIR/sweep.csv (one row per run) and DIR/sweep.md (per combination, sorted by median
+    /// final episodic reward). Finished runs are skipped on a second call.
+    Sweep(SweepArgs),
+    /// The reproducibility gate: train every smoke case in-process, with 2 worker processes and
+    /// stopped-then-resumed, compare all digests with each other and with the committed
+    /// snapshots, print one table, exit non-zero on any mismatch.
+    Verify(VerifyArgs),
+    /// (internal) A worker process of `train --workers N`.
+    #[command(hide = true)]
+    TrainWorker(crate::mp::TrainWorkerArgs),
+    /// Re-run the deterministic evaluation of a run directory's checkpoint and print its metrics.
+    Eval(EvalArgs),
+    /// Measure learner updates/s, GFLOP/s, environment steps/s and the policy forward pass.
+    Bench {
+        /// Print one JSON object.
+        #[arg(long)]
+        json: bool,
+        /// Repetitions per measurement (the median is reported).
+        #[arg(long, default_value_t = 7)]
+        reps: usize,
+    },
+    /// Print the built-in default configuration of a model (a starting point for --config).
+    Config {
+        /// Which model.
+        #[arg(long, value_enum)]
+        env: EnvArg,
+    },
+    /// Solve the optimal-control baseline (SPEC section 6) and print its metrics.
+    Optimal(OptimalArgs),
+    /// Replay an action sequence from a file and print its metrics.
+    Simulate(SimulateArgs),
+    /// Reproduce the paper: the optimal baseline and every reward variant on both models over
+    /// several seeds, then DIR/report.md (Tables III and IV), DIR/table.csv and the figures.
+    Reproduce(ReproduceArgs),
+    #[command(flatten)]
+    Shm(crate::shm::ShmCommand),
+}
+
+// ---------------------------------------------------------------------------------------------
+// Value enums
+
+/// A model on the command line.
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum EnvArg {
+    /// Adaptive cruise control.
+    Acc,
+    /// Lane change (dynamic bicycle model).
+    Lane,
+}
+
+impl From<EnvArg> for EnvKind {
+    fn from(e: EnvArg) -> Self {
+        match e {
+            EnvArg::Acc => EnvKind::Acc,
+            EnvArg::Lane => EnvKind::Lane,
+        }
+    }
+}
+
+/// A reward variant on the command line.
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum RewardArg {
+    /// Quadratic cost C_qua.
+    Qua,
+    /// Absolute-value cost C_abs.
+    Abs,
+    /// C_qua plus the thresholded integral term.
+    Pi1,
+    /// C_qua plus the sigmoid-weighted integral term.
+    Pi2,
+}
+
+impl From<RewardArg> for RewardKind {
+    fn from(r: RewardArg) -> Self {
+        match r {
+            RewardArg::Qua => RewardKind::Qua,
+            RewardArg::Abs => RewardKind::Abs,
+            RewardArg::Pi1 => RewardKind::Pi1,
+            RewardArg::Pi2 => RewardKind::Pi2,
+        }
+    }
+}
+
+/// A base cost on the command line (the optimal baseline exists for these only).
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum BaseRewardArg {
+    /// Quadratic cost C_qua (a QP on ACC).
+    Qua,
+    /// Absolute-value cost C_abs (an LP on ACC).
+    Abs,
+}
+
+impl From<BaseRewardArg> for RewardKind {
+    fn from(r: BaseRewardArg) -> Self {
+        match r {
+            BaseRewardArg::Qua => RewardKind::Qua,
+            BaseRewardArg::Abs => RewardKind::Abs,
+        }
+    }
+}
+
+/// Which models a reproduction covers.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum EnvChoice {
+    /// Adaptive cruise control only.
+    Acc,
+    /// Lane change only.
+    Lane,
+    /// Both models.
+    All,
+}
+
+impl EnvChoice {
+    pub fn envs(self) -> Vec<EnvKind> {
+        match self {
+            EnvChoice::Acc => vec![EnvKind::Acc],
+            EnvChoice::Lane => vec![EnvKind::Lane],
+            EnvChoice::All => vec![EnvKind::Acc, EnvKind::Lane],
+        }
+    }
+}
+
+/// One way `verify` trains a smoke case.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum Way {
+    /// In-process stepping.
+    InProcess,
+    /// Two worker processes over shared memory.
+    Workers,
+    /// Half the episodes, stop, then `--resume` to the full budget.
+    Resume,
+}
+
+impl Way {
+    pub const ALL: [Way; 3] = [Way::InProcess, Way::Workers, Way::Resume];
+
+    pub fn label(self) -> &'static str {
+        match self {
+            Way::InProcess => "in-process",
+            Way::Workers => "2 workers",
+            Way::Resume => "resumed",
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// The resolver
+
+/// The flags that replace a configuration's run budget after the file and `--set`.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Budget {
+    /// Replaces `train.episodes`.
+    pub episodes: Option<u64>,
+    /// Replaces `train.n_envs`.
+    pub envs: Option<usize>,
+}
+
+/// The one place a configuration is resolved from the command line: `source` (a file or a
+/// built-in default), then the `--set` overrides in order, then `budget`; validated after each
+/// step so a refusal names the step (file, override or flag) and the key.
+pub fn resolve(env: EnvKind, source: &Source, sets: &[String], budget: Budget) -> Result<Config> {
+    let mut cfg = config::load(env, source, sets)?;
+    if budget.episodes.is_none() && budget.envs.is_none() {
+        return Ok(cfg);
+    }
+    if let Some(e) = budget.episodes {
+        cfg.train.episodes = e;
+    }
+    if let Some(n) = budget.envs {
+        cfg.train.n_envs = n;
+    }
+    cfg.validate().map_err(|e| anyhow!("command line (--episodes/--envs): {e}"))?;
+    Ok(cfg)
+}
+
+/// Flags that select and adjust a configuration.
+#[derive(Args, Debug, Clone)]
+pub struct ConfigArgs {
+    /// Which model.
+    #[arg(long, value_enum)]
+    pub env: EnvArg,
+    /// A TOML configuration replacing the built-in default (see `pireward config --env E`).
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// Override one configuration value, e.g. `--set ddpg.actor_lr=3e-4` (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+}
+
+impl ConfigArgs {
+    pub fn source(&self) -> Source {
+        Source::file_or_default(self.env.into(), self.config.as_deref())
+    }
+
+    pub fn resolve(&self, budget: Budget) -> Result<Config> {
+        resolve(self.env.into(), &self.source(), &self.set, budget)
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Subcommand flags
+
+/// Flags of `pireward train`.
+#[derive(Args, Debug)]
+pub struct TrainArgs {
+    #[command(flatten)]
+    pub config: ConfigArgs,
+    /// Reward variant the learner sees.
+    #[arg(long, value_enum)]
+    pub reward: RewardArg,
+    /// Run seed: every random stream of the run derives from it.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Episode budget (replaces train.episodes); with --resume, the total to reach.
+    #[arg(long)]
+    pub episodes: Option<u64>,
+    /// Environment instances stepped in lockstep (replaces train.n_envs).
+    #[arg(long)]
+    pub envs: Option<usize>,
+    /// Run directory.
+    #[arg(long, value_name = "DIR")]
+    pub out: PathBuf,
+    /// Continue the run in DIR from its checkpoint.
+    #[arg(long)]
+    pub resume: bool,
+    /// Worker processes stepping the environments over shared memory (0 = in-process).
+    /// Results are bit-identical for every count; at most --envs.
+    #[arg(long, default_value_t = 0)]
+    pub workers: usize,
+}
+
+impl TrainArgs {
+    /// The resolved run these flags describe.
+    pub fn resolve(&self) -> Result<RunSpec> {
+        let cfg = self.config.resolve(Budget { episodes: self.episodes, envs: self.envs })?;
+        Ok(RunSpec::new(cfg, self.reward.into(), self.seed, self.out.clone()))
+    }
+}
+
+/// Flags of `pireward sweep`.
+#[derive(Args, Debug)]
+pub struct SweepArgs {
+    /// Which model.
+    #[arg(long, value_enum)]
+    pub env: EnvArg,
+    /// Reward variant the learner sees.
+    #[arg(long, value_enum)]
+    pub reward: RewardArg,
+    /// Seeds 0..S for every combination.
+    #[arg(long, default_value_t = 3)]
+    pub seeds: u64,
+    /// One grid axis, `KEY=V1,V2,...` with a dotted config key (repeatable; commas inside
+    /// brackets do not split: `ddpg.hidden=[64,64],[128,128]`). None: the defaults alone.
+    #[arg(long = "set", value_name = "KEY=V1,V2,...")]
+    pub set: Vec<String>,
+    /// Runs at a time (default: available cores).
+    #[arg(long)]
+    pub jobs: Option<usize>,
+    /// Sweep directory.
+    #[arg(long, value_name = "DIR", default_value = "runs/sweep")]
+    pub out: PathBuf,
+    /// Base configuration file (default: the built-in one).
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// Episode budget of every run (replaces train.episodes).
+    #[arg(long)]
+    pub episodes: Option<u64>,
+}
+
+/// Flags of `pireward verify`.
+#[derive(Args, Debug)]
+pub struct VerifyArgs {
+    /// Only these cases (`acc-qua`, …, `lane-pi2`; repeatable). Default: all eight.
+    #[arg(long = "case")]
+    pub cases: Vec<String>,
+    /// Which ways to run (repeatable). Default: all three.
+    #[arg(long = "way", value_enum)]
+    pub ways: Vec<Way>,
+    /// Perturb the smoke configs (`KEY=VALUE`, repeatable): the gate must then fail.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+    /// Keep the runs in this directory instead of a temporary one.
+    #[arg(long, value_name = "DIR")]
+    pub work_dir: Option<PathBuf>,
+}
+
+impl VerifyArgs {
+    /// The ways asked for, or all three.
+    pub fn ways(&self) -> Vec<Way> {
+        if self.ways.is_empty() {
+            Way::ALL.to_vec()
+        } else {
+            self.ways.clone()
+        }
+    }
+}
+
+/// Flags of `pireward eval`.
+#[derive(Args, Debug)]
+pub struct EvalArgs {
+    /// Run directory written by `pireward train`.
+    #[arg(long, value_name = "DIR")]
+    pub run: PathBuf,
+    /// Evaluate the best policy seen instead of the final one.
+    #[arg(long)]
+    pub best: bool,
+    /// Print one JSON object instead of a table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Flags of `pireward optimal`.
+#[derive(Args, Debug)]
+pub struct OptimalArgs {
+    /// Which model.
+    #[arg(long, value_enum)]
+    pub env: EnvArg,
+    /// Which base cost to minimise (the PI variants have no baseline of their own).
+    #[arg(long, value_enum)]
+    pub reward: BaseRewardArg,
+    /// Configuration file (TOML, the format `pireward config` prints); default: the built-in one.
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// Print one JSON object instead of a table row.
+    #[arg(long)]
+    pub json: bool,
+    /// Also write DIR/trajectory.csv (per-step states, action, rate, base cost), DIR/actions.csv
+    /// (the optimal actions, replayable by `simulate --actions`), DIR/metrics.json and
+    /// DIR/config.toml (the resolved configuration).
+    #[arg(long, value_name = "DIR")]
+    pub out: Option<PathBuf>,
+}
+
+/// Flags of `pireward simulate`.
+#[derive(Args, Debug)]
+pub struct SimulateArgs {
+    /// Which model.
+    #[arg(long, value_enum)]
+    pub env: EnvArg,
+    /// Which reward variant scores the episode (training_return); episodic_reward is always the
+    /// variant's base cost (C_abs for abs, else C_qua).
+    #[arg(long, value_enum)]
+    pub reward: RewardArg,
+    /// Configuration file (TOML, the format `pireward config` prints); default: the built-in one.
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// The action sequence: a text file with exactly T lines (the config's model.horizon), each
+    /// one finite number in physical units (ACC: desired acceleration in m/s²; lane change:
+    /// steering angle in radians) within [model.u_min, model.u_max]. No header, no comments, no
+    /// blank lines except at the end of the file. `optimal --out DIR` writes such a file.
+    #[arg(long, value_name = "FILE.csv")]
+    pub actions: PathBuf,
+    /// Print one JSON object instead of a table row.
+    #[arg(long)]
+    pub json: bool,
+    /// Also write DIR/trajectory.csv (per-step states, action, rate, base cost), DIR/metrics.json
+    /// and DIR/config.toml (the resolved configuration).
+    #[arg(long, value_name = "DIR")]
+    pub out: Option<PathBuf>,
+}
+
+/// Flags of `pireward reproduce`.
+#[derive(Args, Debug)]
+pub struct ReproduceArgs {
+    /// Which models to run.
+    #[arg(long, value_enum, default_value_t = EnvChoice::All)]
+    pub env: EnvChoice,
+    /// Number of seeds; runs use seeds 0..S-1.
+    #[arg(long, default_value_t = 5)]
+    pub seeds: u64,
+    /// Training runs at a time (default: the available cores).
+    #[arg(long)]
+    pub jobs: Option<usize>,
+    /// Sweep directory: runs/, optimal/, logs/, figures/, report.md, table.csv.
+    #[arg(long, value_name = "DIR", default_value = "runs/reproduce")]
+    pub out: PathBuf,
+    /// Episode budget of every run (replaces train.episodes; default: each model's config).
+    #[arg(long)]
+    pub episodes: Option<u64>,
+    /// Worker processes per run, passed to `pireward train --workers`.
+    #[arg(long)]
+    pub workers: Option<usize>,
+    /// Override a configuration value of every run, e.g. `--set ddpg.critic_lr=3e-4`; prefix
+    /// `acc:` or `lane:` to touch one model only (repeatable; passed to the train children).
+    #[arg(long = "set", value_name = "[MODEL:]KEY=VALUE")]
+    pub set: Vec<String>,
+}
+
+impl ReproduceArgs {
+    /// Refuse a `MODEL:` prefix that names no model.
+    pub fn check_prefixes(&self) -> Result<()> {
+        for s in &self.set {
+            if let Some((model, _)) = s.split_once(':') {
+                if !model.contains('=') && !matches!(model, "acc" | "lane") {
+                    bail!("--set {s}: unknown model prefix `{model}:` (allowed: acc:, lane:)");
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// The overrides that apply to `env`: unprefixed ones, and those prefixed with its name.
+    pub fn overrides_for(&self, env: EnvKind) -> Vec<String> {
+        model_overrides(env, &self.set)
+    }
+}
+
+fn model_overrides(env: EnvKind, set: &[String]) -> Vec<String> {
+    set.iter()
+        .filter_map(|s| match s.split_once(':') {
+            Some((model, rest)) if !model.contains('=') => (model == env.name()).then(|| rest.to_string()),
+            _ => Some(s.clone()),
+        })
+        .collect()
+}
+
+/// `--jobs`, or the available cores.
+pub fn jobs_or_cores(jobs: Option<usize>) -> usize {
+    jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())).max(1)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn model_prefixed_overrides() {
+        let set = vec!["ddpg.actor_lr=1e-4".to_string(), "acc:ddpg.batch_size=64".to_string()];
+        assert_eq!(model_overrides(EnvKind::Acc, &set), vec!["ddpg.actor_lr=1e-4", "ddpg.batch_size=64"]);
+        assert_eq!(model_overrides(EnvKind::Lane, &set), vec!["ddpg.actor_lr=1e-4"]);
+        // A colon inside a value does not make a prefix.
+        let odd = vec!["x=a:b".to_string()];
+        assert_eq!(model_overrides(EnvKind::Lane, &odd), odd);
+    }
+
+    #[test]
+    fn the_budget_replaces_the_file_and_is_validated() {
+        let src = Source::Default(EnvKind::Acc);
+        let cfg = resolve(EnvKind::Acc, &src, &[], Budget { episodes: Some(7), envs: Some(3) }).unwrap();
+        assert_eq!((cfg.train.episodes, cfg.train.n_envs), (7, 3));
+        let err = resolve(EnvKind::Acc, &src, &[], Budget { episodes: None, envs: Some(0) }).unwrap_err();
+        assert!(format!("{err:#}").contains("train.n_envs"), "{err:#}");
+    }
+}

@@ -1,0 +1,327 @@
+//! The results of runs, beneath the report and the figures: a finished run directory's data
+//! (summary, learning curve, trajectories), the optimal baseline's, a whole sweep's, the statistics
+//! over seeds (median, min, max), and the paper's reference numbers and labels. Nothing here
+//! writes a file.
+
+use std::path::Path;
+
+use anyhow::{bail, Context, Result};
+use pireward::train::CurvePoint;
+use pireward::{Config, Env, EnvKind, Metrics, RewardKind, Trajectory};
+
+use crate::rundir::{self, Summary};
+
+/// The paper's DDPG rows (Tables III and IV; SPEC section 7): steady-state error [m], episodic reward.
+pub fn paper_ddpg(env: EnvKind, kind: RewardKind) -> (f64, f64) {
+    match (env, kind) {
+        (EnvKind::Acc, RewardKind::Qua) => (2.7e-1, -9.24),
+        (EnvKind::Acc, RewardKind::Pi1) => (7.3e-3, -9.30),
+        (EnvKind::Acc, RewardKind::Pi2) => (9.2e-3, -9.44),
+        (EnvKind::Acc, RewardKind::Abs) => (2.9e-3, -20.30),
+        (EnvKind::Lane, RewardKind::Qua) => (2.3e-2, -3.81),
+        (EnvKind::Lane, RewardKind::Pi1) => (1.8e-4, -3.86),
+        (EnvKind::Lane, RewardKind::Pi2) => (4.9e-4, -3.92),
+        (EnvKind::Lane, RewardKind::Abs) => (5.5e-5, -6.26),
+    }
+}
+
+/// The paper's IPO (optimal baseline) rows, for `qua` and `abs` (SPEC section 6).
+pub fn paper_ipo(env: EnvKind, kind: RewardKind) -> Option<(f64, f64)> {
+    match (env, kind) {
+        (EnvKind::Acc, RewardKind::Qua) => Some((4.5e-7, -9.12)),
+        (EnvKind::Acc, RewardKind::Abs) => Some((1.1e-9, -19.79)),
+        (EnvKind::Lane, RewardKind::Qua) => Some((2.4e-6, -3.80)),
+        (EnvKind::Lane, RewardKind::Abs) => Some((4.5e-7, -6.24)),
+        _ => None,
+    }
+}
+
+/// The paper's label of a DDPG row.
+pub fn method_label(kind: RewardKind) -> &'static str {
+    match kind {
+        RewardKind::Qua => "DDPG-qua",
+        RewardKind::Pi1 => "DDPG-qua-pi1",
+        RewardKind::Pi2 => "DDPG-qua-pi2",
+        RewardKind::Abs => "DDPG-abs",
+    }
+}
+
+pub fn model_title(env: EnvKind) -> &'static str {
+    match env {
+        EnvKind::Acc => "ACC",
+        EnvKind::Lane => "lane change",
+    }
+}
+
+/// Unit of the rate term (SPEC section 5).
+pub fn rate_unit(env: EnvKind) -> &'static str {
+    match env {
+        EnvKind::Acc => "m/s³",
+        EnvKind::Lane => "rad/s",
+    }
+}
+
+/// The paper's table order of the DDPG rows: qua, pi1, pi2, abs. A match, not a list, so a new
+/// variant is a compile error here rather than a row silently missing.
+pub fn paper_rank(kind: RewardKind) -> usize {
+    match kind {
+        RewardKind::Qua => 0,
+        RewardKind::Pi1 => 1,
+        RewardKind::Pi2 => 2,
+        RewardKind::Abs => 3,
+    }
+}
+
+/// `RewardKind::ALL` in the paper's table order.
+pub fn variants() -> [RewardKind; 4] {
+    let mut v = RewardKind::ALL;
+    v.sort_by_key(|k| paper_rank(*k));
+    v
+}
+
+/// The two quantities the paper's figures plot, per step.
+#[derive(Clone, Debug, Default)]
+pub struct Series {
+    /// The tracked error (`e` or `y`) of states `s_0 … s_T` [m].
+    pub error: Vec<f64>,
+    /// The rate term of steps `0 … T-1` (jerk m/s³ or wheel-angle rate rad/s).
+    pub rate: Vec<f64>,
+}
+
+impl Series {
+    pub fn from_trajectory(env: &Env, traj: &Trajectory) -> Series {
+        Series { error: traj.states.iter().map(|s| env.error(s)).collect(), rate: traj.rates.clone() }
+    }
+
+    /// Read a trajectory CSV as `output::write_trajectory_csv` writes it.
+    pub fn read_csv(path: &Path, env: EnvKind) -> Result<Series> {
+        let bad = || format!("cannot read {}", path.display());
+        let mut r = csv::Reader::from_path(path).with_context(bad)?;
+        let header = r.headers().with_context(bad)?.clone();
+        let col = |name: &str| header.iter().position(|h| h == name);
+        let err_name = crate::output::state_names(env)[0];
+        let (Some(ei), Some(ri)) = (col(err_name), col("rate")) else {
+            bail!("{}: header lacks `{err_name}` or `rate`", path.display());
+        };
+        let mut s = Series::default();
+        for row in r.records() {
+            let row = row.with_context(bad)?;
+            let line = row.position().map_or(0, |p| p.line());
+            let num = |i: usize| -> Result<Option<f64>> {
+                match row.get(i).map(str::trim) {
+                    None | Some("") => Ok(None),
+                    Some(c) => c.parse().map(Some).with_context(|| format!("{}: line {line}: `{c}`", path.display())),
+                }
+            };
+            if let Some(e) = num(ei)? {
+                s.error.push(e);
+            }
+            if let Some(x) = num(ri)? {
+                s.rate.push(x);
+            }
+        }
+        Ok(s)
+    }
+}
+
+/// Which policy of a run a number belongs to (SPEC section 8, "Which policy is reported").
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Policy {
+    /// The actor at the end of training (the headline tables).
+    Final,
+    /// The actor with the best base episodic reward seen by evaluation.
+    Best,
+}
+
+impl Policy {
+    pub fn name(self) -> &'static str {
+        match self {
+            Policy::Final => "final",
+            Policy::Best => "best",
+        }
+    }
+}
+
+/// One complete training run of the sweep.
+#[derive(Clone, Debug)]
+pub struct RunData {
+    pub env: EnvKind,
+    pub kind: RewardKind,
+    pub seed: u64,
+    pub summary: Summary,
+    pub curve: Vec<CurvePoint>,
+    pub final_traj: Series,
+    pub best_traj: Option<Series>,
+}
+
+impl RunData {
+    /// Load a finished run directory; it must hold `episodes` episodes.
+    pub fn load(env: EnvKind, kind: RewardKind, seed: u64, dir: &Path, episodes: u64) -> Result<RunData> {
+        let summary = rundir::read_summary(dir)?;
+        if summary.episodes != episodes {
+            bail!("{} has {} episodes, not {episodes}", dir.display(), summary.episodes);
+        }
+        let best_path = dir.join("trajectory_best.csv");
+        Ok(RunData {
+            env,
+            kind,
+            seed,
+            curve: rundir::read_curve_csv(&dir.join("curve.csv"))?,
+            final_traj: Series::read_csv(&dir.join("trajectory.csv"), env)?,
+            best_traj: if best_path.exists() { Some(Series::read_csv(&best_path, env)?) } else { None },
+            summary,
+        })
+    }
+
+    pub fn metrics(&self, policy: Policy) -> Option<Metrics> {
+        let s = &self.summary;
+        match policy {
+            Policy::Final => Some(s.metrics),
+            Policy::Best => s.best,
+        }
+    }
+
+    pub fn traj(&self, policy: Policy) -> Option<&Series> {
+        match policy {
+            Policy::Final => Some(&self.final_traj),
+            Policy::Best => self.best_traj.as_ref(),
+        }
+    }
+}
+
+/// One solved optimal-baseline problem.
+#[derive(Clone, Debug)]
+pub struct OptimalData {
+    pub env: EnvKind,
+    pub kind: RewardKind,
+    pub metrics: Metrics,
+    pub converged: bool,
+    pub traj: Series,
+}
+
+/// What the sweep's invocation did and how long it took.
+#[derive(Clone, Debug, Default)]
+pub struct SweepTiming {
+    /// Wall time of this invocation, planning to report [s].
+    pub wall_seconds: f64,
+    pub trained: usize,
+    pub resumed: usize,
+    pub skipped: usize,
+    pub failed: Vec<String>,
+    pub interrupted: bool,
+}
+
+/// Everything the report and the figures are made of.
+pub struct SweepData {
+    pub seeds: u64,
+    pub jobs: usize,
+    pub configs: Vec<(EnvKind, Config)>,
+    pub overrides: Vec<String>,
+    pub runs: Vec<RunData>,
+    pub optimal: Vec<OptimalData>,
+    pub missing: Vec<String>,
+    pub timing: SweepTiming,
+}
+
+impl SweepData {
+    pub fn envs(&self) -> impl Iterator<Item = EnvKind> + '_ {
+        self.configs.iter().map(|(e, _)| *e)
+    }
+
+    pub fn config(&self, env: EnvKind) -> &Config {
+        &self.configs.iter().find(|(e, _)| *e == env).expect("a configured model").1
+    }
+
+    /// The runs of one variant, in seed order.
+    pub fn runs_of(&self, env: EnvKind, kind: RewardKind) -> Vec<&RunData> {
+        let mut v: Vec<&RunData> = self.runs.iter().filter(|r| r.env == env && r.kind == kind).collect();
+        v.sort_by_key(|r| r.seed);
+        v
+    }
+
+    pub fn optimal_of(&self, env: EnvKind, kind: RewardKind) -> Option<&OptimalData> {
+        self.optimal.iter().find(|o| o.env == env && o.kind == kind)
+    }
+
+    /// The run whose episodic reward (of `policy`) is the median over seeds (the lower middle
+    /// one for an even count): the curve a figure draws.
+    pub fn median_run(&self, env: EnvKind, kind: RewardKind, policy: Policy) -> Option<&RunData> {
+        let mut v: Vec<(&RunData, f64)> =
+            self.runs_of(env, kind).into_iter().filter_map(|r| Some((r, r.metrics(policy)?.episodic_reward))).collect();
+        if v.is_empty() {
+            return None;
+        }
+        v.sort_by(|a, b| a.1.total_cmp(&b.1).then(a.0.seed.cmp(&b.0.seed)));
+        Some(v[(v.len() - 1) / 2].0)
+    }
+
+    /// Statistics over seeds of one metric of one variant.
+    pub fn stats(&self, env: EnvKind, kind: RewardKind, policy: Policy, f: fn(&Metrics) -> f64) -> Option<Stats> {
+        Stats::of(&self.runs_of(env, kind).iter().filter_map(|r| r.metrics(policy).map(|m| f(&m))).collect::<Vec<_>>())
+    }
+}
+
+/// Median, minimum and maximum over seeds.
+#[derive(Clone, Copy, Debug)]
+pub struct Stats {
+    pub median: f64,
+    pub min: f64,
+    pub max: f64,
+    pub n: usize,
+}
+
+impl Stats {
+    pub fn of(v: &[f64]) -> Option<Stats> {
+        if v.is_empty() {
+            return None;
+        }
+        let (min, max) = min_max(v);
+        Some(Stats { median: median(v), min, max, n: v.len() })
+    }
+}
+
+/// The median (the mean of the two middle values for an even count; NaN for none). Values are
+/// ordered by `total_cmp`, so a NaN sorts last instead of failing.
+pub fn median(v: &[f64]) -> f64 {
+    let mut v = v.to_vec();
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    match n {
+        0 => f64::NAN,
+        _ if n % 2 == 1 => v[n / 2],
+        _ => 0.5 * (v[n / 2 - 1] + v[n / 2]),
+    }
+}
+
+/// The smallest and the largest value (`(inf, -inf)` for none).
+pub fn min_max(v: &[f64]) -> (f64, f64) {
+    v.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &x| (lo.min(x), hi.max(x)))
+}
+
+/// One figure written for the report.
+#[derive(Clone, Debug)]
+pub struct Figure {
+    /// File name inside the figures directory.
+    pub file: String,
+    /// Which policies' trajectories it shows (learning curves: `Final`).
+    pub policy: Policy,
+    pub caption: String,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn median_of_odd_even_and_none() {
+        assert_eq!(median(&[3.0, 1.0, 2.0]), 2.0);
+        assert_eq!(median(&[4.0, 1.0, 3.0, 2.0]), 2.5);
+        assert!(median(&[]).is_nan());
+        assert_eq!(Stats::of(&[2.0, -1.0]).map(|s| (s.min, s.max, s.n)), Some((-1.0, 2.0, 2)));
+    }
+
+    #[test]
+    fn variants_are_all_kinds_in_paper_order() {
+        assert_eq!(variants(), [RewardKind::Qua, RewardKind::Pi1, RewardKind::Pi2, RewardKind::Abs]);
+    }
+}

@@ -1,0 +1,278 @@
+//! The run directory: the resolved run (`RunSpec`: config, reward, seed, directory, and its
+//! config hash computed once), the files a run leaves there (`config.toml`, `summary.json`,
+//! `curve.csv`, `checkpoint.bin`) with their readers and writers, and the stop flag that SIGINT
+//! and SIGTERM raise so a run can finish its round and checkpoint.
+
+use std::fs;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Arc, OnceLock};
+
+use anyhow::{anyhow, bail, Context, Result};
+use pireward::train::{hex, CurvePoint, Trainer};
+use pireward::{Config, Metrics, RewardKind};
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+
+use crate::checkpoint;
+
+/// Everything that defines one run, with its config hash. Built once by [`RunSpec::new`]; the
+/// fields are read through accessors so the hash cannot go stale.
+#[derive(Clone, Debug)]
+pub struct RunSpec {
+    cfg: Config,
+    kind: RewardKind,
+    seed: u64,
+    dir: PathBuf,
+    hash: [u8; 32],
+}
+
+impl RunSpec {
+    pub fn new(cfg: Config, kind: RewardKind, seed: u64, dir: PathBuf) -> RunSpec {
+        let hash = config_hash(&cfg, kind, seed);
+        RunSpec { cfg, kind, seed, dir, hash }
+    }
+
+    pub fn cfg(&self) -> &Config {
+        &self.cfg
+    }
+
+    pub fn kind(&self) -> RewardKind {
+        self.kind
+    }
+
+    pub fn seed(&self) -> u64 {
+        self.seed
+    }
+
+    /// The run directory.
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    /// SHA-256 over what a run is a function of (see [`config_hash`]).
+    pub fn config_hash(&self) -> [u8; 32] {
+        self.hash
+    }
+
+    pub fn config_hash_hex(&self) -> String {
+        hex(&self.hash)
+    }
+
+    pub fn checkpoint_path(&self) -> PathBuf {
+        checkpoint_path(&self.dir)
+    }
+
+    /// Load the directory's checkpoint; its header must carry this run's hash.
+    pub fn load_checkpoint(&self) -> Result<Trainer> {
+        let path = self.checkpoint_path();
+        let bytes = fs::read(&path).with_context(|| format!("cannot read checkpoint {}", path.display()))?;
+        checkpoint::decode(&bytes, &self.hash, &path)
+    }
+
+    /// Write `trainer` as the directory's checkpoint (atomically).
+    pub fn save_checkpoint(&self, trainer: &Trainer) -> Result<()> {
+        checkpoint::write_atomic(&self.checkpoint_path(), &checkpoint::encode(trainer, &self.hash)?)
+    }
+}
+
+/// SHA-256 over the canonical config text, the reward variant and the seed. The episode budget
+/// is left out (so `--resume` may extend a run) unless a learning-rate or noise schedule is on:
+/// the schedules are laid over the budget, so a run with another budget is another run.
+pub fn config_hash(cfg: &Config, kind: RewardKind, seed: u64) -> [u8; 32] {
+    let mut c = cfg.clone();
+    if c.ddpg.lr_final_fraction == 1.0 && c.ddpg.noise_final_fraction == 1.0 {
+        c.train.episodes = 0;
+    }
+    let mut h = Sha256::new();
+    h.update(crate::config::to_text(&c).as_bytes());
+    h.update(kind.name().as_bytes());
+    h.update(seed.to_le_bytes());
+    h.finalize().into()
+}
+
+pub fn checkpoint_path(dir: &Path) -> PathBuf {
+    dir.join("checkpoint.bin")
+}
+
+pub fn summary_path(dir: &Path) -> PathBuf {
+    dir.join("summary.json")
+}
+
+/// `summary.json`: the run's counters, the final policy's metrics (flattened, so the file keeps
+/// the field names `steady_state_error`, … at the top level), the best policy and the digests.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct Summary {
+    pub env: String,
+    pub reward: String,
+    pub learner: String,
+    pub seed: u64,
+    pub episodes: u64,
+    pub env_steps: u64,
+    pub updates: u64,
+    pub rounds: u64,
+    /// Metrics of the final policy's deterministic evaluation.
+    #[serde(flatten)]
+    pub metrics: Metrics,
+    /// The best evaluated policy (by base episodic reward), if any evaluation ran.
+    pub best_episode: Option<u64>,
+    pub best: Option<Metrics>,
+    pub params_digest: String,
+    pub curve_digest: String,
+    pub config_hash: String,
+    /// Wall time of this invocation (the only non-deterministic fields, with the next).
+    pub wall_seconds: f64,
+    pub updates_per_second: f64,
+}
+
+pub fn read_summary(dir: &Path) -> Result<Summary> {
+    let p = summary_path(dir);
+    let text = fs::read_to_string(&p).with_context(|| format!("cannot read {}", p.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("{} is not a pireward summary", p.display()))
+}
+
+pub fn write_summary(dir: &Path, s: &Summary) -> Result<()> {
+    let json = serde_json::to_string_pretty(s).expect("a summary serialises");
+    let p = summary_path(dir);
+    fs::write(&p, json + "\n").with_context(|| format!("cannot write {}", p.display()))
+}
+
+/// The header of `curve.csv`: `episode,env_steps`, then the metric names.
+fn curve_header() -> Vec<&'static str> {
+    [&["episode", "env_steps"][..], &Metrics::NAMES].concat()
+}
+
+/// Write `curve.csv`: one row per evaluation, numbers in shortest round-trip form.
+pub fn write_curve_csv(path: &Path, curve: &[CurvePoint]) -> Result<()> {
+    let write = || -> Result<()> {
+        let mut w = csv::Writer::from_path(path)?;
+        w.write_record(curve_header())?;
+        for p in curve {
+            w.serialize((p.episode, p.env_steps, p.metrics.values()))?;
+        }
+        w.flush()?;
+        Ok(())
+    };
+    write().with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// Read `curve.csv` back into the points it was written from (bit for bit).
+pub fn read_curve_csv(path: &Path) -> Result<Vec<CurvePoint>> {
+    let mut r = csv::Reader::from_path(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let header = r.headers().with_context(|| format!("cannot read {}", path.display()))?.clone();
+    if header.iter().ne(curve_header()) {
+        bail!(
+            "{}: unexpected header `{}` (expected `{}`)",
+            path.display(),
+            header.iter().collect::<Vec<_>>().join(","),
+            curve_header().join(",")
+        );
+    }
+    r.deserialize::<(u64, u64, [f64; 6])>()
+        .map(|row| {
+            let (episode, env_steps, v) = row.with_context(|| format!("{}", path.display()))?;
+            Ok(CurvePoint { episode, env_steps, metrics: Metrics::from_values(v) })
+        })
+        .collect()
+}
+
+// ---------------------------------------------------------------------------------------------
+// Stopping: SIGINT and SIGTERM
+
+/// The signal that asked this process to stop (0: none yet).
+fn stop_flag() -> &'static Arc<AtomicUsize> {
+    static FLAG: OnceLock<Arc<AtomicUsize>> = OnceLock::new();
+    FLAG.get_or_init(|| Arc::new(AtomicUsize::new(0)))
+}
+
+/// Route SIGINT and SIGTERM to the stop flag: a training run finishes its round, writes a
+/// checkpoint and exits 130 (INT) or 143 (TERM); a scheduler forwards the signal to its children.
+pub fn install_stop_handlers() -> Result<()> {
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        signal_hook::flag::register_usize(sig, Arc::clone(stop_flag()), sig as usize)
+            .map_err(|e| anyhow!("cannot install the handler of signal {sig}: {e}"))?;
+    }
+    Ok(())
+}
+
+/// The signal that asked to stop, if one has.
+pub fn stop_requested() -> Option<i32> {
+    match stop_flag().load(Ordering::SeqCst) {
+        0 => None,
+        s => Some(s as i32),
+    }
+}
+
+/// The exit code of a process stopped by `signal`: 128 + its number (130 INT, 143 TERM).
+pub fn exit_code_for(signal: i32) -> u8 {
+    (128 + signal).clamp(0, 255) as u8
+}
+
+/// The error a run returns when a signal stopped it; `main` exits with [`exit_code_for`].
+#[derive(Debug, thiserror::Error)]
+#[error(
+    "interrupted after round {round} ({episodes} episodes) by {}; checkpoint written to {checkpoint}; continue with --resume",
+    signal_name(*.signal)
+)]
+pub struct Interrupted {
+    pub signal: i32,
+    pub round: u64,
+    pub episodes: u64,
+    pub checkpoint: String,
+}
+
+pub fn signal_name(signal: i32) -> &'static str {
+    match signal {
+        signal_hook::consts::SIGINT => "SIGINT",
+        signal_hook::consts::SIGTERM => "SIGTERM",
+        _ => "a signal",
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn curve_csv_round_trips_bit_for_bit() {
+        let dir = std::env::temp_dir().join(format!("pireward-curve-{}", std::process::id()));
+        fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("curve.csv");
+        let m = |x: f64| Metrics::from_values([x, -x, 1.0 / 3.0 * x, 1e-300 * x, f64::MAX / x, 0.1 + x]);
+        let curve: Vec<CurvePoint> =
+            (1..5).map(|i| CurvePoint { episode: i, env_steps: 100 * i, metrics: m(i as f64 * 0.7) }).collect();
+        write_curve_csv(&path, &curve).unwrap();
+        let text = fs::read_to_string(&path).unwrap();
+        assert!(text.starts_with("episode,env_steps,steady_state_error,steady_state_error_tail,"), "{text}");
+        let back = read_curve_csv(&path).unwrap();
+        assert_eq!(pireward::train::curve_digest(&back), pireward::train::curve_digest(&curve));
+        let _ = fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn summary_keeps_its_field_names() {
+        let s = Summary {
+            env: "acc".into(),
+            reward: "qua".into(),
+            learner: "ddpg".into(),
+            seed: 1,
+            episodes: 2,
+            env_steps: 3,
+            updates: 4,
+            rounds: 5,
+            metrics: Metrics::from_values([0.1, 0.2, -0.3, -0.4, 0.5, 0.6]),
+            best_episode: None,
+            best: None,
+            params_digest: "p".into(),
+            curve_digest: "c".into(),
+            config_hash: "h".into(),
+            wall_seconds: 1.5,
+            updates_per_second: 2.5,
+        };
+        let v: serde_json::Value = serde_json::to_value(&s).unwrap();
+        for (name, x) in Metrics::NAMES.iter().zip(s.metrics.values()) {
+            assert_eq!(v[name].as_f64(), Some(x), "{name} at the top level");
+        }
+        assert_eq!(serde_json::from_value::<Summary>(v).unwrap(), s);
+    }
+}
