@@ -88,3 +88,92 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     }
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use std::path::PathBuf;
+    use std::sync::OnceLock;
+
+    use pireward::{Env, EnvKind, RewardKind};
+    use proptest::prelude::*;
+
+    use super::*;
+    use crate::config::Source;
+
+    const HASH: [u8; 32] = [7; 32];
+
+    /// A real checkpoint: the smoke ACC learner after its first round.
+    fn real_checkpoint() -> &'static [u8] {
+        static BYTES: OnceLock<Vec<u8>> = OnceLock::new();
+        BYTES.get_or_init(|| {
+            let cfg = crate::config::load(EnvKind::Acc, &Source::Smoke(EnvKind::Acc), &[]).unwrap();
+            let env = Env::from_config(&cfg).unwrap();
+            let mut t = Trainer::new(&cfg, &env, RewardKind::Pi1, 3);
+            let mut stepper = t.local_stepper(&cfg, &env);
+            t.run_round(&cfg, &env, &mut stepper).unwrap();
+            encode(&t, &HASH).unwrap()
+        })
+    }
+
+    fn origin() -> PathBuf {
+        PathBuf::from("/runs/x/checkpoint.bin")
+    }
+
+    #[test]
+    fn the_real_checkpoint_decodes() {
+        let t = decode(real_checkpoint(), &HASH, &origin()).unwrap();
+        assert_eq!((t.kind, t.seed, t.round), (RewardKind::Pi1, 3, 1));
+        assert_eq!(encode(&t, &HASH).unwrap(), real_checkpoint(), "decode ∘ encode is the identity");
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 256, ..ProptestConfig::default() })]
+
+        /// Any flipped byte anywhere is refused, with a message naming the file.
+        #[test]
+        fn byte_flips_are_refused_by_name(flips in prop::collection::vec((any::<prop::sample::Index>(), 1u8..=255), 1..8)) {
+            let mut bytes = real_checkpoint().to_vec();
+            let mut changed = false;
+            for (i, x) in &flips {
+                let i = i.index(bytes.len());
+                bytes[i] ^= x;
+                changed |= bytes[i] != real_checkpoint()[i];
+            }
+            prop_assume!(changed);
+            let err = decode(&bytes, &HASH, &origin()).expect_err("a damaged checkpoint must be refused");
+            prop_assert!(format!("{err:#}").contains("/runs/x/checkpoint.bin"), "{err:#}");
+        }
+
+        /// Any truncation is refused, with a message naming the file.
+        #[test]
+        fn truncations_are_refused_by_name(keep in any::<prop::sample::Index>()) {
+            let full = real_checkpoint();
+            let bytes = &full[..keep.index(full.len())];
+            let err = decode(bytes, &HASH, &origin()).expect_err("a truncated checkpoint must be refused");
+            prop_assert!(format!("{err:#}").contains("/runs/x/checkpoint.bin"), "{err:#}");
+        }
+
+        /// A damaged payload behind a header that matches it (length and checksum recomputed,
+        /// as a deliberately forged file would have) reaches the postcard decoder: it must return,
+        /// never panic or abort on a huge length prefix.
+        #[test]
+        fn forged_payloads_never_panic(
+            flips in prop::collection::vec((any::<prop::sample::Index>(), 1u8..=255), 1..8),
+            keep in any::<prop::sample::Index>(),
+        ) {
+            let mut payload = real_checkpoint()[HEADER_LEN..].to_vec();
+            for (i, x) in &flips {
+                let i = i.index(payload.len());
+                payload[i] ^= x;
+            }
+            payload.truncate(keep.index(payload.len() + 1));
+            let mut bytes = real_checkpoint()[..HEADER_LEN].to_vec();
+            bytes[44..52].copy_from_slice(&(payload.len() as u64).to_le_bytes());
+            bytes[52..84].copy_from_slice(&Sha256::digest(&payload));
+            bytes.extend_from_slice(&payload);
+            if let Err(e) = decode(&bytes, &HASH, &origin()) {
+                prop_assert!(format!("{e:#}").contains("/runs/x/checkpoint.bin"), "{e:#}");
+            }
+        }
+    }
+}

@@ -148,3 +148,76 @@ pub fn simulate(args: SimulateArgs) -> Result<()> {
     row.print(args.json);
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use pireward::EnvKind;
+    use proptest::prelude::*;
+
+    use super::*;
+
+    /// One line of an actions file: a valid action most of the time, else junk of every kind.
+    fn line() -> impl Strategy<Value = String> {
+        prop_oneof![
+            6 => (-3.0f64..=2.0).prop_map(|u| format!("{u:?}")),
+            1 => Just(String::new()),
+            1 => Just("  \t ".to_string()),
+            1 => prop::sample::select(vec!["NaN", "inf", "-inf", "1e999", "-1e999", "1,2", "\"1\"", "0x10", "1.0.0", "+", "e5", "١", "\u{feff}1"])
+                .prop_map(String::from),
+            1 => any::<f64>().prop_map(|u| format!("{u:e}")),
+            1 => ".{0,20}",
+            1 => prop::collection::vec(any::<u8>(), 0..12).prop_map(|b| String::from_utf8_lossy(&b).into_owned()),
+        ]
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 256, ..ProptestConfig::default() })]
+
+        /// A file of random lines either replays (exactly T valid actions) or is refused with a
+        /// message naming the file and a line; never a panic.
+        #[test]
+        fn random_action_files_replay_or_are_refused_by_name(
+            lines in prop::collection::vec(line(), 590..610),
+            raw_tail in prop::collection::vec(any::<u8>(), 0..4),
+            crlf in any::<bool>(),
+        ) {
+            let dir = std::env::temp_dir().join(format!("pireward-actions-prop-{}", std::process::id()));
+            std::fs::create_dir_all(&dir).unwrap();
+            let path = dir.join("actions.csv");
+            let mut bytes = lines.join(if crlf { "\r\n" } else { "\n" }).into_bytes();
+            bytes.extend_from_slice(&raw_tail);
+            std::fs::write(&path, &bytes).unwrap();
+            let cfg = config::load(EnvKind::Acc, &Source::Default(EnvKind::Acc), &[]).unwrap();
+            let env = Env::from_config(&cfg).unwrap();
+            let result = read_actions(&path).and_then(|a| {
+                let mut reward = Reward::new(RewardKind::Qua, &cfg);
+                rollout_actions(&env, &mut reward, &a).map_err(|e| anyhow!("{}: {e}", path.display()))
+            });
+            match result {
+                Ok(traj) => prop_assert_eq!(traj.actions.len(), env.horizon),
+                Err(e) => {
+                    let msg = format!("{e:#}");
+                    prop_assert!(msg.contains(&path.display().to_string()) && msg.contains("line "), "{}", msg);
+                }
+            }
+        }
+
+        /// T valid actions with any line ends, spaces and trailing blank lines replay exactly.
+        #[test]
+        fn valid_files_replay_exactly(
+            actions in prop::collection::vec(-3.0f64..=2.0, 600),
+            pad in prop::sample::select(vec!["", " ", "\t"]),
+            crlf in any::<bool>(),
+            trailing in 0usize..4,
+        ) {
+            let dir = std::env::temp_dir().join(format!("pireward-actions-ok-{}", std::process::id()));
+            std::fs::create_dir_all(&dir).unwrap();
+            let path = dir.join("actions.csv");
+            let end = if crlf { "\r\n" } else { "\n" };
+            let mut text: String = actions.iter().map(|u| format!("{pad}{u:?}{pad}{end}")).collect();
+            text.push_str(&end.repeat(trailing));
+            std::fs::write(&path, text).unwrap();
+            prop_assert_eq!(read_actions(&path).unwrap(), actions);
+        }
+    }
+}

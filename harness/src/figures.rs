@@ -12,7 +12,7 @@ use plotters::prelude::*;
 
 use pireward::train::CurvePoint;
 
-use crate::results::{method_label, model_title, rate_unit, variants, Figure, Policy, Series, SweepData};
+use crate::results::{method_label, model_title, rate_unit, Figure, Policy, Series, SweepData};
 
 /// One drawn curve with its optional band (min and max per point over seeds).
 struct Line {
@@ -77,7 +77,7 @@ fn trajectory_lines(sweep: &SweepData, env: EnvKind, policy: Policy, q: Quantity
             });
         }
     }
-    for kind in variants() {
+    for kind in RewardKind::ALL {
         let Some(median) = sweep.median_run(env, kind, policy) else { continue };
         let Some(median_traj) = median.traj(policy) else { continue };
         let runs = sweep.runs_of(env, kind);
@@ -98,7 +98,7 @@ fn trajectory_lines(sweep: &SweepData, env: EnvKind, policy: Policy, q: Quantity
 /// The learning-curve lines of one model: `f` picks the plotted value of an evaluation.
 fn curve_lines(sweep: &SweepData, env: EnvKind, f: fn(&CurvePoint) -> f64) -> Vec<Line> {
     let mut lines = Vec::new();
-    for kind in variants() {
+    for kind in RewardKind::ALL {
         let Some(median) = sweep.median_run(env, kind, Policy::Final) else { continue };
         let runs = sweep.runs_of(env, kind);
         let values: Vec<Vec<f64>> = runs.iter().map(|r| r.curve.iter().map(f).collect()).collect();

@@ -64,7 +64,6 @@ use pireward::rng::Stream;
 use pireward::train::{EnvSnapshot, LocalStepper, RoundCommand, RoundOutput, Stepper, Trainer, Transition};
 use pireward::{Config, Env};
 
-use crate::cli::RewardArg;
 use crate::rundir::RunSpec;
 use crate::shm::{self, LearnerLink, WorkerLink};
 
@@ -562,8 +561,8 @@ pub struct TrainWorkerArgs {
     /// The run's configuration (the run directory's config.toml).
     #[arg(long, value_name = "FILE")]
     config_file: PathBuf,
-    #[arg(long, value_enum)]
-    reward: RewardArg,
+    #[arg(long, value_parser = parse_reward)]
+    reward: pireward::RewardKind,
     #[arg(long)]
     seed: u64,
     /// Environments `A..B` this worker steps.
@@ -583,6 +582,11 @@ pub struct TrainWorkerArgs {
     /// (test) Stop answering (sleep forever) on receiving the params of this round.
     #[arg(long)]
     fault_hang_at_round: Option<u64>,
+}
+
+/// `--reward` of a worker (the learner passes `RewardKind::name`).
+fn parse_reward(s: &str) -> Result<pireward::RewardKind> {
+    pireward::RewardKind::parse(s).ok_or_else(|| anyhow!("unknown reward variant `{s}`"))
 }
 
 fn parse_range(s: &str) -> Result<(usize, usize)> {
@@ -607,7 +611,7 @@ pub fn run_worker(a: TrainWorkerArgs) -> Result<()> {
     let path = a.config_file.display().to_string();
     let text = std::fs::read_to_string(&a.config_file).with_context(|| format!("worker {w}: cannot read {path}"))?;
     let cfg = crate::config::parse(&text, &path)?;
-    let spec = RunSpec::new(cfg, a.reward.into(), a.seed, PathBuf::new());
+    let spec = RunSpec::new(cfg, a.reward, a.seed, PathBuf::new());
     let cfg = spec.cfg();
     let env = Env::from_config(cfg)?;
     let (ea, eb) = parse_range(&a.env_range)?;

@@ -9,9 +9,7 @@ use std::path::Path;
 use anyhow::{Context, Result};
 use pireward::{EnvKind, Metrics, RewardKind};
 
-use crate::results::{
-    method_label, model_title, paper_ddpg, paper_ipo, rate_unit, variants, Figure, Policy, Stats, SweepData,
-};
+use crate::results::{method_label, model_title, paper_ddpg, paper_ipo, rate_unit, Figure, Policy, Stats, SweepData};
 
 fn sse(m: &Metrics) -> f64 {
     m.steady_state_error
@@ -97,7 +95,7 @@ pub fn write_table_csv(sweep: &SweepData, path: &Path) -> Result<()> {
                 );
                 w.serialize(row)?;
             }
-            for kind in variants() {
+            for kind in RewardKind::ALL {
                 let paper = paper_ddpg(env, kind);
                 for r in sweep.runs_of(env, kind) {
                     let sm = &r.summary;
@@ -409,7 +407,7 @@ pub fn write_report(sweep: &SweepData, figures: &[Figure], path: &Path) -> Resul
                     writeln!(o, "| {} | IPO-{} | {:.3} | — |", model_title(*env), kind.name(), opt.metrics.rate_peak);
             }
         }
-        for kind in variants() {
+        for kind in RewardKind::ALL {
             let _ = writeln!(
                 o,
                 "| {} | {} | {} | {} |",
@@ -446,7 +444,7 @@ pub fn write_report(sweep: &SweepData, figures: &[Figure], path: &Path) -> Resul
     );
     let _ = writeln!(o, "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |");
     for env in &envs {
-        for kind in variants() {
+        for kind in RewardKind::ALL {
             for r in sweep.runs_of(*env, kind) {
                 let f = r.metrics(Policy::Final).expect("a final policy always exists");
                 let b = r.metrics(Policy::Best);

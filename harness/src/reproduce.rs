@@ -48,7 +48,7 @@ pub fn run(args: ReproduceArgs) -> Result<()> {
     let mut plan = Plan::new()?;
     let mut refusals = Vec::new();
     for (env, cfg) in &configs {
-        for kind in results::variants() {
+        for kind in RewardKind::ALL {
             for seed in 0..args.seeds {
                 let name = run_name(*env, kind, seed);
                 let dir = out.join("runs").join(&name);
@@ -119,7 +119,7 @@ pub fn run(args: ReproduceArgs) -> Result<()> {
     let mut runs = Vec::new();
     let mut missing = Vec::new();
     for (env, cfg) in &configs {
-        for kind in results::variants() {
+        for kind in RewardKind::ALL {
             for seed in 0..args.seeds {
                 let name = run_name(*env, kind, seed);
                 match RunData::load(*env, kind, seed, &out.join("runs").join(&name), cfg.train.episodes) {

@@ -61,24 +61,6 @@ pub fn rate_unit(env: EnvKind) -> &'static str {
     }
 }
 
-/// The paper's table order of the DDPG rows: qua, pi1, pi2, abs. A match, not a list, so a new
-/// variant is a compile error here rather than a row silently missing.
-pub fn paper_rank(kind: RewardKind) -> usize {
-    match kind {
-        RewardKind::Qua => 0,
-        RewardKind::Pi1 => 1,
-        RewardKind::Pi2 => 2,
-        RewardKind::Abs => 3,
-    }
-}
-
-/// `RewardKind::ALL` in the paper's table order.
-pub fn variants() -> [RewardKind; 4] {
-    let mut v = RewardKind::ALL;
-    v.sort_by_key(|k| paper_rank(*k));
-    v
-}
-
 /// The two quantities the paper's figures plot, per step.
 #[derive(Clone, Debug, Default)]
 pub struct Series {
@@ -318,10 +300,5 @@ mod tests {
         assert_eq!(median(&[4.0, 1.0, 3.0, 2.0]), 2.5);
         assert!(median(&[]).is_nan());
         assert_eq!(Stats::of(&[2.0, -1.0]).map(|s| (s.min, s.max, s.n)), Some((-1.0, 2.0, 2)));
-    }
-
-    #[test]
-    fn variants_are_all_kinds_in_paper_order() {
-        assert_eq!(variants(), [RewardKind::Qua, RewardKind::Pi1, RewardKind::Pi2, RewardKind::Abs]);
     }
 }
