@@ -1,7 +1,8 @@
 //! The snapshot suite: for each model × reward variant, a short training run from the committed
 //! smoke configuration (`configs/smoke/*.toml`), pinned in `snapshots/` as its learning curve and
-//! final metrics rounded to 6 significant digits (for a reviewer) beside its exact
-//! `params_digest` and `curve_digest` (so nothing drifts unseen); plus the optimal-baseline rows.
+//! final metrics rounded to 6 decimal places by insta's `rounded_redaction` (for a reviewer)
+//! beside its exact `params_digest` and `curve_digest` (so nothing drifts unseen); plus the
+//! optimal-baseline rows.
 //!
 //! A changed snapshot is either an intended change of numerics (name it in the commit message and
 //! accept it with `cargo insta review`) or a bug (a broken determinism contract): never accept
@@ -23,13 +24,8 @@ pub fn smoke_config(env: EnvKind) -> Config {
     cfg
 }
 
-/// Round to 6 significant digits, so a snapshot shows the numbers a reviewer can read.
-fn sig6(x: f64) -> f64 {
-    if x == 0.0 || !x.is_finite() {
-        return x;
-    }
-    format!("{x:.5e}").parse().expect("a formatted float parses")
-}
+/// Decimal places the snapshots show (the digests pin every bit).
+const DECIMALS: usize = 6;
 
 #[derive(Serialize)]
 struct PointSnap {
@@ -90,28 +86,33 @@ fn check(env_kind: EnvKind, kind: RewardKind) {
         episodes: trainer.episodes_done,
         env_steps: trainer.env_steps,
         updates: trainer.learner.updates,
-        final_steady_state_error: sig6(m.steady_state_error),
-        final_steady_state_error_tail: sig6(m.steady_state_error_tail),
-        final_episodic_reward: sig6(m.episodic_reward),
-        final_training_return: sig6(m.training_return),
-        final_rate_peak: sig6(m.rate_peak),
+        final_steady_state_error: m.steady_state_error,
+        final_steady_state_error_tail: m.steady_state_error_tail,
+        final_episodic_reward: m.episodic_reward,
+        final_training_return: m.training_return,
+        final_rate_peak: m.rate_peak,
         curve: trainer
             .curve
             .iter()
             .map(|p| PointSnap {
                 episode: p.episode,
                 env_steps: p.env_steps,
-                steady_state_error: sig6(p.metrics.steady_state_error),
-                episodic_reward: sig6(p.metrics.episodic_reward),
-                training_return: sig6(p.metrics.training_return),
-                rate_peak: sig6(p.metrics.rate_peak),
+                steady_state_error: p.metrics.steady_state_error,
+                episodic_reward: p.metrics.episodic_reward,
+                training_return: p.metrics.training_return,
+                rate_peak: p.metrics.rate_peak,
             })
             .collect(),
         params_digest: trainer.params_digest(),
         curve_digest: trainer.curve_digest(),
     };
     assert!(snap.updates > 0, "the smoke run must reach the learning phase");
-    settings().bind(|| insta::assert_yaml_snapshot!(format!("smoke-{}-{}", env_kind.name(), kind.name()), snap));
+    settings().bind(|| {
+        insta::assert_yaml_snapshot!(format!("smoke-{}-{}", env_kind.name(), kind.name()), snap, {
+            ".*" => insta::rounded_redaction(DECIMALS),
+            ".curve[].*" => insta::rounded_redaction(DECIMALS),
+        })
+    });
 }
 
 #[test]
@@ -168,11 +169,16 @@ fn optimal_baseline_rows() {
             rows.push(OptimalRow {
                 env: env_kind.name(),
                 reward: kind.name(),
-                episodic_reward: format!("{:.4}", sol.metrics.episodic_reward).parse().unwrap(),
+                episodic_reward: sol.metrics.episodic_reward,
                 steady_state_error_below_1e_4: sol.metrics.steady_state_error < 1e-4,
-                rate_peak: format!("{:.3}", sol.metrics.rate_peak).parse().unwrap(),
+                rate_peak: sol.metrics.rate_peak,
             });
         }
     }
-    settings().bind(|| insta::assert_yaml_snapshot!("optimal-baseline", rows));
+    settings().bind(|| {
+        insta::assert_yaml_snapshot!("optimal-baseline", rows, {
+            "[].episodic_reward" => insta::rounded_redaction(4),
+            "[].rate_peak" => insta::rounded_redaction(3),
+        })
+    });
 }
