@@ -26,9 +26,7 @@ pub struct RoundCommand {
     pub noise_sigma: f64,
 }
 
-/// One environment step as the learner receives it. `#[repr(C)]` of 8-byte fields only, so the
-/// harness can carry it through shared memory unchanged.
-#[repr(C)]
+/// One environment step as the learner receives it.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct Transition {
     pub obs: [f64; MAX_STATE],
@@ -38,28 +36,43 @@ pub struct Transition {
     /// The variant's reward, the envelope penalty included.
     pub reward: f64,
     pub base_cost: f64,
-    /// 1 when the envelope ended the episode (no bootstrap), else 0.
-    pub terminal: u64,
-    /// 1 when this step ended the episode (time limit or envelope), else 0.
-    pub episode_end: u64,
+    /// The envelope ended the episode (no bootstrap).
+    pub terminal: bool,
+    /// This step ended the episode (time limit or envelope).
+    pub episode_end: bool,
     /// Where `episode_end`: the episode's summed reward and its length in steps.
     pub episode_return: f64,
-    pub episode_len: u64,
-    pub env_index: u64,
+    pub episode_len: usize,
+    pub env_index: usize,
 }
 
-/// The whole state of one environment instance between rounds (`#[repr(C)]`, 8-byte fields).
-#[repr(C)]
+/// The whole state of one environment instance between rounds.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct EnvSnapshot {
-    pub env_index: u64,
+    pub env_index: usize,
     pub state: [f64; MAX_STATE],
-    pub t: u64,
+    /// Steps taken in the current episode.
+    pub t: usize,
     pub c_integral: f64,
     pub episode_return: f64,
-    /// ChaCha word position of the instance's stream, low and high 64 bits.
-    pub rng_word_pos_lo: u64,
-    pub rng_word_pos_hi: u64,
+    /// ChaCha word position of the instance's stream.
+    #[serde(with = "word_pos_halves")]
+    pub rng_word_pos: u128,
+}
+
+/// A checkpoint stores the word position as two `u64`s (low, high), as checkpoint format 1
+/// always has: checkpoints written before the field became one `u128` still load.
+mod word_pos_halves {
+    use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+    pub fn serialize<S: Serializer>(v: &u128, s: S) -> Result<S::Ok, S::Error> {
+        (*v as u64, (*v >> 64) as u64).serialize(s)
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<u128, D::Error> {
+        let (lo, hi) = <(u64, u64)>::deserialize(d)?;
+        Ok((hi as u128) << 64 | lo as u128)
+    }
 }
 
 /// One environment instance: its state, reward accumulator and random stream.
@@ -94,27 +107,25 @@ impl EnvRunner {
 
     /// Instance `snap.env_index` restored from a snapshot.
     pub fn from_snapshot(cfg: &Config, env: &Env, kind: RewardKind, seed: u64, snap: &EnvSnapshot) -> EnvRunner {
-        let mut r = EnvRunner::new(cfg, env, kind, seed, snap.env_index as usize);
+        let mut r = EnvRunner::new(cfg, env, kind, seed, snap.env_index);
         r.state = snap.state;
-        r.t = snap.t as usize;
+        r.t = snap.t;
         r.reward.set_integral(snap.c_integral);
         r.episode_return = snap.episode_return;
         let mut st = r.rng.state();
-        st.word_pos = (snap.rng_word_pos_hi as u128) << 64 | snap.rng_word_pos_lo as u128;
+        st.word_pos = snap.rng_word_pos;
         r.rng = Stream::restore(st);
         r
     }
 
     pub fn snapshot(&self) -> EnvSnapshot {
-        let wp = self.rng.word_pos();
         EnvSnapshot {
-            env_index: self.index as u64,
+            env_index: self.index,
             state: self.state,
-            t: self.t as u64,
+            t: self.t,
             c_integral: self.reward.integral(),
             episode_return: self.episode_return,
-            rng_word_pos_lo: wp as u64,
-            rng_word_pos_hi: (wp >> 64) as u64,
+            rng_word_pos: self.rng.word_pos(),
         }
     }
 
@@ -155,15 +166,15 @@ impl EnvRunner {
             action: a,
             reward,
             base_cost: step_reward.base_cost,
-            terminal: terminal as u64,
-            episode_end: (terminal || truncated) as u64,
-            env_index: self.index as u64,
+            terminal,
+            episode_end: terminal || truncated,
+            env_index: self.index,
             ..Transition::default()
         };
         env.observe(&next, &mut tr.next_obs[..d]);
         if terminal || truncated {
             tr.episode_return = self.episode_return;
-            tr.episode_len = self.t as u64;
+            tr.episode_len = self.t;
             self.state = env.initial_state;
             self.t = 0;
             self.episode_return = 0.0;
@@ -363,11 +374,11 @@ impl Trainer {
                     what: format!("the observation or reward of environment {}", tr.env_index),
                 });
             }
-            self.learner.replay.push(&tr.obs[..d], tr.action, tr.reward, &tr.next_obs[..d], tr.terminal != 0);
+            self.learner.replay.push(&tr.obs[..d], tr.action, tr.reward, &tr.next_obs[..d], tr.terminal);
             self.env_steps += 1;
-            if tr.episode_end != 0 {
+            if tr.episode_end {
                 self.episodes_done += 1;
-                events.episodes_ended.push((tr.episode_return, tr.episode_len));
+                events.episodes_ended.push((tr.episode_return, tr.episode_len as u64));
             }
         }
         self.env_snapshots.clone_from(&out.snapshots);

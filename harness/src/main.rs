@@ -12,6 +12,7 @@ mod output;
 mod report;
 mod reproduce;
 mod shm;
+mod shm_tools;
 mod sweep;
 mod train_cmd;
 mod verify;
@@ -184,7 +185,7 @@ enum Command {
     /// several seeds, then DIR/report.md (Tables III and IV), DIR/table.csv and the figures.
     Reproduce(reproduce::ReproduceArgs),
     #[command(flatten)]
-    Shm(shm::ShmCommand),
+    Shm(shm_tools::ShmCommand),
 }
 
 fn run(cli: Cli) -> anyhow::Result<()> {
@@ -205,7 +206,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             mp::check_worker_count(workers, &cfg)?;
             let spec = train_cmd::RunSpec { cfg, kind: reward.into(), seed, out };
             train_cmd::install_sigint_handler();
-            let s = train_cmd::run(&spec, resume, train_cmd::Progress::Auto, &mut mp::stepper_factory(workers))?;
+            let mut make_stepper = |spec: &train_cmd::RunSpec, env: &pireward::Env, trainer: &pireward::train::Trainer| {
+                mp::stepper(workers, &spec.cfg, &spec.out, env, trainer)
+            };
+            let s = train_cmd::run(&spec, resume, train_cmd::Progress::Auto, &mut make_stepper)?;
             println!(
                 "{} {} seed {}: {} episodes, {} updates in {:.1} s; final reward {:.4}, steady-state error {:.3e}, rate peak {:.3}; best {}",
                 s.env,
@@ -249,7 +253,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Optimal(args) => cmd_baseline::optimal(args),
         Command::Simulate(args) => cmd_baseline::simulate(args),
         Command::Reproduce(args) => reproduce::run(args),
-        Command::Shm(c) => shm::run_command(c),
+        Command::Shm(c) => shm_tools::run_command(c),
         Command::TrainWorker(a) => mp::run_worker(a),
     }
 }

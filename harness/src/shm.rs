@@ -1,10 +1,16 @@
 //! Shared-memory transport for multi-process training (iceoryx2 `=0.10.0`).
 //!
 //! One learner process and `n` worker processes run lockstep rounds (SPEC §9): the learner
-//! publishes actor parameters of version `k` ([`LearnerLink::publish_params`]), every worker steps
-//! its environments and answers with exactly one batch of transitions
-//! ([`WorkerLink::send_batch`]), and the learner takes the batches in worker-id order
-//! ([`LearnerLink::collect`]).
+//! publishes the round's command and the actor parameters of version `k`
+//! ([`LearnerLink::publish_round`]), every worker receives them ([`WorkerLink::recv_round`]),
+//! steps its environments and answers with exactly one batch of records
+//! ([`WorkerLink::send_batch_with`]), and the learner takes the batches in worker-id order while
+//! they are still in shared memory ([`LearnerLink::collect_with`]).
+//!
+//! This module is the transport only and the only one that names iceoryx2. What a round command
+//! and a record are is its user's business: `C` and `T` of [`LearnerLink<C, T>`] are plain
+//! `#[repr(C)]` records that implement [`Plain`]; the transport wraps them for iceoryx2
+//! ([`Wire`]). The multi-process trainer (`mp`) and the echo tools (`shm_tools`) are its users.
 //!
 //! # Services of one run
 //! Everything lives under the iceoryx2 root [`IOX_ROOT`] with the file prefix `pw_<run id>_`, so two
@@ -12,25 +18,31 @@
 //!
 //! | service                  | pattern  | direction        | payload / header                      |
 //! |--------------------------|----------|------------------|---------------------------------------|
-//! | `pireward/<run>/params`  | pub-sub  | learner → all    | `[f64]` / [`ParamsHeader`]            |
+//! | `pireward/<run>/params`  | pub-sub  | learner → all    | `[f64]` / `ParamsHeader<C>`           |
 //! | `pireward/<run>/params!` | event    | learner → all    | wakes workers after a params sample   |
+//! | `pireward/<run>/state`   | pub-sub  | learner → all    | `[T]` / `StateHeader` (see below)     |
 //! | `pireward/<run>/batches` | pub-sub  | workers → learner| `[T]` / [`BatchHeader`]               |
 //! | `pireward/<run>/batches!`| event    | workers → learner| wakes the learner (batches and hellos)|
 //! | `pireward/<run>/hello`   | pub-sub  | workers → learner| [`Hello`] (handshake)                 |
+//!
+//! A params sample carries the transport's fields (run, round, version, config hash, kind, send
+//! stamp), the user's round command `C` and, as payload, the parameters and nothing else. Records
+//! the workers need once (`mp`: the environment snapshots of the first round) go out on `state`
+//! just before the params sample that announces their number; a worker takes them with it.
 //!
 //! # No silent loss
 //! Every pub-sub service has `enable_safe_overflow(false)` and the publishers use
 //! [`BackpressureStrategy::DiscardData`], so a full buffer never overwrites a sample and never
 //! blocks; instead `send()` reports fewer receivers, which is turned into an error. Buffers are
 //! sized for the lockstep protocol (at most one params sample plus one shutdown sample in flight
-//! per worker, at most one batch per worker per round).
+//! per worker, at most one state sample and one batch per worker per round).
 //!
 //! # Liveness
 //! Every wait is a listener `timed_wait` in slices of [`LIVENESS_SLICE`]; after each slice that
 //! ended without a notification the waiting side looks at its peers: `Node::list` (a crashed
 //! process is reported `Dead`; its stale resources are removed on the spot) and the peer's port
 //! counts (a peer that exited cleanly is not "dead", it is gone). A crashed worker therefore
-//! turns the learner's `collect` into an error naming the worker and round within about 100 ms,
+//! turns the learner's `collect_with` into an error naming the worker and round within about 100 ms,
 //! and a worker notices a crashed learner just as fast.
 //!
 //! # Waiting
@@ -52,8 +64,6 @@
 //! same run id also cleans up on node creation. (With iceoryx2's default mode the signal would be
 //! swallowed and only surface as an `Interrupt` error from whichever wait is running.) A caller
 //! that wants a graceful Ctrl-C installs its own handler and calls [`LearnerLink::shutdown`].
-
-#![allow(dead_code)] // the learner plugs in later; parts of the API are used by tests/tools only
 
 use std::fmt::Debug;
 use std::time::{Duration, Instant};
@@ -98,18 +108,52 @@ const KIND_REFUSED: u32 = 3;
 const ATTR_WORKERS: &str = "pireward.n_workers";
 const ATTR_MAX_PARAMS: &str = "pireward.max_params_len";
 const ATTR_MAX_ITEMS: &str = "pireward.max_items";
+const ATTR_MAX_STATE: &str = "pireward.max_state_items";
 
-/// Bound for a transition type carried through shared memory: `#[repr(C)]`, derive
-/// `ZeroCopySend` (fields of primitives and arrays only), `Copy`, `Debug`; give it a
-/// `#[type_name("...")]` so the identity checked by iceoryx2 survives module renames.
-pub trait Transition: ZeroCopySend + Copy + Debug + 'static {}
-impl<T: ZeroCopySend + Copy + Debug + 'static> Transition for T {}
+/// A record the transport may carry between processes: a round command (`C`) or an item of a
+/// batch or of the state (`T`).
+///
+/// # Safety
+/// The implementor guarantees what iceoryx2's `ZeroCopySend` asks of a type that another process
+/// reads in place: `#[repr(C)]`; fields of integers, floats and arrays of them only, so no
+/// pointers, references or handles that mean nothing in another address space; and, because a
+/// peer process may hand over any bytes, every bit pattern is a valid value (no `bool`, `char`,
+/// enum or reference fields).
+pub unsafe trait Plain: Copy + Debug + Default + 'static {
+    /// The name iceoryx2 compares when a worker opens the learner's service; fixed, so it does
+    /// not depend on module paths.
+    const TYPE_NAME: &'static str;
+}
 
-/// User header of a params sample (learner → workers).
-#[derive(Debug, Default, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+/// A [`Plain`] record as iceoryx2 sees it. `repr(transparent)`: same layout as `T`, so a slice of
+/// `Wire<T>` is a slice of `T` ([`unwire`]).
+#[derive(Debug, Default, Clone, Copy)]
+#[repr(transparent)]
+struct Wire<T>(T);
+
+// SAFETY: `T: Plain` promises the `ZeroCopySend` requirements for `T` (self-contained, `repr(C)`,
+// every bit pattern valid), and `Wire<T>` has exactly `T`'s layout. The type name is `T`'s
+// fixed name, so both ends agree on it whatever the module layout.
+unsafe impl<T: Plain> ZeroCopySend for Wire<T> {
+    unsafe fn type_name() -> &'static str {
+        T::TYPE_NAME
+    }
+}
+
+/// The records of a received sample without their wrapper.
+fn unwire<T>(items: &[Wire<T>]) -> &[T] {
+    // SAFETY: `Wire<T>` is `repr(transparent)` over `T`, so the slices have the same layout and
+    // length; the lifetime is carried over unchanged.
+    unsafe { std::slice::from_raw_parts(items.as_ptr().cast::<T>(), items.len()) }
+}
+
+/// User header of a params sample (learner → workers). Its type name is fixed whatever `C` is:
+/// iceoryx2 still compares the header's size and alignment, and the handshake makes sure both
+/// ends run the same binary before a worker reads any command.
+#[derive(Debug, Default, Clone, Copy, ZeroCopySend)]
 #[repr(C)]
 #[type_name("pireward::shm::ParamsHeader")]
-pub struct ParamsHeader {
+struct ParamsHeader<C: Plain> {
     /// FNV-1a hash of the run id (guards against cross-talk even if prefixes were misconfigured).
     pub run_id_hash: u64,
     /// Lockstep round.
@@ -125,6 +169,40 @@ pub struct ParamsHeader {
     /// `CLOCK_MONOTONIC` in ns when the learner sent this sample (workers time their polling
     /// with it; it never reaches a result).
     pub sent_ns: u64,
+    /// Records sent on the `state` service just before this sample (0: none).
+    pub n_state: u64,
+    /// The user's command for this round (`Default` in control samples).
+    pub command: Wire<C>,
+}
+
+/// User header of a state sample (learner → workers).
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("pireward::shm::StateHeader")]
+struct StateHeader {
+    pub run_id_hash: u64,
+    /// The round of the params sample that follows.
+    pub round: u64,
+}
+
+/// What a worker receives at the start of a round.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RoundStart<C> {
+    pub round: u64,
+    /// Version of the parameters.
+    pub version: u64,
+    pub command: C,
+}
+
+/// How much one run's samples may hold; the shared memory is sized for it once.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Capacity {
+    /// Parameters per params sample.
+    pub params: usize,
+    /// Records per batch (one worker, one round).
+    pub batch: usize,
+    /// Records per state sample.
+    pub state: usize,
 }
 
 /// User header of a batch sample (worker → learner).
@@ -168,15 +246,6 @@ impl Hello {
         let n = (self.version_len as usize).min(HELLO_VERSION_CAP);
         String::from_utf8_lossy(&self.version[..n]).into_owned()
     }
-}
-
-/// One worker's answer to one round, as handed to the learner.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Batch<T> {
-    pub worker_id: u32,
-    pub env_start: u32,
-    pub env_end: u32,
-    pub items: Vec<T>,
 }
 
 type Ipc = ipc::Service;
@@ -459,67 +528,45 @@ fn attrs(pairs: &[(&str, usize)]) -> Result<AttributeSpecifier> {
 
 /// The learner's end of a run: creates all services, owns the params publisher and the batch
 /// subscriber. Not `Send` (iceoryx2 `ipc` ports are not): create and use it on one thread.
-pub struct LearnerLink<T: Transition> {
+pub struct LearnerLink<C: Plain, T: Plain> {
     run_id: String,
     run_hash: u64,
     cfg: Config,
     n_workers: usize,
-    max_params_len: usize,
-    max_items: usize,
+    cap: Capacity,
     config_hash: u64,
     version: String,
     worker_names: Vec<String>,
     workers_ready: bool,
     shut_down: bool,
     // ports before services before node
-    params_pub: Publisher<Ipc, [f64], ParamsHeader>,
+    params_pub: Publisher<Ipc, [f64], ParamsHeader<C>>,
     params_notifier: Notifier<Ipc>,
-    batch_sub: Subscriber<Ipc, [T], BatchHeader>,
+    state_pub: Publisher<Ipc, [Wire<T>], StateHeader>,
+    batch_sub: Subscriber<Ipc, [Wire<T>], BatchHeader>,
     batch_listener: Listener<Ipc>,
     poll: Duration,
     hello_sub: Subscriber<Ipc, Hello, ()>,
-    params_svc: PubSubFactory<Ipc, [f64], ParamsHeader>,
-    params_ev: EventFactory<Ipc>,
-    batch_svc: PubSubFactory<Ipc, [T], BatchHeader>,
-    batch_ev: EventFactory<Ipc>,
-    hello_svc: PubSubFactory<Ipc, Hello, ()>,
-    node: Node<Ipc>,
+    params_svc: PubSubFactory<Ipc, [f64], ParamsHeader<C>>,
+    _params_ev: EventFactory<Ipc>,
+    _state_svc: PubSubFactory<Ipc, [Wire<T>], StateHeader>,
+    _batch_svc: PubSubFactory<Ipc, [Wire<T>], BatchHeader>,
+    _batch_ev: EventFactory<Ipc>,
+    _hello_svc: PubSubFactory<Ipc, Hello, ()>,
+    _node: Node<Ipc>,
 }
 
-impl<T: Transition> LearnerLink<T> {
-    /// Creates the services of run `run_id` for `n_workers` workers. Fails if a live run with
-    /// the same id exists.
-    pub fn create(
-        run_id: &str,
-        n_workers: usize,
-        max_params_len: usize,
-        max_transitions_per_worker: usize,
-        config_hash: u64,
-    ) -> Result<Self> {
-        Self::create_with_version(
-            run_id,
-            n_workers,
-            max_params_len,
-            max_transitions_per_worker,
-            config_hash,
-            &binary_version(),
-        )
-    }
-
-    /// [`LearnerLink::create`] with an explicit version string for the handshake.
-    pub fn create_with_version(
-        run_id: &str,
-        n_workers: usize,
-        max_params_len: usize,
-        max_transitions_per_worker: usize,
-        config_hash: u64,
-        version: &str,
-    ) -> Result<Self> {
+impl<C: Plain, T: Plain> LearnerLink<C, T> {
+    /// Creates the services of run `run_id` for `n_workers` workers, with shared memory for
+    /// samples of `cap`, and announces `config_hash` and this binary's version for the handshake.
+    /// Fails if a live run with the same id exists.
+    pub fn create(run_id: &str, n_workers: usize, cap: Capacity, config_hash: u64) -> Result<Self> {
         if n_workers == 0 || n_workers > u32::MAX as usize {
             bail!("need at least one worker, got {n_workers}");
         }
-        let max_params_len = max_params_len.max(1);
-        let max_items = max_transitions_per_worker.max(1);
+        let version = binary_version();
+        let cap = Capacity { params: cap.params.max(1), batch: cap.batch.max(1), state: cap.state.max(1) };
+        let (max_params_len, max_items) = (cap.params, cap.batch);
         let cfg = run_config(run_id)?;
         let node = create_node(&cfg, &learner_node_name(run_id))?;
         let n = n_workers;
@@ -531,7 +578,7 @@ impl<T: Transition> LearnerLink<T> {
         // without its subscriber would be lost).
         let batch_svc = node
             .service_builder(&service_name(run_id, "batches")?)
-            .publish_subscribe::<[T]>()
+            .publish_subscribe::<[Wire<T>]>()
             .user_header::<BatchHeader>()
             .enable_safe_overflow(false)
             .history_size(0)
@@ -590,10 +637,32 @@ impl<T: Transition> LearnerLink<T> {
             .with_context(|| ctx("params!"))?;
         let params_notifier =
             params_ev.notifier_builder().create().map_err(|e| anyhow!("cannot create params notifier: {e:?}"))?;
+        let state_svc = node
+            .service_builder(&service_name(run_id, "state")?)
+            .publish_subscribe::<[Wire<T>]>()
+            .user_header::<StateHeader>()
+            .enable_safe_overflow(false)
+            .history_size(0)
+            .subscriber_max_buffer_size(2)
+            .subscriber_max_borrowed_samples(1)
+            .max_publishers(1)
+            .max_subscribers(n)
+            .max_nodes(n + 3)
+            .create_with_attributes(&attrs(&[(ATTR_MAX_STATE, cap.state)])?)
+            .map_err(|e| anyhow!("{e:?}"))
+            .with_context(|| ctx("state"))?;
+        let state_pub = state_svc
+            .publisher_builder()
+            .initial_max_slice_len(cap.state)
+            .allocation_strategy(AllocationStrategy::Static)
+            .backpressure_strategy(BackpressureStrategy::DiscardData)
+            .max_loaned_samples(1)
+            .create()
+            .map_err(|e| anyhow!("cannot create state publisher: {e:?}"))?;
         let params_svc = node
             .service_builder(&service_name(run_id, "params")?)
             .publish_subscribe::<[f64]>()
-            .user_header::<ParamsHeader>()
+            .user_header::<ParamsHeader<C>>()
             .enable_safe_overflow(false)
             .history_size(0)
             .subscriber_max_buffer_size(4)
@@ -617,30 +686,27 @@ impl<T: Transition> LearnerLink<T> {
             run_hash: fnv1a64(run_id.as_bytes()),
             cfg,
             n_workers,
-            max_params_len,
-            max_items,
+            cap,
             config_hash,
-            version: version.to_owned(),
+            version,
             worker_names: (0..n as u32).map(|w| worker_node_name(run_id, w)).collect(),
             workers_ready: false,
             shut_down: false,
             params_pub,
             params_notifier,
+            state_pub,
             batch_sub,
             batch_listener,
             poll: poll_budget("PIREWARD_MP_LEARNER_POLL_US", LEARNER_POLL),
             hello_sub,
             params_svc,
-            params_ev,
-            batch_svc,
-            batch_ev,
-            hello_svc,
-            node,
+            _params_ev: params_ev,
+            _state_svc: state_svc,
+            _batch_svc: batch_svc,
+            _batch_ev: batch_ev,
+            _hello_svc: hello_svc,
+            _node: node,
         })
-    }
-
-    pub fn n_workers(&self) -> usize {
-        self.n_workers
     }
 
     /// Handshake and start-up barrier: waits until every worker announced itself with the same
@@ -735,6 +801,8 @@ impl<T: Transition> LearnerLink<T> {
             kind,
             n_workers: self.n_workers as u32,
             sent_ns: mono_ns(),
+            n_state: 0,
+            command: Wire::default(),
         };
         let s = s.write_from_slice(&[]);
         let n = s.send().map_err(|e| anyhow!("send failed: {e:?}"))?;
@@ -742,21 +810,39 @@ impl<T: Transition> LearnerLink<T> {
         Ok(n)
     }
 
-    /// Publishes parameters of `version` for `round`, copied straight into the shared-memory
-    /// sample. Errors if any worker did not get them.
-    pub fn publish_params(&mut self, round: u64, version: u64, params: &[f64]) -> Result<()> {
-        self.publish_params_parts(round, version, &[params])
-    }
-
-    /// Like [`LearnerLink::publish_params`] for the concatenation of `parts`, each copied into
-    /// the shared-memory sample in turn (no intermediate vector).
-    pub fn publish_params_parts(&mut self, round: u64, version: u64, parts: &[&[f64]]) -> Result<()> {
-        let len = parts.iter().map(|p| p.len()).sum();
+    /// Starts `round`: sends `state` (if not empty) to every worker, then `command` with the
+    /// parameters of `version`, the concatenation of `params`, each part copied straight into
+    /// the shared-memory sample. Errors if any worker did not get them.
+    pub fn publish_round(
+        &mut self,
+        round: u64,
+        version: u64,
+        command: &C,
+        params: &[&[f64]],
+        state: &[T],
+    ) -> Result<()> {
+        let len = params.iter().map(|p| p.len()).sum();
         if !self.workers_ready {
-            bail!("publish_params before wait_for_workers succeeded");
+            bail!("publish_round before wait_for_workers succeeded");
         }
-        if len > self.max_params_len {
-            bail!("round {round}: {len} parameters exceed the configured maximum {}", self.max_params_len);
+        if len > self.cap.params {
+            bail!("round {round}: {len} parameters exceed the configured maximum {}", self.cap.params);
+        }
+        if state.len() > self.cap.state {
+            bail!("round {round}: {} state records exceed the configured maximum {}", state.len(), self.cap.state);
+        }
+        if !state.is_empty() {
+            let mut s = self
+                .state_pub
+                .loan_slice_uninit(state.len())
+                .map_err(|e| anyhow!("round {round}: cannot loan state sample: {e:?}"))?;
+            *s.user_header_mut() = StateHeader { run_id_hash: self.run_hash, round };
+            let s = s.write_from_fn(|i| Wire(state[i]));
+            let n = s.send().map_err(|e| anyhow!("round {round}: state send failed: {e:?}"))?;
+            if n != self.n_workers {
+                self.check_workers(round, &(0..self.n_workers).collect::<Vec<_>>())?;
+                bail!("round {round}: the state reached {n} of {} workers", self.n_workers);
+            }
         }
         let mut s = self
             .params_pub
@@ -770,9 +856,11 @@ impl<T: Transition> LearnerLink<T> {
             kind: KIND_PARAMS,
             n_workers: self.n_workers as u32,
             sent_ns: 0,
+            n_state: state.len() as u64,
+            command: Wire(*command),
         };
         let mut at = 0;
-        for part in parts {
+        for part in params {
             for (dst, &x) in s.payload_mut()[at..at + part.len()].iter_mut().zip(part.iter()) {
                 dst.write(x);
             }
@@ -811,7 +899,7 @@ impl<T: Transition> LearnerLink<T> {
             bail!("collect before wait_for_workers succeeded");
         }
         let deadline = Instant::now() + timeout;
-        let mut slots: Vec<Option<Sample<Ipc, [T], BatchHeader>>> = (0..self.n_workers).map(|_| None).collect();
+        let mut slots: Vec<Option<Sample<Ipc, [Wire<T>], BatchHeader>>> = (0..self.n_workers).map(|_| None).collect();
         let mut missing = self.n_workers;
         let mut last_check = Instant::now();
         loop {
@@ -863,24 +951,9 @@ impl<T: Transition> LearnerLink<T> {
             }
         }
         for s in slots.iter().flatten() {
-            f(s.user_header(), s.payload());
+            f(s.user_header(), unwire(s.payload()));
         }
         Ok(())
-    }
-
-    /// [`LearnerLink::collect_with`] copying each batch out: one [`Batch`] per worker, in
-    /// worker-id order.
-    pub fn collect(&mut self, round: u64, timeout: Duration) -> Result<Vec<Batch<T>>> {
-        let mut out = Vec::with_capacity(self.n_workers);
-        self.collect_with(round, timeout, |h, items| {
-            out.push(Batch {
-                worker_id: h.worker_id,
-                env_start: h.env_start,
-                env_end: h.env_end,
-                items: items.to_vec(),
-            })
-        })?;
-        Ok(out)
     }
 
     /// Tells every worker to exit (`recv_params` returns `None`) without waiting for them (a
@@ -917,7 +990,7 @@ impl<T: Transition> LearnerLink<T> {
     }
 }
 
-impl<T: Transition> Drop for LearnerLink<T> {
+impl<C: Plain, T: Plain> Drop for LearnerLink<C, T> {
     fn drop(&mut self) {
         if !self.shut_down {
             let _ = self.send_control(KIND_SHUTDOWN, 0);
@@ -930,20 +1003,19 @@ impl<T: Transition> Drop for LearnerLink<T> {
 // ---------------------------------------------------------------------------------------------
 
 /// A worker's end of a run. Not `Send`; create and use it on one thread.
-pub struct WorkerLink<T: Transition> {
+pub struct WorkerLink<C: Plain, T: Plain> {
     run_id: String,
     run_hash: u64,
     cfg: Config,
     worker_id: u32,
-    n_workers: usize,
     max_items: usize,
     config_hash: u64,
     version: String,
     learner_name: Vec<String>,
     current_round: Option<u64>,
-    batch_pub: Publisher<Ipc, [T], BatchHeader>,
+    batch_pub: Publisher<Ipc, [Wire<T>], BatchHeader>,
     batch_notifier: Notifier<Ipc>,
-    hello_pub: Publisher<Ipc, Hello, ()>,
+    _hello_pub: Publisher<Ipc, Hello, ()>,
     params_listener: Listener<Ipc>,
     poll: Duration,
     /// How long before the params are due the sleep in `recv_params` ends (at least).
@@ -955,13 +1027,15 @@ pub struct WorkerLink<T: Transition> {
     /// The last 16 gaps between the two: the learner's update time (ring, `n_gaps` written).
     gaps: [Duration; 16],
     n_gaps: usize,
-    params_sub: Subscriber<Ipc, [f64], ParamsHeader>,
-    params_svc: PubSubFactory<Ipc, [f64], ParamsHeader>,
-    params_ev: EventFactory<Ipc>,
-    batch_svc: PubSubFactory<Ipc, [T], BatchHeader>,
-    batch_ev: EventFactory<Ipc>,
-    hello_svc: PubSubFactory<Ipc, Hello, ()>,
-    node: Node<Ipc>,
+    params_sub: Subscriber<Ipc, [f64], ParamsHeader<C>>,
+    state_sub: Subscriber<Ipc, [Wire<T>], StateHeader>,
+    params_svc: PubSubFactory<Ipc, [f64], ParamsHeader<C>>,
+    _params_ev: EventFactory<Ipc>,
+    _state_svc: PubSubFactory<Ipc, [Wire<T>], StateHeader>,
+    _batch_svc: PubSubFactory<Ipc, [Wire<T>], BatchHeader>,
+    _batch_ev: EventFactory<Ipc>,
+    _hello_svc: PubSubFactory<Ipc, Hello, ()>,
+    _node: Node<Ipc>,
 }
 
 /// Retries `open` while the service does not exist yet (the learner may still be creating it).
@@ -1003,15 +1077,11 @@ fn ev_retryable(e: &EventOpenError) -> bool {
     )
 }
 
-impl<T: Transition> WorkerLink<T> {
-    /// Joins run `run_id` as worker `worker_id` and announces itself (handshake). Waits up to
-    /// `open_timeout` for the learner to create the services.
-    pub fn open(run_id: &str, worker_id: u32, config_hash: u64, open_timeout: Duration) -> Result<Self> {
-        Self::open_with_version(run_id, worker_id, config_hash, open_timeout, &binary_version())
-    }
-
-    /// [`WorkerLink::open`] with an explicit version string for the handshake.
-    pub fn open_with_version(
+impl<C: Plain, T: Plain> WorkerLink<C, T> {
+    /// Joins run `run_id` as worker `worker_id` and announces itself with `config_hash` and
+    /// `version` (normally [`binary_version`]) for the handshake. Waits up to `open_timeout` for
+    /// the learner to create the services.
+    pub fn open(
         run_id: &str,
         worker_id: u32,
         config_hash: u64,
@@ -1036,7 +1106,7 @@ impl<T: Transition> WorkerLink<T> {
         let params_svc = open_retry("params", deadline, ps_retryable, || {
             node.service_builder(&params_name)
                 .publish_subscribe::<[f64]>()
-                .user_header::<ParamsHeader>()
+                .user_header::<ParamsHeader<C>>()
                 .enable_safe_overflow(false)
                 .open()
         })
@@ -1049,15 +1119,24 @@ impl<T: Transition> WorkerLink<T> {
         let params_ev =
             open_retry("params!", deadline, ev_retryable, || node.service_builder(&params_ev_name).event().open())
                 .with_context(|| ctx("joining"))?;
+        let state_name = service_name(run_id, "state")?;
+        let state_svc = open_retry("state", deadline, ps_retryable, || {
+            node.service_builder(&state_name)
+                .publish_subscribe::<[Wire<T>]>()
+                .user_header::<StateHeader>()
+                .enable_safe_overflow(false)
+                .open()
+        })
+        .with_context(|| ctx("joining (does the record type match the learner's?)"))?;
         let batch_name = service_name(run_id, "batches")?;
         let batch_svc = open_retry("batches", deadline, ps_retryable, || {
             node.service_builder(&batch_name)
-                .publish_subscribe::<[T]>()
+                .publish_subscribe::<[Wire<T>]>()
                 .user_header::<BatchHeader>()
                 .enable_safe_overflow(false)
                 .open()
         })
-        .with_context(|| ctx("joining (does the transition type match the learner's?)"))?;
+        .with_context(|| ctx("joining (does the record type match the learner's?)"))?;
         let max_items = attr_usize(batch_svc.attributes(), ATTR_MAX_ITEMS)?;
         let batch_ev_name = service_name(run_id, "batches!")?;
         let batch_ev =
@@ -1086,6 +1165,11 @@ impl<T: Transition> WorkerLink<T> {
             .map_err(|e| anyhow!("cannot create hello publisher: {e:?}"))?;
         let params_listener =
             params_ev.listener_builder().create().map_err(|e| anyhow!("cannot create params listener: {e:?}"))?;
+        let state_sub = state_svc
+            .subscriber_builder()
+            .buffer_size(2)
+            .create()
+            .map_err(|e| anyhow!("cannot create state subscriber: {e:?}"))?;
         // Last port: once the learner sees this subscriber (and the hello), the worker is ready.
         let params_sub = params_svc
             .subscriber_builder()
@@ -1115,7 +1199,6 @@ impl<T: Transition> WorkerLink<T> {
             run_hash,
             cfg,
             worker_id,
-            n_workers,
             max_items,
             config_hash,
             version: version.to_owned(),
@@ -1127,31 +1210,20 @@ impl<T: Transition> WorkerLink<T> {
             n_gaps: 0,
             batch_pub,
             batch_notifier,
-            hello_pub,
+            _hello_pub: hello_pub,
             params_listener,
             poll: poll_budget("PIREWARD_MP_WORKER_POLL_US", WORKER_POLL),
             margin: poll_budget("PIREWARD_MP_WORKER_MARGIN_US", PREDICT_MARGIN),
             params_sub,
+            state_sub,
             params_svc,
-            params_ev,
-            batch_svc,
-            batch_ev,
-            hello_svc,
-            node,
+            _params_ev: params_ev,
+            _state_svc: state_svc,
+            _batch_svc: batch_svc,
+            _batch_ev: batch_ev,
+            _hello_svc: hello_svc,
+            _node: node,
         })
-    }
-
-    pub fn worker_id(&self) -> u32 {
-        self.worker_id
-    }
-
-    pub fn n_workers(&self) -> usize {
-        self.n_workers
-    }
-
-    /// Largest batch the learner accepts from one worker.
-    pub fn max_transitions(&self) -> usize {
-        self.max_items
     }
 
     fn check_learner(&self) -> Result<()> {
@@ -1173,11 +1245,17 @@ impl<T: Transition> WorkerLink<T> {
         self.gaps[..self.n_gaps.min(16)].iter().min().copied().unwrap_or_default()
     }
 
-    /// Waits for the next params sample and copies it into `params`. `Ok(Some((round, version)))`
-    /// for parameters, `Ok(None)` when the learner shuts the run down. Errors if the learner died
-    /// or left (noticed within about [`LIVENESS_SLICE`]), refused this worker at the handshake, or
-    /// sent nothing within `timeout`.
-    pub fn recv_params(&mut self, timeout: Duration, params: &mut Vec<f64>) -> Result<Option<(u64, u64)>> {
+    /// Waits for the start of the next round: copies its parameters into `params` and the state
+    /// records sent with it into `state` (left empty when none were). `Ok(Some(..))` with the
+    /// round, version and command, `Ok(None)` when the learner shuts the run down. Errors if the
+    /// learner died or left (noticed within about [`LIVENESS_SLICE`]), refused this worker at the
+    /// handshake, or sent nothing within `timeout`.
+    pub fn recv_round(
+        &mut self,
+        timeout: Duration,
+        params: &mut Vec<f64>,
+        state: &mut Vec<T>,
+    ) -> Result<Option<RoundStart<C>>> {
         let deadline = Instant::now() + timeout;
         // Sleep through most of the learner's usual update time (at most one liveness slice), so
         // that the poll that follows neither takes CPU from the learner nor starts long before
@@ -1194,7 +1272,7 @@ impl<T: Transition> WorkerLink<T> {
                 std::thread::sleep(left);
             }
         }
-        let result = self.recv_params_until(deadline, timeout, params);
+        let result = self.recv_round_until(deadline, timeout, params, state);
         if let (Ok(Some(_)), Some(sent)) = (&result, sent) {
             // The learner's own time between this batch and the params (its send stamp), not
             // when this worker noticed them: a late wake-up must not lengthen the estimate.
@@ -1204,12 +1282,13 @@ impl<T: Transition> WorkerLink<T> {
         result
     }
 
-    fn recv_params_until(
+    fn recv_round_until(
         &mut self,
         deadline: Instant,
         timeout: Duration,
         params: &mut Vec<f64>,
-    ) -> Result<Option<(u64, u64)>> {
+        state: &mut Vec<T>,
+    ) -> Result<Option<RoundStart<C>>> {
         let mut last_check = Instant::now();
         loop {
             if let Some(s) = self.params_sub.receive().map_err(|e| anyhow!("params receive failed: {e:?}"))? {
@@ -1224,9 +1303,10 @@ impl<T: Transition> WorkerLink<T> {
                         }
                         params.clear();
                         params.extend_from_slice(s.payload());
+                        self.take_state(h.round, h.n_state, state)?;
                         self.params_sent_ns = h.sent_ns;
                         self.current_round = Some(h.round);
-                        return Ok(Some((h.round, h.version)));
+                        return Ok(Some(RoundStart { round: h.round, version: h.version, command: h.command.0 }));
                     }
                     KIND_SHUTDOWN => return Ok(None),
                     KIND_REFUSED => bail!(
@@ -1259,20 +1339,40 @@ impl<T: Transition> WorkerLink<T> {
         }
     }
 
-    /// Sends this worker's batch for `round` (the round of the last params received).
-    pub fn send_batch(&mut self, round: u64, env_start: u32, env_end: u32, items: &[T]) -> Result<()> {
-        self.send_batch_with(round, env_start, env_end, items.len(), |i| items[i])
+    /// Copies the `n` state records the learner sent ahead of the params of `round` into `state`.
+    /// They were queued before the params sample was, so they are already here.
+    fn take_state(&mut self, round: u64, n: u64, state: &mut Vec<T>) -> Result<()> {
+        state.clear();
+        if n == 0 {
+            return Ok(());
+        }
+        let w = self.worker_id;
+        let s = self
+            .state_sub
+            .receive()
+            .map_err(|e| anyhow!("worker {w}, round {round}: state receive failed: {e:?}"))?
+            .ok_or_else(|| anyhow!("worker {w}, round {round}: the params announce {n} state records, none arrived"))?;
+        let h = *s.user_header();
+        if h.run_id_hash != self.run_hash || h.round != round || s.payload().len() as u64 != n {
+            bail!(
+                "worker {w}, round {round}: state sample of round {} with {} records where {n} were announced",
+                h.round,
+                s.payload().len()
+            );
+        }
+        state.extend_from_slice(unwire(s.payload()));
+        Ok(())
     }
 
-    /// Like [`WorkerLink::send_batch`], but item `i` is produced by `f(i)` straight into shared
-    /// memory.
+    /// Sends this worker's batch for `round` (the round of the last params received): `len`
+    /// records, record `i` produced by `f(i)` straight into shared memory.
     pub fn send_batch_with(
         &mut self,
         round: u64,
         env_start: u32,
         env_end: u32,
         len: usize,
-        f: impl FnMut(usize) -> T,
+        mut f: impl FnMut(usize) -> T,
     ) -> Result<()> {
         if self.current_round != Some(round) {
             bail!(
@@ -1296,7 +1396,7 @@ impl<T: Transition> WorkerLink<T> {
             env_end,
             reserved: 0,
         };
-        let s = s.write_from_fn(f);
+        let s = s.write_from_fn(|i| Wire(f(i)));
         let n = s.send().map_err(|e| anyhow!("worker {}, round {round}: send failed: {e:?}", self.worker_id))?;
         if n != 1 {
             self.check_learner()?;
@@ -1305,418 +1405,6 @@ impl<T: Transition> WorkerLink<T> {
         self.current_round = None;
         self.batch_notifier.notify().map_err(|e| anyhow!("worker {}: notify failed: {e:?}", self.worker_id))?;
         self.sent_at = Some(mono_ns());
-        Ok(())
-    }
-}
-
-// ---------------------------------------------------------------------------------------------
-// Test helpers and benchmark (hidden subcommands of the `pireward` binary)
-// ---------------------------------------------------------------------------------------------
-
-/// Subcommands of the shared-memory transport, flattened into the `pireward` command.
-#[derive(clap::Subcommand, Debug)]
-pub enum ShmCommand {
-    /// Measure one lockstep round and transition throughput over shared memory versus a
-    /// Unix-domain socket with postcard serialisation.
-    BenchShm {
-        /// Print the results as JSON instead of a table.
-        #[arg(long)]
-        json: bool,
-        /// Rounds per measurement.
-        #[arg(long, default_value_t = 2000)]
-        rounds: u64,
-        /// Number of f64 parameters sent out per round.
-        #[arg(long, default_value_t = 4096)]
-        params_len: usize,
-    },
-    /// (test helper) Echo worker: answers every params sample with deterministic transitions.
-    #[command(hide = true)]
-    ShmEchoWorker(EchoWorkerArgs),
-    /// (test helper) Echo learner: runs lockstep rounds and checks every batch.
-    #[command(hide = true)]
-    ShmEchoLearner(EchoLearnerArgs),
-}
-
-#[derive(clap::Args, Debug)]
-pub struct EchoWorkerArgs {
-    #[arg(long)]
-    run_id: Option<String>,
-    #[arg(long)]
-    worker: u32,
-    #[arg(long, default_value_t = 1)]
-    config_hash: u64,
-    /// Announce this version string instead of the binary's.
-    #[arg(long)]
-    fake_version: Option<String>,
-    #[arg(long, default_value_t = 10_000)]
-    open_timeout_ms: u64,
-    /// Talk over this Unix-domain socket (postcard frames) instead of shared memory.
-    #[arg(long)]
-    uds: Option<std::path::PathBuf>,
-}
-
-#[derive(clap::Args, Debug)]
-pub struct EchoLearnerArgs {
-    #[arg(long)]
-    run_id: String,
-    #[arg(long)]
-    workers: usize,
-    #[arg(long, default_value_t = 100)]
-    rounds: u64,
-    /// Transitions per worker and round.
-    #[arg(long, default_value_t = 16)]
-    items: usize,
-    #[arg(long, default_value_t = 64)]
-    params_len: usize,
-    #[arg(long, default_value_t = 1)]
-    config_hash: u64,
-    /// Sleep this long after each round (lets tests kill processes mid-run).
-    #[arg(long, default_value_t = 0)]
-    round_delay_ms: u64,
-    #[arg(long, default_value_t = 10_000)]
-    timeout_ms: u64,
-}
-
-/// The transition type of the echo worker and the benchmark (112 bytes, like a small control
-/// problem: 4-dimensional state, scalar action).
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, serde::Serialize, serde::Deserialize)]
-#[repr(C)]
-#[type_name("pireward::shm::EchoTransition")]
-pub struct EchoTransition {
-    pub env: u32,
-    pub step: u32,
-    pub round: u64,
-    pub version: u64,
-    pub obs: [f64; 4],
-    pub action: f64,
-    pub reward: f64,
-    pub next_obs: [f64; 4],
-    pub done: u64,
-}
-
-/// Parameters the echo learner sends: `params[0]` = transitions per worker, the rest depends on
-/// round and index.
-pub fn echo_params(round: u64, items: usize, len: usize) -> Vec<f64> {
-    let mut p: Vec<f64> = (0..len.max(1)).map(|i| (round as f64) * 0.25 + (i as f64) * 1e-3).collect();
-    p[0] = items as f64;
-    p
-}
-
-/// The echo worker's answer: environments `worker*n .. (worker+1)*n`, one transition each.
-pub fn echo_batch(worker: u32, params: &[f64]) -> (u32, u32, usize) {
-    let n = params.first().copied().unwrap_or(0.0) as usize;
-    let start = worker * n as u32;
-    (start, start + n as u32, n)
-}
-
-/// Transition `j` of the echo worker's batch.
-pub fn echo_item(worker: u32, round: u64, version: u64, params: &[f64], j: usize) -> EchoTransition {
-    let n = params.first().copied().unwrap_or(0.0) as u32;
-    let len = params.len();
-    let obs: [f64; 4] = std::array::from_fn(|k| params[(1 + j * 4 + k) % len]);
-    let action = obs[0] + obs[1] - obs[2] * 0.5 + obs[3];
-    EchoTransition {
-        env: worker * n + j as u32,
-        step: round as u32,
-        round,
-        version,
-        obs,
-        action,
-        reward: -(action * action) + version as f64,
-        next_obs: std::array::from_fn(|k| obs[k] * 0.5 + round as f64),
-        done: (round + j as u64) % 7,
-    }
-}
-
-pub fn run_command(cmd: ShmCommand) -> Result<()> {
-    match cmd {
-        ShmCommand::BenchShm { json, rounds, params_len } => bench::run(json, rounds, params_len),
-        ShmCommand::ShmEchoWorker(a) => echo_worker(a),
-        ShmCommand::ShmEchoLearner(a) => echo_learner(a),
-    }
-}
-
-fn echo_worker(a: EchoWorkerArgs) -> Result<()> {
-    if let Some(path) = &a.uds {
-        return bench::uds_worker(path, a.worker);
-    }
-    let run_id = a.run_id.as_deref().ok_or_else(|| anyhow!("--run-id is required without --uds"))?;
-    let version = a.fake_version.clone().unwrap_or_else(binary_version);
-    let mut link = WorkerLink::<EchoTransition>::open_with_version(
-        run_id,
-        a.worker,
-        a.config_hash,
-        Duration::from_millis(a.open_timeout_ms),
-        &version,
-    )?;
-    let mut params = Vec::new();
-    while let Some((round, version)) = link.recv_params(Duration::from_secs(3600), &mut params)? {
-        let (s, e, n) = echo_batch(a.worker, &params);
-        let w = a.worker;
-        link.send_batch_with(round, s, e, n, |j| echo_item(w, round, version, &params, j))?;
-    }
-    Ok(())
-}
-
-fn echo_learner(a: EchoLearnerArgs) -> Result<()> {
-    use std::io::Write;
-    let mut link = LearnerLink::<EchoTransition>::create(&a.run_id, a.workers, a.params_len, a.items, a.config_hash)?;
-    let timeout = Duration::from_millis(a.timeout_ms);
-    link.wait_for_workers(timeout)?;
-    let mut out = std::io::stdout().lock();
-    writeln!(out, "ready")?;
-    out.flush()?;
-    let mut checksum = 0u64;
-    for round in 0..a.rounds {
-        let version = round + 1;
-        let params = echo_params(round, a.items, a.params_len);
-        link.publish_params(round, version, &params)?;
-        let batches = link.collect(round, timeout)?;
-        if batches.len() != a.workers {
-            bail!("round {round}: {} batches for {} workers", batches.len(), a.workers);
-        }
-        for (w, b) in batches.iter().enumerate() {
-            let (s, e, n) = echo_batch(w as u32, &params);
-            let expected: Vec<EchoTransition> =
-                (0..n).map(|j| echo_item(w as u32, round, version, &params, j)).collect();
-            if b.worker_id != w as u32 || b.env_start != s || b.env_end != e || b.items != expected {
-                bail!("round {round}: batch {w} differs from the expected echo: {:?}", b.items.first());
-            }
-            for it in &b.items {
-                checksum = checksum.wrapping_mul(31).wrapping_add(it.reward.to_bits() ^ it.env as u64);
-            }
-        }
-        writeln!(out, "round {round} ok")?;
-        out.flush()?;
-        if a.round_delay_ms > 0 {
-            std::thread::sleep(Duration::from_millis(a.round_delay_ms));
-        }
-    }
-    link.shutdown(Duration::from_secs(5))?;
-    remove_run_leftovers(&a.run_id)?;
-    writeln!(out, "done rounds={} checksum={checksum:016x}", a.rounds)?;
-    Ok(())
-}
-
-mod bench {
-    use super::*;
-    use std::io::{Read, Write};
-    use std::os::unix::net::{UnixListener, UnixStream};
-    use std::process::{Child, Command, Stdio};
-
-    #[derive(serde::Serialize, serde::Deserialize)]
-    struct UdsParams {
-        kind: u32,
-        round: u64,
-        version: u64,
-        params: Vec<f64>,
-    }
-
-    #[derive(serde::Serialize, serde::Deserialize)]
-    struct UdsBatch {
-        worker_id: u32,
-        round: u64,
-        env_start: u32,
-        env_end: u32,
-        items: Vec<EchoTransition>,
-    }
-
-    fn write_frame(s: &mut UnixStream, buf: &mut Vec<u8>, v: &impl serde::Serialize) -> Result<()> {
-        buf.clear();
-        buf.extend_from_slice(&[0; 4]);
-        let mut buf2 = std::mem::take(buf);
-        buf2 = postcard::to_extend(v, buf2)?;
-        let n = (buf2.len() - 4) as u32;
-        buf2[..4].copy_from_slice(&n.to_le_bytes());
-        s.write_all(&buf2)?;
-        *buf = buf2;
-        Ok(())
-    }
-
-    fn read_frame<'a, T: serde::Deserialize<'a>>(s: &mut UnixStream, buf: &'a mut Vec<u8>) -> Result<T> {
-        let mut len = [0u8; 4];
-        s.read_exact(&mut len)?;
-        buf.resize(u32::from_le_bytes(len) as usize, 0);
-        s.read_exact(buf)?;
-        Ok(postcard::from_bytes(buf)?)
-    }
-
-    pub(super) fn uds_worker(path: &std::path::Path, worker: u32) -> Result<()> {
-        let mut s = UnixStream::connect(path).with_context(|| format!("connect {}", path.display()))?;
-        let mut rbuf = Vec::new();
-        let mut wbuf = Vec::new();
-        loop {
-            let p: UdsParams = read_frame(&mut s, &mut rbuf)?;
-            if p.kind != KIND_PARAMS {
-                return Ok(());
-            }
-            let (env_start, env_end, n) = echo_batch(worker, &p.params);
-            let items = (0..n).map(|j| echo_item(worker, p.round, p.version, &p.params, j)).collect();
-            let b = UdsBatch { worker_id: worker, round: p.round, env_start, env_end, items };
-            write_frame(&mut s, &mut wbuf, &b)?;
-        }
-    }
-
-    struct KillOnDrop(Child);
-    impl Drop for KillOnDrop {
-        fn drop(&mut self) {
-            // Give the worker time to tear down its node (a kill mid-teardown leaves stale files).
-            let t = Instant::now();
-            while let Ok(None) = self.0.try_wait() {
-                if t.elapsed() > Duration::from_secs(2) {
-                    let _ = self.0.kill();
-                    break;
-                }
-                std::thread::sleep(Duration::from_millis(5));
-            }
-            let _ = self.0.wait();
-        }
-    }
-
-    fn spawn_worker(args: &[&str]) -> Result<KillOnDrop> {
-        let exe = std::env::current_exe()?;
-        let child = Command::new(exe)
-            .arg("shm-echo-worker")
-            .args(args)
-            .stdin(Stdio::null())
-            .spawn()
-            .context("cannot spawn the echo worker")?;
-        Ok(KillOnDrop(child))
-    }
-
-    fn median(v: &mut [f64]) -> f64 {
-        v.sort_by(|a, b| a.total_cmp(b));
-        let n = v.len();
-        if n % 2 == 1 {
-            v[n / 2]
-        } else {
-            (v[n / 2 - 1] + v[n / 2]) / 2.0
-        }
-    }
-
-    #[derive(serde::Serialize)]
-    struct Row {
-        transport: &'static str,
-        batch: usize,
-        params_len: usize,
-        rounds: u64,
-        median_round_us: f64,
-        p90_round_us: f64,
-        transitions_per_s: f64,
-        bytes_per_round: usize,
-    }
-
-    fn row(transport: &'static str, batch: usize, params_len: usize, mut us: Vec<f64>) -> Row {
-        let rounds = us.len() as u64;
-        let med = median(&mut us);
-        let p90 = us[(us.len() * 9 / 10).min(us.len() - 1)];
-        Row {
-            transport,
-            batch,
-            params_len,
-            rounds,
-            median_round_us: med,
-            p90_round_us: p90,
-            transitions_per_s: batch as f64 / (med * 1e-6),
-            bytes_per_round: params_len * 8 + batch * std::mem::size_of::<EchoTransition>(),
-        }
-    }
-
-    fn bench_shm(run_id: &str, batch: usize, params_len: usize, rounds: u64) -> Result<Vec<f64>> {
-        let mut link = LearnerLink::<EchoTransition>::create(run_id, 1, params_len, batch, 1)?;
-        let _w = spawn_worker(&["--run-id", run_id, "--worker", "0"])?;
-        link.wait_for_workers(Duration::from_secs(20))?;
-        let params = echo_params(0, batch, params_len);
-        let warm = rounds / 10 + 10;
-        let mut us = Vec::with_capacity(rounds as usize);
-        let mut sink = 0.0;
-        for round in 0..warm + rounds {
-            let t = Instant::now();
-            link.publish_params(round, round, &params)?;
-            link.collect_with(round, Duration::from_secs(10), |_, items| {
-                // Touch every transition once, as the UDS side does by deserialising.
-                for it in items {
-                    sink += it.reward;
-                }
-            })?;
-            if round >= warm {
-                us.push(t.elapsed().as_secs_f64() * 1e6);
-            }
-        }
-        std::hint::black_box(sink);
-        link.shutdown(Duration::from_secs(5))?;
-        drop(_w);
-        remove_run_leftovers(run_id)?;
-        Ok(us)
-    }
-
-    fn bench_uds(path: &std::path::Path, batch: usize, params_len: usize, rounds: u64) -> Result<Vec<f64>> {
-        let _ = std::fs::remove_file(path);
-        let listener = UnixListener::bind(path)?;
-        let ps = path.to_str().ok_or_else(|| anyhow!("non-UTF-8 socket path"))?;
-        let _w = spawn_worker(&["--uds", ps, "--worker", "0"])?;
-        let (mut s, _) = listener.accept()?;
-        let params = echo_params(0, batch, params_len);
-        let mut wbuf = Vec::new();
-        let mut rbuf = Vec::new();
-        let warm = rounds / 10 + 10;
-        let mut us = Vec::with_capacity(rounds as usize);
-        let mut sink = 0.0;
-        for round in 0..warm + rounds {
-            let t = Instant::now();
-            let msg = UdsParams { kind: KIND_PARAMS, round, version: round, params: params.clone() };
-            write_frame(&mut s, &mut wbuf, &msg)?;
-            let b: UdsBatch = read_frame(&mut s, &mut rbuf)?;
-            if b.items.len() != batch || b.round != round {
-                bail!("uds: bad batch in round {round}");
-            }
-            for it in &b.items {
-                sink += it.reward;
-            }
-            if round >= warm {
-                us.push(t.elapsed().as_secs_f64() * 1e6);
-            }
-        }
-        std::hint::black_box(sink);
-        write_frame(&mut s, &mut wbuf, &UdsParams { kind: KIND_SHUTDOWN, round: 0, version: 0, params: vec![] })?;
-        drop(s);
-        let _ = std::fs::remove_file(path);
-        Ok(us)
-    }
-
-    pub(super) fn run(json: bool, rounds: u64, params_len: usize) -> Result<()> {
-        let pid = std::process::id();
-        let mut rows = Vec::new();
-        for (i, &batch) in [1usize, 64, 4096].iter().enumerate() {
-            // Fewer rounds for the big batch keeps the run short without losing the median.
-            let r = if batch >= 4096 { (rounds / 4).max(50) } else { rounds };
-            let us = bench_shm(&format!("bench{pid}x{i}"), batch, params_len, r)?;
-            rows.push(row("shm (iceoryx2)", batch, params_len, us));
-            let path = std::env::temp_dir().join(format!("pireward-bench-{pid}-{i}.sock"));
-            let us = bench_uds(&path, batch, params_len, r)?;
-            rows.push(row("uds + postcard", batch, params_len, us));
-        }
-        if json {
-            println!("{}", serde_json::to_string_pretty(&rows)?);
-        } else {
-            println!(
-                "{:<16} {:>6} {:>7} {:>7} {:>12} {:>12} {:>16} {:>10}",
-                "transport", "batch", "params", "rounds", "median µs", "p90 µs", "transitions/s", "bytes"
-            );
-            for r in &rows {
-                println!(
-                    "{:<16} {:>6} {:>7} {:>7} {:>12.1} {:>12.1} {:>16.0} {:>10}",
-                    r.transport,
-                    r.batch,
-                    r.params_len,
-                    r.rounds,
-                    r.median_round_us,
-                    r.p90_round_us,
-                    r.transitions_per_s,
-                    r.bytes_per_round
-                );
-            }
-        }
         Ok(())
     }
 }
@@ -1737,40 +1425,6 @@ mod tests {
         assert!(longest < 108, "{longest}");
     }
 
-    /// Learner and worker in one process, one thread each (ports are not `Send`, so each thread
-    /// builds its own link).
-    #[test]
-    fn in_process_round_trip() {
-        let run = format!("u{}-inproc", std::process::id());
-        let mut learner = LearnerLink::<EchoTransition>::create(&run, 1, 8, 3, 7).unwrap();
-        let r2 = run.clone();
-        let worker = std::thread::spawn(move || {
-            let mut link = WorkerLink::<EchoTransition>::open(&r2, 0, 7, Duration::from_secs(5)).unwrap();
-            let mut p = Vec::new();
-            let mut rounds = 0;
-            while let Some((round, version)) = link.recv_params(Duration::from_secs(5), &mut p).unwrap() {
-                let (s, e, n) = echo_batch(0, &p);
-                link.send_batch_with(round, s, e, n, |j| echo_item(0, round, version, &p, j)).unwrap();
-                rounds += 1;
-            }
-            rounds
-        });
-        learner.wait_for_workers(Duration::from_secs(5)).unwrap();
-        for round in 0..10 {
-            let params = echo_params(round, 3, 8);
-            learner.publish_params(round, round + 1, &params).unwrap();
-            let b = learner.collect(round, Duration::from_secs(5)).unwrap();
-            assert_eq!(b.len(), 1);
-            assert_eq!((b[0].worker_id, b[0].env_start, b[0].env_end), (0, 0, 3));
-            let expect: Vec<_> = (0..3).map(|j| echo_item(0, round, round + 1, &params, j)).collect();
-            assert_eq!(b[0].items, expect);
-        }
-        assert!(learner.publish_params(10, 11, &[0.0; 9]).is_err(), "too many params accepted");
-        learner.shutdown(Duration::from_secs(5)).unwrap();
-        assert_eq!(worker.join().unwrap(), 10);
-        assert!(remove_run_leftovers(&run).unwrap());
-    }
-
     #[test]
     fn poll_stops_when_ready_or_after_its_budget() {
         let mut calls = 0;
@@ -1784,40 +1438,5 @@ mod tests {
         assert!(!poll_briefly(Duration::from_millis(3), || false));
         let took = t.elapsed();
         assert!(took >= Duration::from_millis(3) && took < Duration::from_millis(200), "{took:?}");
-    }
-
-    /// Params published in parts arrive as their concatenation, and the worker learns the
-    /// learner's update time from the send stamps (here a 4 ms "update" between rounds), not
-    /// from when it happened to notice the params.
-    #[test]
-    fn parts_concatenate_and_the_worker_learns_the_update_time() {
-        let run = format!("u{}-parts", std::process::id());
-        let mut learner = LearnerLink::<EchoTransition>::create(&run, 1, 16, 3, 7).unwrap();
-        let r2 = run.clone();
-        let worker = std::thread::spawn(move || {
-            let mut link = WorkerLink::<EchoTransition>::open(&r2, 0, 7, Duration::from_secs(5)).unwrap();
-            let mut p = Vec::new();
-            let mut got = Vec::new();
-            while let Some((round, version)) = link.recv_params(Duration::from_secs(5), &mut p).unwrap() {
-                got.push(p.clone());
-                let (s, e, n) = echo_batch(0, &p);
-                link.send_batch_with(round, s, e, n, |j| echo_item(0, round, version, &p, j)).unwrap();
-            }
-            (got, link.expected_gap())
-        });
-        learner.wait_for_workers(Duration::from_secs(5)).unwrap();
-        let mut sent = Vec::new();
-        for round in 0..12 {
-            let params = echo_params(round, 3, 11);
-            learner.publish_params_parts(round, round, &[&params[..2], &[], &params[2..]]).unwrap();
-            learner.collect(round, Duration::from_secs(5)).unwrap();
-            sent.push(params);
-            std::thread::sleep(Duration::from_millis(4));
-        }
-        learner.shutdown(Duration::from_secs(5)).unwrap();
-        let (got, gap) = worker.join().unwrap();
-        assert_eq!(got, sent);
-        assert!(gap >= Duration::from_millis(4) && gap < Duration::from_millis(100), "expected gap {gap:?}");
-        assert!(remove_run_leftovers(&run).unwrap());
     }
 }
