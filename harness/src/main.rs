@@ -206,9 +206,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             mp::check_worker_count(workers, &cfg)?;
             let spec = train_cmd::RunSpec { cfg, kind: reward.into(), seed, out };
             train_cmd::install_sigint_handler();
-            let mut make_stepper = |spec: &train_cmd::RunSpec, env: &pireward::Env, trainer: &pireward::train::Trainer| {
-                mp::stepper(workers, &spec.cfg, &spec.out, env, trainer)
-            };
+            let mut make_stepper =
+                |spec: &train_cmd::RunSpec, env: &pireward::Env, trainer: &pireward::train::Trainer| {
+                    mp::stepper(workers, &spec.cfg, &spec.out, env, trainer)
+                };
             let s = train_cmd::run(&spec, resume, train_cmd::Progress::Auto, &mut make_stepper)?;
             println!(
                 "{} {} seed {}: {} episodes, {} updates in {:.1} s; final reward {:.4}, steady-state error {:.3e}, rate peak {:.3}; best {}",

@@ -249,6 +249,8 @@ impl Hello {
 }
 
 type Ipc = ipc::Service;
+/// A worker's batch as the learner holds it, still in shared memory.
+type BatchSample<T> = Sample<Ipc, [Wire<T>], BatchHeader>;
 
 /// FNV-1a, 64 bit: small, stable across platforms and releases.
 pub fn fnv1a64(bytes: &[u8]) -> u64 {
@@ -899,7 +901,7 @@ impl<C: Plain, T: Plain> LearnerLink<C, T> {
             bail!("collect before wait_for_workers succeeded");
         }
         let deadline = Instant::now() + timeout;
-        let mut slots: Vec<Option<Sample<Ipc, [Wire<T>], BatchHeader>>> = (0..self.n_workers).map(|_| None).collect();
+        let mut slots: Vec<Option<BatchSample<T>>> = (0..self.n_workers).map(|_| None).collect();
         let mut missing = self.n_workers;
         let mut last_check = Instant::now();
         loop {
@@ -1081,13 +1083,7 @@ impl<C: Plain, T: Plain> WorkerLink<C, T> {
     /// Joins run `run_id` as worker `worker_id` and announces itself with `config_hash` and
     /// `version` (normally [`binary_version`]) for the handshake. Waits up to `open_timeout` for
     /// the learner to create the services.
-    pub fn open(
-        run_id: &str,
-        worker_id: u32,
-        config_hash: u64,
-        open_timeout: Duration,
-        version: &str,
-    ) -> Result<Self> {
+    pub fn open(run_id: &str, worker_id: u32, config_hash: u64, open_timeout: Duration, version: &str) -> Result<Self> {
         if version.len() > HELLO_VERSION_CAP {
             bail!("version string longer than {HELLO_VERSION_CAP} bytes: {version:?}");
         }

@@ -190,7 +190,10 @@ fn echo_learner(a: EchoLearnerArgs) -> Result<()> {
             let (s, e, n) = echo_batch(w, cmd.items);
             let expected = (0..n).map(|j| echo_item(w, round, version, cmd.items, &params, j));
             if h.worker_id != w || h.env_start != s || h.env_end != e || !items.iter().copied().eq(expected) {
-                bad.get_or_insert(format!("round {round}: batch {w} differs from the expected echo: {:?}", items.first()));
+                bad.get_or_insert(format!(
+                    "round {round}: batch {w} differs from the expected echo: {:?}",
+                    items.first()
+                ));
             }
             for it in items {
                 checksum = checksum.wrapping_mul(31).wrapping_add(it.reward.to_bits() ^ it.env as u64);
@@ -482,9 +485,7 @@ mod tests {
             let state: &[EchoTransition] = if round == 0 { &first } else { &[] };
             learner.publish_round(round, round + 1, &cmd, &[&params], state).unwrap();
             let mut got = Vec::new();
-            learner
-                .collect_with(round, Duration::from_secs(5), |h, items| got.push((*h, items.to_vec())))
-                .unwrap();
+            learner.collect_with(round, Duration::from_secs(5), |h, items| got.push((*h, items.to_vec()))).unwrap();
             assert_eq!(got.len(), 1);
             assert_eq!((got[0].0.worker_id, got[0].0.env_start, got[0].0.env_end), (0, 0, 3));
             let expect: Vec<_> = (0..3).map(|j| echo_item(0, round, round + 1, 3, &params, j)).collect();

@@ -351,13 +351,13 @@ fn take_batch(
     for (k, chunk) in items.chunks(spr + 1).enumerate() {
         let e = a + k;
         for r in &chunk[..spr] {
-            let t = r.to_transition().with_context(|| ctx("transition", e))?;
+            let t = r.decode_transition().with_context(|| ctx("transition", e))?;
             if t.env_index != e {
                 bail!("{}: a transition of environment {} came instead", ctx("transition", e), t.env_index);
             }
             out.transitions.push(t);
         }
-        let s = chunk[spr].to_snapshot().with_context(|| ctx("snapshot", e))?;
+        let s = chunk[spr].decode_snapshot().with_context(|| ctx("snapshot", e))?;
         if s.env_index != e {
             bail!("{}: a snapshot of environment {} came instead", ctx("snapshot", e), s.env_index);
         }

@@ -43,7 +43,7 @@ impl From<&RoundCommand> for WireCommand {
 }
 
 impl WireCommand {
-    pub fn to_command(&self) -> Result<RoundCommand> {
+    pub fn decode(&self) -> Result<RoundCommand> {
         Ok(RoundCommand { round: self.round, warmup: flag(self.warmup, "warmup")?, noise_sigma: self.noise_sigma })
     }
 }
@@ -167,7 +167,7 @@ impl Record {
     }
 
     /// The transition this record holds; an error for a snapshot or a flag word other than 0/1.
-    pub fn to_transition(&self) -> Result<Transition> {
+    pub fn decode_transition(&self) -> Result<Transition> {
         if self.kind != KIND_TRANSITION {
             bail!("a record of kind {} where a transition belongs", self.kind);
         }
@@ -187,7 +187,7 @@ impl Record {
     }
 
     /// The snapshot this record holds; an error for a transition.
-    pub fn to_snapshot(&self) -> Result<EnvSnapshot> {
+    pub fn decode_snapshot(&self) -> Result<EnvSnapshot> {
         if self.kind != KIND_SNAPSHOT {
             bail!("a record of kind {} where a snapshot belongs", self.kind);
         }
@@ -238,17 +238,17 @@ mod tests {
         let t = transition();
         for (terminal, episode_end) in [(true, true), (false, true), (false, false)] {
             let t = Transition { terminal, episode_end, ..t };
-            let back = Record::transition(&t).to_transition().unwrap();
+            let back = Record::transition(&t).decode_transition().unwrap();
             assert_eq!(back.next_obs[5].to_bits(), t.next_obs[5].to_bits());
             assert_eq!(format!("{back:?}"), format!("{t:?}"));
         }
         let s = snapshot();
-        assert_eq!(Record::snapshot(&s).to_snapshot().unwrap(), s);
+        assert_eq!(Record::snapshot(&s).decode_snapshot().unwrap(), s);
         for c in [
             RoundCommand { round: 7, warmup: true, noise_sigma: 0.0 },
             RoundCommand { round: u64::MAX, warmup: false, noise_sigma: 0.1 + 0.2 },
         ] {
-            assert_eq!(WireCommand::from(&c).to_command().unwrap(), c);
+            assert_eq!(WireCommand::from(&c).decode().unwrap(), c);
         }
     }
 
@@ -256,13 +256,13 @@ mod tests {
     fn decoding_refuses_the_wrong_kind_and_bad_flags() {
         let t = Record::transition(&transition());
         let s = Record::snapshot(&snapshot());
-        assert!(t.to_snapshot().unwrap_err().to_string().contains("kind 1"));
-        assert!(s.to_transition().unwrap_err().to_string().contains("kind 2"));
+        assert!(t.decode_snapshot().unwrap_err().to_string().contains("kind 1"));
+        assert!(s.decode_transition().unwrap_err().to_string().contains("kind 2"));
         let mut bad = t;
         bad.words[2 * MAX_STATE + 3] = 2;
-        assert!(bad.to_transition().unwrap_err().to_string().contains("terminal is 2"));
+        assert!(bad.decode_transition().unwrap_err().to_string().contains("terminal is 2"));
         let c = WireCommand { round: 0, warmup: 3, noise_sigma: 0.0 };
-        assert!(c.to_command().unwrap_err().to_string().contains("warmup is 3"));
+        assert!(c.decode().unwrap_err().to_string().contains("warmup is 3"));
     }
 
     /// Checkpoints hold `EnvSnapshot`s; their bytes are those of the earlier layout with two

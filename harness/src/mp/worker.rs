@@ -122,7 +122,7 @@ pub fn run_worker(a: TrainWorkerArgs) -> Result<()> {
         if expect.is_some_and(|r| r != round) {
             bail!("worker {w}: params for round {round}, expected round {}", expect.unwrap_or(0));
         }
-        let cmd = start.command.to_command().with_context(|| format!("worker {w}, round {round}: the command"))?;
+        let cmd = start.command.decode().with_context(|| format!("worker {w}, round {round}: the command"))?;
         if cmd.round != round {
             bail!("worker {w}: the command of round {round} is for round {}", cmd.round);
         }
@@ -133,7 +133,7 @@ pub fn run_worker(a: TrainWorkerArgs) -> Result<()> {
         if !state.is_empty() {
             let mut mine: Vec<EnvSnapshot> = Vec::with_capacity(n_local);
             for r in &state {
-                let s = r.to_snapshot().with_context(|| format!("worker {w}, round {round}: the state"))?;
+                let s = r.decode_snapshot().with_context(|| format!("worker {w}, round {round}: the state"))?;
                 if (ea..eb).contains(&s.env_index) {
                     mine.push(s);
                 }
