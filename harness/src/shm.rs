@@ -524,6 +524,19 @@ fn attrs(pairs: &[(&str, usize)]) -> Result<AttributeSpecifier> {
     Ok(spec)
 }
 
+/// The services of one run and the node that created or opened them: a link holds them for its
+/// whole life (its ports need them), only `params` is looked at (its port counts).
+struct RunServices<C: Plain, T: Plain> {
+    params: PubSubFactory<Ipc, [f64], ParamsHeader<C>>,
+    _params_ev: EventFactory<Ipc>,
+    _state: PubSubFactory<Ipc, [Wire<T>], StateHeader>,
+    _batches: PubSubFactory<Ipc, [Wire<T>], BatchHeader>,
+    _batches_ev: EventFactory<Ipc>,
+    _hello: PubSubFactory<Ipc, Hello, ()>,
+    // Last: the services go before their node.
+    _node: Node<Ipc>,
+}
+
 // ---------------------------------------------------------------------------------------------
 // Learner side
 // ---------------------------------------------------------------------------------------------
@@ -549,13 +562,8 @@ pub struct LearnerLink<C: Plain, T: Plain> {
     batch_listener: Listener<Ipc>,
     poll: Duration,
     hello_sub: Subscriber<Ipc, Hello, ()>,
-    params_svc: PubSubFactory<Ipc, [f64], ParamsHeader<C>>,
-    _params_ev: EventFactory<Ipc>,
-    _state_svc: PubSubFactory<Ipc, [Wire<T>], StateHeader>,
-    _batch_svc: PubSubFactory<Ipc, [Wire<T>], BatchHeader>,
-    _batch_ev: EventFactory<Ipc>,
-    _hello_svc: PubSubFactory<Ipc, Hello, ()>,
-    _node: Node<Ipc>,
+    // Declared last, so dropped after the ports.
+    svc: RunServices<C, T>,
 }
 
 impl<C: Plain, T: Plain> LearnerLink<C, T> {
@@ -701,13 +709,15 @@ impl<C: Plain, T: Plain> LearnerLink<C, T> {
             batch_listener,
             poll: poll_budget("PIREWARD_MP_LEARNER_POLL_US", LEARNER_POLL),
             hello_sub,
-            params_svc,
-            _params_ev: params_ev,
-            _state_svc: state_svc,
-            _batch_svc: batch_svc,
-            _batch_ev: batch_ev,
-            _hello_svc: hello_svc,
-            _node: node,
+            svc: RunServices {
+                params: params_svc,
+                _params_ev: params_ev,
+                _state: state_svc,
+                _batches: batch_svc,
+                _batches_ev: batch_ev,
+                _hello: hello_svc,
+                _node: node,
+            },
         })
     }
 
@@ -737,7 +747,7 @@ impl<C: Plain, T: Plain> LearnerLink<C, T> {
                 }
                 hellos[w] = Some(h);
             }
-            let subs = self.params_svc.dynamic_config().number_of_subscribers();
+            let subs = self.svc.params.dynamic_config().number_of_subscribers();
             if hellos.iter().all(Option::is_some) && subs >= self.n_workers {
                 if subs > self.n_workers {
                     bail!(
@@ -1031,13 +1041,8 @@ pub struct WorkerLink<C: Plain, T: Plain> {
     n_gaps: usize,
     params_sub: Subscriber<Ipc, [f64], ParamsHeader<C>>,
     state_sub: Subscriber<Ipc, [Wire<T>], StateHeader>,
-    params_svc: PubSubFactory<Ipc, [f64], ParamsHeader<C>>,
-    _params_ev: EventFactory<Ipc>,
-    _state_svc: PubSubFactory<Ipc, [Wire<T>], StateHeader>,
-    _batch_svc: PubSubFactory<Ipc, [Wire<T>], BatchHeader>,
-    _batch_ev: EventFactory<Ipc>,
-    _hello_svc: PubSubFactory<Ipc, Hello, ()>,
-    _node: Node<Ipc>,
+    // Declared last, so dropped after the ports.
+    svc: RunServices<C, T>,
 }
 
 /// Retries `open` while the service does not exist yet (the learner may still be creating it).
@@ -1057,6 +1062,24 @@ fn open_retry<R, E: Debug>(
             Err(e) => bail!("cannot open service {what}: {e:?}"),
         }
     }
+}
+
+/// Opens the learner's service `what` of records `T` with header `H`.
+fn open_records<T: Plain, H: Debug + ZeroCopySend>(
+    node: &Node<Ipc>,
+    run_id: &str,
+    what: &str,
+    deadline: Instant,
+) -> Result<PubSubFactory<Ipc, [Wire<T>], H>> {
+    let name = service_name(run_id, what)?;
+    open_retry(what, deadline, ps_retryable, || {
+        node.service_builder(&name)
+            .publish_subscribe::<[Wire<T>]>()
+            .user_header::<H>()
+            .enable_safe_overflow(false)
+            .open()
+    })
+    .context("does the record type match the learner's?")
 }
 
 fn ps_retryable(e: &PublishSubscribeOpenError) -> bool {
@@ -1115,24 +1138,10 @@ impl<C: Plain, T: Plain> WorkerLink<C, T> {
         let params_ev =
             open_retry("params!", deadline, ev_retryable, || node.service_builder(&params_ev_name).event().open())
                 .with_context(|| ctx("joining"))?;
-        let state_name = service_name(run_id, "state")?;
-        let state_svc = open_retry("state", deadline, ps_retryable, || {
-            node.service_builder(&state_name)
-                .publish_subscribe::<[Wire<T>]>()
-                .user_header::<StateHeader>()
-                .enable_safe_overflow(false)
-                .open()
-        })
-        .with_context(|| ctx("joining (does the record type match the learner's?)"))?;
-        let batch_name = service_name(run_id, "batches")?;
-        let batch_svc = open_retry("batches", deadline, ps_retryable, || {
-            node.service_builder(&batch_name)
-                .publish_subscribe::<[Wire<T>]>()
-                .user_header::<BatchHeader>()
-                .enable_safe_overflow(false)
-                .open()
-        })
-        .with_context(|| ctx("joining (does the record type match the learner's?)"))?;
+        let state_svc =
+            open_records::<T, StateHeader>(&node, run_id, "state", deadline).with_context(|| ctx("joining"))?;
+        let batch_svc =
+            open_records::<T, BatchHeader>(&node, run_id, "batches", deadline).with_context(|| ctx("joining"))?;
         let max_items = attr_usize(batch_svc.attributes(), ATTR_MAX_ITEMS)?;
         let batch_ev_name = service_name(run_id, "batches!")?;
         let batch_ev =
@@ -1212,18 +1221,20 @@ impl<C: Plain, T: Plain> WorkerLink<C, T> {
             margin: poll_budget("PIREWARD_MP_WORKER_MARGIN_US", PREDICT_MARGIN),
             params_sub,
             state_sub,
-            params_svc,
-            _params_ev: params_ev,
-            _state_svc: state_svc,
-            _batch_svc: batch_svc,
-            _batch_ev: batch_ev,
-            _hello_svc: hello_svc,
-            _node: node,
+            svc: RunServices {
+                params: params_svc,
+                _params_ev: params_ev,
+                _state: state_svc,
+                _batches: batch_svc,
+                _batches_ev: batch_ev,
+                _hello: hello_svc,
+                _node: node,
+            },
         })
     }
 
     fn check_learner(&self) -> Result<()> {
-        if self.params_svc.dynamic_config().number_of_publishers() == 0 {
+        if self.svc.params.dynamic_config().number_of_publishers() == 0 {
             bail!("worker {}: the learner of run {:?} has gone", self.worker_id, self.run_id);
         }
         match peer_states(&self.cfg, &self.learner_name)?[0] {
@@ -1378,7 +1389,7 @@ impl<C: Plain, T: Plain> WorkerLink<C, T> {
             );
         }
         if len > self.max_items {
-            bail!("worker {}, round {round}: {len} transitions exceed the maximum {}", self.worker_id, self.max_items);
+            bail!("worker {}, round {round}: {len} records exceed the maximum {}", self.worker_id, self.max_items);
         }
         let mut s = self
             .batch_pub

@@ -455,28 +455,37 @@ mod bench {
 mod tests {
     use super::*;
 
-    /// Learner and worker in one process, one thread each (ports are not `Send`, so each thread
-    /// builds its own link). Round 0 carries state records, later rounds none.
+    /// What an echo worker thread saw: per round its parameters and state records, and its
+    /// estimate of the learner's update time at the end.
+    type Seen = (Vec<(Vec<f64>, Vec<EchoTransition>)>, Duration);
+
+    /// An echo worker on its own thread (ports are not `Send`, so the thread builds its link).
+    fn echo_thread(run: &str) -> std::thread::JoinHandle<Seen> {
+        let run = run.to_owned();
+        std::thread::spawn(move || {
+            let mut link =
+                WorkerLink::<EchoCommand, EchoTransition>::open(&run, 0, 7, Duration::from_secs(5), &binary_version())
+                    .unwrap();
+            let (mut p, mut state) = (Vec::new(), Vec::new());
+            let mut seen = Vec::new();
+            while let Some(r) = link.recv_round(Duration::from_secs(5), &mut p, &mut state).unwrap() {
+                seen.push((p.clone(), state.clone()));
+                let (s, e, n) = echo_batch(0, r.command.items);
+                link.send_batch_with(r.round, s, e, n, |j| echo_item(0, r.round, r.version, r.command.items, &p, j))
+                    .unwrap();
+            }
+            (seen, link.expected_gap())
+        })
+    }
+
+    /// Learner and worker in one process, one thread each. Round 0 carries state records, later
+    /// rounds none.
     #[test]
     fn in_process_round_trip() {
         let run = format!("u{}-inproc", std::process::id());
         let cap = Capacity { params: 8, batch: 3, state: 2 };
         let mut learner = LearnerLink::<EchoCommand, EchoTransition>::create(&run, 1, cap, 7).unwrap();
-        let r2 = run.clone();
-        let worker = std::thread::spawn(move || {
-            let mut link =
-                WorkerLink::<EchoCommand, EchoTransition>::open(&r2, 0, 7, Duration::from_secs(5), &binary_version())
-                    .unwrap();
-            let (mut p, mut state) = (Vec::new(), Vec::new());
-            let mut states = Vec::new();
-            while let Some(r) = link.recv_round(Duration::from_secs(5), &mut p, &mut state).unwrap() {
-                states.push(state.clone());
-                let (s, e, n) = echo_batch(0, r.command.items);
-                link.send_batch_with(r.round, s, e, n, |j| echo_item(0, r.round, r.version, r.command.items, &p, j))
-                    .unwrap();
-            }
-            states
-        });
+        let worker = echo_thread(&run);
         learner.wait_for_workers(Duration::from_secs(5)).unwrap();
         let first = [echo_item(9, 1, 2, 3, &[0.5], 0), echo_item(9, 4, 5, 6, &[0.25], 1)];
         for round in 0..10 {
@@ -495,7 +504,7 @@ mod tests {
         assert!(learner.publish_round(10, 11, &cmd, &[&[0.0; 9]], &[]).is_err(), "too many params accepted");
         assert!(learner.publish_round(10, 11, &cmd, &[&[0.0]], &[first[0]; 3]).is_err(), "too much state accepted");
         learner.shutdown(Duration::from_secs(5)).unwrap();
-        let states = worker.join().unwrap();
+        let states: Vec<_> = worker.join().unwrap().0.into_iter().map(|(_, state)| state).collect();
         assert_eq!(states.len(), 10);
         assert_eq!(states[0], first);
         assert!(states[1..].iter().all(Vec::is_empty));
@@ -510,21 +519,7 @@ mod tests {
         let run = format!("u{}-parts", std::process::id());
         let cap = Capacity { params: 16, batch: 3, state: 0 };
         let mut learner = LearnerLink::<EchoCommand, EchoTransition>::create(&run, 1, cap, 7).unwrap();
-        let r2 = run.clone();
-        let worker = std::thread::spawn(move || {
-            let mut link =
-                WorkerLink::<EchoCommand, EchoTransition>::open(&r2, 0, 7, Duration::from_secs(5), &binary_version())
-                    .unwrap();
-            let (mut p, mut state) = (Vec::new(), Vec::new());
-            let mut got = Vec::new();
-            while let Some(r) = link.recv_round(Duration::from_secs(5), &mut p, &mut state).unwrap() {
-                got.push(p.clone());
-                let (s, e, n) = echo_batch(0, r.command.items);
-                link.send_batch_with(r.round, s, e, n, |j| echo_item(0, r.round, r.version, r.command.items, &p, j))
-                    .unwrap();
-            }
-            (got, link.expected_gap())
-        });
+        let worker = echo_thread(&run);
         learner.wait_for_workers(Duration::from_secs(5)).unwrap();
         let mut sent = Vec::new();
         for round in 0..12 {
@@ -536,7 +531,8 @@ mod tests {
             std::thread::sleep(Duration::from_millis(4));
         }
         learner.shutdown(Duration::from_secs(5)).unwrap();
-        let (got, gap) = worker.join().unwrap();
+        let (seen, gap) = worker.join().unwrap();
+        let got: Vec<Vec<f64>> = seen.into_iter().map(|(p, _)| p).collect();
         assert_eq!(got, sent);
         assert!(gap >= Duration::from_millis(4) && gap < Duration::from_millis(100), "expected gap {gap:?}");
         assert!(remove_run_leftovers(&run).unwrap());

@@ -3,7 +3,7 @@
 //! environment instances, over the iceoryx2 transport of [`crate::shm`].
 //!
 //! [`ShmStepper`] implements the core's [`Stepper`] seam, so `Trainer::run_round` cannot tell it
-//! from the in-process [`LocalStepper`]: same commands, same transitions in environment order,
+//! from the in-process [`LocalStepper`](pireward::train::LocalStepper): same commands, same transitions in environment order,
 //! same snapshots, bit for bit (SPEC §9). Every worker builds a `LocalStepper` for its share from
 //! snapshots the learner sends it, and steps it with the actor the learner publishes each round.
 //!
@@ -23,7 +23,7 @@
 //! One batch per worker and round, worker → learner: header [`crate::shm::BatchHeader`] (worker
 //! id, round, environment range `a..b`); payload `[Record]`: for each environment of the range
 //! in order, its `steps_per_round` transitions and then its snapshot after them. A [`Record`] is
-//! a `#[repr(C)]` tagged record of 64-bit words that mirrors [`Transition`] or [`EnvSnapshot`]
+//! a `#[repr(C)]` tagged record of 64-bit words that mirrors [`Transition`](pireward::train::Transition) or [`EnvSnapshot`](pireward::train::EnvSnapshot)
 //! field by field. The learner checks every header, range, count, kind, flag and `env_index`
 //! before it hands the round to the trainer.
 //!
