@@ -1,6 +1,6 @@
 //! Multi-process training: one learner (the invoking `pireward train` process) and `N` worker
 //! processes (`pireward train-worker`, hidden), each stepping a fixed, contiguous share of the `M`
-//! environment instances, over the iceoryx2 transport of [`crate::shm`].
+//! environment instances, over the shared-memory transport of [`crate::shm`].
 //!
 //! [`ShmStepper`] implements the core's [`Stepper`] seam, so `Trainer::run_round` cannot tell it
 //! from the in-process [`LocalStepper`](pireward::train::LocalStepper): same commands, same transitions in environment order,
