@@ -62,7 +62,7 @@ pub enum Command {
     /// several seeds, then DIR/report.md (Tables III and IV), DIR/table.csv and the figures.
     Reproduce(ReproduceArgs),
     #[command(flatten)]
-    Shm(crate::shm::ShmCommand),
+    Shm(crate::shm_tools::ShmCommand),
 }
 
 // ---------------------------------------------------------------------------------------------

@@ -20,6 +20,7 @@ mod results;
 mod rundir;
 mod scheduler;
 mod shm;
+mod shm_tools;
 mod sweep;
 mod train_cmd;
 mod verify;
@@ -44,7 +45,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Optimal(args) => cmd_baseline::optimal(args),
         Command::Simulate(args) => cmd_baseline::simulate(args),
         Command::Reproduce(args) => reproduce::run(args),
-        Command::Shm(c) => shm::run_command(c),
+        Command::Shm(c) => shm_tools::run_command(c),
         Command::TrainWorker(a) => mp::run_worker(a),
     }
 }

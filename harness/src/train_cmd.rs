@@ -56,7 +56,11 @@ pub fn command(args: &TrainArgs) -> Result<()> {
     let spec = args.resolve()?;
     crate::mp::check_worker_count(args.workers, spec.cfg())?;
     rundir::install_stop_handlers()?;
-    let s = run(&spec, args.resume, Progress::Auto, &mut crate::mp::stepper_factory(args.workers))?;
+    let workers = args.workers;
+    let mut make_stepper = |spec: &RunSpec, env: &Env, trainer: &Trainer| {
+        crate::mp::stepper(workers, spec.cfg(), spec.dir(), env, trainer)
+    };
+    let s = run(&spec, args.resume, Progress::Auto, &mut make_stepper)?;
     let m = &s.metrics;
     println!(
         "{} {} seed {}: {} episodes, {} updates in {:.1} s; final reward {:.4}, steady-state error {:.3e}, rate peak {:.3}; best {}",
