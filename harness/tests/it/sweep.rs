@@ -4,13 +4,7 @@
 use std::path::PathBuf;
 use std::process::Command;
 
-const BIN: &str = env!("CARGO_BIN_EXE_pireward");
-
-fn scratch(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("pireward-sweep-test-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    d
-}
+use crate::common::{scratch, BIN};
 
 fn sweep(out: &PathBuf, extra: &[&str]) -> (bool, String) {
     let o = Command::new(BIN)

@@ -3,21 +3,13 @@
 //! files), and damaged checkpoints, changed configurations and reused run directories are
 //! refused with their messages.
 
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output, Stdio};
+use std::path::Path;
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-const BIN: &str = env!("CARGO_BIN_EXE_pireward");
+use crate::common::{refused, run, scratch, stderr, BIN};
 
 /// A fresh scratch directory under the system temp dir, unique per process and test.
-fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("pireward-train-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
-
-/// A small ACC run: narrow networks, short warm-up, an evaluation and a checkpoint every episode.
 fn train_args(out: &Path, episodes: u64, extra: &[&str]) -> Vec<String> {
     let mut a: Vec<String> = [
         "train",
@@ -49,14 +41,6 @@ fn train_args(out: &Path, episodes: u64, extra: &[&str]) -> Vec<String> {
     a.extend(["--episodes".to_string(), episodes.to_string(), "--out".to_string(), out.display().to_string()]);
     a.extend(extra.iter().map(|s| s.to_string()));
     a
-}
-
-fn run(args: &[String]) -> Output {
-    Command::new(BIN).args(args).output().expect("the pireward binary runs")
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
 }
 
 fn train_ok(out: &Path, episodes: u64, extra: &[&str]) {
@@ -151,17 +135,6 @@ fn ctrl_c_checkpoints_exits_130_and_resume_is_bit_identical() {
 #[test]
 fn sigterm_checkpoints_exits_143_and_resume_is_bit_identical() {
     stopped_by_signal_checkpoints_and_resumes_bit_identically(libc::SIGTERM, "SIGTERM", 143);
-}
-
-/// Run and expect failure; every `needles` entry must appear in stderr.
-fn refused(args: &[String], needles: &[&str]) {
-    let o = run(args);
-    let err = stderr(&o);
-    assert!(!o.status.success(), "{args:?} must fail");
-    assert_eq!(o.status.code(), Some(1), "{err}");
-    for n in needles {
-        assert!(err.contains(n), "stderr lacks `{n}`:\n{err}");
-    }
 }
 
 /// A change applied to a checkpoint's bytes.

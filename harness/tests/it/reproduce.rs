@@ -3,31 +3,13 @@
 //! values bit for bit; a sweep's run equals the same run trained alone; a second invocation skips
 //! every finished run, and a run with a checkpoint but no summary is resumed.
 
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::path::Path;
 
-const BIN: &str = env!("CARGO_BIN_EXE_pireward");
-
-fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("pireward-reproduce-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
-
-fn run(args: &[&str]) -> Output {
-    Command::new(BIN).args(args).output().expect("the pireward binary runs")
-}
-
-fn ok(o: Output) -> String {
-    let err = String::from_utf8_lossy(&o.stderr).into_owned();
-    assert!(o.status.success(), "failed:\n{err}\nstdout:\n{}", String::from_utf8_lossy(&o.stdout));
-    err
-}
+use crate::common::{ok, run, scratch};
 
 fn reproduce(out: &Path) -> String {
     let out = out.to_str().unwrap();
-    ok(run(&[
+    ok(&run(&[
         "reproduce",
         "--seeds",
         "1",
@@ -71,8 +53,8 @@ const FIGURES: [&str; 6] = [
     "fig6_lane_wheel_angle_rate.svg",
     "learning_lane.svg",
 ];
-const METRICS: [&str; 6] =
-    ["steady_state_error", "steady_state_error_tail", "episodic_reward", "training_return", "rate_peak", "rate_rms"];
+/// The six metrics, as the core names them.
+const METRICS: [&str; 6] = pireward::Metrics::NAMES;
 
 #[test]
 fn reduced_sweep_writes_everything_and_skips_on_rerun() {
@@ -122,7 +104,7 @@ fn reduced_sweep_writes_everything_and_skips_on_rerun() {
 
     // A sweep's run is the run trained alone.
     let alone = out.join("alone");
-    ok(run(&[
+    ok(&run(&[
         "train",
         "--env",
         "acc",
@@ -164,7 +146,7 @@ fn reduced_sweep_writes_everything_and_skips_on_rerun() {
 fn a_foreign_run_directory_is_refused_before_anything_starts() {
     let out = scratch("foreign");
     let dir = out.join("runs/lane-qua-seed0");
-    ok(run(&["train", "--env", "lane", "--reward", "qua", "--episodes", "1", "--out", dir.to_str().unwrap()]));
+    ok(&run(&["train", "--env", "lane", "--reward", "qua", "--episodes", "1", "--out", dir.to_str().unwrap()]));
     // The sweep asks for another configuration (eval_every differs) in the same directory.
     let o = run(&[
         "reproduce",

@@ -4,7 +4,7 @@
 use std::process::Command;
 
 fn verify(args: &[&str]) -> (bool, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_pireward")).arg("verify").args(args).output().expect("pireward runs");
+    let out = Command::new(crate::common::BIN).arg("verify").args(args).output().expect("pireward runs");
     (out.status.success(), format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr)))
 }
 

@@ -4,41 +4,11 @@
 //! exposes its path as `CARGO_BIN_EXE_pireward`.
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Output;
 
-const BIN: &str = env!("CARGO_BIN_EXE_pireward");
-const ACC: &str = include_str!("../../configs/acc.toml");
+use crate::common::{refused, run, scratch, stderr, stdout};
 
-/// A fresh scratch directory under the system temp dir, unique per process and test.
-fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("pireward-cli-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
-
-fn run(args: &[&str]) -> Output {
-    Command::new(BIN).args(args).output().expect("the pireward binary runs")
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
-
-fn stdout(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stdout).into_owned()
-}
-
-/// Run and expect failure; every `needles` entry must appear in stderr.
-fn refused(args: &[&str], needles: &[&str]) {
-    let o = run(args);
-    let err = stderr(&o);
-    assert!(!o.status.success(), "{args:?} must fail, stdout: {}", stdout(&o));
-    for n in needles {
-        assert!(err.contains(n), "{args:?}: stderr lacks `{n}`:\n{err}");
-    }
-    assert!(err.starts_with("error: "), "{err}");
-}
+const ACC: &str = include_str!("../../../configs/acc.toml");
 
 fn json_of(o: &Output) -> serde_json::Value {
     assert!(o.status.success(), "failed: {}", stderr(o));
@@ -206,7 +176,7 @@ fn bad_config_files_name_the_file_and_the_key() {
         &["optimal", "--env", "acc", "--reward", "qua", "--config", dir.join("absent.toml").to_str().unwrap()],
         &["absent.toml"],
     );
-    let lane = include_str!("../../configs/lane.toml");
+    let lane = include_str!("../../../configs/lane.toml");
     let path = dir.join("lane.toml");
     std::fs::write(&path, lane).unwrap();
     refused(

@@ -1,0 +1,13 @@
+//! The harness's integration tests, in one test binary: each module runs the built `pireward`
+//! binary (`CARGO_BIN_EXE_pireward`) on one subject; `common` holds the helpers they share.
+//! Run one subject with `cargo test -p pireward-harness --test it train::`.
+
+mod common;
+
+mod cli;
+mod mp;
+mod reproduce;
+mod shm;
+mod sweep;
+mod train;
+mod verify;
