@@ -70,10 +70,13 @@ fn parse_range(s: &str) -> Result<(usize, usize)> {
 /// The worker's main loop: handshake, then per round receive params, step, send the batch, until
 /// the learner shuts the run down (exit 0) or dies (error, exit 1).
 pub fn run_worker(a: TrainWorkerArgs) -> Result<()> {
-    // The learner handles Ctrl-C and then shuts the workers down.
-    // SAFETY: setting a signal disposition to SIG_IGN is always sound.
-    unsafe {
-        libc::signal(libc::SIGINT, libc::SIG_IGN);
+    // The learner handles SIGINT and SIGTERM (it finishes the round, checkpoints, then shuts the
+    // workers down), so a signal to the whole process group (a terminal's Ctrl-C, a cluster's
+    // SIGTERM) must not cut a worker's round short: the worker only notes it.
+    let noted = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        signal_hook::flag::register(sig, std::sync::Arc::clone(&noted))
+            .map_err(|e| anyhow!("worker: cannot install the handler of signal {sig}: {e}"))?;
     }
     let w = a.worker;
     let path = a.config_file.display().to_string();

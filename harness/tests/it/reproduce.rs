@@ -7,27 +7,13 @@ use std::path::Path;
 
 use crate::common::{ok, run, scratch};
 
+/// The tiny learner both the sweep and the standalone run use.
+const SMALL: [&str; 6] =
+    ["--set", "train.eval_every=1", "--set", "ddpg.warmup_steps=20", "--set", "ddpg.batch_size=16"];
+
 fn reproduce(out: &Path) -> String {
-    let out = out.to_str().unwrap();
-    ok(&run(&[
-        "reproduce",
-        "--seeds",
-        "1",
-        "--episodes",
-        "3",
-        "--env",
-        "all",
-        "--jobs",
-        "2",
-        "--set",
-        "train.eval_every=1",
-        "--set",
-        "ddpg.warmup_steps=20",
-        "--set",
-        "ddpg.batch_size=16",
-        "--out",
-        out,
-    ]))
+    let args = ["reproduce", "--seeds", "1", "--episodes", "3", "--env", "all", "--jobs", "2"];
+    ok(&run(&[&args[..], &SMALL, &["--out", out.to_str().unwrap()]].concat()))
 }
 
 fn json(path: &Path) -> serde_json::Value {
@@ -105,24 +91,11 @@ fn reduced_sweep_writes_everything_and_skips_on_rerun() {
     // A sweep's run is the run trained alone.
     let alone = out.join("alone");
     ok(&run(&[
-        "train",
-        "--env",
-        "acc",
-        "--reward",
-        "pi1",
-        "--seed",
-        "0",
-        "--episodes",
-        "3",
-        "--set",
-        "train.eval_every=1",
-        "--set",
-        "ddpg.warmup_steps=20",
-        "--set",
-        "ddpg.batch_size=16",
-        "--out",
-        alone.to_str().unwrap(),
-    ]));
+        &["train", "--env", "acc", "--reward", "pi1", "--seed", "0", "--episodes", "3"][..],
+        &SMALL,
+        &["--out", alone.to_str().unwrap()],
+    ]
+    .concat()));
     let swept = json(&out.join("runs/acc-pi1-seed0/summary.json"));
     let single = json(&alone.join("summary.json"));
     for k in ["params_digest", "curve_digest", "config_hash", "updates"] {
