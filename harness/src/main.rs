@@ -1,10 +1,16 @@
 //! The `pireward` command: parse the command line (`cli`) and dispatch to the command's module;
 //! map a stop by signal to exit code 128 + signal (130 for SIGINT, 143 for SIGTERM).
 //!
-//! Module layers, each importing only from those below it:
-//! commands (`train_cmd`, `sweep`, `reproduce`, `verify`, `cmd_baseline`, `bench`) →
-//! `report` | `figures` → `results` → `scheduler` → `cli` → `mp` → `shm` and
-//! `rundir` → `checkpoint`, `config`, `output`.
+//! Module layers (an arrow is "imports"; there are no loops):
+//! - commands: `train_cmd` (train, eval, and the training loop `verify` reuses), `sweep`,
+//!   `reproduce`, `verify`, `cmd_baseline` (optimal, simulate), `bench`, `shm_tools`;
+//! - `report` and `figures`, side by side → `results` (run data, statistics, paper numbers);
+//! - `scheduler` (child processes behind the `Backend` seam) → `rundir`;
+//! - `cli` (every clap type, the config resolver) → `rundir`, `config`; it names the hidden
+//!   subcommands' flags in `mp` and `shm_tools`;
+//! - the transport: `mp` (the stepper over worker processes) → `shm` (iceoryx2), `config`;
+//! - `rundir` (run spec, summary, curve, checkpoint files, stop flag) → `checkpoint`, `config`;
+//! - `config`, `output` at the bottom.
 
 mod bench;
 mod checkpoint;

@@ -310,16 +310,6 @@ mod bench {
         Ok(KillOnDrop(child))
     }
 
-    fn median(v: &mut [f64]) -> f64 {
-        v.sort_by(|a, b| a.total_cmp(b));
-        let n = v.len();
-        if n % 2 == 1 {
-            v[n / 2]
-        } else {
-            (v[n / 2 - 1] + v[n / 2]) / 2.0
-        }
-    }
-
     #[derive(serde::Serialize)]
     struct Row {
         transport: &'static str,
@@ -334,7 +324,8 @@ mod bench {
 
     fn row(transport: &'static str, batch: usize, params_len: usize, mut us: Vec<f64>) -> Row {
         let rounds = us.len() as u64;
-        let med = median(&mut us);
+        us.sort_by(f64::total_cmp);
+        let med = crate::results::median(&us);
         let p90 = us[(us.len() * 9 / 10).min(us.len() - 1)];
         Row {
             transport,
