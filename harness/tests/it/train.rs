@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 
 use crate::common::{refused, run, scratch, stderr, BIN};
 
-/// A fresh scratch directory under the system temp dir, unique per process and test.
+/// The flags of a small, fast training run into `out`.
 fn train_args(out: &Path, episodes: u64, extra: &[&str]) -> Vec<String> {
     let mut a: Vec<String> = [
         "train",
@@ -85,15 +85,31 @@ fn resumed_run_equals_the_uninterrupted_run() {
     assert_eq!(curve.lines().count(), 1 + 6, "a header and one row per episode:\n{curve}");
 }
 
-/// Stop a long run with `signal` once it has checkpointed: it must finish the round, write a
-/// checkpoint, exit with `code`, and `--resume` must end bit-identical to an uninterrupted run.
-fn stopped_by_signal_checkpoints_and_resumes_bit_identically(signal: libc::c_int, name: &str, code: i32) {
-    let root = scratch(name);
+/// How a test stops a run.
+struct Stop {
+    signal: libc::c_int,
+    name: &'static str,
+    code: i32,
+    /// Extra train flags (the same for every run compared).
+    extra: &'static [&'static str],
+    /// Signal the whole process group (the learner and its workers), as a cluster's scheduler or
+    /// a terminal does, instead of the learner alone.
+    group: bool,
+}
+
+/// Stop a long run with a signal once it has checkpointed: it must finish the round, write a
+/// checkpoint, exit with the signal's code, and `--resume` must end bit-identical to an
+/// uninterrupted run.
+fn stopped_by_signal_checkpoints_and_resumes_bit_identically(stop: Stop) {
+    use std::os::unix::process::CommandExt;
+    let Stop { signal, name, code, extra, group } = stop;
+    let root = scratch(&format!("{name}-{}", extra.len()));
     let (interrupted, whole) = (root.join("interrupted"), root.join("whole"));
     let mut child = Command::new(BIN)
-        .args(train_args(&interrupted, 1_000_000, &[]))
+        .args(train_args(&interrupted, 1_000_000, extra))
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
+        .process_group(0)
         .spawn()
         .unwrap();
     // Wait for the first checkpoint (end of episode 1): the handler is installed and training runs.
@@ -103,8 +119,10 @@ fn stopped_by_signal_checkpoints_and_resumes_bit_identically(signal: libc::c_int
         assert!(child.try_wait().unwrap().is_none(), "train ended before it was interrupted");
         std::thread::sleep(Duration::from_millis(5));
     }
-    // SAFETY: kill(2) on the pid of a child we spawned and have not reaped.
-    assert_eq!(unsafe { libc::kill(child.id() as libc::pid_t, signal) }, 0);
+    // The child leads its own process group (`process_group(0)`): its id is the group's.
+    let target = if group { -(child.id() as libc::pid_t) } else { child.id() as libc::pid_t };
+    // SAFETY: kill(2) on the pid (or process group) of a child we spawned and have not reaped.
+    assert_eq!(unsafe { libc::kill(target, signal) }, 0);
     let o = child.wait_with_output().unwrap();
     let err = stderr(&o);
     assert_eq!(o.status.code(), Some(code), "stderr: {err}");
@@ -122,19 +140,30 @@ fn stopped_by_signal_checkpoints_and_resumes_bit_identically(signal: libc::c_int
     assert!(interrupted.join("checkpoint.bin").exists());
     assert!(!interrupted.join("summary.json").exists(), "an interrupted run writes no summary");
     let total = episodes + 3;
-    train_ok(&interrupted, total, &["--resume"]);
-    train_ok(&whole, total, &[]);
+    train_ok(&interrupted, total, &[extra, &["--resume"]].concat());
+    train_ok(&whole, total, extra);
     assert_same_run(&whole, &interrupted);
 }
 
 #[test]
 fn ctrl_c_checkpoints_exits_130_and_resume_is_bit_identical() {
-    stopped_by_signal_checkpoints_and_resumes_bit_identically(libc::SIGINT, "SIGINT", 130);
+    let stop = Stop { signal: libc::SIGINT, name: "SIGINT", code: 130, extra: &[], group: false };
+    stopped_by_signal_checkpoints_and_resumes_bit_identically(stop);
 }
 
 #[test]
 fn sigterm_checkpoints_exits_143_and_resume_is_bit_identical() {
-    stopped_by_signal_checkpoints_and_resumes_bit_identically(libc::SIGTERM, "SIGTERM", 143);
+    let stop = Stop { signal: libc::SIGTERM, name: "SIGTERM", code: 143, extra: &[], group: false };
+    stopped_by_signal_checkpoints_and_resumes_bit_identically(stop);
+}
+
+/// A cluster stops a job by sending SIGTERM to all of its processes: the workers must keep
+/// stepping until the learner has finished its round and checkpointed.
+#[test]
+fn sigterm_to_learner_and_workers_checkpoints_exits_143_and_resume_is_bit_identical() {
+    let extra = &["--envs", "2", "--workers", "2"];
+    let stop = Stop { signal: libc::SIGTERM, name: "SIGTERM", code: 143, extra, group: true };
+    stopped_by_signal_checkpoints_and_resumes_bit_identically(stop);
 }
 
 /// A change applied to a checkpoint's bytes.
