@@ -92,24 +92,22 @@ struct Stop {
     code: i32,
     /// Extra train flags (the same for every run compared).
     extra: &'static [&'static str],
-    /// Signal the whole process group (the learner and its workers), as a cluster's scheduler or
-    /// a terminal does, instead of the learner alone.
-    group: bool,
+    /// Signal every process of the run (the learner and its workers, which have their own
+    /// process group), as a cluster's scheduler does, instead of the learner alone.
+    all_processes: bool,
 }
 
 /// Stop a long run with a signal once it has checkpointed: it must finish the round, write a
 /// checkpoint, exit with the signal's code, and `--resume` must end bit-identical to an
 /// uninterrupted run.
 fn stopped_by_signal_checkpoints_and_resumes_bit_identically(stop: Stop) {
-    use std::os::unix::process::CommandExt;
-    let Stop { signal, name, code, extra, group } = stop;
+    let Stop { signal, name, code, extra, all_processes } = stop;
     let root = scratch(&format!("{name}-{}", extra.len()));
     let (interrupted, whole) = (root.join("interrupted"), root.join("whole"));
     let mut child = Command::new(BIN)
         .args(train_args(&interrupted, 1_000_000, extra))
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
-        .process_group(0)
         .spawn()
         .unwrap();
     // Wait for the first checkpoint (end of episode 1): the handler is installed and training runs.
@@ -119,10 +117,16 @@ fn stopped_by_signal_checkpoints_and_resumes_bit_identically(stop: Stop) {
         assert!(child.try_wait().unwrap().is_none(), "train ended before it was interrupted");
         std::thread::sleep(Duration::from_millis(5));
     }
-    // The child leads its own process group (`process_group(0)`): its id is the group's.
-    let target = if group { -(child.id() as libc::pid_t) } else { child.id() as libc::pid_t };
-    // SAFETY: kill(2) on the pid (or process group) of a child we spawned and have not reaped.
-    assert_eq!(unsafe { libc::kill(target, signal) }, 0);
+    let mut targets = vec![child.id()];
+    if all_processes {
+        let workers = children_of(child.id());
+        assert_eq!(workers.len(), 2, "the learner's worker processes: {workers:?}");
+        targets.extend(workers);
+    }
+    for pid in targets {
+        // SAFETY: kill(2) on the pid of a child we spawned (or of its child) that is running.
+        assert_eq!(unsafe { libc::kill(pid as libc::pid_t, signal) }, 0, "kill {pid}");
+    }
     let o = child.wait_with_output().unwrap();
     let err = stderr(&o);
     assert_eq!(o.status.code(), Some(code), "stderr: {err}");
@@ -147,22 +151,30 @@ fn stopped_by_signal_checkpoints_and_resumes_bit_identically(stop: Stop) {
 
 #[test]
 fn ctrl_c_checkpoints_exits_130_and_resume_is_bit_identical() {
-    let stop = Stop { signal: libc::SIGINT, name: "SIGINT", code: 130, extra: &[], group: false };
+    let stop = Stop { signal: libc::SIGINT, name: "SIGINT", code: 130, extra: &[], all_processes: false };
     stopped_by_signal_checkpoints_and_resumes_bit_identically(stop);
 }
 
 #[test]
 fn sigterm_checkpoints_exits_143_and_resume_is_bit_identical() {
-    let stop = Stop { signal: libc::SIGTERM, name: "SIGTERM", code: 143, extra: &[], group: false };
+    let stop = Stop { signal: libc::SIGTERM, name: "SIGTERM", code: 143, extra: &[], all_processes: false };
     stopped_by_signal_checkpoints_and_resumes_bit_identically(stop);
 }
 
-/// A cluster stops a job by sending SIGTERM to all of its processes: the workers must keep
-/// stepping until the learner has finished its round and checkpointed.
+/// The child processes of `pid` (Linux: /proc).
+fn children_of(pid: u32) -> Vec<u32> {
+    let path = format!("/proc/{pid}/task/{pid}/children");
+    let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{path}: {e}"));
+    text.split_whitespace().map(|p| p.parse().unwrap()).collect()
+}
+
+/// A cluster stops a job by sending SIGTERM to all of its processes: the workers note it and keep
+/// stepping until the learner has finished its round and checkpointed. (The signal lands wherever
+/// the run is; this checks the whole path, it does not force it into the middle of a round.)
 #[test]
 fn sigterm_to_learner_and_workers_checkpoints_exits_143_and_resume_is_bit_identical() {
     let extra = &["--envs", "2", "--workers", "2"];
-    let stop = Stop { signal: libc::SIGTERM, name: "SIGTERM", code: 143, extra, group: true };
+    let stop = Stop { signal: libc::SIGTERM, name: "SIGTERM", code: 143, extra, all_processes: true };
     stopped_by_signal_checkpoints_and_resumes_bit_identically(stop);
 }
 
