@@ -188,11 +188,18 @@ fn stop_flag() -> &'static Arc<AtomicUsize> {
 /// Route SIGINT and SIGTERM to the stop flag: a training run finishes its round, writes a
 /// checkpoint and exits 130 (INT) or 143 (TERM); a scheduler forwards the signal to its children.
 pub fn install_stop_handlers() -> Result<()> {
-    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-        signal_hook::flag::register_usize(sig, Arc::clone(stop_flag()), sig as usize)
-            .map_err(|e| anyhow!("cannot install the handler of signal {sig}: {e}"))?;
-    }
-    Ok(())
+    // Once per process: `verify` runs the scheduler once per case.
+    static INSTALLED: OnceLock<std::result::Result<(), String>> = OnceLock::new();
+    INSTALLED
+        .get_or_init(|| {
+            for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+                signal_hook::flag::register_usize(sig, Arc::clone(stop_flag()), sig as usize)
+                    .map_err(|e| format!("cannot install the handler of signal {sig}: {e}"))?;
+            }
+            Ok(())
+        })
+        .clone()
+        .map_err(|e| anyhow!(e))
 }
 
 /// The signal that asked to stop, if one has.
