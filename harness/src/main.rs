@@ -12,6 +12,7 @@ mod output;
 mod report;
 mod reproduce;
 mod shm;
+mod stats;
 mod sweep;
 mod train_cmd;
 mod verify;
