@@ -65,7 +65,8 @@ impl Default for ScpOptions {
 /// The solved baseline.
 #[derive(Clone, Debug, PartialEq)]
 pub struct OptimalSolution {
-    /// `qua` or `abs`: the cost that was minimised.
+    /// The cost that was minimised: `qua` or `abs` (the paper's IPO rows), `pi1` or `pi2` (the
+    /// PI-augmented cost itself).
     pub reward: RewardKind,
     /// The optimal physical actions `u_0 … u_{T−1}`, within the bounds.
     pub actions: Vec<f64>,
@@ -87,26 +88,25 @@ pub fn solve(cfg: &Config, kind: RewardKind) -> Result<OptimalSolution> {
     solve_with(cfg, kind, &ScpOptions::default())
 }
 
-/// Solve the baseline of `cfg`'s model for the base cost `kind` (`qua` or `abs`; the PI variants
-/// have no baseline of their own and are refused).
+/// Solve the baseline of `cfg`'s model for the cost `kind`: `qua` and `abs` are the paper's IPO
+/// rows; `pi1` and `pi2` minimise the PI-augmented cost itself (rows "IPO-pi1", "IPO-pi2"), which
+/// shows what the integral term costs at the optimum. The PI problems stay convex in the sparse
+/// form: epigraph variables `z_k ≥ |err_k|`, accumulators `c_t = c_{t−1} + κ_t·z_t`, and the cost
+/// `ω4·(c_t/c_nmax)²` — a convex quadratic in variables it only pushes down, so the epigraph is
+/// tight at the optimum.
 pub fn solve_with(cfg: &Config, kind: RewardKind, opts: &ScpOptions) -> Result<OptimalSolution> {
-    if !matches!(kind, RewardKind::Qua | RewardKind::Abs) {
-        return Err(Error::Solver(format!(
-            "reward `{}` has no optimal baseline: it is defined for the base costs qua and abs only",
-            kind.name()
-        )));
-    }
     let env = Env::from_config(cfg)?;
     let mut reward = Reward::new(kind, cfg);
+    let pi = PiObjective::new(cfg, &env, kind);
     let (actions, iterations, ipm_iterations, converged) = match env.kind {
         EnvKind::Acc => {
             let lin = acc_linear_model(&env);
             let tr = Trust { centre: &[], radius: f64::INFINITY };
-            let sol = solve_convex(&env, kind, &lin, &tr)?;
+            let sol = solve_convex(&env, kind, pi.as_ref(), &lin, &tr)?;
             let n = sol.iterations;
             (sol.actions, n, n, true)
         }
-        EnvKind::Lane => scp(&env, kind, &mut reward, opts)?,
+        EnvKind::Lane => scp(&env, kind, pi.as_ref(), &mut reward, opts)?,
     };
     let trajectory = rollout_actions(&env, &mut reward, &actions)?;
     let metrics = trajectory.metrics(&env);
@@ -234,15 +234,53 @@ fn lane_linear_model(env: &Env, states: &[State], actions: &[f64]) -> LinearMode
     lin
 }
 
-/// The base cost of an action sequence under a linear model, from the configured `s_0`.
-fn model_cost(env: &Env, kind: RewardKind, lin: &LinearModel, actions: &[f64]) -> f64 {
+/// The minimised cost of an action sequence under a linear model, from the configured `s_0`: the
+/// base cost for qua/abs, the PI-augmented cost (a fresh accumulator) for pi1/pi2.
+fn model_cost(env: &Env, reward: &Reward, lin: &LinearModel, actions: &[f64]) -> f64 {
+    let mut r = reward.clone();
+    r.reset();
     let mut s = env.initial_state;
     let mut total = 0.0;
     for (t, &u) in actions.iter().enumerate() {
-        total += kind.base_cost(env.stage_cost(env.error(&s), u, env.rate(&s, u)));
+        let err = env.error(&s);
+        total -= r.step(t, err, env.stage_cost(err, u, env.rate(&s, u))).reward;
         s = lin.next(t, &s, u, env.dim());
     }
     total
+}
+
+/// The true minimised cost of a rollout (`−Σ rewards`: for qua/abs exactly `Σ base costs`).
+fn objective(traj: &Trajectory) -> f64 {
+    -traj.rewards.iter().sum::<f64>()
+}
+
+/// The integral term of a PI variant as the solver sees it: `ω4·(c_t/c_nmax)²` with
+/// `c_t = Σ_{k ≤ t} κ_k·|err_k|` (docs/spec.md §4): `κ_k = [k ≥ t_threshold]` for PI1 and the
+/// sigmoid weight for PI2.
+struct PiObjective {
+    kappa: Vec<f64>,
+    /// `ω4 / c_nmax²`.
+    weight: f64,
+}
+
+impl PiObjective {
+    fn new(cfg: &Config, env: &Env, kind: RewardKind) -> Option<PiObjective> {
+        let horizon = env.horizon;
+        let (kappa, c_nmax, omega4): (Vec<f64>, f64, f64) = match kind {
+            RewardKind::Qua | RewardKind::Abs => return None,
+            RewardKind::Pi1 => (
+                (0..horizon).map(|k| if k >= cfg.pi1.t_threshold { 1.0 } else { 0.0 }).collect(),
+                cfg.pi1.c_nmax,
+                cfg.pi1.omega4,
+            ),
+            RewardKind::Pi2 => (
+                (0..horizon).map(|k| crate::reward::pi2_kappa(k, horizon, cfg.pi2.a)).collect(),
+                cfg.pi2.c_nmax,
+                cfg.pi2.omega4,
+            ),
+        };
+        Some(PiObjective { kappa, weight: omega4 / (c_nmax * c_nmax) })
+    }
 }
 
 /// A trust region `|u_t − centre_t| ≤ radius` (no centre: no trust region).
@@ -276,7 +314,13 @@ struct ConvexSolution {
 }
 
 /// Solve the convex problem "minimise the base cost under `lin`, the bounds and `trust`".
-fn solve_convex(env: &Env, kind: RewardKind, lin: &LinearModel, trust: &Trust) -> Result<ConvexSolution> {
+fn solve_convex(
+    env: &Env,
+    kind: RewardKind,
+    pi_term: Option<&PiObjective>,
+    lin: &LinearModel,
+    trust: &Trust,
+) -> Result<ConvexSolution> {
     let n = env.dim();
     let horizon = env.horizon;
     let stride = n + 1;
@@ -284,7 +328,16 @@ fn solve_convex(env: &Env, kind: RewardKind, lin: &LinearModel, trust: &Trust) -
     let s_var = |t: usize, i: usize| (t - 1) * stride + 1 + i; // s_t for t >= 1
     let n_core = horizon * stride;
     let abs = kind == RewardKind::Abs;
-    let n_var = if abs { n_core + 3 * horizon } else { n_core };
+    // PI: z_t ≥ |err_t| at n_core + t, the accumulator c_t at n_core + horizon + t.
+    let z_var = |t: usize| n_core + t;
+    let c_var = |t: usize| n_core + horizon + t;
+    let n_var = if abs {
+        n_core + 3 * horizon
+    } else if pi_term.is_some() {
+        n_core + 2 * horizon
+    } else {
+        n_core
+    };
 
     // The three cost channels: (affine coefficients, weight, normaliser).
     let err_coef = affine_coefficients(n, |s, _| env.error(s));
@@ -352,6 +405,28 @@ fn solve_convex(env: &Env, kind: RewardKind, lin: &LinearModel, trust: &Trust) -
         }
     }
 
+    // PI: the cost ω4·(c_t/c_nmax)² on the accumulator, and the epigraph rows z_t ≥ ±err_t.
+    if let Some(term) = pi_term {
+        for t in 0..horizon {
+            pi.push(c_var(t));
+            pj.push(c_var(t));
+            pv.push(2.0 * term.weight);
+            let e = expr(t, &err_coef);
+            for sign in [1.0, -1.0] {
+                let row = erhs.len();
+                for &(v, c) in &e.terms {
+                    ei.push(row);
+                    ej.push(v);
+                    ev.push(sign * c);
+                }
+                ei.push(row);
+                ej.push(z_var(t));
+                ev.push(-1.0);
+                erhs.push(-sign * e.constant);
+            }
+        }
+    }
+
     // Constraint rows: first the dynamics (zero cone), then the inequalities (nonnegative cone).
     let (mut ai, mut aj, mut av) = (Vec::new(), Vec::new(), Vec::new());
     let mut rhs = Vec::new();
@@ -380,6 +455,26 @@ fn solve_convex(env: &Env, kind: RewardKind, lin: &LinearModel, trust: &Trust) -
                 av.push(-lin.b[t][i]);
             }
             rhs.push(b);
+        }
+    }
+    // PI accumulators: c_t − c_{t−1} − κ_t·z_t = 0 (c_{−1} = 0).
+    if let Some(term) = pi_term {
+        for t in 0..horizon {
+            let row = rhs.len();
+            ai.push(row);
+            aj.push(c_var(t));
+            av.push(1.0);
+            if t > 0 {
+                ai.push(row);
+                aj.push(c_var(t - 1));
+                av.push(-1.0);
+            }
+            if term.kappa[t] != 0.0 {
+                ai.push(row);
+                aj.push(z_var(t));
+                av.push(-term.kappa[t]);
+            }
+            rhs.push(0.0);
         }
     }
     let n_eq = rhs.len();
@@ -438,28 +533,34 @@ fn settings() -> Result<DefaultSettings<f64>> {
 
 /// Sequential convex programming for the lane change (see the module documentation).
 /// Returns `(actions, SCP iterations, IPM iterations, converged)`.
-fn scp(env: &Env, kind: RewardKind, reward: &mut Reward, opts: &ScpOptions) -> Result<(Vec<f64>, usize, usize, bool)> {
+fn scp(
+    env: &Env,
+    kind: RewardKind,
+    pi: Option<&PiObjective>,
+    reward: &mut Reward,
+    opts: &ScpOptions,
+) -> Result<(Vec<f64>, usize, usize, bool)> {
     let span = env.u_max - env.u_min;
     let mut actions = vec![0.0_f64.clamp(env.u_min, env.u_max); env.horizon];
     let mut traj = rollout_actions(env, reward, &actions)?;
-    let mut cost: f64 = traj.base_costs.iter().sum();
+    let mut cost = objective(&traj);
     let mut radius = opts.initial_trust_region.min(span);
     let (mut iterations, mut ipm) = (0, 0);
     let mut converged = false;
     while iterations < opts.max_iterations {
         let lin = lane_linear_model(env, &traj.states, &actions);
         let trust = Trust { centre: &actions, radius };
-        let sol = solve_convex(env, kind, &lin, &trust)?;
+        let sol = solve_convex(env, kind, pi, &lin, &trust)?;
         iterations += 1;
         ipm += sol.iterations;
         // The model is exact at the centre, so the predicted decrease is model(ū) − model(u*).
-        let predicted = model_cost(env, kind, &lin, &actions) - model_cost(env, kind, &lin, &sol.actions);
+        let predicted = model_cost(env, reward, &lin, &actions) - model_cost(env, reward, &lin, &sol.actions);
         if predicted <= opts.tolerance * cost.max(1.0) {
             converged = true;
             break;
         }
         let cand = rollout_actions(env, reward, &sol.actions)?;
-        let cand_cost: f64 = cand.base_costs.iter().sum();
+        let cand_cost = objective(&cand);
         let actual = cost - cand_cost;
         let step = actions.iter().zip(&sol.actions).fold(0.0_f64, |m, (a, b)| m.max((a - b).abs()));
         let ratio = actual / predicted;

@@ -1,8 +1,8 @@
 //! The optimal-control baseline (SPEC section 6): the four published values, steady-state errors,
-//! bounds, refusal of the PI variants, and the lane Jacobians against central finite differences.
+//! bounds, the optimum under each PI objective, and the lane Jacobians against central finite differences.
 
 use pireward::optimal::{self, lane_jacobians};
-use pireward::{rollout_actions, Env, EnvKind, Error, Reward, RewardKind};
+use pireward::{rollout_actions, Env, EnvKind, Reward, RewardKind};
 
 use crate::common::config;
 
@@ -54,13 +54,45 @@ fn lane_abs_matches_spec() {
     check(EnvKind::Lane, RewardKind::Abs, -6.076, 5e-3);
 }
 
+/// The optimum under each PI objective (rows "IPO-pi1", "IPO-pi2"): what the integral term costs
+/// at the optimum. An independent calculation (the issue that asked for these rows) gives, in base
+/// (quadratic) reward, ACC pi1 −9.1176 (0.07 % above IPO-qua) with |e_T| ≈ 1e-9 and lane pi1
+/// −3.7968; both must match within 0.1 %. PI2 has no independent value: it must score at least as
+/// well on its own objective as IPO-qua's actions do, and its base reward cannot beat IPO-qua's.
 #[test]
-fn the_pi_variants_have_no_baseline() {
-    for kind in [RewardKind::Pi1, RewardKind::Pi2] {
-        match optimal::solve(&config(EnvKind::Acc), kind) {
-            Err(Error::Solver(msg)) => assert!(msg.contains(kind.name()), "{msg}"),
-            other => panic!("{} must be refused, got {other:?}", kind.name()),
+fn the_pi_objectives_have_their_own_optimum() {
+    for (env, kind, expected) in [
+        (EnvKind::Acc, RewardKind::Pi1, Some(-9.1176)),
+        (EnvKind::Lane, RewardKind::Pi1, Some(-3.7968)),
+        (EnvKind::Acc, RewardKind::Pi2, None),
+        (EnvKind::Lane, RewardKind::Pi2, None),
+    ] {
+        let cfg = config(env);
+        let sol = optimal::solve(&cfg, kind).expect("the PI optimum solves");
+        let qua = optimal::solve(&cfg, RewardKind::Qua).unwrap();
+        let m = sol.metrics;
+        eprintln!(
+            "IPO-{} {}: base reward {:.6} (IPO-qua {:.6}), PI objective {:.6}, sse {:.3e}, iters {}",
+            kind.name(),
+            env.name(),
+            m.episodic_reward,
+            qua.metrics.episodic_reward,
+            m.training_return,
+            m.steady_state_error,
+            sol.iterations
+        );
+        assert!(sol.converged, "IPO-{} {} did not converge", kind.name(), env.name());
+        if let Some(want) = expected {
+            let rel = (m.episodic_reward - want).abs() / want.abs();
+            assert!(rel <= 1e-3, "IPO-{} {}: base reward {} is {:.3} % from {want}", kind.name(), env.name(), m.episodic_reward, 100.0 * rel);
         }
+        // Optimality on its own objective: qua's actions do no better under the PI reward.
+        let e = Env::from_config(&cfg).unwrap();
+        let mut r = Reward::new(kind, &cfg);
+        let qua_under_pi: f64 = rollout_actions(&e, &mut r, &qua.actions).unwrap().rewards.iter().sum();
+        assert!(m.training_return >= qua_under_pi - 1e-6 * qua_under_pi.abs(), "{} < {qua_under_pi}", m.training_return);
+        assert!(m.episodic_reward <= qua.metrics.episodic_reward + 1e-6, "a PI optimum beat IPO-qua on the base cost");
+        assert!(m.steady_state_error < 1e-4, "steady-state error {}", m.steady_state_error);
     }
 }
 
