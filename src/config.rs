@@ -4,7 +4,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::error::{config_err, Result};
+use crate::error::{config_err, Error, Result};
 
 /// Which vehicle model a configuration describes.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -47,24 +47,116 @@ pub enum LearnerKind {
 }
 
 /// One full configuration (`configs/acc.toml`, `configs/lane.toml`).
+///
+/// The vehicle model is one [`Vehicle`] value, so a configuration cannot name one model and carry
+/// the other's parameters (or none). On disk the model is still `env = "acc"` plus an `[acc]`
+/// section: serde goes through the private `ConfigText` mirror, whose field order is the canonical
+/// text's order, so the text (and every run directory's config hash over it) stays as it was.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(try_from = "ConfigText", into = "ConfigText")]
 pub struct Config {
-    /// The vehicle model: "acc" or "lane".
-    pub env: EnvKind,
     pub model: ModelConfig,
-    /// ACC parameters; present exactly when `env = "acc"`.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub acc: Option<AccParams>,
-    /// Lane-change parameters; present exactly when `env = "lane"`.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub lane: Option<LaneParams>,
+    /// The vehicle model and its own parameters (TOML: `env` and the `[acc]` or `[lane]` section).
+    pub vehicle: Vehicle,
     pub envelope: EnvelopeConfig,
     pub cost: CostConfig,
     pub pi1: Pi1Config,
     pub pi2: Pi2Config,
     pub ddpg: DdpgConfig,
     pub train: TrainConfig,
+}
+
+/// Which vehicle model a configuration describes, with that model's parameters.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Vehicle {
+    /// Adaptive cruise control (docs/spec.md §2).
+    Acc(AccParams),
+    /// Lane change on the dynamic bicycle model (docs/spec.md §3).
+    Lane(LaneParams),
+}
+
+impl Vehicle {
+    /// The model's name as the `env` key spells it.
+    pub fn kind(&self) -> EnvKind {
+        match self {
+            Vehicle::Acc(_) => EnvKind::Acc,
+            Vehicle::Lane(_) => EnvKind::Lane,
+        }
+    }
+}
+
+/// The configuration as the TOML text spells it: `env` plus an optional section per model.
+/// Only serde sees this; `Config` is what the code holds.
+#[derive(Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ConfigText {
+    env: EnvKind,
+    model: ModelConfig,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    acc: Option<AccParams>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    lane: Option<LaneParams>,
+    envelope: EnvelopeConfig,
+    cost: CostConfig,
+    pi1: Pi1Config,
+    pi2: Pi2Config,
+    ddpg: DdpgConfig,
+    train: TrainConfig,
+}
+
+impl TryFrom<ConfigText> for Config {
+    type Error = Error;
+
+    fn try_from(t: ConfigText) -> Result<Config> {
+        let vehicle = match (t.env, t.acc, t.lane) {
+            (EnvKind::Acc, Some(p), None) => Vehicle::Acc(p),
+            (EnvKind::Lane, None, Some(p)) => Vehicle::Lane(p),
+            (EnvKind::Acc, None, _) => {
+                return Err(config_err("acc", "section `[acc]` is required when `env` = \"acc\"", "no [acc]"))
+            }
+            (EnvKind::Lane, _, None) => {
+                return Err(config_err("lane", "section `[lane]` is required when `env` = \"lane\"", "no [lane]"))
+            }
+            (EnvKind::Acc, Some(_), Some(_)) => {
+                return Err(config_err("lane", "section `[lane]` is not allowed when `env` = \"acc\"", "[lane]"))
+            }
+            (EnvKind::Lane, Some(_), Some(_)) => {
+                return Err(config_err("acc", "section `[acc]` is not allowed when `env` = \"lane\"", "[acc]"))
+            }
+        };
+        Ok(Config {
+            model: t.model,
+            vehicle,
+            envelope: t.envelope,
+            cost: t.cost,
+            pi1: t.pi1,
+            pi2: t.pi2,
+            ddpg: t.ddpg,
+            train: t.train,
+        })
+    }
+}
+
+impl From<Config> for ConfigText {
+    fn from(c: Config) -> ConfigText {
+        let env = c.vehicle.kind();
+        let (acc, lane) = match c.vehicle {
+            Vehicle::Acc(p) => (Some(p), None),
+            Vehicle::Lane(p) => (None, Some(p)),
+        };
+        ConfigText {
+            env,
+            model: c.model,
+            acc,
+            lane,
+            envelope: c.envelope,
+            cost: c.cost,
+            pi1: c.pi1,
+            pi2: c.pi2,
+            ddpg: c.ddpg,
+            train: c.train,
+        }
+    }
 }
 
 /// What both models share: time grid, initial state, action bounds, observation scales.
@@ -276,12 +368,72 @@ fn at_least(key: &str, v: u64, min: u64) -> Result<()> {
     }
 }
 
+/// Upper bounds on every size that allocates or sets a loop count (docs/spec.md §10). Each is
+/// far above any setting the reproduction uses, and low enough that a run within all of them fits
+/// in a few GB: a typo such as `model.horizon=99999999999` is refused with the key's name instead
+/// of aborting on a failed allocation.
+pub mod limits {
+    /// `model.horizon`: trajectories and the optimal baseline's programme (≈ `(dim + 1)·T`
+    /// variables) grow with `T`; the paper uses 600 and 150 steps.
+    pub const HORIZON: usize = 100_000;
+    /// `ddpg.hidden`: at most this many hidden layers (the paper uses 2).
+    pub const HIDDEN_LAYERS: usize = 8;
+    /// `ddpg.hidden[i]`: at most this many units per layer (the paper uses 64); a 1024-wide layer
+    /// pair is 1M weights, and the learner keeps about a dozen copies of each network's weights.
+    pub const HIDDEN_WIDTH: usize = 1024;
+    /// `ddpg.batch_size`: the minibatch's activations are `batch × Σ widths` per network (the
+    /// paper's 128 and the smoke configs' 32 are far below).
+    pub const BATCH_SIZE: usize = 8192;
+    /// `ddpg.replay_capacity`: the buffer grows to this many transitions, about 120 bytes each
+    /// (≈ 1.2 GB at the bound); the configs use 10⁶, more than any run's step budget.
+    pub const REPLAY_CAPACITY: usize = 10_000_000;
+    /// `ddpg.warmup_steps`: a step count, compared with the run's step counter (default 1000).
+    pub const WARMUP_STEPS: u64 = 1_000_000_000;
+    /// `ddpg.td3_policy_delay`: critic updates per actor update (TD3 uses 2).
+    pub const TD3_POLICY_DELAY: u64 = 1_000_000;
+    /// `train.episodes`: the learning curve and the per-episode records grow with it (the paper
+    /// uses 200 and 400 episodes).
+    pub const EPISODES: u64 = 1_000_000;
+    /// `train.eval_every` and `train.checkpoint_every`: cadences in episodes; a value above
+    /// `train.episodes` simply never fires, so the bound only keeps the number readable.
+    pub const EVERY: u64 = EPISODES;
+    /// `train.n_envs`: one environment runner (state, reward accumulator, random stream) each;
+    /// the multi-process benchmarks use at most 64.
+    pub const N_ENVS: usize = 4096;
+    /// `train.steps_per_round`: steps per environment per round.
+    pub const STEPS_PER_ROUND: usize = 100_000;
+    /// `n_envs × steps_per_round`: the transitions one round buffers (≈ 200 bytes each).
+    pub const TRANSITIONS_PER_ROUND: usize = 1_000_000;
+    /// `train.updates_per_round`: gradient updates per round (0 = one per transition).
+    pub const UPDATES_PER_ROUND: usize = 1_000_000;
+    /// `train.extra_step_work`: thousands of discarded `sin` calls per step (a benchmark aid).
+    pub const EXTRA_STEP_WORK: u64 = 100_000;
+}
+
+fn at_most(key: &str, v: u64, max: u64, why: &str) -> Result<()> {
+    if v <= max {
+        Ok(())
+    } else {
+        Err(config_err(key, format!("must be <= {max} ({why})"), v))
+    }
+}
+
+fn in_range(key: &str, v: u64, min: u64, max: u64, why: &str) -> Result<()> {
+    at_least(key, v, min)?;
+    at_most(key, v, max, why)
+}
+
 impl Config {
+    /// Which vehicle model this configuration describes.
+    pub fn env(&self) -> EnvKind {
+        self.vehicle.kind()
+    }
+
     /// Number of state components of the configured model.
     pub fn state_dim(&self) -> usize {
-        match self.env {
-            EnvKind::Acc => 3,
-            EnvKind::Lane => 6,
+        match self.vehicle {
+            Vehicle::Acc(_) => 3,
+            Vehicle::Lane(_) => 6,
         }
     }
 
@@ -294,19 +446,22 @@ impl Config {
         }
     }
 
-    /// Check every range; the error names the dotted key.
+    /// Check every range and every size bound ([`limits`]); the error names the dotted key.
+    /// Sizes are checked before the relations between them, so an oversized value is refused under
+    /// its own name (not as "replay_capacity must be >= batch_size").
     pub fn validate(&self) -> Result<()> {
         let m = &self.model;
         let dim = self.state_dim();
         positive("model.dt_s", m.dt_s)?;
-        at_least("model.horizon", m.horizon as u64, 1)?;
+        in_range("model.horizon", m.horizon as u64, 1, limits::HORIZON as u64, "trajectories grow with it")?;
+        let env_name = self.env().name();
         let vec_len = |key: &str, v: &[f64]| -> Result<()> {
             if v.len() == dim {
                 Ok(())
             } else {
                 Err(config_err(
                     key,
-                    format!("must have {dim} entries, one per state component of `{}`", self.env.name()),
+                    format!("must have {dim} entries, one per state component of `{env_name}`"),
                     format!("{} entries", v.len()),
                 ))
             }
@@ -318,12 +473,16 @@ impl Config {
         finite("model.u_min", m.u_min)?;
         finite("model.u_max", m.u_max)?;
         if m.u_min >= m.u_max {
-            return Err(config_err("model.u_min", "must be < model.u_max", format!("{} >= {}", m.u_min, m.u_max)));
+            return Err(config_err(
+                "model.u_min",
+                "must be < `model.u_max`",
+                format!("{} >= {}", m.u_min, m.u_max),
+            ));
         }
         if m.action_map == ActionMap::Symmetric && !(m.u_min <= 0.0 && m.u_max >= 0.0) {
             return Err(config_err(
                 "model.action_map",
-                "\"symmetric\" needs u_min <= 0 <= u_max; use \"affine\"",
+                "\"symmetric\" needs `model.u_min` <= 0 <= `model.u_max`; use \"affine\"",
                 format!("[{}, {}]", m.u_min, m.u_max),
             ));
         }
@@ -331,26 +490,12 @@ impl Config {
         for (i, v) in m.obs_scale.iter().enumerate() {
             positive(&format!("model.obs_scale[{i}]"), *v)?;
         }
-        match self.env {
-            EnvKind::Acc => {
-                let p = self
-                    .acc
-                    .as_ref()
-                    .ok_or_else(|| config_err("acc", "section [acc] is required when env = \"acc\"", "nothing"))?;
-                if self.lane.is_some() {
-                    return Err(config_err("lane", "section [lane] is not allowed when env = \"acc\"", "[lane]"));
-                }
+        match &self.vehicle {
+            Vehicle::Acc(p) => {
                 non_negative("acc.headway_s", p.headway_s)?;
                 positive("acc.lag_s", p.lag_s)?;
             }
-            EnvKind::Lane => {
-                let p = self
-                    .lane
-                    .as_ref()
-                    .ok_or_else(|| config_err("lane", "section [lane] is required when env = \"lane\"", "nothing"))?;
-                if self.acc.is_some() {
-                    return Err(config_err("acc", "section [acc] is not allowed when env = \"lane\"", "[acc]"));
-                }
+            Vehicle::Lane(p) => {
                 positive("lane.mass_kg", p.mass_kg)?;
                 positive("lane.yaw_inertia_kgm2", p.yaw_inertia_kgm2)?;
                 finite("lane.k_front", p.k_front)?;
@@ -383,25 +528,47 @@ impl Config {
         positive("pi1.c_nmax", self.pi1.c_nmax)?;
         non_negative("pi1.omega4", self.pi1.omega4)?;
         if self.pi1.t_threshold >= m.horizon {
-            return Err(config_err("pi1.t_threshold", "must be < model.horizon", self.pi1.t_threshold));
+            return Err(config_err("pi1.t_threshold", "must be < `model.horizon`", self.pi1.t_threshold));
         }
         positive("pi2.c_nmax", self.pi2.c_nmax)?;
         positive("pi2.a", self.pi2.a)?;
         non_negative("pi2.omega4", self.pi2.omega4)?;
         let d = &self.ddpg;
-        if d.hidden.is_empty() || d.hidden.contains(&0) {
+        if d.hidden.is_empty() || d.hidden.len() > limits::HIDDEN_LAYERS {
             return Err(config_err(
                 "ddpg.hidden",
-                "must list at least one layer width, each >= 1",
-                format!("{:?}", d.hidden),
+                format!("must list 1 to {} hidden layer widths", limits::HIDDEN_LAYERS),
+                format!("{} layers", d.hidden.len()),
             ));
+        }
+        for (i, w) in d.hidden.iter().enumerate() {
+            in_range(
+                &format!("ddpg.hidden[{i}]"),
+                *w as u64,
+                1,
+                limits::HIDDEN_WIDTH as u64,
+                "the learner keeps about a dozen copies of each layer's weights",
+            )?;
         }
         positive("ddpg.actor_lr", d.actor_lr)?;
         positive("ddpg.critic_lr", d.critic_lr)?;
         in_unit("ddpg.gamma", d.gamma, false)?;
         in_unit("ddpg.tau_polyak", d.tau_polyak, true)?;
-        at_least("ddpg.batch_size", d.batch_size as u64, 1)?;
-        at_least("ddpg.replay_capacity", d.replay_capacity as u64, d.batch_size as u64)?;
+        in_range("ddpg.batch_size", d.batch_size as u64, 1, limits::BATCH_SIZE as u64, "a minibatch is held in memory")?;
+        at_most(
+            "ddpg.replay_capacity",
+            d.replay_capacity as u64,
+            limits::REPLAY_CAPACITY as u64,
+            "the buffer grows to this many transitions",
+        )?;
+        if d.replay_capacity < d.batch_size {
+            return Err(config_err(
+                "ddpg.replay_capacity",
+                format!("must be >= `ddpg.batch_size` ({})", d.batch_size),
+                d.replay_capacity,
+            ));
+        }
+        at_most("ddpg.warmup_steps", d.warmup_steps, limits::WARMUP_STEPS, "a step count")?;
         non_negative("ddpg.noise_sigma", d.noise_sigma)?;
         non_negative("ddpg.grad_clip_norm", d.grad_clip_norm)?;
         positive("ddpg.reward_scale", d.reward_scale)?;
@@ -409,12 +576,36 @@ impl Config {
         in_unit("ddpg.noise_final_fraction", d.noise_final_fraction, false)?;
         non_negative("ddpg.td3_target_noise", d.td3_target_noise)?;
         non_negative("ddpg.td3_noise_clip", d.td3_noise_clip)?;
-        at_least("ddpg.td3_policy_delay", d.td3_policy_delay, 1)?;
+        in_range("ddpg.td3_policy_delay", d.td3_policy_delay, 1, limits::TD3_POLICY_DELAY, "an update count")?;
         let t = &self.train;
-        at_least("train.episodes", t.episodes, 1)?;
-        at_least("train.eval_every", t.eval_every, 1)?;
-        at_least("train.n_envs", t.n_envs as u64, 1)?;
-        at_least("train.steps_per_round", t.steps_per_round as u64, 1)?;
+        in_range("train.episodes", t.episodes, 1, limits::EPISODES, "the learning curve grows with it")?;
+        in_range("train.eval_every", t.eval_every, 1, limits::EVERY, "a cadence in episodes")?;
+        at_most("train.checkpoint_every", t.checkpoint_every, limits::EVERY, "a cadence in episodes")?;
+        in_range("train.n_envs", t.n_envs as u64, 1, limits::N_ENVS as u64, "one runner per environment")?;
+        in_range(
+            "train.steps_per_round",
+            t.steps_per_round as u64,
+            1,
+            limits::STEPS_PER_ROUND as u64,
+            "a round buffers its transitions",
+        )?;
+        if t.n_envs * t.steps_per_round > limits::TRANSITIONS_PER_ROUND {
+            return Err(config_err(
+                "train.steps_per_round",
+                format!(
+                    "`train.n_envs` × `train.steps_per_round` must be <= {} (a round buffers its transitions)",
+                    limits::TRANSITIONS_PER_ROUND
+                ),
+                format!("{} × {}", t.n_envs, t.steps_per_round),
+            ));
+        }
+        at_most(
+            "train.updates_per_round",
+            t.updates_per_round as u64,
+            limits::UPDATES_PER_ROUND as u64,
+            "an update count",
+        )?;
+        at_most("train.extra_step_work", t.extra_step_work, limits::EXTRA_STEP_WORK, "a benchmark aid")?;
         Ok(())
     }
 }

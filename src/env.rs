@@ -2,7 +2,7 @@
 //! section 2) and the lane change by forward Euler on the dynamic bicycle model (section 3).
 //! An [`Env`] is immutable; the state is a plain array that the caller carries.
 
-use crate::config::{ActionMap, Config, EnvKind};
+use crate::config::{ActionMap, Config, EnvKind, LaneParams, Vehicle};
 use crate::error::Result;
 
 /// Largest state dimension of any model; unused trailing components stay 0.
@@ -16,14 +16,13 @@ pub type State = [f64; MAX_STATE];
 pub enum Dynamics {
     /// ACC with the precomputed `α = exp(−dt/τ)`.
     Acc { headway_s: f64, lag_s: f64, alpha: f64 },
-    /// Bicycle model parameters.
-    Lane { mass_kg: f64, yaw_inertia_kgm2: f64, k_front: f64, k_rear: f64, l_front_m: f64, l_rear_m: f64, lag_s: f64 },
+    /// The bicycle model's parameters; [`LaneParams::derivative`] is its right-hand side.
+    Lane(LaneParams),
 }
 
 /// One environment: dynamics, time grid, bounds, costs and observation scaling.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Env {
-    pub kind: EnvKind,
     pub dynamics: Dynamics,
     pub dt_s: f64,
     pub horizon: usize,
@@ -59,28 +58,15 @@ impl Env {
     pub fn from_config(cfg: &Config) -> Result<Env> {
         cfg.validate()?;
         let m = &cfg.model;
-        let dynamics = match cfg.env {
-            EnvKind::Acc => {
-                let p = cfg.acc.as_ref().expect("validated: [acc] present");
+        let dynamics = match &cfg.vehicle {
+            Vehicle::Acc(p) => {
                 Dynamics::Acc { headway_s: p.headway_s, lag_s: p.lag_s, alpha: libm::exp(-m.dt_s / p.lag_s) }
             }
-            EnvKind::Lane => {
-                let p = cfg.lane.as_ref().expect("validated: [lane] present");
-                Dynamics::Lane {
-                    mass_kg: p.mass_kg,
-                    yaw_inertia_kgm2: p.yaw_inertia_kgm2,
-                    k_front: p.k_front,
-                    k_rear: p.k_rear,
-                    l_front_m: p.l_front_m,
-                    l_rear_m: p.l_rear_m,
-                    lag_s: p.lag_s,
-                }
-            }
+            Vehicle::Lane(p) => Dynamics::Lane(p.clone()),
         };
         let mut obs_scale = [1.0; MAX_STATE];
         obs_scale[..m.obs_scale.len()].copy_from_slice(&m.obs_scale);
         Ok(Env {
-            kind: cfg.env,
             dynamics,
             dt_s: m.dt_s,
             horizon: m.horizon,
@@ -103,11 +89,19 @@ impl Env {
         })
     }
 
+    /// Which vehicle model this environment steps.
+    pub fn kind(&self) -> EnvKind {
+        match self.dynamics {
+            Dynamics::Acc { .. } => EnvKind::Acc,
+            Dynamics::Lane(_) => EnvKind::Lane,
+        }
+    }
+
     /// Number of meaningful state components.
     pub fn dim(&self) -> usize {
-        match self.kind {
-            EnvKind::Acc => 3,
-            EnvKind::Lane => 6,
+        match self.dynamics {
+            Dynamics::Acc { .. } => 3,
+            Dynamics::Lane(_) => 6,
         }
     }
 
@@ -131,7 +125,7 @@ impl Env {
     pub fn rate(&self, s: &State, u: f64) -> f64 {
         match self.dynamics {
             Dynamics::Acc { lag_s, .. } => (u - s[2]) / lag_s,
-            Dynamics::Lane { lag_s, .. } => (u - s[5]) / lag_s,
+            Dynamics::Lane(LaneParams { lag_s, .. }) => (u - s[5]) / lag_s,
         }
     }
 
@@ -149,8 +143,8 @@ impl Env {
     pub fn step(&self, s: &State, u: f64) -> State {
         let dt = self.dt_s;
         let mut n = [0.0; MAX_STATE];
-        match self.dynamics {
-            Dynamics::Acc { headway_s: h, lag_s: tau, alpha } => {
+        match &self.dynamics {
+            &Dynamics::Acc { headway_s: h, lag_s: tau, alpha } => {
                 let (e, ev, a) = (s[0], s[1], s[2]);
                 let one_m = 1.0 - alpha;
                 n[2] = alpha * a + one_m * u;
@@ -160,42 +154,14 @@ impl Env {
                     - (a - u) * tau * (dt - tau * one_m)
                     - h * (u * dt + (a - u) * tau * one_m);
             }
-            Dynamics::Lane { .. } => {
-                let f = self.lane_derivative(s, u);
+            Dynamics::Lane(p) => {
+                let f = p.derivative(s, u);
                 for i in 0..6 {
                     n[i] = s[i] + dt * f[i];
                 }
             }
         }
         n
-    }
-
-    /// The bicycle model's continuous-time right-hand side `f(s, δ)` (SPEC section 3).
-    pub fn lane_derivative(&self, s: &State, delta: f64) -> State {
-        let Dynamics::Lane {
-            mass_kg: m,
-            yaw_inertia_kgm2: iz,
-            k_front: kf,
-            k_rear: kr,
-            l_front_m: lf,
-            l_rear_m: lr,
-            lag_s: tau,
-        } = self.dynamics
-        else {
-            panic!("lane_derivative called on a non-lane environment");
-        };
-        let (phi, u, v, w, d_old) = (s[1], s[2], s[3], s[4], s[5]);
-        let fy1 = kf * ((v + lf * w) / u - delta);
-        let fy2 = kr * (v - lr * w) / u;
-        let (sd, cd) = (libm::sin(delta), libm::cos(delta));
-        let mut f = [0.0; MAX_STATE];
-        f[0] = v * libm::cos(phi) + u * libm::sin(phi);
-        f[1] = w;
-        f[2] = v * w - fy1 * sd / m;
-        f[3] = -u * w + (fy1 * cd + fy2) / m;
-        f[4] = (lf * fy1 * cd - lr * fy2) / iz;
-        f[5] = (delta - d_old) / tau;
-        f
     }
 
     /// The policy's observation: the state divided by the configured scales.
@@ -212,5 +178,32 @@ impl Env {
             None => false,
             Some(b) => (0..self.dim()).any(|i| !(s[i].abs() <= b[i])),
         }
+    }
+}
+
+impl LaneParams {
+    /// The bicycle model's continuous-time right-hand side `f(s, δ)` (docs/spec.md §3).
+    pub fn derivative(&self, s: &State, delta: f64) -> State {
+        let &LaneParams {
+            mass_kg: m,
+            yaw_inertia_kgm2: iz,
+            k_front: kf,
+            k_rear: kr,
+            l_front_m: lf,
+            l_rear_m: lr,
+            lag_s: tau,
+        } = self;
+        let (phi, u, v, w, d_old) = (s[1], s[2], s[3], s[4], s[5]);
+        let fy1 = kf * ((v + lf * w) / u - delta);
+        let fy2 = kr * (v - lr * w) / u;
+        let (sd, cd) = (libm::sin(delta), libm::cos(delta));
+        let mut f = [0.0; MAX_STATE];
+        f[0] = v * libm::cos(phi) + u * libm::sin(phi);
+        f[1] = w;
+        f[2] = v * w - fy1 * sd / m;
+        f[3] = -u * w + (fy1 * cd + fy2) / m;
+        f[4] = (lf * fy1 * cd - lr * fy2) / iz;
+        f[5] = (delta - d_old) / tau;
+        f
     }
 }

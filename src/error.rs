@@ -18,9 +18,6 @@ pub enum Error {
     /// Two objects that must agree in shape do not.
     #[error("{op}: expected {expected}, got {got}")]
     Shape { op: &'static str, expected: String, got: String },
-    /// A snapshot of learner state cannot be restored.
-    #[error("restore: {0}")]
-    Restore(String),
     /// Whoever steps the environments failed (a worker process died, hung or misbehaved).
     #[error("{0}")]
     Stepper(String),

@@ -15,7 +15,7 @@ pub mod reward;
 pub mod rng;
 pub mod train;
 
-pub use config::{Config, EnvKind};
+pub use config::{Config, EnvKind, Vehicle};
 pub use env::{Env, State};
 pub use error::{Error, Result};
 pub use metrics::{rollout, rollout_actions, Metrics, Trajectory};

@@ -12,7 +12,7 @@
 //! No fused multiply-add, no runtime CPU-feature dispatch (SPEC §9). `tests/nn.rs` checks every kernel
 //! bit for bit against naive loops in this order.
 
-use nalgebra::{DMatrix, DMatrixView, DVector};
+use nalgebra::DVector;
 use serde::{Deserialize, Serialize};
 
 use crate::rng::Stream;
@@ -321,13 +321,6 @@ impl Mlp {
         self.sizes[..l + 1].windows(2).map(|p| p[0] * p[1] + p[1]).sum()
     }
 
-    /// Layer `l`'s weight matrix `out × in` as a nalgebra view.
-    pub fn weights(&self, l: usize) -> DMatrixView<'_, f64> {
-        let (n_in, n_out) = (self.sizes[l], self.sizes[l + 1]);
-        let o = self.offset(l);
-        DMatrixView::from_slice(&self.params.as_slice()[o..o + n_in * n_out], n_out, n_in)
-    }
-
     /// Forward a batch (`n_in × batch` column-major) and keep the tape for backward.
     pub fn forward(&self, x: &[f64], batch: usize) -> Tape {
         let mut tape = Tape::default();
@@ -443,10 +436,5 @@ impl Mlp {
         for (t, &s) in self.params.iter_mut().zip(source.params.iter()) {
             *t = (1.0 - tau) * *t + tau * s;
         }
-    }
-
-    /// A copy of the parameters as a `rows × cols` nalgebra matrix of layer `l` (tests, reports).
-    pub fn weights_owned(&self, l: usize) -> DMatrix<f64> {
-        self.weights(l).into_owned()
     }
 }

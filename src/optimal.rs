@@ -13,7 +13,7 @@
 //!   (its columns are `step(e_i, 0)` and `step(0, 1)`), so the solver optimises exactly the
 //!   environment's dynamics; `iterations` counts interior-point iterations.
 //! - Lane change: sequential convex programming. Around the current trajectory `(s̄, ū)` the Euler
-//!   map is linearised with the analytic Jacobians of [`Env::lane_derivative`]
+//!   map is linearised with the analytic Jacobians of [`LaneParams::derivative`]
 //!   ([`lane_jacobians`]); the convex subproblem (QP for `qua`, LP for `abs`) adds a trust region
 //!   `|u_t − ū_t| ≤ Δ`. A candidate is accepted only when the true nonlinear cost (a rollout of
 //!   [`Env::step`] through [`rollout_actions`]) drops. The trust region shrinks on rejection or a
@@ -33,7 +33,7 @@ use clarabel::solver::{
     ZeroConeT,
 };
 
-use crate::config::{Config, EnvKind};
+use crate::config::{Config, LaneParams};
 use crate::env::{Dynamics, Env, State, MAX_STATE};
 use crate::error::{Error, Result};
 use crate::metrics::{rollout_actions, Metrics, Trajectory};
@@ -98,25 +98,25 @@ pub fn solve_with(cfg: &Config, kind: RewardKind, opts: &ScpOptions) -> Result<O
     }
     let env = Env::from_config(cfg)?;
     let mut reward = Reward::new(kind, cfg);
-    let (actions, iterations, ipm_iterations, converged) = match env.kind {
-        EnvKind::Acc => {
+    let (actions, iterations, ipm_iterations, converged) = match &env.dynamics {
+        Dynamics::Acc { .. } => {
             let lin = acc_linear_model(&env);
             let tr = Trust { centre: &[], radius: f64::INFINITY };
             let sol = solve_convex(&env, kind, &lin, &tr)?;
             let n = sol.iterations;
             (sol.actions, n, n, true)
         }
-        EnvKind::Lane => scp(&env, kind, &mut reward, opts)?,
+        Dynamics::Lane(p) => scp(&env, p, kind, &mut reward, opts)?,
     };
     let trajectory = rollout_actions(&env, &mut reward, &actions)?;
     let metrics = trajectory.metrics(&env);
     Ok(OptimalSolution { reward: kind, actions, trajectory, metrics, iterations, ipm_iterations, converged })
 }
 
-/// Analytic Jacobians of the bicycle model's right-hand side `f(s, δ)` ([`Env::lane_derivative`]):
-/// `(∂f/∂s, ∂f/∂δ)`, with `jac_s[i][j] = ∂f_i/∂s_j`. Panics on a non-lane environment.
-pub fn lane_jacobians(env: &Env, s: &State, delta: f64) -> (StateMatrix, State) {
-    let Dynamics::Lane {
+/// Analytic Jacobians of the bicycle model's right-hand side `f(s, δ)` ([`LaneParams::derivative`]):
+/// `(∂f/∂s, ∂f/∂δ)`, with `jac_s[i][j] = ∂f_i/∂s_j`.
+pub fn lane_jacobians(p: &LaneParams, s: &State, delta: f64) -> (StateMatrix, State) {
+    let &LaneParams {
         mass_kg: m,
         yaw_inertia_kgm2: iz,
         k_front: kf,
@@ -124,10 +124,7 @@ pub fn lane_jacobians(env: &Env, s: &State, delta: f64) -> (StateMatrix, State) 
         l_front_m: lf,
         l_rear_m: lr,
         lag_s: tau,
-    } = env.dynamics
-    else {
-        panic!("lane_jacobians called on a non-lane environment");
-    };
+    } = p;
     let (phi, u, v, w) = (s[1], s[2], s[3], s[4]);
     let (sp, cp) = (libm::sin(phi), libm::cos(phi));
     let (sd, cd) = (libm::sin(delta), libm::cos(delta));
@@ -210,12 +207,12 @@ fn acc_linear_model(env: &Env) -> LinearModel {
 }
 
 /// Linearise the lane change's Euler map `s + dt·f(s, δ)` around `(states[t], actions[t])`.
-fn lane_linear_model(env: &Env, states: &[State], actions: &[f64]) -> LinearModel {
+fn lane_linear_model(env: &Env, p: &LaneParams, states: &[State], actions: &[f64]) -> LinearModel {
     let n = env.dim();
     let dt = env.dt_s;
     let mut lin = LinearModel { a: Vec::new(), b: Vec::new(), c: Vec::new() };
     for (s, &u) in states.iter().zip(actions) {
-        let (js, jd) = lane_jacobians(env, s, u);
+        let (js, jd) = lane_jacobians(p, s, u);
         let mut a = [[0.0; MAX_STATE]; MAX_STATE];
         let mut b = [0.0; MAX_STATE];
         let mut c = env.step(s, u);
@@ -416,7 +413,7 @@ fn solve_convex(env: &Env, kind: RewardKind, lin: &LinearModel, trust: &Trust) -
             "clarabel stopped with status {:?} after {} iterations ({} {}, {} steps)",
             sol.status,
             sol.iterations,
-            env.kind.name(),
+            env.kind().name(),
             kind.name(),
             horizon
         )));
@@ -438,7 +435,13 @@ fn settings() -> Result<DefaultSettings<f64>> {
 
 /// Sequential convex programming for the lane change (see the module documentation).
 /// Returns `(actions, SCP iterations, IPM iterations, converged)`.
-fn scp(env: &Env, kind: RewardKind, reward: &mut Reward, opts: &ScpOptions) -> Result<(Vec<f64>, usize, usize, bool)> {
+fn scp(
+    env: &Env,
+    p: &LaneParams,
+    kind: RewardKind,
+    reward: &mut Reward,
+    opts: &ScpOptions,
+) -> Result<(Vec<f64>, usize, usize, bool)> {
     let span = env.u_max - env.u_min;
     let mut actions = vec![0.0_f64.clamp(env.u_min, env.u_max); env.horizon];
     let mut traj = rollout_actions(env, reward, &actions)?;
@@ -447,7 +450,7 @@ fn scp(env: &Env, kind: RewardKind, reward: &mut Reward, opts: &ScpOptions) -> R
     let (mut iterations, mut ipm) = (0, 0);
     let mut converged = false;
     while iterations < opts.max_iterations {
-        let lin = lane_linear_model(env, &traj.states, &actions);
+        let lin = lane_linear_model(env, p, &traj.states, &actions);
         let trust = Trust { centre: &actions, radius };
         let sol = solve_convex(env, kind, &lin, &trust)?;
         iterations += 1;

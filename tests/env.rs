@@ -3,6 +3,7 @@
 //! against the bicycle model written out by hand here.
 
 use nalgebra::{Matrix4, Vector4};
+use pireward::config::Vehicle;
 use pireward::{Env, EnvKind, State};
 
 use crate::common::config;
@@ -17,7 +18,9 @@ fn state(v: &[f64]) -> State {
 fn acc_step_is_the_exact_zero_order_hold() {
     let cfg = config(EnvKind::Acc);
     let env = Env::from_config(&cfg).unwrap();
-    let p = cfg.acc.as_ref().unwrap();
+    let Vehicle::Acc(p) = &cfg.vehicle else {
+        panic!("configs/acc.toml describes ACC");
+    };
     let (h, tau, dt) = (p.headway_s, p.lag_s, cfg.model.dt_s);
     // d/dt (e, e_v, a_r, u) = M (e, e_v, a_r, u), u held constant over the step.
     #[rustfmt::skip]

@@ -1,6 +1,7 @@
 //! The optimal-control baseline (SPEC section 6): the four published values, steady-state errors,
 //! bounds, refusal of the PI variants, and the lane Jacobians against central finite differences.
 
+use pireward::config::Vehicle;
 use pireward::optimal::{self, lane_jacobians};
 use pireward::{rollout_actions, Env, EnvKind, Error, Reward, RewardKind};
 
@@ -86,7 +87,9 @@ fn acc_qua_optimum_is_not_improved_by_perturbations() {
 
 #[test]
 fn lane_jacobians_match_finite_differences() {
-    let env = Env::from_config(&config(EnvKind::Lane)).unwrap();
+    let Vehicle::Lane(p) = config(EnvKind::Lane).vehicle else {
+        panic!("configs/lane.toml describes the lane change");
+    };
     let points: [([f64; 6], f64); 4] = [
         ([4.0, 0.0, 30.0, 0.0, 0.0, 0.0], 0.0),
         ([3.0, 0.05, 29.0, 0.3, -0.2, 0.01], 0.04),
@@ -94,7 +97,7 @@ fn lane_jacobians_match_finite_differences() {
         ([0.5, 0.3, 25.0, 1.2, 0.6, 0.08], 0.087),
     ];
     for (s, d) in points {
-        let (js, jd) = lane_jacobians(&env, &s, d);
+        let (js, jd) = lane_jacobians(&p, &s, d);
         for j in 0..7 {
             let x = if j < 6 { s[j] } else { d };
             let h = 1e-6 * x.abs().max(1.0);
@@ -106,7 +109,7 @@ fn lane_jacobians_match_finite_differences() {
                 dp += h;
                 dm -= h;
             }
-            let (fp, fm) = (env.lane_derivative(&sp, dp), env.lane_derivative(&sm, dm));
+            let (fp, fm) = (p.derivative(&sp, dp), p.derivative(&sm, dm));
             for i in 0..6 {
                 let fd = (fp[i] - fm[i]) / (2.0 * h);
                 let an = if j < 6 { js[i][j] } else { jd[i] };

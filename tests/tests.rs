@@ -2,6 +2,8 @@
 
 // Shared fixtures: the built-in configurations parsed from `configs/*.toml`.
 mod common;
+// The canonical config text and its hash, and the documented bounds of every key.
+mod config;
 // The discrete dynamics against independent calculations (matrix exponential, hand-written Euler).
 mod env;
 // The PI1/PI2 accumulators on hand-made error sequences.

@@ -109,7 +109,7 @@ struct Row(Vec<(&'static str, Value)>);
 impl Row {
     fn new(env: &Env, kind: RewardKind, m: &Metrics) -> Row {
         Row(vec![
-            ("env", json!(env.kind.name())),
+            ("env", json!(env.kind().name())),
             ("reward", json!(kind.name())),
             ("episodic_reward", json!(m.episodic_reward)),
             ("training_return", json!(m.training_return)),
@@ -181,7 +181,7 @@ pub fn optimal(args: OptimalArgs) -> Result<()> {
     let env = Env::from_config(&cfg)?;
     let start = Instant::now();
     let sol = optimal::solve(&cfg, kind)
-        .with_context(|| format!("optimal baseline for {} {}", env.kind.name(), kind.name()))?;
+        .with_context(|| format!("optimal baseline for {} {}", env.kind().name(), kind.name()))?;
     let seconds = start.elapsed().as_secs_f64();
     let mut row = Row::new(&env, kind, &sol.metrics);
     row.0.extend([

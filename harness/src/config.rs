@@ -51,10 +51,10 @@ pub fn load(env: EnvKind, file: Option<&Path>, overrides: &[String]) -> Result<C
         apply_override(&mut value, ov).with_context(|| format!("{origin}: override `{ov}`"))?;
     }
     let cfg = from_value(value, &origin)?;
-    if cfg.env != env {
+    if cfg.env() != env {
         return Err(anyhow!(
             "{origin}: key `env`: the file describes `{}` but --env is `{}`",
-            cfg.env.name(),
+            cfg.env().name(),
             env.name()
         ));
     }

@@ -25,7 +25,7 @@ fn create(path: &Path) -> Result<BufWriter<File>> {
 /// are printed in Rust's shortest round-trip form, so reading them back gives the same `f64`.
 pub fn write_trajectory_csv(path: &Path, env: &Env, traj: &Trajectory) -> Result<()> {
     let mut w = create(path)?;
-    let names = state_names(env.kind);
+    let names = state_names(env.kind());
     let write = |w: &mut BufWriter<File>| -> std::io::Result<()> {
         writeln!(w, "t,{},action,rate,base_cost", names.join(","))?;
         for (t, s) in traj.states.iter().enumerate() {

@@ -221,7 +221,7 @@ pub fn run(spec: &RunSpec, resume: bool, progress: Progress, make_stepper: Stepp
                 .expect("valid template")
                 .progress_chars("=> "),
             );
-            b.set_prefix(format!("{} {} seed {}", cfg.env.name(), spec.kind.name(), spec.seed));
+            b.set_prefix(format!("{} {} seed {}", cfg.env().name(), spec.kind.name(), spec.seed));
             b.set_position(trainer.episodes_done);
             Some(b)
         }
@@ -269,7 +269,7 @@ pub fn run(spec: &RunSpec, resume: bool, progress: Progress, make_stepper: Stepp
             if let Some(p) = &events.evaluation {
                 eprintln!(
                     "{} {} seed {}: episode {}/{} reward {:.4} steady-state error {:.3e}",
-                    cfg.env.name(),
+                    cfg.env().name(),
                     spec.kind.name(),
                     spec.seed,
                     p.episode,
@@ -318,7 +318,7 @@ fn finish(spec: &RunSpec, env: &Env, trainer: &Trainer, wall_seconds: f64, updat
     }
     write_curve_csv(&dir.join("curve.csv"), trainer)?;
     let summary = Summary {
-        env: cfg.env.name().into(),
+        env: cfg.env().name().into(),
         reward: spec.kind.name().into(),
         learner: format!("{:?}", cfg.ddpg.learner).to_lowercase(),
         seed: spec.seed,
@@ -370,7 +370,7 @@ pub fn eval_command(dir: &Path, best: bool, json: bool) -> Result<()> {
     let which = if best { "best" } else { "final" };
     if json {
         let v = serde_json::json!({
-            "env": spec.cfg.env.name(), "reward": spec.kind.name(), "seed": spec.seed, "policy": which,
+            "env": spec.cfg.env().name(), "reward": spec.kind.name(), "seed": spec.seed, "policy": which,
             "episodes": trainer.episodes_done, "steady_state_error": m.steady_state_error,
             "steady_state_error_tail": m.steady_state_error_tail, "episodic_reward": m.episodic_reward,
             "training_return": m.training_return, "rate_peak": m.rate_peak, "rate_rms": m.rate_rms,
@@ -379,7 +379,7 @@ pub fn eval_command(dir: &Path, best: bool, json: bool) -> Result<()> {
     } else {
         println!(
             "{} {} seed {} ({which} policy, {} episodes): episodic reward {:.6}, steady-state error {:.3e} (tail {:.3e}), training return {:.6}, rate peak {:.4}, rate rms {:.4}",
-            spec.cfg.env.name(), spec.kind.name(), spec.seed, trainer.episodes_done, m.episodic_reward,
+            spec.cfg.env().name(), spec.kind.name(), spec.seed, trainer.episodes_done, m.episodic_reward,
             m.steady_state_error, m.steady_state_error_tail, m.training_return, m.rate_peak, m.rate_rms
         );
     }

@@ -1,0 +1,129 @@
+//! The configuration contract: the canonical TOML text of both default configs (what a run
+//! directory's `config.toml` holds and its config hash is taken over) is unchanged and
+//! round-trips; the model is one `Vehicle` (no config names one model and carries the other's
+//! section); and every size bound of `Config::validate` accepts its limit and refuses one past it
+//! with a message naming that key.
+
+use pireward::config::limits;
+use pireward::{Config, EnvKind, Error, Vehicle};
+use sha2::{Digest, Sha256};
+
+use crate::common::config;
+
+/// The canonical text, as the harness's `config::to_text` writes it.
+fn canonical(cfg: &Config) -> String {
+    toml::to_string(cfg).expect("a Config serialises")
+}
+
+fn sha256_hex(text: &str) -> String {
+    Sha256::digest(text.as_bytes()).iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// SHA-256 of the canonical text of `configs/acc.toml` and `configs/lane.toml`, taken on `main`
+/// before `Config` held a `Vehicle` (commit b46012e). Run directories hash this text (plus reward
+/// and seed): if it changes, every existing run directory stops resuming. Never re-mint these
+/// to make a change pass; make the text match instead.
+const CANONICAL_SHA256: [(EnvKind, &str); 2] = [
+    (EnvKind::Acc, "f406c24f7e68196ff50c6ed2a3a817cf658c75ecd9a84b85bc283911e684ed0f"),
+    (EnvKind::Lane, "bff9a0993c597e50d2d68f31a1c6f064a54bff9869888d9d487d968afda79fa2"),
+];
+
+#[test]
+fn canonical_text_of_the_default_configs_is_unchanged_and_round_trips() {
+    for (env, want) in CANONICAL_SHA256 {
+        let cfg = config(env);
+        let text = canonical(&cfg);
+        assert_eq!(sha256_hex(&text), want, "{}: canonical text changed:\n{text}", env.name());
+        assert!(text.starts_with(&format!("env = \"{}\"\n", env.name())), "{text}");
+        assert!(text.contains(&format!("\n[{}]\n", env.name())), "{text}");
+        let back: Config = toml::from_str(&text).expect("the canonical text parses");
+        assert_eq!(back, cfg, "{}: parse of the canonical text differs", env.name());
+        assert_eq!(canonical(&back), text, "{}: re-serialising is not a fixed point", env.name());
+        assert_eq!(back.env(), env);
+    }
+}
+
+#[track_caller]
+fn refused(text: &str, key: &str) {
+    let msg = match toml::from_str::<Config>(text) {
+        Err(e) => e.to_string(),
+        Ok(cfg) => match cfg.validate() {
+            Err(e) => e.to_string(),
+            Ok(()) => panic!("accepted, expected a refusal naming `{key}`"),
+        },
+    };
+    assert!(msg.contains(key), "the message must name `{key}`: {msg}");
+}
+
+#[test]
+fn a_config_carries_exactly_the_section_of_its_model() {
+    let acc = include_str!("../configs/acc.toml");
+    let lane = include_str!("../configs/lane.toml");
+    refused(&acc.replace("env = \"acc\"", "env = \"lane\""), "[lane]");
+    refused(&lane.replace("env = \"lane\"", "env = \"acc\""), "[acc]");
+    let lane_section = &lane[lane.find("[lane]").unwrap()..lane.find("[envelope]").unwrap()];
+    refused(&acc.replace("[envelope]", &format!("{lane_section}[envelope]")), "[lane]");
+    assert!(matches!(config(EnvKind::Acc).vehicle, Vehicle::Acc(_)));
+    assert!(matches!(config(EnvKind::Lane).vehicle, Vehicle::Lane(_)));
+}
+
+/// `cfg` with one field set by `set`, validated: the message on refusal, `None` on acceptance.
+fn validate_with(env: EnvKind, set: impl Fn(&mut Config)) -> Option<String> {
+    let mut cfg = config(env);
+    set(&mut cfg);
+    cfg.validate().err().map(|e| {
+        assert!(matches!(e, Error::Config { .. }), "a range error is Error::Config: {e:?}");
+        e.to_string()
+    })
+}
+
+#[track_caller]
+fn check_bound(key: &str, max: u64, set: impl Fn(&mut Config, u64)) {
+    for env in [EnvKind::Acc, EnvKind::Lane] {
+        if let Some(msg) = validate_with(env, |c| set(c, max)) {
+            panic!("{}: `{key}` = {max} (the bound) is refused: {msg}", env.name());
+        }
+        match validate_with(env, |c| set(c, max + 1)) {
+            None => panic!("{}: `{key}` = {} (one past the bound) is accepted", env.name(), max + 1),
+            Some(msg) => assert!(msg.contains(&format!("`{key}`")), "the message must name `{key}`: {msg}"),
+        }
+    }
+}
+
+#[test]
+fn every_size_bound_accepts_its_limit_and_refuses_one_past_it() {
+    check_bound("model.horizon", limits::HORIZON as u64, |c, v| c.model.horizon = v as usize);
+    check_bound("ddpg.hidden", limits::HIDDEN_LAYERS as u64, |c, v| c.ddpg.hidden = vec![4; v as usize]);
+    check_bound("ddpg.hidden[1]", limits::HIDDEN_WIDTH as u64, |c, v| c.ddpg.hidden[1] = v as usize);
+    check_bound("ddpg.batch_size", limits::BATCH_SIZE as u64, |c, v| c.ddpg.batch_size = v as usize);
+    check_bound("ddpg.replay_capacity", limits::REPLAY_CAPACITY as u64, |c, v| c.ddpg.replay_capacity = v as usize);
+    check_bound("ddpg.warmup_steps", limits::WARMUP_STEPS, |c, v| c.ddpg.warmup_steps = v);
+    check_bound("ddpg.td3_policy_delay", limits::TD3_POLICY_DELAY, |c, v| c.ddpg.td3_policy_delay = v);
+    check_bound("train.episodes", limits::EPISODES, |c, v| c.train.episodes = v);
+    check_bound("train.eval_every", limits::EVERY, |c, v| c.train.eval_every = v);
+    check_bound("train.checkpoint_every", limits::EVERY, |c, v| c.train.checkpoint_every = v);
+    check_bound("train.n_envs", limits::N_ENVS as u64, |c, v| c.train.n_envs = v as usize);
+    check_bound("train.steps_per_round", limits::STEPS_PER_ROUND as u64, |c, v| c.train.steps_per_round = v as usize);
+    check_bound("train.updates_per_round", limits::UPDATES_PER_ROUND as u64, |c, v| {
+        c.train.updates_per_round = v as usize
+    });
+    check_bound("train.extra_step_work", limits::EXTRA_STEP_WORK, |c, v| c.train.extra_step_work = v);
+    // The product of the two round sizes has its own bound, named under the second factor.
+    check_bound("train.steps_per_round", (limits::TRANSITIONS_PER_ROUND / 1000) as u64, |c, v| {
+        c.train.n_envs = 1000;
+        c.train.steps_per_round = v as usize;
+    });
+}
+
+#[test]
+fn an_oversized_size_is_refused_under_its_own_name() {
+    // The two cases of issue 11: a huge batch used to be blamed on `ddpg.replay_capacity`, and a
+    // huge horizon used to abort on a failed 4.8 TB allocation.
+    let msg = validate_with(EnvKind::Acc, |c| c.ddpg.batch_size = 100_000_000).expect("refused");
+    assert!(msg.contains("`ddpg.batch_size`"), "{msg}");
+    let msg = validate_with(EnvKind::Acc, |c| c.model.horizon = 99_999_999_999).expect("refused");
+    assert!(msg.contains("`model.horizon`"), "{msg}");
+    // The relation between the two is still checked, under the smaller one's name.
+    let msg = validate_with(EnvKind::Lane, |c| c.ddpg.replay_capacity = 10).expect("refused");
+    assert!(msg.contains("`ddpg.replay_capacity`") && msg.contains("ddpg.batch_size"), "{msg}");
+}
