@@ -91,3 +91,8 @@ pub fn apply_override(root: &mut toml::Value, assignment: &str) -> Result<()> {
 pub fn to_text(cfg: &Config) -> String {
     toml::to_string(cfg).expect("a Config always serialises")
 }
+
+// Property tests of the loader and `Config::validate` on perturbed default configs.
+#[cfg(test)]
+#[path = "config_props.rs"]
+mod props;
