@@ -2,6 +2,8 @@
 //! baseline and a deterministic DDPG learner. Pure computation: no files, clocks, processes or
 //! global random state (see ARCHITECTURE.md for the invariants).
 
+#![forbid(unsafe_code)]
+
 pub mod adam;
 pub mod config;
 pub mod ddpg;
