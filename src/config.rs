@@ -10,9 +10,9 @@ use crate::error::{config_err, Error, Result};
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum EnvKind {
-    /// Adaptive cruise control (SPEC section 2).
+    /// Adaptive cruise control (docs/spec.md §2).
     Acc,
-    /// Lane change on the dynamic bicycle model (SPEC section 3).
+    /// Lane change on the dynamic bicycle model (docs/spec.md §3).
     Lane,
 }
 
@@ -30,7 +30,7 @@ impl EnvKind {
 #[serde(rename_all = "lowercase")]
 pub enum ActionMap {
     /// `u = clip(u_n·a, u_min, u_max)` with `u_n = max(|u_min|, |u_max|)`: `a = 0` means `u = 0`
-    /// (SPEC section 1, the default).
+    /// (docs/spec.md §1, the default).
     Symmetric,
     /// `u = u_min + (a + 1)/2·(u_max − u_min)`: the affine map onto the bounds.
     Affine,
@@ -165,7 +165,8 @@ impl From<Config> for ConfigText {
 pub struct ModelConfig {
     /// Step length [s].
     pub dt_s: f64,
-    /// Episode length `T` in steps.
+    /// Episode length `T` in steps; 1 to [`limits::HORIZON`] (trajectories and the optimal
+    /// baseline's programme grow with it).
     pub horizon: usize,
     /// `s_0`, one value per state component (SI units, radians).
     pub initial_state: Vec<f64>,
@@ -179,7 +180,7 @@ pub struct ModelConfig {
     pub obs_scale: Vec<f64>,
 }
 
-/// ACC vehicle parameters (SPEC section 2).
+/// ACC vehicle parameters (docs/spec.md §2).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct AccParams {
@@ -189,7 +190,7 @@ pub struct AccParams {
     pub lag_s: f64,
 }
 
-/// Bicycle-model parameters (SPEC section 3).
+/// Bicycle-model parameters (docs/spec.md §3).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct LaneParams {
@@ -209,7 +210,7 @@ pub struct LaneParams {
     pub lag_s: f64,
 }
 
-/// The training envelope (SPEC section 8).
+/// The training envelope (docs/spec.md §8).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct EnvelopeConfig {
@@ -217,7 +218,7 @@ pub struct EnvelopeConfig {
     pub enabled: bool,
     /// Largest allowed `|s_i|` per state component; `inf` leaves a component unbounded.
     pub max_abs: Vec<f64>,
-    /// The terminal penalty: "base" (SPEC §8) or "variant".
+    /// The terminal penalty: "base" (docs/spec.md §8) or "variant".
     pub penalty: EnvelopePenalty,
 }
 
@@ -225,7 +226,7 @@ pub struct EnvelopeConfig {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum EnvelopePenalty {
-    /// `(T − t − 1)·C_base(s_{t+1}, u = 0, rate = 0)`, as SPEC §8 prints it.
+    /// `(T − t − 1)·C_base(s_{t+1}, u = 0, rate = 0)`, as docs/spec.md §8 prints it.
     Base,
     /// The variant's own cost of staying at `s_{t+1}` with `u = 0`, rate 0 for the rest of the
     /// episode: for qua and abs the same as `base`; for pi1/pi2 it includes the integral term,
@@ -234,7 +235,7 @@ pub enum EnvelopePenalty {
     Variant,
 }
 
-/// Stage-cost weights and normalisers (SPEC sections 2 and 3).
+/// Stage-cost weights and normalisers (docs/spec.md §2 and §3).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CostConfig {
@@ -248,7 +249,7 @@ pub struct CostConfig {
     pub rate_n: f64,
 }
 
-/// PI1: integral of `|err|` from `t_threshold` on (SPEC section 4).
+/// PI1: integral of `|err|` from `t_threshold` on (docs/spec.md §4).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Pi1Config {
@@ -257,7 +258,7 @@ pub struct Pi1Config {
     pub omega4: f64,
 }
 
-/// PI2: sigmoid-weighted integral of `|err|` (SPEC section 4).
+/// PI2: sigmoid-weighted integral of `|err|` (docs/spec.md §4).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Pi2Config {
@@ -267,13 +268,15 @@ pub struct Pi2Config {
     pub omega4: f64,
 }
 
-/// Learner hyper-parameters (SPEC section 8).
+/// Learner hyper-parameters (docs/spec.md §8).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct DdpgConfig {
     /// "ddpg" or "td3".
     pub learner: LearnerKind,
-    /// Hidden layer widths of actor and critic (ReLU).
+    /// Hidden layer widths of actor and critic (ReLU): 1 to [`limits::HIDDEN_LAYERS`] layers,
+    /// each 1 to [`limits::HIDDEN_WIDTH`] wide (the learner keeps about a dozen copies of every
+    /// weight matrix: networks, targets, Adam moments, gradients).
     pub hidden: Vec<usize>,
     pub actor_lr: f64,
     pub critic_lr: f64,
@@ -281,9 +284,13 @@ pub struct DdpgConfig {
     pub gamma: f64,
     /// Polyak coefficient of the target networks.
     pub tau_polyak: f64,
+    /// Minibatch size; 1 to [`limits::BATCH_SIZE`] (a minibatch's activations are held per layer).
     pub batch_size: usize,
+    /// Replay ring size in transitions; `batch_size` to [`limits::REPLAY_CAPACITY`] (the buffer
+    /// grows to it, about 120 bytes a transition).
     pub replay_capacity: usize,
-    /// Environment steps with uniformly random actions before learning starts.
+    /// Environment steps with uniformly random actions before learning starts; at most
+    /// [`limits::WARMUP_STEPS`] (a step count, for a readable error on a typo).
     pub warmup_steps: u64,
     /// Standard deviation of the Gaussian exploration noise on `a`.
     pub noise_sigma: f64,
@@ -299,28 +306,34 @@ pub struct DdpgConfig {
     pub td3_target_noise: f64,
     /// TD3: clip of the target-policy smoothing noise.
     pub td3_noise_clip: f64,
-    /// TD3: actor and targets update every this many critic updates.
+    /// TD3: actor and targets update every this many critic updates; 1 to
+    /// [`limits::TD3_POLICY_DELAY`].
     pub td3_policy_delay: u64,
 }
 
-/// Training budget and plumbing (SPEC sections 8 and 9).
+/// Training budget and plumbing (docs/spec.md §8 and §9).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TrainConfig {
-    /// Episode budget (warm-up episodes count).
+    /// Episode budget (warm-up episodes count); 1 to [`limits::EPISODES`] (the learning curve and
+    /// the per-episode records grow with it).
     pub episodes: u64,
-    /// Evaluate the deterministic policy every this many finished episodes.
+    /// Evaluate the deterministic policy every this many finished episodes; 1 to [`limits::EVERY`].
     pub eval_every: u64,
-    /// Environment instances stepped in lockstep.
+    /// Environment instances stepped in lockstep; 1 to [`limits::N_ENVS`] (one runner each).
     pub n_envs: usize,
-    /// Steps each environment takes per round.
+    /// Steps each environment takes per round; 1 to [`limits::STEPS_PER_ROUND`], and
+    /// `n_envs × steps_per_round` at most [`limits::TRANSITIONS_PER_ROUND`] (a round buffers them).
     pub steps_per_round: usize,
-    /// Gradient updates per round; 0 means `n_envs × steps_per_round`.
+    /// Gradient updates per round; 0 means `n_envs × steps_per_round`; at most
+    /// [`limits::UPDATES_PER_ROUND`].
     pub updates_per_round: usize,
-    /// Write a checkpoint every this many finished episodes (0: only at the end).
+    /// Write a checkpoint every this many finished episodes (0: only at the end); at most
+    /// [`limits::EVERY`].
     pub checkpoint_every: u64,
     /// Extra computation per environment step, in units of 1,000 `libm::sin` calls whose result
-    /// is discarded: a benchmark aid that makes stepping expensive. 0 = off.
+    /// is discarded: a benchmark aid that makes stepping expensive. 0 = off; at most
+    /// [`limits::EXTRA_STEP_WORK`].
     pub extra_step_work: u64,
 }
 
@@ -473,11 +486,7 @@ impl Config {
         finite("model.u_min", m.u_min)?;
         finite("model.u_max", m.u_max)?;
         if m.u_min >= m.u_max {
-            return Err(config_err(
-                "model.u_min",
-                "must be < `model.u_max`",
-                format!("{} >= {}", m.u_min, m.u_max),
-            ));
+            return Err(config_err("model.u_min", "must be < `model.u_max`", format!("{} >= {}", m.u_min, m.u_max)));
         }
         if m.action_map == ActionMap::Symmetric && !(m.u_min <= 0.0 && m.u_max >= 0.0) {
             return Err(config_err(
@@ -554,7 +563,13 @@ impl Config {
         positive("ddpg.critic_lr", d.critic_lr)?;
         in_unit("ddpg.gamma", d.gamma, false)?;
         in_unit("ddpg.tau_polyak", d.tau_polyak, true)?;
-        in_range("ddpg.batch_size", d.batch_size as u64, 1, limits::BATCH_SIZE as u64, "a minibatch is held in memory")?;
+        in_range(
+            "ddpg.batch_size",
+            d.batch_size as u64,
+            1,
+            limits::BATCH_SIZE as u64,
+            "a minibatch is held in memory",
+        )?;
         at_most(
             "ddpg.replay_capacity",
             d.replay_capacity as u64,

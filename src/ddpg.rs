@@ -193,7 +193,7 @@ impl Learner {
         let n = batch.size;
 
         // Critic target y = scale·r + γ·(1 − terminal)·Q'(s', μ'(s')); time-limit truncations
-        // are not terminal, so they bootstrap (SPEC section 1).
+        // are not terminal, so they bootstrap (docs/spec.md §1).
         self.actor_target.forward_into(&batch.next_obs, n, &mut sc.tape_a);
         sc.a_next.clear();
         sc.a_next.extend_from_slice(sc.tape_a.output());

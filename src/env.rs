@@ -1,5 +1,5 @@
-//! The two vehicle models as discrete-time environments: ACC by exact zero-order hold (SPEC
-//! section 2) and the lane change by forward Euler on the dynamic bicycle model (section 3).
+//! The two vehicle models as discrete-time environments: ACC by exact zero-order hold
+//! (docs/spec.md §2) and the lane change by forward Euler on the dynamic bicycle model (§3).
 //! An [`Env`] is immutable; the state is a plain array that the caller carries.
 
 use crate::config::{ActionMap, Config, EnvKind, LaneParams, Vehicle};

@@ -1,4 +1,4 @@
-//! Trajectories and their metrics (SPEC section 5), and the rollout that produces them: a policy
+//! Trajectories and their metrics (docs/spec.md §5), and the rollout that produces them: a policy
 //! or a fixed action sequence run through an environment for the full horizon.
 
 use serde::{Deserialize, Serialize};
@@ -20,7 +20,7 @@ pub struct Trajectory {
     pub rewards: Vec<f64>,
 }
 
-/// The per-episode metrics of SPEC section 5.
+/// The per-episode metrics of docs/spec.md §5.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Metrics {
     /// `|err_T|`, the error of the final state.

@@ -9,7 +9,7 @@
 //! order (bias first, then the input index ascending, or the batch index ascending for weight
 //! gradients); the inner loops run over independent output elements (outputs, samples or input
 //! rows of one tile), which the compiler may vectorise at any width without changing a bit.
-//! No fused multiply-add, no runtime CPU-feature dispatch (SPEC §9). `tests/nn.rs` checks every kernel
+//! No fused multiply-add, no runtime CPU-feature dispatch (docs/spec.md §9). `tests/nn.rs` checks every kernel
 //! bit for bit against naive loops in this order.
 
 use nalgebra::DVector;

@@ -1,11 +1,11 @@
-//! The optimal-control baseline of SPEC section 6 (the paper's "IPO" rows): minimise
+//! The optimal-control baseline of docs/spec.md §6 (the paper's "IPO" rows): minimise
 //! `Σ_{t=0}^{T−1} C_base,t` over `u_0 … u_{T−1}` subject to the environment's own discrete
 //! dynamics, the fixed `s_0` and the action bounds, on the `clarabel` interior-point solver.
 //!
 //! Every problem is posed in the sparse form: the variables are `u_t` and `s_{t+1}` for
 //! `t = 0 … T−1` (plus epigraph variables for `abs`), the dynamics are equality constraints
 //! (`ZeroCone`), the bounds are inequalities (`NonnegativeCone`). The stage cost of transition `t`
-//! uses the pre-step state `s_t` (SPEC section 1), so `s_0` contributes constants and `s_T` does not
+//! uses the pre-step state `s_t` (docs/spec.md §1), so `s_0` contributes constants and `s_T` does not
 //! enter the objective.
 //!
 //! - ACC: the exact-ZOH map is linear, so `qua` is one convex QP and `abs` one LP (epigraph
@@ -71,7 +71,7 @@ pub struct OptimalSolution {
     pub actions: Vec<f64>,
     /// A true rollout of `actions` through [`Env::step`].
     pub trajectory: Trajectory,
-    /// The metrics of `trajectory` (SPEC section 5).
+    /// The metrics of `trajectory` (docs/spec.md §5).
     pub metrics: Metrics,
     /// Interior-point iterations (ACC) or SCP iterations, i.e. subproblems solved (lane change).
     pub iterations: usize,

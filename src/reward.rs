@@ -1,4 +1,4 @@
-//! The four reward variants (SPEC section 4). A [`Reward`] owns its per-episode state (the
+//! The four reward variants (docs/spec.md §4). A [`Reward`] owns its per-episode state (the
 //! integral accumulator `c_I`), is reset at every episode start, and turns one transition's
 //! stage costs into the learner's reward and the episode's base cost.
 
@@ -111,7 +111,7 @@ impl Reward {
     /// itself is left unchanged.
     pub fn cost_of_staying(&self, t: usize, err: f64, cost: StageCost, steps: usize) -> f64 {
         match self.kind {
-            // The same expression as SPEC's base penalty, so "variant" and "base" agree to the bit.
+            // The same expression as docs/spec.md's base penalty, so "variant" and "base" agree to the bit.
             RewardKind::Qua | RewardKind::Abs => steps as f64 * self.kind.base_cost(cost),
             RewardKind::Pi1 | RewardKind::Pi2 => {
                 let mut r = self.clone();

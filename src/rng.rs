@@ -1,5 +1,5 @@
 //! Random streams. Every random draw of a run comes from a ChaCha8 stream derived from the run
-//! seed and a fixed stream id per consumer (SPEC section 9); nothing reads a global or OS RNG.
+//! seed and a fixed stream id per consumer (docs/spec.md §9); nothing reads a global or OS RNG.
 //! Distributions are written out here (not taken from `rand_distr`) so that their exact
 //! arithmetic is part of this crate and uses `libm`.
 

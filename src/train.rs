@@ -1,4 +1,4 @@
-//! Training in lockstep rounds (SPEC section 9). In round `k` the actor of parameter version `k`
+//! Training in lockstep rounds (docs/spec.md §9). In round `k` the actor of parameter version `k`
 //! steps every environment instance `steps_per_round` times; the learner takes the transitions
 //! in environment-index order, runs its updates, and version `k + 1` exists. Stepping sits behind
 //! the [`Stepper`] seam, so in-process stepping ([`LocalStepper`]) and worker processes (the
@@ -140,7 +140,7 @@ impl EnvRunner {
         let truncated = self.t >= env.horizon;
         let mut reward = step_reward.reward;
         if terminal {
-            // The cost of staying at the exit state for the rest of the episode (SPEC §8),
+            // The cost of staying at the exit state for the rest of the episode (docs/spec.md §8),
             // so that leaving the envelope is never rewarded.
             let remaining = env.horizon - self.t;
             let stay = env.stage_cost(env.error(&next), 0.0, 0.0);

@@ -1,4 +1,4 @@
-//! The optimal-control baseline (SPEC section 6): the four published values, steady-state errors,
+//! The optimal-control baseline (docs/spec.md §6): the four published values, steady-state errors,
 //! bounds, refusal of the PI variants, and the lane Jacobians against central finite differences.
 
 use pireward::config::Vehicle;
@@ -24,7 +24,12 @@ fn check(env: EnvKind, kind: RewardKind, expected: f64, rel_tol: f64) {
     );
     assert!(sol.converged, "the solver did not converge");
     let rel = (m.episodic_reward - expected).abs() / expected.abs();
-    assert!(rel <= rel_tol, "episodic reward {} is {:.3}% from SPEC's {expected}", m.episodic_reward, 100.0 * rel);
+    assert!(
+        rel <= rel_tol,
+        "episodic reward {} is {:.3}% from docs/spec.md's {expected}",
+        m.episodic_reward,
+        100.0 * rel
+    );
     assert!(m.steady_state_error < 1e-4, "steady-state error {}", m.steady_state_error);
     // The reported metrics are those of a true rollout of the returned actions.
     let e = Env::from_config(&cfg).unwrap();

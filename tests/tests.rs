@@ -8,7 +8,7 @@ mod config;
 mod env;
 // The PI1/PI2 accumulators on hand-made error sequences.
 mod reward;
-// The optimal-control baseline against SPEC section 6, and the lane Jacobians against finite differences.
+// The optimal-control baseline against docs/spec.md §6, and the lane Jacobians against finite differences.
 mod optimal;
 // insta snapshots of every model × reward variant on the smoke configs, and the baseline rows.
 mod snapshots;

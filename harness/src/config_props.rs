@@ -82,19 +82,7 @@ enum Perturbation {
 fn perturbations(v: &Value) -> Vec<Perturbation> {
     use Perturbation::*;
     let mut p: Vec<Perturbation> = Vec::new();
-    let floats = [
-        1e300,
-        f64::MAX,
-        0.0,
-        -0.0,
-        -1.0,
-        -1e300,
-        f64::NAN,
-        f64::INFINITY,
-        f64::NEG_INFINITY,
-        1e-300,
-        1.5,
-    ];
+    let floats = [1e300, f64::MAX, 0.0, -0.0, -1.0, -1e300, f64::NAN, f64::INFINITY, f64::NEG_INFINITY, 1e-300, 1.5];
     let ints = [i64::MAX, 1 << 40, 99_999_999_999, 100_000_000, 0, 1, -1, i64::MIN];
     match v {
         Value::Integer(_) | Value::Float(_) => {
@@ -183,10 +171,15 @@ fn run_case(value: Value, path: &[Seg], p: &Perturbation, kind: RewardKind) -> s
                 _ => format!("`{key}`"),
             };
             // A replacement that holds elements may be refused at one of them (`model[0]`).
-            let names_key = ["`", "[", "."].iter().any(|end| msg.contains(&format!("`{key}{end}"))) || msg.contains(&leaf);
+            let names_key =
+                ["`", "[", "."].iter().any(|end| msg.contains(&format!("`{key}{end}"))) || msg.contains(&leaf);
             // A number out of its key's range may be refused under a key it must agree with
             // (`model.u_min < model.u_max`): the message then names both.
-            return if names_key { Ok(Outcome::Refused) } else { Err(format!("refused without naming `{key}`: {msg}")) };
+            return if names_key {
+                Ok(Outcome::Refused)
+            } else {
+                Err(format!("refused without naming `{key}`: {msg}"))
+            };
         }
         Ok(cfg) => cfg,
     };
