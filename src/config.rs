@@ -486,7 +486,7 @@ impl Config {
         finite("model.u_min", m.u_min)?;
         finite("model.u_max", m.u_max)?;
         if m.u_min >= m.u_max {
-            return Err(config_err("model.u_min", "must be < `model.u_max`", format!("{} >= {}", m.u_min, m.u_max)));
+            return Err(config_err("model.u_min", "must be < model.u_max", format!("{} >= {}", m.u_min, m.u_max)));
         }
         if m.action_map == ActionMap::Symmetric && !(m.u_min <= 0.0 && m.u_max >= 0.0) {
             return Err(config_err(

@@ -156,6 +156,18 @@ fn base(env: EnvKind) -> Value {
     v
 }
 
+/// Whether `msg` names `key` as a whole dotted key: not as part of a longer name (`env` is not
+/// named by `envelope`), but a sub-key counts (`model[0]`, `model.dt_s`: a replacement that holds
+/// elements may be refused at one of them).
+fn names(msg: &str, key: &str) -> bool {
+    let is_name = |c: char| c.is_ascii_alphanumeric() || c == '_';
+    msg.match_indices(key).any(|(i, _)| {
+        let before = msg[..i].chars().next_back().is_none_or(|c| !is_name(c) && c != '.');
+        let after = msg[i + key.len()..].chars().next().is_none_or(|c| !is_name(c));
+        before && after
+    })
+}
+
 /// Load `value`; on refusal check that the message names `path`; else train one short episode.
 fn run_case(value: Value, path: &[Seg], p: &Perturbation, kind: RewardKind) -> std::result::Result<Outcome, String> {
     let key = dotted(path);
@@ -170,11 +182,9 @@ fn run_case(value: Value, path: &[Seg], p: &Perturbation, kind: RewardKind) -> s
                 (Perturbation::AddUnknown, _) => "`no_such_key`".to_string(),
                 _ => format!("`{key}`"),
             };
-            // A replacement that holds elements may be refused at one of them (`model[0]`).
-            let names_key =
-                ["`", "[", "."].iter().any(|end| msg.contains(&format!("`{key}{end}"))) || msg.contains(&leaf);
             // A number out of its key's range may be refused under a key it must agree with
             // (`model.u_min < model.u_max`): the message then names both.
+            let names_key = names(&msg, &key) || msg.contains(&leaf);
             return if names_key {
                 Ok(Outcome::Refused)
             } else {
