@@ -17,6 +17,7 @@ pub enum EnvKind {
 }
 
 impl EnvKind {
+    /// The name as the `env` key and `--env` spell it.
     pub fn name(self) -> &'static str {
         match self {
             EnvKind::Acc => "acc",
@@ -55,14 +56,21 @@ pub enum LearnerKind {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(try_from = "ConfigText", into = "ConfigText")]
 pub struct Config {
+    /// Time grid, initial state, action bounds and observation scales (`[model]`).
     pub model: ModelConfig,
     /// The vehicle model and its own parameters (TOML: `env` and the `[acc]` or `[lane]` section).
     pub vehicle: Vehicle,
+    /// The training envelope (`[envelope]`).
     pub envelope: EnvelopeConfig,
+    /// Stage-cost weights and normalisers (`[cost]`).
     pub cost: CostConfig,
+    /// PI1's parameters (`[pi1]`).
     pub pi1: Pi1Config,
+    /// PI2's parameters (`[pi2]`).
     pub pi2: Pi2Config,
+    /// Learner hyper-parameters (`[ddpg]`).
     pub ddpg: DdpgConfig,
+    /// Training budget and plumbing (`[train]`).
     pub train: TrainConfig,
 }
 
@@ -253,8 +261,11 @@ pub struct CostConfig {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Pi1Config {
+    /// Normaliser of the integral `c_I` [m].
     pub c_nmax: f64,
+    /// First transition whose error enters the integral; must be < `model.horizon`.
     pub t_threshold: usize,
+    /// Weight `ω4` of the integral term.
     pub omega4: f64,
 }
 
@@ -262,9 +273,11 @@ pub struct Pi1Config {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Pi2Config {
+    /// Normaliser of the integral `c_I` [m].
     pub c_nmax: f64,
     /// The sigmoid's `a` in `κ(k) = 1/(1 + a·exp(T/2 − k))`.
     pub a: f64,
+    /// Weight `ω4` of the integral term.
     pub omega4: f64,
 }
 
@@ -278,7 +291,9 @@ pub struct DdpgConfig {
     /// each 1 to [`limits::HIDDEN_WIDTH`] wide (the learner keeps about a dozen copies of every
     /// weight matrix: networks, targets, Adam moments, gradients).
     pub hidden: Vec<usize>,
+    /// Adam learning rate of the actor.
     pub actor_lr: f64,
+    /// Adam learning rate of the critic(s).
     pub critic_lr: f64,
     /// Discount `γ`.
     pub gamma: f64,

@@ -15,7 +15,14 @@ pub type State = [f64; MAX_STATE];
 #[derive(Clone, Debug, PartialEq)]
 pub enum Dynamics {
     /// ACC with the precomputed `α = exp(−dt/τ)`.
-    Acc { headway_s: f64, lag_s: f64, alpha: f64 },
+    Acc {
+        /// Time headway `h` [s].
+        headway_s: f64,
+        /// Actuator lag `τ` [s].
+        lag_s: f64,
+        /// `exp(−dt/τ)`.
+        alpha: f64,
+    },
     /// The bicycle model's parameters; [`LaneParams::derivative`] is its right-hand side.
     Lane(LaneParams),
 }
@@ -23,27 +30,40 @@ pub enum Dynamics {
 /// One environment: dynamics, time grid, bounds, costs and observation scaling.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Env {
+    /// The model and its parameters.
     pub dynamics: Dynamics,
+    /// Step length [s].
     pub dt_s: f64,
+    /// Steps per episode `T`.
     pub horizon: usize,
+    /// `s_0`, padded with zeros.
     pub initial_state: State,
+    /// Lower action bound.
     pub u_min: f64,
+    /// Upper action bound.
     pub u_max: f64,
+    /// How the actor's output becomes an action.
     pub action_map: ActionMap,
+    /// Per-component observation divisors, padded with ones.
     pub obs_scale: State,
     /// `Some(max_abs)` when the training envelope is on.
     pub envelope: Option<State>,
     /// Stage-cost weights `(w1, w2, w3)`.
     pub weights: [f64; 3],
+    /// Error normaliser.
     pub err_nmax: f64,
+    /// Action normaliser.
     pub u_n: f64,
+    /// Rate normaliser.
     pub rate_n: f64,
 }
 
 /// The two stage costs of one transition.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct StageCost {
+    /// `C_qua`.
     pub qua: f64,
+    /// `C_abs`.
     pub abs: f64,
 }
 

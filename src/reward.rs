@@ -22,8 +22,10 @@ pub enum RewardKind {
 }
 
 impl RewardKind {
+    /// Every variant, in the paper's table order.
     pub const ALL: [RewardKind; 4] = [RewardKind::Qua, RewardKind::Pi1, RewardKind::Pi2, RewardKind::Abs];
 
+    /// The name as `--reward` and the reports spell it.
     pub fn name(self) -> &'static str {
         match self {
             RewardKind::Qua => "qua",
@@ -33,6 +35,7 @@ impl RewardKind {
         }
     }
 
+    /// The variant a name spells, if any.
     pub fn parse(s: &str) -> Option<RewardKind> {
         RewardKind::ALL.into_iter().find(|k| k.name() == s)
     }
@@ -49,6 +52,7 @@ impl RewardKind {
 /// A reward variant with its parameters and per-episode accumulator.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Reward {
+    /// Which variant.
     pub kind: RewardKind,
     /// `(c_nmax, ω4)` of the active PI term (unused for qua/abs).
     c_nmax: f64,
@@ -85,6 +89,7 @@ fn sigmoid(z: f64) -> f64 {
 }
 
 impl Reward {
+    /// The variant `kind` with `cfg`'s parameters and an empty accumulator.
     pub fn new(kind: RewardKind, cfg: &Config) -> Reward {
         let (c_nmax, omega4) = match kind {
             RewardKind::Pi1 => (cfg.pi1.c_nmax, cfg.pi1.omega4),

@@ -44,8 +44,11 @@ impl From<StreamState> for Stream {
 /// The saved position of a [`Stream`].
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct StreamState {
+    /// The run seed.
     pub seed: u64,
+    /// The stream id.
     pub stream: u64,
+    /// 32-bit words consumed.
     pub word_pos: u128,
 }
 
@@ -58,6 +61,7 @@ impl Stream {
         Stream { seed, rng }
     }
 
+    /// The stream at a saved position.
     pub fn restore(state: StreamState) -> Stream {
         let mut s = Stream::new(state.seed, state.stream);
         s.rng.set_word_pos(state.word_pos);
@@ -74,6 +78,7 @@ impl Stream {
         self.rng.get_word_pos()
     }
 
+    /// The next 64 random bits.
     pub fn next_u64(&mut self) -> u64 {
         self.rng.next_u64()
     }

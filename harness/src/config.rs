@@ -28,8 +28,13 @@ fn from_value(value: toml::Value, origin: &str) -> Result<Config> {
     let cfg: Config = serde_path_to_error::deserialize(value).map_err(|e| {
         let path = e.path().to_string();
         let inner = e.into_inner();
-        let key = if path == "." || path.is_empty() { "(top level)".to_string() } else { path };
-        anyhow!("{origin}: key `{key}`: {}", inner.message().trim())
+        if path == "." || path.is_empty() {
+            // Top-level messages name their key themselves ("missing field `env`", the core's
+            // "config key `acc`: section `[acc]` is required ...").
+            anyhow!("{origin}: {}", inner.message().trim())
+        } else {
+            anyhow!("{origin}: key `{path}`: {}", inner.message().trim())
+        }
     })?;
     cfg.validate().map_err(|e| anyhow!("{origin}: {e}"))?;
     Ok(cfg)
