@@ -141,7 +141,7 @@ enum Outcome {
     Refused,
     /// Loaded and trained one episode.
     Trained,
-    /// Loaded, and training stopped with a core error (a non-finite number, say).
+    /// Loaded, and training stopped with `Error::NonFinite` (extreme physical values overflow).
     TrainingError,
 }
 
@@ -197,8 +197,11 @@ fn run_case(value: Value, path: &[Seg], p: &Perturbation, kind: RewardKind) -> s
     let mut trainer = Trainer::new(&cfg, &env, kind, 7);
     let mut stepper = trainer.local_stepper(&cfg, &env);
     while !trainer.is_done(&cfg) {
-        if trainer.run_round(&cfg, &env, &mut stepper).is_err() {
-            return Ok(Outcome::TrainingError);
+        match trainer.run_round(&cfg, &env, &mut stepper) {
+            Ok(_) => {}
+            // Runaway numbers from extreme physical values are reported, not crashed on.
+            Err(pireward::Error::NonFinite { .. }) => return Ok(Outcome::TrainingError),
+            Err(e) => return Err(format!("validated but training failed: {e}")),
         }
     }
     Ok(Outcome::Trained)
@@ -226,6 +229,9 @@ fn all_paths(env: EnvKind) -> Vec<Vec<Seg>> {
 fn every_key_of_both_default_configs_perturbed_loads_and_trains_or_is_refused_by_name() {
     let (mut tried, mut refused, mut trained, mut training_errors) = (0, 0, 0, 0);
     let mut failures = Vec::new();
+    // Keys whose extreme values (1e300, f64::MAX, 1e-300) validate but overflow in training; the
+    // core stops those runs with `Error::NonFinite`, not a panic.
+    let mut error_keys = std::collections::BTreeSet::new();
     for env in [EnvKind::Acc, EnvKind::Lane] {
         // Unknown keys at the top level, beside the sections.
         let mut cases: Vec<(Vec<Seg>, Perturbation)> = vec![(Vec::new(), Perturbation::AddUnknown)];
@@ -239,14 +245,18 @@ fn every_key_of_both_default_configs_perturbed_loads_and_trains_or_is_refused_by
             match case(env, &path, &p, kind) {
                 Ok(Outcome::Refused) => refused += 1,
                 Ok(Outcome::Trained) => trained += 1,
-                Ok(Outcome::TrainingError) => training_errors += 1,
+                Ok(Outcome::TrainingError) => {
+                    training_errors += 1;
+                    error_keys.insert(format!("{}:{}", env.name(), dotted(&path)));
+                }
                 Err(f) => failures.push(f),
             }
         }
     }
     eprintln!(
         "perturbed configs: {tried} cases, {refused} refused by name, {trained} trained one episode, \
-         {training_errors} stopped training with an error"
+         {training_errors} stopped training with a non-finite error (keys: {})",
+        error_keys.into_iter().collect::<Vec<_>>().join(", ")
     );
     assert!(failures.is_empty(), "{} of {tried} cases failed:\n{}", failures.len(), failures.join("\n"));
     assert!(trained > 0 && refused > 0, "both outcomes must occur");
@@ -265,7 +275,7 @@ fn any_scalar() -> impl Strategy<Value = Value> {
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig { cases: 512, failure_persistence: None, ..ProptestConfig::default() })]
+    #![proptest_config(ProptestConfig { cases: 1024, failure_persistence: None, ..ProptestConfig::default() })]
 
     #[test]
     fn a_random_value_on_a_random_key_loads_and_trains_or_is_refused_by_name(
