@@ -17,6 +17,14 @@ pub enum EnvKind {
 }
 
 impl EnvKind {
+    /// Number of state components: ACC `(e, e_v, a_r)`, lane change `(y, φ, u, v, ω, δ_old)`.
+    pub fn state_dim(self) -> usize {
+        match self {
+            EnvKind::Acc => 3,
+            EnvKind::Lane => 6,
+        }
+    }
+
     /// The name as the `env` key and `--env` spell it.
     pub fn name(self) -> &'static str {
         match self {
@@ -459,10 +467,7 @@ impl Config {
 
     /// Number of state components of the configured model.
     pub fn state_dim(&self) -> usize {
-        match self.vehicle {
-            Vehicle::Acc(_) => 3,
-            Vehicle::Lane(_) => 6,
-        }
+        self.env().state_dim()
     }
 
     /// `updates_per_round` with 0 resolved to `n_envs × steps_per_round`.

@@ -119,10 +119,7 @@ impl Env {
 
     /// Number of meaningful state components.
     pub fn dim(&self) -> usize {
-        match self.dynamics {
-            Dynamics::Acc { .. } => 3,
-            Dynamics::Lane(_) => 6,
-        }
+        self.kind().state_dim()
     }
 
     /// Map the actor's output `a` (clipped to [-1, 1]) onto a physical action within the bounds.
