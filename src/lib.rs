@@ -2,6 +2,8 @@
 //! baseline and a deterministic DDPG learner. Pure computation: no files, clocks, processes or
 //! global random state (see ARCHITECTURE.md for the invariants).
 
+#![forbid(unsafe_code)]
+
 pub mod adam;
 pub mod config;
 pub mod ddpg;
@@ -15,7 +17,7 @@ pub mod reward;
 pub mod rng;
 pub mod train;
 
-pub use config::{Config, EnvKind};
+pub use config::{Config, EnvKind, Vehicle};
 pub use env::{Env, State};
 pub use error::{Error, Result};
 pub use metrics::{rollout, rollout_actions, Metrics, Trajectory};

@@ -1,4 +1,4 @@
-//! The four reward variants (SPEC section 4). A [`Reward`] owns its per-episode state (the
+//! The four reward variants (docs/spec.md §4). A [`Reward`] owns its per-episode state (the
 //! integral accumulator `c_I`), is reset at every episode start, and turns one transition's
 //! stage costs into the learner's reward and the episode's base cost.
 
@@ -22,8 +22,10 @@ pub enum RewardKind {
 }
 
 impl RewardKind {
+    /// Every variant, in the paper's table order.
     pub const ALL: [RewardKind; 4] = [RewardKind::Qua, RewardKind::Pi1, RewardKind::Pi2, RewardKind::Abs];
 
+    /// The name as `--reward` and the reports spell it.
     pub fn name(self) -> &'static str {
         match self {
             RewardKind::Qua => "qua",
@@ -33,6 +35,7 @@ impl RewardKind {
         }
     }
 
+    /// The variant a name spells, if any.
     pub fn parse(s: &str) -> Option<RewardKind> {
         RewardKind::ALL.into_iter().find(|k| k.name() == s)
     }
@@ -49,6 +52,7 @@ impl RewardKind {
 /// A reward variant with its parameters and per-episode accumulator.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Reward {
+    /// Which variant.
     pub kind: RewardKind,
     /// `(c_nmax, ω4)` of the active PI term (unused for qua/abs).
     c_nmax: f64,
@@ -85,6 +89,7 @@ fn sigmoid(z: f64) -> f64 {
 }
 
 impl Reward {
+    /// The variant `kind` with `cfg`'s parameters and an empty accumulator.
     pub fn new(kind: RewardKind, cfg: &Config) -> Reward {
         let (c_nmax, omega4) = match kind {
             RewardKind::Pi1 => (cfg.pi1.c_nmax, cfg.pi1.omega4),
@@ -111,7 +116,7 @@ impl Reward {
     /// itself is left unchanged.
     pub fn cost_of_staying(&self, t: usize, err: f64, cost: StageCost, steps: usize) -> f64 {
         match self.kind {
-            // The same expression as SPEC's base penalty, so "variant" and "base" agree to the bit.
+            // The same expression as docs/spec.md's base penalty, so "variant" and "base" agree to the bit.
             RewardKind::Qua | RewardKind::Abs => steps as f64 * self.kind.base_cost(cost),
             RewardKind::Pi1 | RewardKind::Pi2 => {
                 let mut r = self.clone();

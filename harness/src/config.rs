@@ -28,8 +28,13 @@ fn from_value(value: toml::Value, origin: &str) -> Result<Config> {
     let cfg: Config = serde_path_to_error::deserialize(value).map_err(|e| {
         let path = e.path().to_string();
         let inner = e.into_inner();
-        let key = if path == "." || path.is_empty() { "(top level)".to_string() } else { path };
-        anyhow!("{origin}: key `{key}`: {}", inner.message().trim())
+        if path == "." || path.is_empty() {
+            // Top-level messages name their key themselves ("missing field `env`", the core's
+            // "config key `acc`: section `[acc]` is required ...").
+            anyhow!("{origin}: {}", inner.message().trim())
+        } else {
+            anyhow!("{origin}: key `{path}`: {}", inner.message().trim())
+        }
     })?;
     cfg.validate().map_err(|e| anyhow!("{origin}: {e}"))?;
     Ok(cfg)
@@ -51,10 +56,10 @@ pub fn load(env: EnvKind, file: Option<&Path>, overrides: &[String]) -> Result<C
         apply_override(&mut value, ov).with_context(|| format!("{origin}: override `{ov}`"))?;
     }
     let cfg = from_value(value, &origin)?;
-    if cfg.env != env {
+    if cfg.env() != env {
         return Err(anyhow!(
             "{origin}: key `env`: the file describes `{}` but --env is `{}`",
-            cfg.env.name(),
+            cfg.env().name(),
             env.name()
         ));
     }
@@ -91,3 +96,8 @@ pub fn apply_override(root: &mut toml::Value, assignment: &str) -> Result<()> {
 pub fn to_text(cfg: &Config) -> String {
     toml::to_string(cfg).expect("a Config always serialises")
 }
+
+// Property tests of the loader and `Config::validate` on perturbed default configs.
+#[cfg(test)]
+#[path = "config_props.rs"]
+mod props;
