@@ -91,13 +91,24 @@ fn the_pi_objectives_have_their_own_optimum() {
         assert!(sol.converged, "IPO-{} {} did not converge", kind.name(), env.name());
         if let Some(want) = expected {
             let rel = (m.episodic_reward - want).abs() / want.abs();
-            assert!(rel <= 1e-3, "IPO-{} {}: base reward {} is {:.3} % from {want}", kind.name(), env.name(), m.episodic_reward, 100.0 * rel);
+            assert!(
+                rel <= 1e-3,
+                "IPO-{} {}: base reward {} is {:.3} % from {want}",
+                kind.name(),
+                env.name(),
+                m.episodic_reward,
+                100.0 * rel
+            );
         }
         // Optimality on its own objective: qua's actions do no better under the PI reward.
         let e = Env::from_config(&cfg).unwrap();
         let mut r = Reward::new(kind, &cfg);
         let qua_under_pi: f64 = rollout_actions(&e, &mut r, &qua.actions).unwrap().rewards.iter().sum();
-        assert!(m.training_return >= qua_under_pi - 1e-6 * qua_under_pi.abs(), "{} < {qua_under_pi}", m.training_return);
+        assert!(
+            m.training_return >= qua_under_pi - 1e-6 * qua_under_pi.abs(),
+            "{} < {qua_under_pi}",
+            m.training_return
+        );
         assert!(m.episodic_reward <= qua.metrics.episodic_reward + 1e-6, "a PI optimum beat IPO-qua on the base cost");
         assert!(m.steady_state_error < 1e-4, "steady-state error {}", m.steady_state_error);
     }

@@ -12,12 +12,9 @@ mod output;
 mod report;
 mod reproduce;
 mod shm;
-<<<<<<< HEAD
+mod shm_tools;
 #[allow(dead_code)] // wired into the report by the next commit series (issue 13); remove then
 mod stats;
-=======
-mod shm_tools;
->>>>>>> main
 mod sweep;
 mod train_cmd;
 mod verify;
