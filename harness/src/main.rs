@@ -13,6 +13,8 @@ mod report;
 mod reproduce;
 mod shm;
 mod shm_tools;
+#[allow(dead_code)] // wired into the report by the next commit series (issue 13); remove then
+mod stats;
 mod sweep;
 mod train_cmd;
 mod verify;
