@@ -19,7 +19,7 @@ pub fn state_names(env: EnvKind) -> &'static [&'static str] {
 /// Write `traj` as CSV: a header `t,<state components>,action,rate,base_cost`, then one row per
 /// step `t = 0 … T`; the final-state row `t = T` leaves action, rate and base_cost empty.
 pub fn write_trajectory_csv(path: &Path, env: &Env, traj: &Trajectory) -> Result<()> {
-    let names = state_names(env.kind);
+    let names = state_names(env.kind());
     let write = || -> Result<()> {
         let mut w = csv::WriterBuilder::new().has_headers(false).from_path(path)?;
         w.write_record(std::iter::once("t").chain(names.iter().copied()).chain(["action", "rate", "base_cost"]))?;

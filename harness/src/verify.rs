@@ -50,7 +50,7 @@ fn smoke_config(env: EnvKind, sets: &[String]) -> Result<pireward::Config> {
 
 /// Train `spec` as a `pireward train --workers 2` child through the scheduler.
 fn with_workers(spec: &RunSpec, dir: &Path) -> Result<Summary> {
-    let (env, reward) = (spec.cfg().env, spec.kind());
+    let (env, reward) = (spec.cfg().env(), spec.kind());
     let cfg_file = dir.join(format!("{}-{}.toml", env.name(), reward.name()));
     std::fs::write(&cfg_file, crate::config::to_text(spec.cfg()))
         .with_context(|| format!("cannot write {}", cfg_file.display()))?;
