@@ -262,17 +262,10 @@ impl Stats {
     }
 }
 
-/// The median (the mean of the two middle values for an even count; NaN for none). Values are
-/// ordered by `total_cmp`, so a NaN sorts last instead of failing.
+/// The median (the mean of the two middle values for an even count; NaN for none): the one
+/// in `stats`, where a NaN sorts last instead of failing.
 pub fn median(v: &[f64]) -> f64 {
-    let mut v = v.to_vec();
-    v.sort_by(f64::total_cmp);
-    let n = v.len();
-    match n {
-        0 => f64::NAN,
-        _ if n % 2 == 1 => v[n / 2],
-        _ => 0.5 * (v[n / 2 - 1] + v[n / 2]),
-    }
+    crate::stats::median(v).unwrap_or(f64::NAN)
 }
 
 /// The smallest and the largest value (`(inf, -inf)` for none).
