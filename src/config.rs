@@ -404,6 +404,18 @@ fn at_least(key: &str, v: u64, min: u64) -> Result<()> {
     }
 }
 
+impl DdpgConfig {
+    /// Layer widths of the actor: observation, the hidden layers, one action.
+    pub fn actor_sizes(&self, obs_dim: usize) -> Vec<usize> {
+        [&[obs_dim][..], &self.hidden, &[1]].concat()
+    }
+
+    /// Layer widths of the critic: observation and action, the hidden layers, one value.
+    pub fn critic_sizes(&self, obs_dim: usize) -> Vec<usize> {
+        [&[obs_dim + 1][..], &self.hidden, &[1]].concat()
+    }
+}
+
 /// Upper bounds on every size that allocates or sets a loop count (docs/spec.md §10). Each is
 /// far above any setting the reproduction uses, and low enough that a run within all of them fits
 /// in a few GB: a typo such as `model.horizon=99999999999` is refused with the key's name instead

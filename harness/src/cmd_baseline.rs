@@ -1,123 +1,25 @@
 //! The commands that score one fixed trajectory: `optimal` (the optimal-control baseline of SPEC
 //! section 6) and `simulate` (replay an action sequence from a file).
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::Instant;
 
 use anyhow::{anyhow, Context, Result};
-use clap::{Args, ValueEnum};
 use pireward::{optimal, rollout_actions, Config, Env, Metrics, Reward, RewardKind, Trajectory};
 use serde_json::{json, Map, Value};
 
-use crate::{config, output, EnvArg};
-
-/// A reward variant on the command line.
-#[derive(Clone, Copy, Debug, ValueEnum)]
-pub enum RewardArg {
-    /// Quadratic cost C_qua.
-    Qua,
-    /// Absolute-value cost C_abs.
-    Abs,
-    /// C_qua plus the thresholded integral term.
-    Pi1,
-    /// C_qua plus the sigmoid-weighted integral term.
-    Pi2,
-}
-
-impl From<RewardArg> for RewardKind {
-    fn from(r: RewardArg) -> Self {
-        match r {
-            RewardArg::Qua => RewardKind::Qua,
-            RewardArg::Abs => RewardKind::Abs,
-            RewardArg::Pi1 => RewardKind::Pi1,
-            RewardArg::Pi2 => RewardKind::Pi2,
-        }
-    }
-}
-
-/// A base cost on the command line (the optimal baseline exists for these only).
-#[derive(Clone, Copy, Debug, ValueEnum)]
-pub enum BaseRewardArg {
-    /// Quadratic cost C_qua (a QP on ACC).
-    Qua,
-    /// Absolute-value cost C_abs (an LP on ACC).
-    Abs,
-}
-
-impl From<BaseRewardArg> for RewardKind {
-    fn from(r: BaseRewardArg) -> Self {
-        match r {
-            BaseRewardArg::Qua => RewardKind::Qua,
-            BaseRewardArg::Abs => RewardKind::Abs,
-        }
-    }
-}
-
-/// Flags of `pireward optimal`.
-#[derive(Args, Debug)]
-pub struct OptimalArgs {
-    /// Which model.
-    #[arg(long, value_enum)]
-    pub env: EnvArg,
-    /// Which base cost to minimise (the PI variants have no baseline of their own).
-    #[arg(long, value_enum)]
-    pub reward: BaseRewardArg,
-    /// Configuration file (TOML, the format `pireward config` prints); default: the built-in one.
-    #[arg(long, value_name = "FILE")]
-    pub config: Option<PathBuf>,
-    /// Print one JSON object instead of a table row.
-    #[arg(long)]
-    pub json: bool,
-    /// Also write DIR/trajectory.csv (per-step states, action, rate, base cost), DIR/actions.csv
-    /// (the optimal actions, replayable by `simulate --actions`), DIR/metrics.json and
-    /// DIR/config.toml (the resolved configuration).
-    #[arg(long, value_name = "DIR")]
-    pub out: Option<PathBuf>,
-}
-
-/// Flags of `pireward simulate`.
-#[derive(Args, Debug)]
-pub struct SimulateArgs {
-    /// Which model.
-    #[arg(long, value_enum)]
-    pub env: EnvArg,
-    /// Which reward variant scores the episode (training_return); episodic_reward is always the
-    /// variant's base cost (C_abs for abs, else C_qua).
-    #[arg(long, value_enum)]
-    pub reward: RewardArg,
-    /// Configuration file (TOML, the format `pireward config` prints); default: the built-in one.
-    #[arg(long, value_name = "FILE")]
-    pub config: Option<PathBuf>,
-    /// The action sequence: a text file with exactly T lines (the config's model.horizon), each
-    /// one finite number in physical units (ACC: desired acceleration in m/s²; lane change:
-    /// steering angle in radians) within [model.u_min, model.u_max]. No header, no comments, no
-    /// blank lines except at the end of the file. `optimal --out DIR` writes such a file.
-    #[arg(long, value_name = "FILE.csv")]
-    pub actions: PathBuf,
-    /// Print one JSON object instead of a table row.
-    #[arg(long)]
-    pub json: bool,
-    /// Also write DIR/trajectory.csv (per-step states, action, rate, base cost), DIR/metrics.json
-    /// and DIR/config.toml (the resolved configuration).
-    #[arg(long, value_name = "DIR")]
-    pub out: Option<PathBuf>,
-}
+use crate::cli::{OptimalArgs, SimulateArgs};
+use crate::config::{self, Source};
+use crate::output;
 
 /// One result line: names and values in print order.
 struct Row(Vec<(&'static str, Value)>);
 
 impl Row {
     fn new(env: &Env, kind: RewardKind, m: &Metrics) -> Row {
-        Row(vec![
-            ("env", json!(env.kind().name())),
-            ("reward", json!(kind.name())),
-            ("episodic_reward", json!(m.episodic_reward)),
-            ("training_return", json!(m.training_return)),
-            ("steady_state_error", json!(m.steady_state_error)),
-            ("steady_state_error_tail", json!(m.steady_state_error_tail)),
-            ("rate_peak", json!(m.rate_peak)),
-            ("rate_rms", json!(m.rate_rms)),
-        ])
+        let mut row = vec![("env", json!(env.kind().name())), ("reward", json!(kind.name()))];
+        row.extend(Metrics::NAMES.iter().zip(m.values()).map(|(n, x)| (*n, json!(x))));
+        Row(row)
     }
 
     fn to_json(&self) -> Value {
@@ -176,7 +78,7 @@ fn write_outputs(dir: &Path, cfg: &Config, env: &Env, traj: &Trajectory, row: &R
 
 /// `pireward optimal`: solve the baseline and print its metrics.
 pub fn optimal(args: OptimalArgs) -> Result<()> {
-    let cfg = config::load(args.env.into(), args.config.as_deref(), &[])?;
+    let cfg = load(args.env.into(), args.config.as_deref())?;
     let kind: RewardKind = args.reward.into();
     let env = Env::from_config(&cfg)?;
     let start = Instant::now();
@@ -198,25 +100,33 @@ pub fn optimal(args: OptimalArgs) -> Result<()> {
     Ok(())
 }
 
+/// The configuration of `optimal` and `simulate`: `--config FILE` or the built-in default.
+fn load(env: pireward::EnvKind, file: Option<&Path>) -> Result<Config> {
+    crate::cli::resolve(env, &Source::file_or_default(env, file), &[], crate::cli::Budget::default())
+}
+
 /// Read an action file: one finite number per line; blank lines are allowed only at the end.
-/// Errors name the file and the line (1-based).
+/// Errors name the file and the line (1-based). Read line by line rather than with the `csv`
+/// crate: the format is not CSV (one field, no quoting), and the csv reader skips blank lines
+/// without a trustworthy line number for the record after them, which the message must name.
 pub fn read_actions(path: &Path) -> Result<Vec<f64>> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read actions file {}", path.display()))?;
-    let lines: Vec<&str> = text.split('\n').map(|l| l.strip_suffix('\r').unwrap_or(l)).collect();
-    let used = lines.iter().rposition(|l| !l.trim().is_empty()).map_or(0, |i| i + 1);
+    let p = path.display();
+    let bytes = std::fs::read(path).with_context(|| format!("cannot read actions file {p}"))?;
+    let lines: Vec<&[u8]> = bytes.split(|b| *b == b'\n').map(|l| l.strip_suffix(b"\r").unwrap_or(l)).collect();
+    let used = lines.iter().rposition(|l| !l.trim_ascii().is_empty()).map_or(0, |i| i + 1);
     let mut actions = Vec::with_capacity(used);
     for (i, raw) in lines[..used].iter().enumerate() {
         let line = i + 1;
-        let item = raw.trim();
+        let Ok(item) = std::str::from_utf8(raw.trim_ascii()) else {
+            return Err(anyhow!("{p}: line {line}: not valid UTF-8 text"));
+        };
         if item.is_empty() {
-            return Err(anyhow!(
-                "{}: line {line}: blank line (one action per line; blank lines only at the end)",
-                path.display()
-            ));
+            return Err(anyhow!("{p}: line {line}: blank line (one action per line; blank lines only at the end)"));
         }
-        let u: f64 = item.parse().map_err(|_| anyhow!("{}: line {line}: `{item}` is not a number", path.display()))?;
+        let shown: String = item.chars().take(40).collect();
+        let u: f64 = item.parse().map_err(|_| anyhow!("{p}: line {line}: `{shown}` is not a number"))?;
         if !u.is_finite() {
-            return Err(anyhow!("{}: line {line}: `{item}` is not a finite number", path.display()));
+            return Err(anyhow!("{p}: line {line}: `{shown}` is not a finite number"));
         }
         actions.push(u);
     }
@@ -225,7 +135,7 @@ pub fn read_actions(path: &Path) -> Result<Vec<f64>> {
 
 /// `pireward simulate`: replay an action file and print its metrics.
 pub fn simulate(args: SimulateArgs) -> Result<()> {
-    let cfg = config::load(args.env.into(), args.config.as_deref(), &[])?;
+    let cfg = load(args.env.into(), args.config.as_deref())?;
     let kind: RewardKind = args.reward.into();
     let env = Env::from_config(&cfg)?;
     let actions = read_actions(&args.actions)?;
@@ -237,4 +147,77 @@ pub fn simulate(args: SimulateArgs) -> Result<()> {
     }
     row.print(args.json);
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use pireward::EnvKind;
+    use proptest::prelude::*;
+
+    use super::*;
+
+    /// One line of an actions file: a valid action most of the time, else junk of every kind.
+    fn line() -> impl Strategy<Value = String> {
+        prop_oneof![
+            6 => (-3.0f64..=2.0).prop_map(|u| format!("{u:?}")),
+            1 => Just(String::new()),
+            1 => Just("  \t ".to_string()),
+            1 => prop::sample::select(vec!["NaN", "inf", "-inf", "1e999", "-1e999", "1,2", "\"1\"", "0x10", "1.0.0", "+", "e5", "١", "\u{feff}1"])
+                .prop_map(String::from),
+            1 => any::<f64>().prop_map(|u| format!("{u:e}")),
+            1 => ".{0,20}",
+            1 => prop::collection::vec(any::<u8>(), 0..12).prop_map(|b| String::from_utf8_lossy(&b).into_owned()),
+        ]
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 256, ..ProptestConfig::default() })]
+
+        /// A file of random lines either replays (exactly T valid actions) or is refused with a
+        /// message naming the file and a line; never a panic.
+        #[test]
+        fn random_action_files_replay_or_are_refused_by_name(
+            lines in prop::collection::vec(line(), 590..610),
+            raw_tail in prop::collection::vec(any::<u8>(), 0..4),
+            crlf in any::<bool>(),
+        ) {
+            let dir = std::env::temp_dir().join(format!("pireward-actions-prop-{}", std::process::id()));
+            std::fs::create_dir_all(&dir).unwrap();
+            let path = dir.join("actions.csv");
+            let mut bytes = lines.join(if crlf { "\r\n" } else { "\n" }).into_bytes();
+            bytes.extend_from_slice(&raw_tail);
+            std::fs::write(&path, &bytes).unwrap();
+            let cfg = config::load(EnvKind::Acc, &Source::Default(EnvKind::Acc), &[]).unwrap();
+            let env = Env::from_config(&cfg).unwrap();
+            let result = read_actions(&path).and_then(|a| {
+                let mut reward = Reward::new(RewardKind::Qua, &cfg);
+                rollout_actions(&env, &mut reward, &a).map_err(|e| anyhow!("{}: {e}", path.display()))
+            });
+            match result {
+                Ok(traj) => prop_assert_eq!(traj.actions.len(), env.horizon),
+                Err(e) => {
+                    let msg = format!("{e:#}");
+                    prop_assert!(msg.contains(&path.display().to_string()) && msg.contains("line "), "{}", msg);
+                }
+            }
+        }
+
+        /// T valid actions with any line ends, spaces and trailing blank lines replay exactly.
+        #[test]
+        fn valid_files_replay_exactly(
+            actions in prop::collection::vec(-3.0f64..=2.0, 600),
+            pad in prop::sample::select(vec!["", " ", "\t"]),
+            crlf in any::<bool>(),
+            trailing in 0usize..4,
+        ) {
+            let dir = std::env::temp_dir().join(format!("pireward-actions-ok-{}", std::process::id()));
+            std::fs::create_dir_all(&dir).unwrap();
+            let path = dir.join("actions.csv");
+            let end = if crlf { "\r\n" } else { "\n" };
+            let mut text: String = actions.iter().map(|u| format!("{pad}{u:?}{pad}{end}")).collect();
+            text.push_str(&end.repeat(trailing));
+            std::fs::write(&path, text).unwrap();
+            prop_assert_eq!(read_actions(&path).unwrap(), actions);
+        }
+    }
 }

@@ -3,49 +3,17 @@
 //! values bit for bit; a sweep's run equals the same run trained alone; a second invocation skips
 //! every finished run, and a run with a checkpoint but no summary is resumed.
 
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::path::Path;
 
-const BIN: &str = env!("CARGO_BIN_EXE_pireward");
+use crate::common::{ok, run, scratch};
 
-fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("pireward-reproduce-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
-
-fn run(args: &[&str]) -> Output {
-    Command::new(BIN).args(args).output().expect("the pireward binary runs")
-}
-
-fn ok(o: Output) -> String {
-    let err = String::from_utf8_lossy(&o.stderr).into_owned();
-    assert!(o.status.success(), "failed:\n{err}\nstdout:\n{}", String::from_utf8_lossy(&o.stdout));
-    err
-}
+/// The tiny learner both the sweep and the standalone run use.
+const SMALL: [&str; 6] =
+    ["--set", "train.eval_every=1", "--set", "ddpg.warmup_steps=20", "--set", "ddpg.batch_size=16"];
 
 fn reproduce(out: &Path) -> String {
-    let out = out.to_str().unwrap();
-    ok(run(&[
-        "reproduce",
-        "--seeds",
-        "1",
-        "--episodes",
-        "3",
-        "--env",
-        "all",
-        "--jobs",
-        "2",
-        "--set",
-        "train.eval_every=1",
-        "--set",
-        "ddpg.warmup_steps=20",
-        "--set",
-        "ddpg.batch_size=16",
-        "--out",
-        out,
-    ]))
+    let args = ["reproduce", "--seeds", "1", "--episodes", "3", "--env", "all", "--jobs", "2"];
+    ok(&run(&[&args[..], &SMALL, &["--out", out.to_str().unwrap()]].concat()))
 }
 
 fn json(path: &Path) -> serde_json::Value {
@@ -71,8 +39,8 @@ const FIGURES: [&str; 6] = [
     "fig6_lane_wheel_angle_rate.svg",
     "learning_lane.svg",
 ];
-const METRICS: [&str; 6] =
-    ["steady_state_error", "steady_state_error_tail", "episodic_reward", "training_return", "rate_peak", "rate_rms"];
+/// The six metrics, as the core names them.
+const METRICS: [&str; 6] = pireward::Metrics::NAMES;
 
 #[test]
 fn reduced_sweep_writes_everything_and_skips_on_rerun() {
@@ -122,25 +90,12 @@ fn reduced_sweep_writes_everything_and_skips_on_rerun() {
 
     // A sweep's run is the run trained alone.
     let alone = out.join("alone");
-    ok(run(&[
-        "train",
-        "--env",
-        "acc",
-        "--reward",
-        "pi1",
-        "--seed",
-        "0",
-        "--episodes",
-        "3",
-        "--set",
-        "train.eval_every=1",
-        "--set",
-        "ddpg.warmup_steps=20",
-        "--set",
-        "ddpg.batch_size=16",
-        "--out",
-        alone.to_str().unwrap(),
-    ]));
+    ok(&run(&[
+        &["train", "--env", "acc", "--reward", "pi1", "--seed", "0", "--episodes", "3"][..],
+        &SMALL,
+        &["--out", alone.to_str().unwrap()],
+    ]
+    .concat()));
     let swept = json(&out.join("runs/acc-pi1-seed0/summary.json"));
     let single = json(&alone.join("summary.json"));
     for k in ["params_digest", "curve_digest", "config_hash", "updates"] {
@@ -164,7 +119,7 @@ fn reduced_sweep_writes_everything_and_skips_on_rerun() {
 fn a_foreign_run_directory_is_refused_before_anything_starts() {
     let out = scratch("foreign");
     let dir = out.join("runs/lane-qua-seed0");
-    ok(run(&["train", "--env", "lane", "--reward", "qua", "--episodes", "1", "--out", dir.to_str().unwrap()]));
+    ok(&run(&["train", "--env", "lane", "--reward", "qua", "--episodes", "1", "--out", dir.to_str().unwrap()]));
     // The sweep asks for another configuration (eval_every differs) in the same directory.
     let o = run(&[
         "reproduce",
