@@ -305,6 +305,34 @@ fn affine_coefficients(n: usize, f: impl Fn(&State, f64) -> f64) -> (State, f64,
     (ds, f(&zero, 1.0) - f0, f0)
 }
 
+/// Inequality rows `z ≥ e` and `z ≥ −e` (as `±e − z ≤ 0` in clarabel's `Ax + s = b`, `s ≥ 0`
+/// form) for epigraph variables `z ≥ |e|`, in triplet form.
+#[derive(Default)]
+struct Epigraph {
+    rows: Vec<usize>,
+    cols: Vec<usize>,
+    values: Vec<f64>,
+    rhs: Vec<f64>,
+}
+
+impl Epigraph {
+    /// The two rows bounding variable `z` below by `|e|`.
+    fn push(&mut self, e: &Affine, z: usize) {
+        for sign in [1.0, -1.0] {
+            let row = self.rhs.len();
+            for &(v, c) in &e.terms {
+                self.rows.push(row);
+                self.cols.push(v);
+                self.values.push(sign * c);
+            }
+            self.rows.push(row);
+            self.cols.push(z);
+            self.values.push(-1.0);
+            self.rhs.push(-sign * e.constant);
+        }
+    }
+}
+
 struct ConvexSolution {
     actions: Vec<f64>,
     iterations: usize,
@@ -363,8 +391,8 @@ fn solve_convex(
 
     let mut q = vec![0.0; n_var];
     let (mut pi, mut pj, mut pv) = (Vec::new(), Vec::new(), Vec::new());
-    // Epigraph rows (abs only), numbered from 0 here and placed after all other rows below.
-    let (mut ei, mut ej, mut ev, mut erhs) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    // Epigraph rows (abs and PI), numbered from 0 here and placed after all other rows below.
+    let mut epi = Epigraph::default();
 
     for t in 0..horizon {
         for (k, (coef, w, scale)) in channels.iter().enumerate() {
@@ -373,18 +401,7 @@ fn solve_convex(
                 // w·|e|/scale via z ≥ e and z ≥ −e.
                 let z = n_core + 3 * t + k;
                 q[z] += w / scale;
-                for sign in [1.0, -1.0] {
-                    let row = erhs.len();
-                    for &(v, c) in &e.terms {
-                        ei.push(row);
-                        ej.push(v);
-                        ev.push(sign * c);
-                    }
-                    ei.push(row);
-                    ej.push(z);
-                    ev.push(-1.0);
-                    erhs.push(-sign * e.constant);
-                }
+                epi.push(&e, z);
             } else {
                 // w·(e/scale)² = ½ xᵀ(2k aaᵀ)x + 2k c aᵀx + k c², k = w/scale².
                 let kq = w / (scale * scale);
@@ -408,19 +425,7 @@ fn solve_convex(
             pi.push(c_var(t));
             pj.push(c_var(t));
             pv.push(2.0 * term.weight);
-            let e = expr(t, &err_coef);
-            for sign in [1.0, -1.0] {
-                let row = erhs.len();
-                for &(v, c) in &e.terms {
-                    ei.push(row);
-                    ej.push(v);
-                    ev.push(sign * c);
-                }
-                ei.push(row);
-                ej.push(z_var(t));
-                ev.push(-1.0);
-                erhs.push(-sign * e.constant);
-            }
+            epi.push(&expr(t, &err_coef), z_var(t));
         }
     }
 
@@ -491,10 +496,10 @@ fn solve_convex(
         }
     }
     let shift = rhs.len();
-    ai.extend(ei.iter().map(|r| r + shift));
-    aj.extend(ej);
-    av.extend(ev);
-    rhs.extend(erhs);
+    ai.extend(epi.rows.iter().map(|r| r + shift));
+    aj.extend(epi.cols);
+    av.extend(epi.values);
+    rhs.extend(epi.rhs);
 
     let m = rhs.len();
     let p = if abs { CscMatrix::zeros((n_var, n_var)) } else { CscMatrix::new_from_triplets(n_var, n_var, pi, pj, pv) };
