@@ -12,6 +12,9 @@ mod output;
 mod report;
 mod reproduce;
 mod shm;
+// The Slurm backend plugs into the scheduler next; until then its pieces are only unit-tested.
+#[allow(dead_code)]
+mod slurm;
 mod sweep;
 mod train_cmd;
 mod verify;
