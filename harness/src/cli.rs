@@ -61,6 +61,10 @@ pub enum Command {
     /// Reproduce the paper: the optimal baseline and every reward variant on both models over
     /// several seeds, then DIR/report.md (Tables III and IV), DIR/table.csv and the figures.
     Reproduce(ReproduceArgs),
+    /// Print the per-run commands of a plan file (DIR/jobs.tsv, written by `reproduce` and
+    /// `sweep`), one a line for GNU parallel, or run one of them (`--index I`, e.g. a
+    /// Kubernetes Indexed Job's JOB_COMPLETION_INDEX or HTCondor's $(ProcId)). See docs/cluster.md.
+    Jobs(JobsArgs),
     #[command(flatten)]
     Shm(crate::shm::ShmCommand),
 }
@@ -250,8 +254,13 @@ pub struct TrainArgs {
     #[arg(long, value_name = "DIR")]
     pub out: PathBuf,
     /// Continue the run in DIR from its checkpoint.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "if_needed")]
     pub resume: bool,
+    /// Do what DIR still needs: nothing if it holds this run complete, resume from its
+    /// checkpoint if it has one, start afresh otherwise (the lines of a plan file use it, so
+    /// they can run again after any interruption).
+    #[arg(long)]
+    pub if_needed: bool,
     /// Worker processes stepping the environments over shared memory (0 = in-process).
     /// Results are bit-identical for every count; at most --envs.
     #[arg(long, default_value_t = 0)]
@@ -294,6 +303,8 @@ pub struct SweepArgs {
     /// Episode budget of every run (replaces train.episodes).
     #[arg(long)]
     pub episodes: Option<u64>,
+    #[command(flatten)]
+    pub backend: BackendArgs,
 }
 
 /// Flags of `pireward verify`.
@@ -413,6 +424,8 @@ pub struct ReproduceArgs {
     /// `acc:` or `lane:` to touch one model only (repeatable; passed to the train children).
     #[arg(long = "set", value_name = "[MODEL:]KEY=VALUE")]
     pub set: Vec<String>,
+    #[command(flatten)]
+    pub backend: BackendArgs,
 }
 
 impl ReproduceArgs {
@@ -441,6 +454,51 @@ fn model_overrides(env: EnvKind, set: &[String]) -> Vec<String> {
             _ => Some(s.clone()),
         })
         .collect()
+}
+
+/// Where the training runs of `reproduce` and `sweep` run.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum BackendKind {
+    /// Child processes on this machine, `--jobs` at a time.
+    Local,
+    /// One Slurm job array (`--jobs` tasks at a time); DIR must be on a shared filesystem.
+    Slurm,
+    /// Only write the plan DIR/jobs.tsv, for another engine (`pireward jobs --plan DIR`).
+    Plan,
+}
+
+/// The flags that choose and configure the backend of `reproduce` and `sweep`.
+#[derive(Args, Debug, Clone)]
+pub struct BackendArgs {
+    /// Where the runs run: `local`, `slurm` (one job array; see docs/cluster.md) or `plan`
+    /// (write DIR/jobs.tsv and stop).
+    #[arg(long, value_enum, default_value_t = BackendKind::Local)]
+    pub backend: BackendKind,
+    /// Slurm partition of the job array (default: the cluster's default partition).
+    #[arg(long, value_name = "NAME")]
+    pub slurm_partition: Option<String>,
+    /// Time limit of one Slurm task, as sbatch takes it (`90`, `2:00:00`, `1-0`); SIGTERM comes
+    /// a minute before it, and the run checkpoints.
+    #[arg(long, value_name = "TIME")]
+    pub slurm_time: Option<String>,
+    /// One more argument for sbatch, passed as it is (repeatable), e.g. `--slurm-arg=--mem=2G`.
+    #[arg(long, value_name = "ARG", allow_hyphen_values = true)]
+    pub slurm_arg: Vec<String>,
+    /// Submit and return at once; the same command run later follows the job and writes the
+    /// results.
+    #[arg(long)]
+    pub detach: bool,
+}
+
+/// Flags of `pireward jobs`.
+#[derive(Args, Debug)]
+pub struct JobsArgs {
+    /// The sweep directory holding jobs.tsv (or the path of a jobs.tsv).
+    #[arg(long, value_name = "DIR")]
+    pub plan: PathBuf,
+    /// Run line I of the plan (0-based) instead of printing the commands.
+    #[arg(long, value_name = "I")]
+    pub index: Option<usize>,
 }
 
 /// `--jobs`, or the available cores.

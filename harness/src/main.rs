@@ -3,7 +3,7 @@
 //!
 //! Module layers, each importing only from those below it:
 //! commands (`train_cmd`, `sweep`, `reproduce`, `verify`, `cmd_baseline`, `bench`) →
-//! `report` | `figures` → `results` → `scheduler` → `cli` → `mp` → `shm` and
+//! `report` | `figures` → `results` → `slurm` → `scheduler` → `cli` → `mp` → `shm` and
 //! `rundir` → `checkpoint`, `config`, `output`.
 
 mod bench;
@@ -20,8 +20,6 @@ mod results;
 mod rundir;
 mod scheduler;
 mod shm;
-// The Slurm backend plugs into the scheduler next; until then its pieces are only unit-tested.
-#[allow(dead_code)]
 mod slurm;
 mod sweep;
 mod train_cmd;
@@ -47,6 +45,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Optimal(args) => cmd_baseline::optimal(args),
         Command::Simulate(args) => cmd_baseline::simulate(args),
         Command::Reproduce(args) => reproduce::run(args),
+        Command::Jobs(args) => slurm::jobs_command(&args),
         Command::Shm(c) => shm::run_command(c),
         Command::TrainWorker(a) => mp::run_worker(a),
     }

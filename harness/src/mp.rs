@@ -598,10 +598,14 @@ fn parse_range(s: &str) -> Result<(usize, usize)> {
 /// The worker's main loop: handshake, then per round receive params, step, send the batch, until
 /// the learner shuts the run down (exit 0) or dies (error, exit 1).
 pub fn run_worker(a: TrainWorkerArgs) -> Result<()> {
-    // The learner handles Ctrl-C and then shuts the workers down.
+    // The learner handles Ctrl-C and SIGTERM and then shuts the workers down. Both reach the
+    // workers too (a terminal's process group; Slurm, Kubernetes and systemd signal every
+    // process of a job), and a worker that died of them would leave the learner's last round
+    // without its transitions, and so without its final checkpoint.
     // SAFETY: setting a signal disposition to SIG_IGN is always sound.
     unsafe {
         libc::signal(libc::SIGINT, libc::SIG_IGN);
+        libc::signal(libc::SIGTERM, libc::SIG_IGN);
     }
     let w = a.worker;
     let path = a.config_file.display().to_string();

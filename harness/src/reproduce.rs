@@ -6,7 +6,8 @@
 //! Re-running is cheap and safe: a run directory whose `summary.json` carries this sweep's
 //! config hash and episode count is skipped, one with only a checkpoint is resumed, and one that
 //! holds a different configuration is refused before anything starts (`scheduler::decide`). The
-//! plan is also written as `jobs.tsv` (run directory, action, command line).
+//! runs run on the backend `--backend` names (`slurm::run_plan`: here, or as a Slurm job array),
+//! and the plan is also written as `jobs.tsv` (run directory, command line).
 
 use std::fs;
 use std::time::Instant;
@@ -20,7 +21,7 @@ use crate::config::Source;
 use crate::results::{self, OptimalData, RunData, SweepData, SweepTiming};
 use crate::rundir::RunSpec;
 use crate::scheduler::{self, Job, Plan, TrainCommand};
-use crate::{config, output, report};
+use crate::{config, output, report, slurm};
 
 pub fn run_name(env: EnvKind, kind: RewardKind, seed: u64) -> String {
     format!("{}-{}-seed{seed}", env.name(), kind.name())
@@ -73,8 +74,6 @@ pub fn run(args: ReproduceArgs) -> Result<()> {
     if !refusals.is_empty() {
         bail!("{}", refusals.join("\n"));
     }
-    fs::write(out.join("jobs.tsv"), plan.to_tsv())
-        .with_context(|| format!("cannot write {}/jobs.tsv", out.display()))?;
 
     // The optimal baseline: deterministic and well under a second per problem.
     let mut optimal_data = Vec::new();
@@ -104,7 +103,10 @@ pub fn run(args: ReproduceArgs) -> Result<()> {
         }
     }
 
-    let report = scheduler::execute(&plan, &mut scheduler::Local { jobs, title: "reproduce".into() })?;
+    let cpus = 1 + args.workers.unwrap_or(0);
+    let Some(report) = slurm::run_plan(out, &plan, &args.backend, jobs, "reproduce", cpus)? else {
+        return Ok(()); // the runs were left to run elsewhere; a later call writes the results
+    };
     let (trained, resumed) = report.started(&plan);
     let timing = SweepTiming {
         wall_seconds: 0.0,

@@ -31,16 +31,6 @@ pub enum Action {
     Fresh,
 }
 
-impl Action {
-    pub fn name(self) -> &'static str {
-        match self {
-            Action::Skip => "skip",
-            Action::Resume => "resume",
-            Action::Fresh => "fresh",
-        }
-    }
-}
-
 /// Decide what to do with `spec`'s run directory, refusing one that holds another run: a
 /// `summary.json` or `config.toml` with another config hash, or more episodes than asked for.
 pub fn decide(spec: &RunSpec) -> Result<Action> {
@@ -97,14 +87,31 @@ pub struct TrainCommand {
 impl TrainCommand {
     /// The arguments after the executable; `--resume` when `action` is [`Action::Resume`].
     pub fn args(&self, action: Action) -> Vec<OsString> {
+        let mut a = self.words(|p| p.to_path_buf());
+        if action == Action::Resume {
+            a.push("--resume".into());
+        }
+        a
+    }
+
+    /// The arguments of the run's line in a plan file: absolute paths and `--if-needed`
+    /// instead of an action, so the line does what the directory still needs whenever and
+    /// wherever it runs (a requeued cluster task, GNU parallel, a second try).
+    pub fn plan_args(&self) -> Vec<OsString> {
+        let mut a = self.words(|p| std::path::absolute(p).unwrap_or_else(|_| p.to_path_buf()));
+        a.push("--if-needed".into());
+        a
+    }
+
+    fn words(&self, path: impl Fn(&Path) -> PathBuf) -> Vec<OsString> {
         let mut a: Vec<OsString> =
             ["train", "--env", self.env.name(), "--reward", self.reward.name(), "--seed"].map(OsString::from).to_vec();
         a.push(self.seed.to_string().into());
         a.push("--out".into());
-        a.push(self.dir.clone().into());
+        a.push(path(&self.dir).into());
         if let Some(c) = &self.config {
             a.push("--config".into());
-            a.push(c.clone().into());
+            a.push(path(c).into());
         }
         for s in &self.sets {
             a.push("--set".into());
@@ -117,9 +124,6 @@ impl TrainCommand {
         if let Some(w) = self.workers {
             a.push("--workers".into());
             a.push(w.to_string().into());
-        }
-        if action == Action::Resume {
-            a.push("--resume".into());
         }
         a
     }
@@ -137,6 +141,8 @@ pub struct Job {
     pub episodes: u64,
     /// The arguments after the executable.
     pub args: Vec<OsString>,
+    /// The arguments of its line in `jobs.tsv` ([`TrainCommand::plan_args`]).
+    pub plan_args: Vec<OsString>,
     /// Where the child's stdout and stderr go.
     pub log: PathBuf,
 }
@@ -151,6 +157,7 @@ impl Job {
             action,
             episodes: spec.cfg().train.episodes,
             args: cmd.args(action),
+            plan_args: cmd.plan_args(),
             log,
         })
     }
@@ -169,18 +176,29 @@ impl Plan {
         Ok(Plan { exe: std::env::current_exe().context("cannot locate the pireward binary")?, jobs: Vec::new() })
     }
 
-    /// One line per job: run directory, action, then the full command line (shell-quoted), tab
-    /// separated, under a header line.
-    pub fn to_tsv(&self) -> String {
-        let mut s = String::from("dir\taction\tcommand\n");
+    /// The plan file `jobs.tsv`: one line per job, its absolute run directory, a tab, and the
+    /// full shell-quoted command that makes the run from whatever its directory holds
+    /// ([`Job::plan_args`]). A path or argument that is not UTF-8 or holds a tab or line
+    /// break cannot be written so, and is refused.
+    pub fn to_tsv(&self) -> Result<String> {
+        let word = |w: &std::ffi::OsStr| -> Result<String> {
+            let w = w.to_str().ok_or_else(|| anyhow!("{w:?} is not UTF-8, which jobs.tsv cannot carry"))?;
+            if w.contains(['\t', '\n', '\r']) {
+                bail!("`{}` holds a tab or a line break, which jobs.tsv cannot carry", w.escape_debug());
+            }
+            Ok(w.to_string())
+        };
+        let mut s = String::new();
         for j in &self.jobs {
-            let cmd: Vec<String> = std::iter::once(self.exe.as_os_str())
-                .chain(j.args.iter().map(OsString::as_os_str))
-                .map(|a| shell_quote(&a.to_string_lossy()))
-                .collect();
-            s.push_str(&format!("{}\t{}\t{}\n", j.dir.display(), j.action.name(), cmd.join(" ")));
+            let dir =
+                std::path::absolute(&j.dir).with_context(|| format!("cannot make {} absolute", j.dir.display()))?;
+            let cmd = std::iter::once(self.exe.as_os_str())
+                .chain(j.plan_args.iter().map(OsString::as_os_str))
+                .map(|a| word(a).map(|w| shell_quote(&w)))
+                .collect::<Result<Vec<String>>>()?;
+            s.push_str(&format!("{}\t{}\n", word(dir.as_os_str())?, cmd.join(" ")));
         }
-        s
+        Ok(s)
     }
 
     /// Make the plan runnable: clear the directory of every fresh run (it holds nothing worth
@@ -200,7 +218,9 @@ impl Plan {
     }
 }
 
-fn shell_quote(s: &str) -> String {
+/// Quote one word for a POSIX shell: as it is when no shell treats any of its characters
+/// specially, otherwise in single quotes (a single quote inside becomes `'\''`).
+pub fn shell_quote(s: &str) -> String {
     if !s.is_empty() && s.chars().all(|c| c.is_ascii_alphanumeric() || "-_./=:,+".contains(c)) {
         s.to_string()
     } else {
@@ -300,7 +320,7 @@ pub fn parse_progress(line: &str) -> Option<(u64, String)> {
 }
 
 /// The last `n` lines of a log (lossy), for a failure message.
-fn log_tail(path: &Path, n: usize) -> String {
+pub fn log_tail(path: &Path, n: usize) -> String {
     let text = fs::read(path).map(|b| String::from_utf8_lossy(&b).into_owned()).unwrap_or_default();
     let lines: Vec<&str> = text.lines().collect();
     lines[lines.len().saturating_sub(n)..].iter().map(|l| format!("    {l}")).collect::<Vec<_>>().join("\n")
@@ -542,13 +562,26 @@ mod tests {
             action: Action::Resume,
             episodes: 5,
             args: cmd.args(Action::Resume),
+            plan_args: cmd.plan_args(),
             log: "out/logs/x.log".into(),
         };
-        let plan = Plan { exe: "/bin/pireward".into(), jobs: vec![job] };
         assert_eq!(
-            plan.to_tsv(),
-            "dir\taction\tcommand\nout/runs/a b\tresume\t/bin/pireward train --env acc --reward pi1 --seed 2 \
-             --out 'out/runs/a b' --set 'ddpg.hidden=[64, 64]' --episodes 5 --resume\n"
+            job.args.iter().map(|a| a.to_str().unwrap()).collect::<Vec<_>>().join(" "),
+            "train --env acc --reward pi1 --seed 2 --out out/runs/a b --set ddpg.hidden=[64, 64] --episodes 5 --resume"
         );
+        let plan = Plan { exe: "/bin/pireward".into(), jobs: vec![job] };
+        // The plan file's line is absolute and carries `--if-needed`, not the action of now.
+        let cwd = std::env::current_dir().unwrap().join("out/runs/a b");
+        let cwd = cwd.to_str().unwrap();
+        assert_eq!(
+            plan.to_tsv().unwrap(),
+            format!(
+                "{cwd}\t/bin/pireward train --env acc --reward pi1 --seed 2 --out '{cwd}' \
+                 --set 'ddpg.hidden=[64, 64]' --episodes 5 --if-needed\n"
+            )
+        );
+        let mut odd = plan.clone();
+        odd.jobs[0].plan_args.push("a\tb".into());
+        assert!(odd.to_tsv().unwrap_err().to_string().contains("tab"));
     }
 }

@@ -1,64 +1,26 @@
-//! The Slurm backend's pieces: the plan file `DIR/jobs.tsv` (one line per run: run directory, a
-//! full shell command), the job-array script `DIR/slurm/array.sbatch`, and the calls to `sbatch`,
-//! `squeue` and `scancel`. A run directory stays the unit of truth: a task only ever runs the
-//! plan's command for its run, which starts, resumes or skips by what the directory holds, so a
-//! requeued or preempted task picks up from its checkpoint. `DIR` must be on a filesystem the
-//! compute nodes share with the submitting machine (docs/cluster.md).
+//! Where the runs of `reproduce` and `sweep` run: the choice of backend (`--backend local`,
+//! `slurm` or `plan`), the plan file `DIR/jobs.tsv` every backend writes, `DIR/claim.json` that
+//! keeps a local run and a cluster job off the same run directories, `pireward jobs`, and the
+//! Slurm backend: the job-array script `DIR/slurm/array.sbatch`, `sbatch`, `squeue`, `scancel`
+//! and the wait with one progress display. A run directory stays the unit of truth: a task only
+//! ever runs its line of the plan, which starts, resumes or skips by what the directory holds
+//! (`train --if-needed`), so a requeued or preempted task picks up from its checkpoint. `DIR`
+//! must be on a filesystem the compute nodes share with the submitting machine (docs/cluster.md).
 
-use std::borrow::Cow;
-use std::fmt::Write as _;
 use std::fs;
+use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, bail, Context, Result};
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
 
-/// One line of the plan: the run directory and the command (argv, program first) that makes it.
-#[derive(Clone, Debug, PartialEq, Eq)]
-pub struct PlanLine {
-    pub dir: PathBuf,
-    pub argv: Vec<String>,
-}
-
-/// Quote one word for a POSIX shell: unchanged when it holds only characters no shell treats
-/// specially, otherwise in single quotes (a single quote inside becomes `'\''`).
-pub fn shell_quote(word: &str) -> Cow<'_, str> {
-    let plain = !word.is_empty() && word.bytes().all(|b| b.is_ascii_alphanumeric() || b"-_./=:,+@%^".contains(&b));
-    if plain {
-        Cow::Borrowed(word)
-    } else {
-        Cow::Owned(format!("'{}'", word.replace('\'', r"'\''")))
-    }
-}
-
-/// The words of `argv`, quoted and joined by spaces: one line `sh -c` (and GNU parallel) runs.
-pub fn shell_command(argv: &[String]) -> String {
-    argv.iter().map(|w| shell_quote(w)).collect::<Vec<_>>().join(" ")
-}
-
-/// The text of `jobs.tsv`: `run directory TAB command`, one line per run, in plan order. A tab or
-/// newline in a path would break the format, so such a path is refused.
-pub fn plan_text(lines: &[PlanLine]) -> Result<String> {
-    let mut text = String::new();
-    for line in lines {
-        let dir = line.dir.to_str().ok_or_else(|| anyhow!("run directory {} is not UTF-8", line.dir.display()))?;
-        for word in std::iter::once(dir).chain(line.argv.iter().map(String::as_str)) {
-            if word.contains(['\t', '\n', '\r']) {
-                bail!("`{}` holds a tab or a line break, which jobs.tsv cannot carry", word.escape_debug());
-            }
-        }
-        writeln!(text, "{dir}\t{}", shell_command(&line.argv)).expect("writing to a String");
-    }
-    Ok(text)
-}
-
-/// Write `sweep_dir/jobs.tsv` (atomically: a task reading it never sees half a file).
-pub fn write_plan(sweep_dir: &Path, lines: &[PlanLine]) -> Result<PathBuf> {
-    let path = sweep_dir.join("jobs.tsv");
-    write_atomic(&path, &plan_text(lines)?)?;
-    Ok(path)
-}
+use crate::cli::{BackendArgs, BackendKind, JobsArgs};
+use crate::rundir;
+use crate::scheduler::{self, shell_quote, Action, Backend, Job, Local, Outcome, Plan, Report};
 
 /// Read a `jobs.tsv`: `(run directory, command)` per line.
 pub fn read_plan(path: &Path) -> Result<Vec<(PathBuf, String)>> {
@@ -131,6 +93,7 @@ pub fn array_script(sweep_dir: &Path, plan: &Path, todo: &[usize], opts: &SlurmO
     line("#SBATCH --requeue");
     line(&format!("#SBATCH --signal=B:TERM@{TERM_LEAD_S}"));
     line("#SBATCH --open-mode=append");
+    line(&format!("#SBATCH --chdir={}", utf8(&sweep_dir)?));
     line(&format!("#SBATCH --output={}/%A_%a.log", utf8(&logs)?));
     if let Some(p) = &opts.partition {
         line(&format!("#SBATCH --partition={p}"));
@@ -165,22 +128,6 @@ fn absolute(path: &Path) -> Result<PathBuf> {
 /// The log Slurm writes for task `task` of array job `job` (the script's `--output`).
 pub fn task_log(sweep_dir: &Path, job: &str, task: usize) -> PathBuf {
     sweep_dir.join("slurm").join(format!("{job}_{task}.log"))
-}
-
-/// The last `n` non-empty lines of a log, for an error message (or why there are none).
-pub fn log_tail(path: &Path, n: usize) -> String {
-    match fs::read_to_string(path) {
-        Ok(text) => {
-            let lines: Vec<&str> = text.lines().filter(|l| !l.trim().is_empty()).collect();
-            let tail = &lines[lines.len().saturating_sub(n)..];
-            if tail.is_empty() {
-                "(the log is empty)".into()
-            } else {
-                tail.iter().map(|l| format!("    {l}")).collect::<Vec<_>>().join("\n")
-            }
-        }
-        Err(e) => format!("(cannot read the log: {e})"),
-    }
 }
 
 /// Find a Slurm client program on PATH, or say what to do without it.
@@ -284,18 +231,8 @@ pub fn cancel(job: &str) -> Result<()> {
     call("scancel", &[job.to_string()]).map(drop)
 }
 
-/// Whether a Slurm controller answers here (`sinfo` succeeds).
-pub fn controller_answers() -> bool {
-    tool("sinfo").is_ok_and(|exe| {
-        Command::new(exe)
-            .arg("-h")
-            .stdin(Stdio::null())
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .status()
-            .is_ok_and(|s| s.success())
-    })
-}
+// ---------------------------------------------------------------------------------------------
+// Claims
 
 /// Who is working on a sweep directory's runs, recorded in `DIR/claim.json` while they run, so
 /// that a local run and a cluster job never train the same run directories at once.
@@ -304,8 +241,9 @@ pub fn controller_answers() -> bool {
 pub enum Claim {
     /// A `pireward` process on `host` runs the children itself.
     Local { host: String, pid: u32 },
-    /// Slurm array job `job` runs them: task `t` makes line `tasks[t]` of `jobs.tsv`.
-    Slurm { job: String, tasks: Vec<usize> },
+    /// Slurm array job `job` runs them: task `t` makes line `tasks[t]` of `jobs.tsv`, whose
+    /// SHA-256 is `plan`.
+    Slurm { job: String, tasks: Vec<usize>, plan: String },
 }
 
 pub fn claim_path(sweep_dir: &Path) -> PathBuf {
@@ -341,7 +279,7 @@ pub fn host_name() -> String {
 }
 
 /// Whether the process of a local claim is alive. Only this host's processes can be checked;
-/// one on another host counts as alive (the user must clear it by hand, the message says how).
+/// one on another host counts as alive (the message says how to clear it by hand).
 pub fn local_claim_alive(host: &str, pid: u32) -> bool {
     if host != host_name() {
         return true;
@@ -349,76 +287,452 @@ pub fn local_claim_alive(host: &str, pid: u32) -> bool {
     if pid == std::process::id() {
         return false;
     }
-    // Signal 0 checks existence without delivering anything.
-    // SAFETY: kill(2) with signal 0 has no effect on the target.
+    // SAFETY: kill(2) with signal 0 only checks that the process exists.
     let r = unsafe { libc::kill(pid as libc::pid_t, 0) };
     r == 0 || std::io::Error::last_os_error().raw_os_error() == Some(libc::EPERM)
+}
+
+/// Refuse to work on `sweep_dir` while a live local process has claimed it; and, unless
+/// `slurm_follows` (the Slurm backend follows its own jobs), while a Slurm job of it is queued.
+fn check_claim(sweep_dir: &Path, slurm_follows: bool) -> Result<()> {
+    let path = claim_path(sweep_dir);
+    match read_claim(sweep_dir)? {
+        Some(Claim::Local { host, pid }) if local_claim_alive(&host, pid) => bail!(
+            "{} is being worked on by pireward pid {pid} on host {host} ({}): wait for it or stop it (Ctrl-C); \
+             if that process is gone, remove {}",
+            sweep_dir.display(),
+            path.display(),
+            path.display()
+        ),
+        Some(Claim::Slurm { job, .. }) if !slurm_follows && !queue(&job)?.is_empty() => bail!(
+            "{} is being worked on by Slurm job {job} ({}): follow it with the same command and --backend slurm, \
+             or stop it with `scancel {job}`",
+            sweep_dir.display(),
+            path.display()
+        ),
+        _ => Ok(()),
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Choosing the backend
+
+/// Run `plan`, the runs of the sweep directory `sweep_dir`, on the backend the flags name, after
+/// writing `jobs.tsv` and claiming the directory. `None` when the runs were left to run
+/// elsewhere (`--backend plan`, or `--detach` after submitting): the command then writes no
+/// results. `jobs` is the local parallelism or the array's throttle, `cpus_per_task` what one
+/// run needs (1 + its worker processes).
+pub fn run_plan(
+    sweep_dir: &Path,
+    plan: &Plan,
+    flags: &BackendArgs,
+    jobs: usize,
+    title: &str,
+    cpus_per_task: usize,
+) -> Result<Option<Report>> {
+    fs::create_dir_all(sweep_dir).with_context(|| format!("cannot create {}", sweep_dir.display()))?;
+    let text = plan.to_tsv()?;
+    match flags.backend {
+        BackendKind::Local => {
+            check_claim(sweep_dir, false)?;
+            write_atomic(&plan_path(sweep_dir), &text)?;
+            let claim = Claim::Local { host: host_name(), pid: std::process::id() };
+            write_claim(sweep_dir, &claim)?;
+            let report = scheduler::execute(plan, &mut Local { jobs, title: title.into() });
+            release_claim(sweep_dir, &claim);
+            report.map(Some)
+        }
+        BackendKind::Plan => {
+            check_claim(sweep_dir, false)?;
+            plan.prepare()?;
+            write_atomic(&plan_path(sweep_dir), &text)?;
+            let todo = plan.jobs.iter().filter(|j| j.action != Action::Skip).count();
+            eprintln!(
+                "wrote the plan {}: {todo} of {} run(s) still to make; run it with any engine (`pireward jobs --plan {}` \
+                 prints one command a line; docs/cluster.md), then this command with --backend local writes the results",
+                plan_path(sweep_dir).display(),
+                plan.jobs.len(),
+                sweep_dir.display()
+            );
+            Ok(None)
+        }
+        BackendKind::Slurm => {
+            check_claim(sweep_dir, true)?;
+            let opts = SlurmOptions {
+                partition: flags.slurm_partition.clone(),
+                time: flags.slurm_time.clone(),
+                extra: flags.slurm_arg.clone(),
+                throttle: jobs,
+                cpus_per_task,
+                job_name: format!("pireward-{title}"),
+            };
+            let mut slurm =
+                Slurm { opts, sweep_dir: sweep_dir.to_path_buf(), detach: flags.detach, title: title.into(), text };
+            // While a job of this directory is in the queue its tasks are writing the run
+            // directories: following it must not prepare (clear) any of them.
+            let following = match read_claim(sweep_dir)? {
+                Some(Claim::Slurm { job, .. }) => !queue(&job)?.is_empty(),
+                _ => false,
+            };
+            let report = if following { slurm.run(plan)? } else { scheduler::execute(plan, &mut slurm)? };
+            Ok((!slurm.detach).then_some(report))
+        }
+    }
+}
+
+fn plan_path(sweep_dir: &Path) -> PathBuf {
+    sweep_dir.join("jobs.tsv")
+}
+
+// ---------------------------------------------------------------------------------------------
+// The Slurm backend
+
+/// How often the waiting command asks squeue and looks at the run directories.
+const POLL: Duration = Duration::from_secs(2);
+
+/// How long a task may be gone from the queue, its run incomplete and its log without an
+/// `error:` line, before it counts as failed: on a network filesystem the files a node wrote
+/// can take a moment to be seen here.
+const GONE_GRACE: Duration = Duration::from_secs(20);
+
+/// Runs a plan as one Slurm job array and waits for it (unless `detach`).
+struct Slurm {
+    opts: SlurmOptions,
+    /// The sweep directory: `jobs.tsv`, `slurm/` and `claim.json` are there.
+    sweep_dir: PathBuf,
+    /// Return right after submitting; cleared when there is nothing to submit.
+    detach: bool,
+    /// The name of the progress display (`reproduce`, `sweep`).
+    title: String,
+    /// The plan file's text.
+    text: String,
+}
+
+/// Whether `job`'s run is complete: its `summary.json` reached the episode budget (its config
+/// hash was checked when the plan was made, and `train` refuses another configuration).
+fn complete(job: &Job) -> bool {
+    rundir::read_summary(&job.dir).is_ok_and(|s| s.episodes >= job.episodes)
+}
+
+impl Backend for Slurm {
+    fn run(&mut self, plan: &Plan) -> Result<Report> {
+        let dir = self.sweep_dir.clone();
+        let digest = pireward::train::hex(Sha256::digest(self.text.as_bytes()).as_slice());
+        let todo: Vec<usize> = (0..plan.jobs.len()).filter(|&i| plan.jobs[i].action != Action::Skip).collect();
+        let display = Display::new(&self.title, plan.jobs.len() as u64);
+
+        // A job of an earlier identical command that is still in the queue is followed, not
+        // submitted twice; one of another plan is not ours to join.
+        let mut follow = None;
+        if let Some(Claim::Slurm { job, tasks, plan: theirs }) = read_claim(&dir)? {
+            if !queue(&job)?.is_empty() {
+                if theirs != digest {
+                    bail!(
+                        "{} is being worked on by Slurm job {job}, submitted for another plan (another command or \
+                         other flags): wait for it (`squeue -j {job}`), stop it (`scancel {job}`), or choose another --out",
+                        dir.display()
+                    );
+                }
+                display.say(&format!("following Slurm job {job}, submitted earlier for this same plan"));
+                follow = Some((job, tasks));
+            }
+        }
+        let (job, tasks) = match follow {
+            Some(f) => f,
+            None => {
+                write_atomic(&plan_path(&dir), &self.text)?;
+                if todo.is_empty() {
+                    display.say(&format!("skipping {} complete run(s) with the same config hash", plan.jobs.len()));
+                    display.main.finish_and_clear();
+                    self.detach = false;
+                    return Ok(Report { outcomes: vec![Outcome::Skipped; plan.jobs.len()], interrupted: None });
+                }
+                let skipped = plan.jobs.len() - todo.len();
+                if skipped > 0 {
+                    display.say(&format!("skipping {skipped} complete run(s) with the same config hash"));
+                }
+                let script = write_array_script(&dir, &plan_path(&dir), &todo, &self.opts)?;
+                let job = submit(&script, &self.opts.extra)?;
+                write_claim(&dir, &Claim::Slurm { job: job.clone(), tasks: todo.clone(), plan: digest.clone() })?;
+                display.say(&format!(
+                    "submitted Slurm job {job}: {} task(s), {} at a time; script {}; logs {}",
+                    todo.len(),
+                    self.opts.throttle.max(1),
+                    script.display(),
+                    dir.join("slurm").join(format!("{job}_*.log")).display()
+                ));
+                (job, todo)
+            }
+        };
+        let claim = Claim::Slurm { job: job.clone(), tasks: tasks.clone(), plan: digest };
+        if self.detach {
+            display.main.finish_and_clear();
+            eprintln!(
+                "detached: Slurm job {job} runs on without this command (`squeue -j {job}` shows it, `scancel {job}` stops it); \
+                 run the same command again to wait for it and write the results"
+            );
+            return Ok(Report { outcomes: vec![Outcome::NotStarted; plan.jobs.len()], interrupted: None });
+        }
+        let report = wait(plan, &dir, &job, &tasks, &display);
+        if report.is_ok() {
+            release_claim(&dir, &claim);
+        }
+        report
+    }
+}
+
+/// Poll squeue and the run directories until every task of `job` has finished or failed, or a
+/// signal asks to stop.
+fn wait(plan: &Plan, dir: &Path, job: &str, tasks: &[usize], display: &Display) -> Result<Report> {
+    rundir::install_stop_handlers()?;
+    let n = plan.jobs.len();
+    let mut outcomes: Vec<Option<Outcome>> = vec![None; n];
+    for (i, o) in outcomes.iter_mut().enumerate() {
+        // A run that is not a task of this job (complete when it was submitted, or, when
+        // following an earlier job, made since) is not waited for.
+        if !tasks.contains(&i) {
+            *o = Some(if complete(&plan.jobs[i]) { Outcome::Skipped } else { Outcome::NotStarted });
+        }
+    }
+    display.main.set_position(outcomes.iter().filter(|o| o.is_some()).count() as u64);
+    let mut gone_since: Vec<Option<Instant>> = vec![None; tasks.len()];
+    let mut last_counts = String::new();
+    loop {
+        if let Some(signal) = rundir::stop_requested() {
+            return stop(plan, job, tasks, outcomes, display, signal);
+        }
+        let queued = queue(job)?;
+        let (mut running, mut pending) = (0, 0);
+        for (t, &line) in tasks.iter().enumerate() {
+            if outcomes[line].is_some() {
+                continue;
+            }
+            let j = &plan.jobs[line];
+            let state = queued.iter().find(|(task, _)| *task == t).map(|(_, s)| *s);
+            if state.is_none() && complete(j) {
+                display.main.inc(1);
+                display.say(&done_line(display, j));
+                outcomes[line] = Some(Outcome::Done);
+                continue;
+            }
+            match state {
+                Some(TaskState::Pending) => pending += 1,
+                Some(_) => running += 1,
+                None => {
+                    let log = task_log(dir, job, t);
+                    let since = *gone_since[t].get_or_insert_with(Instant::now);
+                    let said_error = fs::read_to_string(&log).is_ok_and(|l| l.lines().any(|l| l.starts_with("error:")));
+                    if said_error || since.elapsed() >= GONE_GRACE {
+                        display.main.inc(1);
+                        let msg = format!(
+                            "{} failed as task {t} of Slurm job {job} in {}; log {}, last lines:\n{}",
+                            j.name,
+                            j.dir.display(),
+                            log.display(),
+                            scheduler::log_tail(&log, 8)
+                        );
+                        display.say(&msg);
+                        outcomes[line] = Some(Outcome::Failed(msg));
+                    } else {
+                        running += 1; // ending: its files may still be on their way
+                    }
+                }
+            }
+        }
+        let failed = outcomes.iter().filter(|o| matches!(o, Some(Outcome::Failed(_)))).count();
+        let finished = outcomes.iter().filter(|o| matches!(o, Some(Outcome::Done | Outcome::Skipped))).count();
+        let counts =
+            format!("Slurm job {job}: {finished} finished, {running} running, {pending} pending, {failed} failed");
+        if counts != last_counts {
+            display.main.set_message(counts.clone());
+            if !display.tty {
+                eprintln!("{}: {counts} (of {n})", display.title);
+            }
+            last_counts = counts;
+        }
+        if outcomes.iter().all(Option::is_some) {
+            break;
+        }
+        sleep_unless_stopped(POLL);
+    }
+    display.main.finish_with_message("done");
+    Ok(Report { outcomes: outcomes.into_iter().map(|o| o.unwrap_or(Outcome::NotStarted)).collect(), interrupted: None })
+}
+
+/// Sleep `d`, waking early when a signal asks to stop.
+fn sleep_unless_stopped(d: Duration) {
+    let until = Instant::now() + d;
+    while Instant::now() < until && rundir::stop_requested().is_none() {
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+/// Ctrl-C (or SIGTERM) while waiting: cancel the job (its running tasks get SIGTERM, checkpoint
+/// and stop), wait until it has left the queue, and say what was done and how to continue.
+fn stop(
+    plan: &Plan,
+    job: &str,
+    tasks: &[usize],
+    mut outcomes: Vec<Option<Outcome>>,
+    display: &Display,
+    signal: i32,
+) -> Result<Report> {
+    display.say(&format!(
+        "{}: cancelling Slurm job {job} (scancel {job}); its running tasks checkpoint and stop; \
+         the same command again resubmits what is left (--detach leaves a job running instead)",
+        rundir::signal_name(signal)
+    ));
+    cancel(job)?;
+    // Slurm sends SIGKILL after KillWait (30 s by default); the tasks write their checkpoints
+    // well within it, so waiting somewhat longer is enough.
+    let until = Instant::now() + Duration::from_secs(90);
+    while Instant::now() < until && !queue(job)?.is_empty() {
+        std::thread::sleep(Duration::from_millis(500));
+    }
+    for &line in tasks {
+        if outcomes[line].is_none() {
+            outcomes[line] = Some(if complete(&plan.jobs[line]) { Outcome::Done } else { Outcome::Interrupted });
+        }
+    }
+    display.main.finish_with_message("cancelled");
+    Ok(Report {
+        outcomes: outcomes.into_iter().map(|o| o.unwrap_or(Outcome::NotStarted)).collect(),
+        interrupted: Some(signal),
+    })
+}
+
+/// The waiting command's one progress display: an overall bar whose message holds the counts
+/// on a terminal; a plain line whenever the counts change otherwise.
+struct Display {
+    main: ProgressBar,
+    tty: bool,
+    title: String,
+}
+
+impl Display {
+    fn new(title: &str, total: u64) -> Display {
+        let tty = std::io::stderr().is_terminal();
+        let target = if tty { ProgressDrawTarget::stderr() } else { ProgressDrawTarget::hidden() };
+        let main = ProgressBar::with_draw_target(Some(total), target);
+        main.set_style(
+            ProgressStyle::with_template(&format!(
+                "{title} [{{bar:30}}] {{pos}}/{{len}} runs  {{elapsed_precise}}  {{msg}}"
+            ))
+            .expect("valid template")
+            .progress_chars("=> "),
+        );
+        Display { main, tty, title: title.to_string() }
+    }
+
+    fn say(&self, msg: &str) {
+        if self.tty {
+            self.main.println(msg);
+        } else {
+            eprintln!("{msg}");
+        }
+    }
+}
+
+fn done_line(display: &Display, job: &Job) -> String {
+    match rundir::read_summary(&job.dir) {
+        Ok(s) => format!(
+            "[{}/{}] {} done in {:.0} s: reward {:.4}, steady-state error {:.3e}, rate peak {:.3}",
+            display.main.position(),
+            display.main.length().unwrap_or(0),
+            job.name,
+            s.wall_seconds,
+            s.metrics.episodic_reward,
+            s.metrics.steady_state_error,
+            s.metrics.rate_peak
+        ),
+        Err(e) => format!("{} finished but {e:#}", job.name),
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// `pireward jobs`
+
+/// `pireward jobs --plan DIR [--index I]`: print the plan's commands, one a line, or run line
+/// `I` (through `sh`, as GNU parallel would; its exit status is this command's).
+pub fn jobs_command(a: &JobsArgs) -> Result<()> {
+    let path = if a.plan.is_dir() { plan_path(&a.plan) } else { a.plan.clone() };
+    let lines = read_plan(&path)?;
+    let Some(i) = a.index else {
+        for (_, cmd) in &lines {
+            println!("{cmd}");
+        }
+        return Ok(());
+    };
+    let (dir, cmd) = lines
+        .get(i)
+        .ok_or_else(|| anyhow!("--index {i}: {} has {} line(s), numbered from 0", path.display(), lines.len()))?;
+    eprintln!("pireward jobs: line {i} of {}: {}", path.display(), dir.display());
+    use std::os::unix::process::CommandExt;
+    // exec: the signals an engine sends (SIGTERM) reach `pireward train` itself.
+    let err = Command::new("sh").arg("-c").arg(format!("exec {cmd}")).exec();
+    Err(anyhow!("cannot run `sh -c` for line {i} of {}: {err}", path.display()))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
 
-    fn line(dir: &str, argv: &[&str]) -> PlanLine {
-        PlanLine { dir: dir.into(), argv: argv.iter().map(|s| s.to_string()).collect() }
-    }
-
     #[test]
-    fn quoting_survives_a_shell() {
-        assert_eq!(shell_quote("--set"), "--set");
-        assert_eq!(shell_quote("ddpg.hidden=[64,64]"), "'ddpg.hidden=[64,64]'");
-        assert_eq!(shell_quote("it's"), r"'it'\''s'");
-        assert_eq!(shell_quote(""), "''");
-        // The quoted command, run by a real shell, gives back every word exactly.
-        let words = ["a b", "it's", "$HOME", "x=[1,2]", "*", "", "tab\\t"];
-        let argv: Vec<String> = words.iter().map(|s| s.to_string()).collect();
-        let script = format!("for w in {}; do printf '<%s>' \"$w\"; done", shell_command(&argv));
+    fn a_quoted_plan_line_survives_a_shell() {
+        // Every word, quoted as jobs.tsv quotes it and run by a real shell, comes back exactly.
+        let words = ["a b", "it's", "$HOME", "x=[1, 2]", "*", "", "back\\slash", "--set"];
+        let line: Vec<String> = words.iter().map(|w| shell_quote(w)).collect();
+        let script = format!("for w in {}; do printf '<%s>' \"$w\"; done", line.join(" "));
         let out = Command::new("sh").args(["-c", &script]).output().unwrap();
         let want: String = words.iter().map(|w| format!("<{w}>")).collect();
         assert_eq!(String::from_utf8(out.stdout).unwrap(), want);
     }
 
-    #[test]
-    fn plan_is_one_line_per_run_and_reads_back() {
-        let lines = vec![
-            line(
-                "/s/runs/acc-qua-seed0",
-                &["/bin/pireward", "train", "--env", "acc", "--out", "/s/runs/acc-qua-seed0"],
-            ),
-            line("/s/runs/a b", &["/bin/pireward", "train", "--set", "ddpg.hidden=[8,8]", "--out", "/s/runs/a b"]),
-        ];
-        let text = plan_text(&lines).unwrap();
-        assert_eq!(
-            text,
-            "/s/runs/acc-qua-seed0\t/bin/pireward train --env acc --out /s/runs/acc-qua-seed0\n\
-             /s/runs/a b\t/bin/pireward train --set 'ddpg.hidden=[8,8]' --out '/s/runs/a b'\n"
-        );
-        let dir = std::env::temp_dir().join(format!("pireward-slurm-plan-{}", std::process::id()));
-        let path = write_plan(&dir, &lines).unwrap();
-        let back = read_plan(&path).unwrap();
-        assert_eq!(back.len(), 2);
-        assert_eq!(back[1].0, PathBuf::from("/s/runs/a b"));
-        assert_eq!(back[1].1, "/bin/pireward train --set 'ddpg.hidden=[8,8]' --out '/s/runs/a b'");
+    fn scratch(name: &str) -> PathBuf {
+        let dir = std::env::temp_dir().join(format!("pireward-slurm-unit-{}-{name}", std::process::id()));
         let _ = fs::remove_dir_all(&dir);
-        assert!(plan_text(&[line("/s/x\ty", &["p"])]).unwrap_err().to_string().contains("tab"));
+        fs::create_dir_all(&dir).unwrap();
+        dir
     }
 
     #[test]
-    fn array_script_runs_its_line_of_the_plan() {
-        let opts = SlurmOptions {
+    fn plans_read_back_and_bad_lines_are_named() {
+        let dir = scratch("plan");
+        let path = dir.join("jobs.tsv");
+        fs::write(&path, "/s/runs/a b\t/bin/pireward train --out '/s/runs/a b' --if-needed\n/s/r2\techo 2\n").unwrap();
+        let back = read_plan(&path).unwrap();
+        assert_eq!(back.len(), 2);
+        assert_eq!(
+            back[0],
+            (PathBuf::from("/s/runs/a b"), "/bin/pireward train --out '/s/runs/a b' --if-needed".into())
+        );
+        fs::write(&path, "/s/r1\techo 1\nno tab here\n").unwrap();
+        let e = read_plan(&path).unwrap_err().to_string();
+        assert!(e.contains("line 2") && e.contains("no tab"), "{e}");
+        let _ = fs::remove_dir_all(&dir);
+    }
+
+    fn opts() -> SlurmOptions {
+        SlurmOptions {
             partition: Some("debug".into()),
             time: Some("1:00:00".into()),
             extra: vec![],
             throttle: 2,
             cpus_per_task: 3,
             job_name: "pireward-reproduce".into(),
-        };
-        let s = array_script(Path::new("/s"), Path::new("/s/jobs.tsv"), &[1, 4, 5], &opts).unwrap();
+        }
+    }
+
+    #[test]
+    fn the_array_script_has_one_task_per_run_to_make() {
+        let s = array_script(Path::new("/s"), Path::new("/s/jobs.tsv"), &[1, 4, 5], &opts()).unwrap();
         for want in [
             "#SBATCH --array=0-2%2\n",
             "#SBATCH --requeue\n",
             "#SBATCH --signal=B:TERM@60\n",
             "#SBATCH --output=/s/slurm/%A_%a.log\n",
+            "#SBATCH --open-mode=append\n",
+            "#SBATCH --chdir=/s\n",
             "#SBATCH --partition=debug\n",
             "#SBATCH --time=1:00:00\n",
             "#SBATCH --cpus-per-task=3\n",
@@ -429,14 +743,19 @@ mod tests {
             assert!(s.contains(want), "script lacks {want:?}:\n{s}");
         }
         assert!(s.starts_with("#!/bin/bash\n"));
-        assert!(array_script(Path::new("/s"), Path::new("/s/jobs.tsv"), &[], &opts).is_err());
+        let bare = SlurmOptions { partition: None, time: None, ..opts() };
+        let s = array_script(Path::new("/s"), Path::new("/s/jobs.tsv"), &[0], &bare).unwrap();
+        assert!(s.contains("--array=0-0%2") && !s.contains("--partition") && !s.contains("--time"), "{s}");
+        assert!(array_script(Path::new("/s"), Path::new("/s/jobs.tsv"), &[], &opts()).is_err());
+    }
 
-        // The script's body, run by bash as task 1, execs line 4 (0-based) of the plan.
-        let dir = std::env::temp_dir().join(format!("pireward-slurm-script-{}", std::process::id()));
-        let lines: Vec<PlanLine> =
-            (0..6).map(|i| line(&format!("/r/{i}"), &["echo", &format!("run {i}"), "it's"])).collect();
-        let plan = write_plan(&dir, &lines).unwrap();
-        let script = write_array_script(&dir, &plan, &[1, 4, 5], &opts).unwrap();
+    #[test]
+    fn a_task_execs_its_line_of_the_plan() {
+        // The script's body, run by bash as array task 1, execs line 4 (0-based) of the plan.
+        let dir = scratch("script");
+        let plan: String = (0..6).map(|i| format!("/r/{i}\techo 'run {i}' 'it'\\''s'\n")).collect();
+        fs::write(dir.join("jobs.tsv"), plan).unwrap();
+        let script = write_array_script(&dir, &dir.join("jobs.tsv"), &[1, 4, 5], &opts()).unwrap();
         let out = Command::new("bash")
             .arg(&script)
             .env("SLURM_ARRAY_TASK_ID", "1")
@@ -447,6 +766,15 @@ mod tests {
         let stdout = String::from_utf8(out.stdout).unwrap();
         assert!(stdout.contains("task 1 of job 7 (line 5 of the plan)") && stdout.contains(": /r/4\n"), "{stdout}");
         assert!(stdout.ends_with("run 4 it's\n"), "{stdout}");
+        // A task whose line is missing says so and fails.
+        fs::write(dir.join("jobs.tsv"), "/r/0\techo 0\n").unwrap();
+        let out = Command::new("bash")
+            .arg(&script)
+            .env("SLURM_ARRAY_TASK_ID", "2")
+            .env("SLURM_ARRAY_JOB_ID", "7")
+            .output()
+            .unwrap();
+        assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("line 6"), "{out:?}");
         let _ = fs::remove_dir_all(&dir);
     }
 
@@ -472,21 +800,28 @@ mod tests {
     }
 
     #[test]
-    fn claims_round_trip() {
-        let dir = std::env::temp_dir().join(format!("pireward-slurm-claim-{}", std::process::id()));
+    fn claims_round_trip_and_live_ones_refuse() {
+        let dir = scratch("claim");
         assert_eq!(read_claim(&dir).unwrap(), None);
-        let c = Claim::Slurm { job: "12".into(), tasks: vec![0, 3] };
+        let c = Claim::Slurm { job: "12".into(), tasks: vec![0, 3], plan: "ab".into() };
         write_claim(&dir, &c).unwrap();
         assert_eq!(read_claim(&dir).unwrap(), Some(c.clone()));
         release_claim(&dir, &Claim::Local { host: "h".into(), pid: 1 });
         assert!(read_claim(&dir).unwrap().is_some(), "another's claim stays");
         release_claim(&dir, &c);
         assert_eq!(read_claim(&dir).unwrap(), None);
-        // This process's own claim is not a rival; init (pid 1) is alive; a foreign host counts as alive.
+        // This process's own claim is no rival; init (pid 1) is alive; another host counts as alive.
         let me = host_name();
         assert!(local_claim_alive("elsewhere", 1));
         assert!(!local_claim_alive(&me, std::process::id()));
         assert!(local_claim_alive(&me, 1));
+        write_claim(&dir, &Claim::Local { host: me.clone(), pid: 1 }).unwrap();
+        let e = check_claim(&dir, true).unwrap_err().to_string();
+        assert!(e.contains("pid 1") && e.contains("claim.json"), "{e}");
+        write_claim(&dir, &Claim::Local { host: me, pid: std::process::id() }).unwrap();
+        check_claim(&dir, false).unwrap();
+        fs::write(claim_path(&dir), "{").unwrap();
+        assert!(read_claim(&dir).unwrap_err().to_string().contains("not a pireward claim"));
         let _ = fs::remove_dir_all(&dir);
     }
 }

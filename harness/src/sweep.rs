@@ -14,6 +14,7 @@ use crate::config::Source;
 use crate::results::{median, min_max};
 use crate::rundir::{self, RunSpec, Summary};
 use crate::scheduler::{self, Job, Outcome, Plan, TrainCommand};
+use crate::slurm;
 
 /// One combination of the grid: `(key, value)` per axis.
 type Combo = Vec<(String, String)>;
@@ -130,11 +131,9 @@ pub fn run(a: &SweepArgs) -> Result<()> {
             cells.push((combo.clone(), seed));
         }
     }
-    std::fs::create_dir_all(sw.out).with_context(|| format!("cannot create {}", sw.out.display()))?;
-    std::fs::write(sw.out.join("jobs.tsv"), plan.to_tsv())
-        .with_context(|| format!("cannot write {}/jobs.tsv", sw.out.display()))?;
-    let report =
-        scheduler::execute(&plan, &mut scheduler::Local { jobs: cli::jobs_or_cores(a.jobs), title: "sweep".into() })?;
+    let Some(report) = slurm::run_plan(sw.out, &plan, &a.backend, cli::jobs_or_cores(a.jobs), "sweep", 1)? else {
+        return Ok(()); // the runs were left to run elsewhere; a later call writes the results
+    };
     let mut failures = report.failures();
     let mut rows: Vec<Row> = Vec::new();
     for (((combo, seed), job), o) in cells.into_iter().zip(&plan.jobs).zip(&report.outcomes) {

@@ -14,6 +14,7 @@ use pireward::Env;
 use crate::checkpoint;
 use crate::cli::{EvalArgs, TrainArgs};
 use crate::rundir::{self, Interrupted, RunSpec, Summary};
+use crate::scheduler::{self, Action};
 
 /// How a run reports progress.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -55,8 +56,16 @@ pub fn local_stepper(spec: &RunSpec, env: &Env, trainer: &Trainer) -> Result<Box
 pub fn command(args: &TrainArgs) -> Result<()> {
     let spec = args.resolve()?;
     crate::mp::check_worker_count(args.workers, spec.cfg())?;
+    let resume = if args.if_needed {
+        match if_needed(&spec)? {
+            Some(resume) => resume,
+            None => return Ok(()),
+        }
+    } else {
+        args.resume
+    };
     rundir::install_stop_handlers()?;
-    let s = run(&spec, args.resume, Progress::Auto, &mut crate::mp::stepper_factory(args.workers))?;
+    let s = run(&spec, resume, Progress::Auto, &mut crate::mp::stepper_factory(args.workers))?;
     let m = &s.metrics;
     println!(
         "{} {} seed {}: {} episodes, {} updates in {:.1} s; final reward {:.4}, steady-state error {:.3e}, rate peak {:.3}; best {}",
@@ -73,6 +82,35 @@ pub fn command(args: &TrainArgs) -> Result<()> {
     );
     println!("params_digest {}\ncurve_digest  {}", s.params_digest, s.curve_digest);
     Ok(())
+}
+
+/// `train --if-needed`: what the run directory still needs, by the plan's own rule
+/// ([`scheduler::decide`]): `None` when it holds this run complete (said on stdout), else
+/// whether to resume. A directory to start afresh is cleared first, but only if it holds a run
+/// (a `config.toml`) or nothing: `--out` naming some other directory must not empty it.
+fn if_needed(spec: &RunSpec) -> Result<Option<bool>> {
+    let dir = spec.dir();
+    match scheduler::decide(spec)? {
+        Action::Skip => {
+            let s = rundir::read_summary(dir)?;
+            println!("{} is already complete ({} episodes): nothing to do", dir.display(), s.episodes);
+            println!("params_digest {}\ncurve_digest  {}", s.params_digest, s.curve_digest);
+            Ok(None)
+        }
+        Action::Resume => Ok(Some(true)),
+        Action::Fresh => {
+            if dir.exists() {
+                let empty =
+                    fs::read_dir(dir).with_context(|| format!("cannot read {}", dir.display()))?.next().is_none();
+                if !empty && !dir.join("config.toml").exists() {
+                    bail!("{} holds files but no pireward run (no config.toml); choose another --out", dir.display());
+                }
+                fs::remove_dir_all(dir)
+                    .with_context(|| format!("cannot clear the unfinished run {}", dir.display()))?;
+            }
+            Ok(Some(false))
+        }
+    }
 }
 
 /// Train `spec` to its episode budget. `resume` continues from the directory's checkpoint;

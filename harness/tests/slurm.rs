@@ -1,0 +1,361 @@
+//! The Slurm backend against a real one-node Slurm (`.ci/slurm-up.sh`): a reduced reproduction
+//! through `--backend slurm` equals the same reproduction run locally, run directory for run
+//! directory, in its report and CSV; a task stopped by SIGTERM (`scontrol requeue`) resumes and
+//! ends bit-identical to an uninterrupted run; a failing task makes the command fail with the
+//! task's log. Without a controller these tests print why and pass, unless
+//! `PIREWARD_REQUIRE_SLURM=1` (as in `.ci/run`), which makes them fail. The plan files and the
+//! refusals need no Slurm and always run.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+const BIN: &str = env!("CARGO_BIN_EXE_pireward");
+
+/// Whether a Slurm controller answers; without one, skip (say so) or, when required, fail.
+fn slurm_here(test: &str) -> bool {
+    if Command::new("sinfo").arg("-h").stdout(Stdio::null()).stderr(Stdio::null()).status().is_ok_and(|s| s.success()) {
+        return true;
+    }
+    let why = "no Slurm controller answers (`sinfo` failed or is not installed); start one with `bash .ci/slurm-up.sh`";
+    if std::env::var("PIREWARD_REQUIRE_SLURM").as_deref() == Ok("1") {
+        panic!("{test}: PIREWARD_REQUIRE_SLURM=1 but {why}");
+    }
+    eprintln!("skipped {test}: {why} (PIREWARD_REQUIRE_SLURM=1 makes this a failure)");
+    false
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("pireward-slurm-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+fn run(args: &[&str]) -> Output {
+    Command::new(BIN).args(args).stdin(Stdio::null()).output().expect("the pireward binary runs")
+}
+
+#[track_caller]
+fn ok(o: Output) -> String {
+    let err = String::from_utf8_lossy(&o.stderr).into_owned();
+    assert!(o.status.success(), "failed ({}):\n{err}\nstdout:\n{}", o.status, String::from_utf8_lossy(&o.stdout));
+    err
+}
+
+/// The reduced reproduction of `tests/reproduce.rs`: 1 seed, 3 episodes, both models.
+const REDUCED: [&str; 15] = [
+    "reproduce",
+    "--seeds",
+    "1",
+    "--episodes",
+    "3",
+    "--env",
+    "all",
+    "--jobs",
+    "2",
+    "--set",
+    "train.eval_every=1",
+    "--set",
+    "ddpg.warmup_steps=20",
+    "--set",
+    "ddpg.batch_size=16",
+];
+
+fn reduced(out: &Path, extra: &[&str]) -> Output {
+    let mut a: Vec<&str> = REDUCED.to_vec();
+    a.extend(["--out", out.to_str().unwrap()]);
+    a.extend(extra);
+    run(&a)
+}
+
+fn json(path: &Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    serde_json::from_str(&text).unwrap()
+}
+
+/// `text` without the columns named `drop` (a CSV, or the Markdown tables of report.md) and
+/// without the lines of the wall-time section: what must not depend on where the runs ran.
+fn without_timing(text: &str, sep: char, drop: &[&str]) -> String {
+    let mut out = String::new();
+    let mut skip_cols: Vec<usize> = Vec::new();
+    let mut in_wall = false;
+    for line in text.lines() {
+        if line.starts_with("## ") {
+            in_wall = line.starts_with("## Wall time");
+        }
+        if in_wall || line.contains("wall time") || line.contains("Wall time") {
+            continue;
+        }
+        let cells: Vec<&str> = line.split(sep).collect();
+        if cells.iter().any(|c| drop.contains(&c.trim())) {
+            skip_cols = cells.iter().enumerate().filter(|(_, c)| drop.contains(&c.trim())).map(|(i, _)| i).collect();
+        } else if cells.len() <= 1 {
+            skip_cols.clear();
+        }
+        let kept: Vec<&str> =
+            cells.iter().enumerate().filter(|(i, _)| !skip_cols.contains(i)).map(|(_, c)| *c).collect();
+        out.push_str(&kept.join(&sep.to_string()));
+        out.push('\n');
+    }
+    out
+}
+
+/// The run directories under `dir/runs`, sorted.
+fn runs(dir: &Path) -> Vec<String> {
+    let mut v: Vec<String> = std::fs::read_dir(dir.join("runs"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .filter(|n| !n.ends_with(".log"))
+        .collect();
+    v.sort();
+    v
+}
+
+#[track_caller]
+fn same_run(a: &Path, b: &Path) {
+    let (sa, sb) = (json(&a.join("summary.json")), json(&b.join("summary.json")));
+    for k in ["params_digest", "curve_digest", "config_hash", "episodes", "updates", "env_steps", "best"] {
+        assert_eq!(sa[k], sb[k], "{k}: {} vs {}", a.display(), b.display());
+    }
+    for f in ["curve.csv", "trajectory.csv", "config.toml"] {
+        assert_eq!(std::fs::read(a.join(f)).unwrap(), std::fs::read(b.join(f)).unwrap(), "{f} of {}", a.display());
+    }
+}
+
+#[test]
+fn a_reproduction_through_slurm_equals_the_local_one() {
+    if !slurm_here("a_reproduction_through_slurm_equals_the_local_one") {
+        return;
+    }
+    let root = scratch("equal");
+    let (local, cluster) = (root.join("local"), root.join("slurm"));
+    // Both at once: the cluster's tasks and the local children share the machine's two cores.
+    let l = std::thread::spawn({
+        let local = local.clone();
+        move || reduced(&local, &[])
+    });
+    let c = ok(reduced(&cluster, &["--backend", "slurm"]));
+    ok(l.join().unwrap());
+    assert!(c.contains("submitted Slurm job"), "{c}");
+    assert!(cluster.join("slurm/array.sbatch").exists() && cluster.join("jobs.tsv").exists());
+    assert_eq!(runs(&local), runs(&cluster));
+    assert_eq!(runs(&local).len(), 8);
+    for r in runs(&local) {
+        same_run(&local.join("runs").join(&r), &cluster.join("runs").join(&r));
+    }
+    let read = |d: &Path, f: &str| std::fs::read_to_string(d.join(f)).unwrap();
+    assert_eq!(
+        without_timing(&read(&local, "table.csv"), ',', &["wall_seconds"]),
+        without_timing(&read(&cluster, "table.csv"), ',', &["wall_seconds"]),
+        "table.csv"
+    );
+    let report = without_timing(&read(&cluster, "report.md"), '|', &["run wall [s]"]);
+    assert!(report.contains("Table III") && report.contains("Verdict"), "{report}");
+    assert_eq!(without_timing(&read(&local, "report.md"), '|', &["run wall [s]"]), report, "report.md");
+    for f in std::fs::read_dir(local.join("figures")).unwrap() {
+        let name = f.unwrap().file_name();
+        assert_eq!(
+            read(&local.join("figures"), name.to_str().unwrap()),
+            read(&cluster.join("figures"), name.to_str().unwrap())
+        );
+    }
+    // The same command again submits nothing: every run is complete.
+    let again = ok(reduced(&cluster, &["--backend", "slurm"]));
+    assert!(again.contains("skipping 8 complete run(s)") && !again.contains("submitted"), "{again}");
+    let _ = std::fs::remove_dir_all(&root);
+}
+
+/// Poll `f` every 100 ms for up to `secs` seconds.
+#[track_caller]
+fn wait_for(secs: u64, what: &str, mut f: impl FnMut() -> bool) {
+    let until = Instant::now() + Duration::from_secs(secs);
+    while !f() {
+        assert!(Instant::now() < until, "timed out after {secs} s waiting for {what}");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+#[test]
+fn a_task_stopped_by_sigterm_resumes_bit_identical() {
+    if !slurm_here("a_task_stopped_by_sigterm_resumes_bit_identical") {
+        return;
+    }
+    let root = scratch("requeue");
+    let out = root.join("sweep");
+    let common = ["--episodes", "30", "--set", "ddpg.warmup_steps=20", "--set", "ddpg.batch_size=16"];
+    let mut args = vec!["reproduce", "--env", "acc", "--seeds", "1", "--jobs", "2", "--workers", "1"];
+    args.extend(["--set", "train.checkpoint_every=2"]);
+    args.extend(common);
+    args.extend(["--out", out.to_str().unwrap(), "--backend", "slurm"]);
+    let child = Command::new(BIN)
+        .args(&args)
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+
+    // Mid-run: once the first run has written a checkpoint, requeue its task, as a preemption
+    // would. Slurm sends SIGTERM to every process of the task (learner and worker); the
+    // requeued task must resume from the checkpoint the learner wrote on the way out.
+    let run_dir = out.join("runs/acc-qua-seed0");
+    wait_for(120, "the first checkpoint of acc-qua-seed0", || run_dir.join("checkpoint.bin").exists());
+    assert!(!run_dir.join("summary.json").exists(), "the run must still be going when it is requeued");
+    let claim = json(&out.join("claim.json"));
+    let job = claim["job"].as_str().unwrap().to_string();
+    let task = format!("{job}_0");
+    let st = Command::new("scontrol").args(["requeue", &task]).status().unwrap();
+    assert!(st.success(), "scontrol requeue {task}");
+    // A requeued job is held for two minutes by default; let it start again at once.
+    wait_for(60, "the requeued task to be pending", || {
+        let o = Command::new("squeue").args(["-h", "-j", &task, "-o", "%T"]).output().unwrap();
+        String::from_utf8_lossy(&o.stdout).contains("PENDING")
+    });
+    let st = Command::new("scontrol").args(["update", &format!("JobId={task}"), "StartTime=now"]).status().unwrap();
+    assert!(st.success(), "scontrol update {task} StartTime=now");
+
+    let o = child.wait_with_output().unwrap();
+    let err = ok(o);
+    let log = std::fs::read_to_string(out.join("slurm").join(format!("{job}_0.log"))).unwrap();
+    assert!(log.contains("by SIGTERM; checkpoint written"), "the task did not checkpoint on SIGTERM:\n{log}\n{err}");
+    assert!(log.contains("restart 1"), "the task did not run again:\n{log}");
+
+    // The same run trained alone, in-process and uninterrupted.
+    let alone = root.join("alone");
+    let mut a = vec!["train", "--env", "acc", "--reward", "qua", "--seed", "0"];
+    a.extend(["--set", "train.checkpoint_every=2"]);
+    a.extend(common);
+    a.extend(["--out", alone.to_str().unwrap()]);
+    ok(run(&a));
+    same_run(&run_dir, &alone);
+    let _ = std::fs::remove_dir_all(&root);
+}
+
+#[test]
+fn a_failing_task_fails_the_command_with_its_log() {
+    if !slurm_here("a_failing_task_fails_the_command_with_its_log") {
+        return;
+    }
+    let out = scratch("fail");
+    // A checkpoint that is not one: the plan resumes the run, and its task fails to load it.
+    let bad = out.join("runs/acc-pi1-seed0");
+    std::fs::create_dir_all(&bad).unwrap();
+    std::fs::write(bad.join("checkpoint.bin"), b"not a checkpoint").unwrap();
+    let o = run(&[
+        "reproduce",
+        "--env",
+        "acc",
+        "--seeds",
+        "1",
+        "--episodes",
+        "2",
+        "--set",
+        "ddpg.warmup_steps=20",
+        "--out",
+        out.to_str().unwrap(),
+        "--backend",
+        "slurm",
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "{err}");
+    assert!(err.contains("acc-pi1-seed0 failed as task") && err.contains("/slurm/") && err.contains(".log"), "{err}");
+    assert!(err.contains("checkpoint"), "the log's last lines should say why:\n{err}");
+    // The other runs completed and are in the results.
+    assert!(out.join("runs/acc-qua-seed0/summary.json").exists() && out.join("table.csv").exists());
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+#[test]
+fn without_sbatch_the_command_says_what_to_do() {
+    let out = scratch("nosbatch");
+    let o = Command::new(BIN)
+        .args(["reproduce", "--env", "lane", "--seeds", "1", "--episodes", "1", "--backend", "slurm", "--out"])
+        .arg(&out)
+        .env("PATH", "/nonexistent")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success());
+    assert!(err.contains("`sbatch` is not on PATH") && err.contains("--backend local"), "{err}");
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+#[test]
+fn a_sweep_directory_claimed_by_a_live_local_run_is_refused() {
+    let out = scratch("claimed");
+    let host = std::fs::read_to_string("/proc/sys/kernel/hostname").unwrap().trim().to_string();
+    // This test process stands in for a live local `pireward reproduce`.
+    let claim = serde_json::json!({"backend": "local", "host": host, "pid": std::process::id()});
+    std::fs::write(out.join("claim.json"), claim.to_string()).unwrap();
+    for backend in ["slurm", "local"] {
+        let o = run(&[
+            "reproduce",
+            "--env",
+            "lane",
+            "--seeds",
+            "1",
+            "--episodes",
+            "1",
+            "--backend",
+            backend,
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "{backend}: {err}");
+        assert!(err.contains(&format!("pid {}", std::process::id())) && err.contains("claim.json"), "{backend}: {err}");
+        assert!(!out.join("runs/lane-qua-seed0").exists(), "{backend}: nothing may start");
+    }
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+#[test]
+fn the_plan_runs_on_another_engine_and_the_results_follow() {
+    let out = scratch("plan");
+    let d = out.to_str().unwrap();
+    let sweep =
+        ["reproduce", "--env", "lane", "--seeds", "1", "--episodes", "2", "--set", "ddpg.warmup_steps=20", "--out", d];
+    // Write the plan only: nothing trains.
+    let mut a = sweep.to_vec();
+    a.extend(["--backend", "plan"]);
+    let said = ok(run(&a));
+    assert!(said.contains("jobs.tsv") && said.contains("4 of 4"), "{said}");
+    assert!(!out.join("runs/lane-qua-seed0/summary.json").exists());
+    // `sh` stands in for GNU parallel: one command a line.
+    let cmds = ok_stdout(run(&["jobs", "--plan", d]));
+    assert_eq!(cmds.lines().count(), 4, "{cmds}");
+    assert!(cmds.lines().all(|l| l.contains(" train ") && l.ends_with(" --if-needed")), "{cmds}");
+    let st = Command::new("sh").arg("-c").arg(&cmds).stdout(Stdio::null()).stderr(Stdio::null()).status().unwrap();
+    assert!(st.success());
+    // Line 0 again (a Kubernetes index, say): the run is complete, nothing to do.
+    let again = ok_stdout(run(&["jobs", "--plan", d, "--index", "0"]));
+    assert!(again.contains("already complete"), "{again}");
+    // The same reproduce command now only writes the results.
+    let report = ok(run(&sweep));
+    assert!(report.contains("skipping 4 complete run(s)"), "{report}");
+    assert!(out.join("report.md").exists());
+    // And a run made by the plan is the run trained alone.
+    let alone = out.join("alone");
+    ok(run(&[
+        "train",
+        "--env",
+        "lane",
+        "--reward",
+        "pi2",
+        "--episodes",
+        "2",
+        "--set",
+        "ddpg.warmup_steps=20",
+        "--out",
+        alone.to_str().unwrap(),
+    ]));
+    same_run(&out.join("runs/lane-pi2-seed0"), &alone);
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+#[track_caller]
+fn ok_stdout(o: Output) -> String {
+    assert!(o.status.success(), "failed ({}):\n{}", o.status, String::from_utf8_lossy(&o.stderr));
+    String::from_utf8(o.stdout).unwrap()
+}
