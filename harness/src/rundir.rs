@@ -133,8 +133,9 @@ pub fn read_summary(dir: &Path) -> Result<Summary> {
 
 pub fn write_summary(dir: &Path, s: &Summary) -> Result<()> {
     let json = serde_json::to_string_pretty(s).expect("a summary serialises");
-    let p = summary_path(dir);
-    fs::write(&p, json + "\n").with_context(|| format!("cannot write {}", p.display()))
+    // Atomic: a scheduler polling run directories (on a shared filesystem, from another
+    // machine) must never read half a summary.
+    checkpoint::write_atomic(&summary_path(dir), (json + "\n").as_bytes())
 }
 
 /// The header of `curve.csv`: `episode,env_steps`, then the metric names.

@@ -37,13 +37,13 @@ pub fn read_plan(path: &Path) -> Result<Vec<(PathBuf, String)>> {
         .collect()
 }
 
+/// Write `text` to `path` atomically (a task or a second command reading it never sees half a
+/// file), creating its directory.
 fn write_atomic(path: &Path, text: &str) -> Result<()> {
     if let Some(parent) = path.parent() {
         fs::create_dir_all(parent).with_context(|| format!("cannot create {}", parent.display()))?;
     }
-    let tmp = path.with_extension("tmp");
-    fs::write(&tmp, text).with_context(|| format!("cannot write {}", tmp.display()))?;
-    fs::rename(&tmp, path).with_context(|| format!("cannot move {} to {}", tmp.display(), path.display()))
+    crate::checkpoint::write_atomic(path, text.as_bytes())
 }
 
 /// What the user asked of `sbatch`.

@@ -142,8 +142,8 @@ pub fn run(spec: &RunSpec, resume: bool, progress: Progress, make_stepper: Stepp
             spec.seed()
         );
     }
-    fs::write(dir.join("config.toml"), crate::config::to_text(cfg))
-        .with_context(|| format!("cannot write {}/config.toml", dir.display()))?;
+    // Atomic, like summary.json: a planner reading the directory meanwhile sees all or nothing.
+    checkpoint::write_atomic(&dir.join("config.toml"), crate::config::to_text(cfg).as_bytes())?;
     let mut stepper = make_stepper(spec, &env, &trainer)?;
     let updates_before = trainer.learner.updates;
     let label = format!("{} {} seed {}", cfg.env.name(), spec.kind().name(), spec.seed());

@@ -135,9 +135,14 @@ fn a_reproduction_through_slurm_equals_the_local_one() {
         let local = local.clone();
         move || reduced(&local, &[])
     });
+    // Submitted and left running; then the same command follows that job instead of
+    // submitting another, and writes the results once it has ended.
+    let d = ok(reduced(&cluster, &["--backend", "slurm", "--detach"]));
+    assert!(d.contains("submitted Slurm job") && d.contains("detached"), "{d}");
+    assert!(!cluster.join("report.md").exists(), "a detached command writes no results");
     let c = ok(reduced(&cluster, &["--backend", "slurm"]));
     ok(l.join().unwrap());
-    assert!(c.contains("submitted Slurm job"), "{c}");
+    assert!(c.contains("following Slurm job") && !c.contains("submitted Slurm job"), "{c}");
     assert!(cluster.join("slurm/array.sbatch").exists() && cluster.join("jobs.tsv").exists());
     assert_eq!(runs(&local), runs(&cluster));
     assert_eq!(runs(&local).len(), 8);
@@ -162,7 +167,7 @@ fn a_reproduction_through_slurm_equals_the_local_one() {
     }
     // The same command again submits nothing: every run is complete.
     let again = ok(reduced(&cluster, &["--backend", "slurm"]));
-    assert!(again.contains("skipping 8 complete run(s)") && !again.contains("submitted"), "{again}");
+    assert!(again.contains("skipping 8 complete run(s)") && !again.contains("submitted Slurm job"), "{again}");
     let _ = std::fs::remove_dir_all(&root);
 }
 
@@ -230,6 +235,54 @@ fn a_task_stopped_by_sigterm_resumes_bit_identical() {
     ok(run(&a));
     same_run(&run_dir, &alone);
     let _ = std::fs::remove_dir_all(&root);
+}
+
+#[test]
+fn ctrl_c_while_waiting_cancels_the_job_and_the_same_command_resumes() {
+    if !slurm_here("ctrl_c_while_waiting_cancels_the_job_and_the_same_command_resumes") {
+        return;
+    }
+    let out = scratch("cancel");
+    let d = out.to_str().unwrap();
+    let args = [
+        "reproduce",
+        "--env",
+        "lane",
+        "--seeds",
+        "1",
+        "--jobs",
+        "2",
+        "--episodes",
+        "30",
+        "--set",
+        "train.checkpoint_every=2",
+        "--set",
+        "ddpg.warmup_steps=20",
+        "--out",
+        d,
+        "--backend",
+        "slurm",
+    ];
+    let child = Command::new(BIN).args(args).stdin(Stdio::null()).stderr(Stdio::piped()).spawn().unwrap();
+    let run_dir = out.join("runs/lane-qua-seed0");
+    wait_for(120, "the first checkpoint of lane-qua-seed0", || run_dir.join("checkpoint.bin").exists());
+    let job = json(&out.join("claim.json"))["job"].as_str().unwrap().to_string();
+    // SAFETY: kill(2) with the pid of our own live child.
+    unsafe {
+        libc::kill(child.id() as libc::pid_t, libc::SIGINT);
+    }
+    let o = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(130), "{err}");
+    assert!(err.contains(&format!("cancelling Slurm job {job}")) && err.contains("same command"), "{err}");
+    let q = Command::new("squeue").args(["-h", "-j", &job]).output().unwrap();
+    assert!(String::from_utf8_lossy(&q.stdout).trim().is_empty(), "the job must have left the queue");
+    assert!(!out.join("claim.json").exists(), "a cancelled job no longer claims the directory");
+    // The same command again: resumes what was stopped (from the checkpoints written on SIGTERM).
+    let again = ok(run(&args));
+    assert!(again.contains("submitted Slurm job") && again.contains("resumed"), "{again}");
+    assert!(out.join("report.md").exists());
+    let _ = std::fs::remove_dir_all(&out);
 }
 
 #[test]
