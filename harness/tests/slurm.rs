@@ -171,6 +171,53 @@ fn a_reproduction_through_slurm_equals_the_local_one() {
     let _ = std::fs::remove_dir_all(&root);
 }
 
+#[test]
+fn a_sweep_through_slurm_equals_the_local_one() {
+    if !slurm_here("a_sweep_through_slurm_equals_the_local_one") {
+        return;
+    }
+    let root = scratch("sweep");
+    let sweep = |out: &Path, backend: &str| {
+        run(&[
+            "sweep",
+            "--env",
+            "lane",
+            "--reward",
+            "pi1",
+            "--seeds",
+            "2",
+            "--episodes",
+            "2",
+            "--set",
+            "ddpg.batch_size=16,32",
+            "--jobs",
+            "2",
+            "--backend",
+            backend,
+            "--out",
+            out.to_str().unwrap(),
+        ])
+    };
+    let (local, cluster) = (root.join("local"), root.join("slurm"));
+    let l = std::thread::spawn({
+        let local = local.clone();
+        move || ok(sweep(&local, "local"))
+    });
+    let c = ok(sweep(&cluster, "slurm"));
+    l.join().unwrap();
+    assert!(c.contains("submitted Slurm job") && c.contains("4 task(s)"), "{c}");
+    assert_eq!(runs(&local), runs(&cluster));
+    assert_eq!(runs(&local).len(), 4);
+    for r in runs(&local) {
+        same_run(&local.join("runs").join(&r), &cluster.join("runs").join(&r));
+    }
+    let read = |d: &Path, f: &str| std::fs::read_to_string(d.join(f)).unwrap();
+    let csv = |d: &Path| without_timing(&read(d, "sweep.csv"), ',', &["wall_seconds"]);
+    assert_eq!(csv(&local), csv(&cluster), "sweep.csv");
+    assert_eq!(read(&local, "sweep.md"), read(&cluster, "sweep.md"), "sweep.md");
+    let _ = std::fs::remove_dir_all(&root);
+}
+
 /// Poll `f` every 100 ms for up to `secs` seconds.
 #[track_caller]
 fn wait_for(secs: u64, what: &str, mut f: impl FnMut() -> bool) {
@@ -384,6 +431,25 @@ fn the_plan_runs_on_another_engine_and_the_results_follow() {
     // Line 0 again (a Kubernetes index, say): the run is complete, nothing to do.
     let again = ok_stdout(run(&["jobs", "--plan", d, "--index", "0"]));
     assert!(again.contains("already complete"), "{again}");
+    // `--if-needed` clears a directory only if it holds a run (or nothing).
+    let foreign = out.join("foreign");
+    std::fs::create_dir_all(&foreign).unwrap();
+    std::fs::write(foreign.join("notes.txt"), "mine").unwrap();
+    let o = run(&[
+        "train",
+        "--env",
+        "lane",
+        "--reward",
+        "qua",
+        "--episodes",
+        "1",
+        "--if-needed",
+        "--out",
+        foreign.to_str().unwrap(),
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("no pireward run"), "{err}");
+    assert!(foreign.join("notes.txt").exists());
     // The same reproduce command now only writes the results.
     let report = ok(run(&sweep));
     assert!(report.contains("skipping 4 complete run(s)"), "{report}");
