@@ -66,7 +66,7 @@ pub enum Command {
     /// Kubernetes Indexed Job's JOB_COMPLETION_INDEX or HTCondor's $(ProcId)). See docs/cluster.md.
     Jobs(JobsArgs),
     #[command(flatten)]
-    Shm(crate::shm::ShmCommand),
+    Shm(crate::shm_tools::ShmCommand),
 }
 
 // ---------------------------------------------------------------------------------------------

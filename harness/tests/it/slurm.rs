@@ -8,9 +8,9 @@
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
-use std::time::{Duration, Instant};
 
-const BIN: &str = env!("CARGO_BIN_EXE_pireward");
+use crate::common::{self, ok, run, BIN};
+use std::time::{Duration, Instant};
 
 /// Whether a Slurm controller answers; without one, skip (say so) or, when required, fail.
 fn slurm_here(test: &str) -> bool {
@@ -25,22 +25,9 @@ fn slurm_here(test: &str) -> bool {
     false
 }
 
+/// A scratch directory of this module (the test modules share one process).
 fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("pireward-slurm-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
-
-fn run(args: &[&str]) -> Output {
-    Command::new(BIN).args(args).stdin(Stdio::null()).output().expect("the pireward binary runs")
-}
-
-#[track_caller]
-fn ok(o: Output) -> String {
-    let err = String::from_utf8_lossy(&o.stderr).into_owned();
-    assert!(o.status.success(), "failed ({}):\n{err}\nstdout:\n{}", o.status, String::from_utf8_lossy(&o.stdout));
-    err
+    common::scratch(&format!("slurm-{name}"))
 }
 
 /// The reduced reproduction of `tests/reproduce.rs`: 1 seed, 3 episodes, both models.
@@ -137,11 +124,11 @@ fn a_reproduction_through_slurm_equals_the_local_one() {
     });
     // Submitted and left running; then the same command follows that job instead of
     // submitting another, and writes the results once it has ended.
-    let d = ok(reduced(&cluster, &["--backend", "slurm", "--detach"]));
+    let d = ok(&reduced(&cluster, &["--backend", "slurm", "--detach"]));
     assert!(d.contains("submitted Slurm job") && d.contains("detached"), "{d}");
     assert!(!cluster.join("report.md").exists(), "a detached command writes no results");
-    let c = ok(reduced(&cluster, &["--backend", "slurm"]));
-    ok(l.join().unwrap());
+    let c = ok(&reduced(&cluster, &["--backend", "slurm"]));
+    ok(&l.join().unwrap());
     assert!(c.contains("following Slurm job") && !c.contains("submitted Slurm job"), "{c}");
     assert!(cluster.join("slurm/array.sbatch").exists() && cluster.join("jobs.tsv").exists());
     assert_eq!(runs(&local), runs(&cluster));
@@ -166,7 +153,7 @@ fn a_reproduction_through_slurm_equals_the_local_one() {
         );
     }
     // The same command again submits nothing: every run is complete.
-    let again = ok(reduced(&cluster, &["--backend", "slurm"]));
+    let again = ok(&reduced(&cluster, &["--backend", "slurm"]));
     assert!(again.contains("skipping 8 complete run(s)") && !again.contains("submitted Slurm job"), "{again}");
     let _ = std::fs::remove_dir_all(&root);
 }
@@ -201,9 +188,9 @@ fn a_sweep_through_slurm_equals_the_local_one() {
     let (local, cluster) = (root.join("local"), root.join("slurm"));
     let l = std::thread::spawn({
         let local = local.clone();
-        move || ok(sweep(&local, "local"))
+        move || ok(&sweep(&local, "local"))
     });
-    let c = ok(sweep(&cluster, "slurm"));
+    let c = ok(&sweep(&cluster, "slurm"));
     l.join().unwrap();
     assert!(c.contains("submitted Slurm job") && c.contains("4 task(s)"), "{c}");
     assert_eq!(runs(&local), runs(&cluster));
@@ -268,7 +255,7 @@ fn a_task_stopped_by_sigterm_resumes_bit_identical() {
     assert!(st.success(), "scontrol update {task} StartTime=now");
 
     let o = child.wait_with_output().unwrap();
-    let err = ok(o);
+    let err = ok(&o);
     let log = std::fs::read_to_string(out.join("slurm").join(format!("{job}_0.log"))).unwrap();
     assert!(log.contains("by SIGTERM; checkpoint written"), "the task did not checkpoint on SIGTERM:\n{log}\n{err}");
     assert!(log.contains("restart 1"), "the task did not run again:\n{log}");
@@ -279,7 +266,7 @@ fn a_task_stopped_by_sigterm_resumes_bit_identical() {
     a.extend(["--set", "train.checkpoint_every=2"]);
     a.extend(common);
     a.extend(["--out", alone.to_str().unwrap()]);
-    ok(run(&a));
+    ok(&run(&a));
     same_run(&run_dir, &alone);
     let _ = std::fs::remove_dir_all(&root);
 }
@@ -326,7 +313,7 @@ fn ctrl_c_while_waiting_cancels_the_job_and_the_same_command_resumes() {
     assert!(String::from_utf8_lossy(&q.stdout).trim().is_empty(), "the job must have left the queue");
     assert!(!out.join("claim.json").exists(), "a cancelled job no longer claims the directory");
     // The same command again: resumes what was stopped (from the checkpoints written on SIGTERM).
-    let again = ok(run(&args));
+    let again = ok(&run(&args));
     assert!(again.contains("submitted Slurm job") && again.contains("resumed"), "{again}");
     assert!(out.join("report.md").exists());
     let _ = std::fs::remove_dir_all(&out);
@@ -419,7 +406,7 @@ fn the_plan_runs_on_another_engine_and_the_results_follow() {
     // Write the plan only: nothing trains.
     let mut a = sweep.to_vec();
     a.extend(["--backend", "plan"]);
-    let said = ok(run(&a));
+    let said = ok(&run(&a));
     assert!(said.contains("jobs.tsv") && said.contains("4 of 4"), "{said}");
     assert!(!out.join("runs/lane-qua-seed0/summary.json").exists());
     // `sh` stands in for GNU parallel: one command a line.
@@ -451,12 +438,12 @@ fn the_plan_runs_on_another_engine_and_the_results_follow() {
     assert!(!o.status.success() && err.contains("no pireward run"), "{err}");
     assert!(foreign.join("notes.txt").exists());
     // The same reproduce command now only writes the results.
-    let report = ok(run(&sweep));
+    let report = ok(&run(&sweep));
     assert!(report.contains("skipping 4 complete run(s)"), "{report}");
     assert!(out.join("report.md").exists());
     // And a run made by the plan is the run trained alone.
     let alone = out.join("alone");
-    ok(run(&[
+    ok(&run(&[
         "train",
         "--env",
         "lane",
