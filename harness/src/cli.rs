@@ -62,8 +62,9 @@ pub enum Command {
     /// several seeds, then DIR/report.md (Tables III and IV), DIR/table.csv and the figures.
     Reproduce(ReproduceArgs),
     /// Print the per-run commands of a plan file (DIR/jobs.tsv, written by `reproduce` and
-    /// `sweep`), one a line for GNU parallel, or run one of them (`--index I`, e.g. a
-    /// Kubernetes Indexed Job's JOB_COMPLETION_INDEX or HTCondor's $(ProcId)). See docs/cluster.md.
+    /// `sweep`), one a line for GNU parallel; run one of them (`--index I`, e.g. a Kubernetes
+    /// Indexed Job's JOB_COMPLETION_INDEX or HTCondor's $(ProcId)); or rerun one here and compare
+    /// its digests with the plan's result (`--check I`). See docs/cluster.md.
     Jobs(JobsArgs),
     #[command(flatten)]
     Shm(crate::shm_tools::ShmCommand),
@@ -497,8 +498,13 @@ pub struct JobsArgs {
     #[arg(long, value_name = "DIR")]
     pub plan: PathBuf,
     /// Run line I of the plan (0-based) instead of printing the commands.
-    #[arg(long, value_name = "I")]
+    #[arg(long, value_name = "I", conflicts_with = "check")]
     pub index: Option<usize>,
+    /// Rerun the complete run of line I here, into a scratch directory, and compare its
+    /// params_digest and curve_digest with the plan's run directory (exit 1 if they differ):
+    /// a cluster's result checked against a local rerun.
+    #[arg(long, value_name = "I")]
+    pub check: Option<usize>,
 }
 
 /// `--jobs`, or the available cores.

@@ -657,6 +657,9 @@ fn done_line(display: &Display, job: &Job) -> String {
 pub fn jobs_command(a: &JobsArgs) -> Result<()> {
     let path = if a.plan.is_dir() { plan_path(&a.plan) } else { a.plan.clone() };
     let lines = read_plan(&path)?;
+    if let Some(i) = a.check {
+        return check_line(&path, &lines, i);
+    }
     let Some(i) = a.index else {
         for (_, cmd) in &lines {
             println!("{cmd}");
@@ -671,6 +674,86 @@ pub fn jobs_command(a: &JobsArgs) -> Result<()> {
     // exec: the signals an engine sends (SIGTERM) reach `pireward train` itself.
     let err = Command::new("sh").arg("-c").arg(format!("exec {cmd}")).exec();
     Err(anyhow!("cannot run `sh -c` for line {i} of {}: {err}", path.display()))
+}
+
+/// The words of a command line written by [`shell_quote`]: plain words and single-quoted ones
+/// (a single quote inside written `'\''`), separated by spaces.
+fn shell_words(line: &str) -> Result<Vec<String>> {
+    let (mut words, mut word, mut in_word, mut quoted) = (Vec::new(), String::new(), false, false);
+    let mut chars = line.chars();
+    while let Some(c) = chars.next() {
+        match c {
+            '\'' => {
+                quoted = !quoted;
+                in_word = true;
+            }
+            '\\' if !quoted => {
+                word.push(chars.next().ok_or_else(|| anyhow!("a command line ends in a backslash: {line}"))?);
+                in_word = true;
+            }
+            ' ' if !quoted => {
+                if in_word {
+                    words.push(std::mem::take(&mut word));
+                    in_word = false;
+                }
+            }
+            c => {
+                word.push(c);
+                in_word = true;
+            }
+        }
+    }
+    if quoted {
+        bail!("an unclosed quote in the command line: {line}");
+    }
+    if in_word {
+        words.push(word);
+    }
+    Ok(words)
+}
+
+/// `pireward jobs --plan DIR --check I`: rerun line `I`'s run into a scratch directory, from
+/// scratch and in this process's environment, and compare its digests with the plan's result.
+fn check_line(path: &Path, lines: &[(PathBuf, String)], i: usize) -> Result<()> {
+    let (dir, cmd) = lines
+        .get(i)
+        .ok_or_else(|| anyhow!("--check {i}: {} has {} line(s), numbered from 0", path.display(), lines.len()))?;
+    let theirs =
+        rundir::read_summary(dir).with_context(|| format!("line {i} of {} is not complete yet", path.display()))?;
+    let mut words = shell_words(cmd)?;
+    let at = words.iter().position(|w| w == "--out").filter(|&k| k + 1 < words.len());
+    let at = at.ok_or_else(|| anyhow!("line {i} of {} has no --out DIR: {cmd}", path.display()))?;
+    let scratch = std::env::temp_dir().join(format!("pireward-check-{}-{i}", std::process::id()));
+    let _ = fs::remove_dir_all(&scratch);
+    words[at + 1] = scratch.to_str().ok_or_else(|| anyhow!("{} is not UTF-8", scratch.display()))?.to_string();
+    words.retain(|w| w != "--if-needed" && w != "--resume");
+    eprintln!("pireward jobs: rerunning line {i} ({}) into {}", dir.display(), scratch.display());
+    let status = Command::new(&words[0])
+        .args(&words[1..])
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .status()
+        .with_context(|| format!("cannot run {}", words[0]))?;
+    if !status.success() {
+        bail!("the rerun of line {i} failed ({status}); its run directory is {}", scratch.display());
+    }
+    let ours = rundir::read_summary(&scratch)?;
+    let same = ours.params_digest == theirs.params_digest && ours.curve_digest == theirs.curve_digest;
+    println!("{}", dir.display());
+    println!("  params_digest {} (plan) {} (rerun)", theirs.params_digest, ours.params_digest);
+    println!("  curve_digest  {} (plan) {} (rerun)", theirs.curve_digest, ours.curve_digest);
+    if !same {
+        bail!(
+            "line {i}: the rerun differs from {} (config hash {} there, {} here; kept in {})",
+            dir.display(),
+            theirs.config_hash,
+            ours.config_hash,
+            scratch.display()
+        );
+    }
+    println!("  equal, bit for bit");
+    let _ = fs::remove_dir_all(&scratch);
+    Ok(())
 }
 
 #[cfg(test)]
@@ -693,6 +776,14 @@ mod tests {
         let _ = fs::remove_dir_all(&dir);
         fs::create_dir_all(&dir).unwrap();
         dir
+    }
+
+    #[test]
+    fn quoted_lines_split_back_into_their_words() {
+        let words = ["/bin/pireward", "--set", "ddpg.hidden=[64, 64]", "it's", "", "--out", "/a b/c"];
+        let line: Vec<String> = words.iter().map(|w| shell_quote(w)).collect();
+        assert_eq!(shell_words(&line.join(" ")).unwrap(), words);
+        assert!(shell_words("a 'b").is_err());
     }
 
     #[test]

@@ -152,6 +152,9 @@ fn a_reproduction_through_slurm_equals_the_local_one() {
             read(&cluster.join("figures"), name.to_str().unwrap())
         );
     }
+    // Any single run of the cluster's result, rerun here, has the same digests.
+    let check = ok_stdout(run(&["jobs", "--plan", cluster.to_str().unwrap(), "--check", "5"]));
+    assert!(check.contains("lane-pi1-seed0") && check.contains("equal, bit for bit"), "{check}");
     // The same command again submits nothing: every run is complete.
     let again = ok(&reduced(&cluster, &["--backend", "slurm"]));
     assert!(again.contains("skipping 8 complete run(s)") && !again.contains("submitted Slurm job"), "{again}");
@@ -437,6 +440,14 @@ fn the_plan_runs_on_another_engine_and_the_results_follow() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && err.contains("no pireward run"), "{err}");
     assert!(foreign.join("notes.txt").exists());
+    // A result that is not what its line makes is caught by a rerun.
+    let summary = out.join("runs/lane-abs-seed0/summary.json");
+    let mut s = json(&summary);
+    s["params_digest"] = "0".repeat(64).into();
+    std::fs::write(&summary, s.to_string()).unwrap();
+    let o = run(&["jobs", "--plan", d, "--check", "3"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("the rerun differs") && err.contains("lane-abs-seed0"), "{err}");
     // The same reproduce command now only writes the results.
     let report = ok(&run(&sweep));
     assert!(report.contains("skipping 4 complete run(s)"), "{report}");
