@@ -1,10 +1,11 @@
-//! The Slurm backend against a real one-node Slurm (`.ci/slurm-up.sh`): a reduced reproduction
-//! through `--backend slurm` equals the same reproduction run locally, run directory for run
-//! directory, in its report and CSV; a task stopped by SIGTERM (`scontrol requeue`) resumes and
-//! ends bit-identical to an uninterrupted run; a failing task makes the command fail with the
-//! task's log. Without a controller these tests print why and pass, unless
-//! `PIREWARD_REQUIRE_SLURM=1` (as in `.ci/run`), which makes them fail. The plan files and the
-//! refusals need no Slurm and always run.
+//! The cluster backends against a real one-node Slurm (`.ci/slurm-up.sh`): a reduced
+//! reproduction and a sweep through `--backend slurm` equal the same ones run locally, run
+//! directory for run directory, in their report, CSV and figures; `--detach` then the same
+//! command follows the job; a task requeued mid-run (SIGTERM) resumes and ends bit-identical to
+//! an uninterrupted run; Ctrl-C while waiting cancels the job; a failing task fails the command
+//! with the task's log. Without a controller these print why and pass, unless
+//! `PIREWARD_REQUIRE_SLURM=1` (as in `.ci/run`), which makes them fail. The plan file on another
+//! engine, `jobs --check`, and the refusals need no Slurm and always run.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
