@@ -304,12 +304,25 @@ fn check_claim(sweep_dir: &Path, slurm_follows: bool) -> Result<()> {
             path.display(),
             path.display()
         ),
-        Some(Claim::Slurm { job, .. }) if !slurm_follows && !queue(&job)?.is_empty() => bail!(
-            "{} is being worked on by Slurm job {job} ({}): follow it with the same command and --backend slurm, \
+        Some(Claim::Slurm { job, .. })
+            if !slurm_follows
+                && !queue(&job)
+                    .with_context(|| {
+                        format!(
+                            "{} names Slurm job {job}, which cannot be checked here; if that job has ended, remove {}",
+                            path.display(),
+                            path.display()
+                        )
+                    })?
+                    .is_empty() =>
+        {
+            bail!(
+                "{} is being worked on by Slurm job {job} ({}): follow it with the same command and --backend slurm, \
              or stop it with `scancel {job}`",
-            sweep_dir.display(),
-            path.display()
-        ),
+                sweep_dir.display(),
+                path.display()
+            )
+        }
         _ => Ok(()),
     }
 }

@@ -128,6 +128,10 @@ fn a_reproduction_through_slurm_equals_the_local_one() {
     let d = ok(&reduced(&cluster, &["--backend", "slurm", "--detach"]));
     assert!(d.contains("submitted Slurm job") && d.contains("detached"), "{d}");
     assert!(!cluster.join("report.md").exists(), "a detached command writes no results");
+    // While that job is in the queue, a local run of the same directory is refused.
+    let o = reduced(&cluster, &[]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("being worked on by Slurm job"), "{err}");
     let c = ok(&reduced(&cluster, &["--backend", "slurm"]));
     ok(&l.join().unwrap());
     assert!(c.contains("following Slurm job") && !c.contains("submitted Slurm job"), "{c}");
@@ -354,6 +358,35 @@ fn a_failing_task_fails_the_command_with_its_log() {
     assert!(err.contains("checkpoint"), "the log's last lines should say why:\n{err}");
     // The other runs completed and are in the results.
     assert!(out.join("runs/acc-qua-seed0/summary.json").exists() && out.join("table.csv").exists());
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+#[test]
+fn a_job_sbatch_refuses_is_reported_with_its_message() {
+    if !slurm_here("a_job_sbatch_refuses_is_reported_with_its_message") {
+        return;
+    }
+    let out = scratch("refused");
+    // `--slurm-arg` reaches sbatch as it is, and overrides the script's lines.
+    let o = run(&[
+        "reproduce",
+        "--env",
+        "lane",
+        "--seeds",
+        "1",
+        "--episodes",
+        "1",
+        "--backend",
+        "slurm",
+        "--slurm-arg",
+        "--partition=no-such-partition",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success());
+    assert!(err.contains("sbatch refused the job array") && err.contains("invalid partition"), "{err}");
+    assert!(!out.join("claim.json").exists(), "a refused job claims nothing");
     let _ = std::fs::remove_dir_all(&out);
 }
 
