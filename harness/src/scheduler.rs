@@ -319,6 +319,17 @@ pub fn parse_progress(line: &str) -> Option<(u64, String)> {
     Some((p, tail.to_string()))
 }
 
+/// The progress line of a job that finished, `done` of `total`: its run's final metrics.
+pub fn done_line(job: &Job, done: u64, total: u64) -> String {
+    match rundir::read_summary(&job.dir) {
+        Ok(s) => format!(
+            "[{done}/{total}] {} done in {:.0} s: reward {:.4}, steady-state error {:.3e}, rate peak {:.3}",
+            job.name, s.wall_seconds, s.metrics.episodic_reward, s.metrics.steady_state_error, s.metrics.rate_peak
+        ),
+        Err(e) => format!("{} finished but {e:#}", job.name),
+    }
+}
+
 /// The last `n` lines of a log (lossy), for a failure message.
 pub fn log_tail(path: &Path, n: usize) -> String {
     let text = fs::read(path).map(|b| String::from_utf8_lossy(&b).into_owned()).unwrap_or_default();
@@ -500,20 +511,7 @@ fn finish(r: Running, status: ExitStatus, plan: &Plan, display: &Display) -> (us
     let log = job.log.display();
     if status.success() {
         display.main.inc(1);
-        let line = match rundir::read_summary(&job.dir) {
-            Ok(s) => format!(
-                "[{}/{}] {} done in {:.0} s: reward {:.4}, steady-state error {:.3e}, rate peak {:.3}",
-                display.main.position(),
-                display.main.length().unwrap_or(0),
-                job.name,
-                s.wall_seconds,
-                s.metrics.episodic_reward,
-                s.metrics.steady_state_error,
-                s.metrics.rate_peak
-            ),
-            Err(e) => format!("{} finished but {e:#}", job.name),
-        };
-        display.say(&line);
+        display.say(&done_line(job, display.main.position(), display.main.length().unwrap_or(0)));
         (r.index, Outcome::Done)
     } else if matches!(status.code(), Some(130 | 143)) {
         display.say(&format!("{} interrupted; checkpoint kept (log {log})", job.name));

@@ -524,7 +524,7 @@ fn wait(plan: &Plan, dir: &Path, job: &str, tasks: &[usize], display: &Display) 
             let state = queued.iter().find(|(task, _)| *task == t).map(|(_, s)| *s);
             if state.is_none() && complete(j) {
                 display.main.inc(1);
-                display.say(&done_line(display, j));
+                display.say(&scheduler::done_line(j, display.main.position(), display.main.length().unwrap_or(0)));
                 outcomes[line] = Some(Outcome::Done);
                 continue;
             }
@@ -643,22 +643,6 @@ impl Display {
         } else {
             eprintln!("{msg}");
         }
-    }
-}
-
-fn done_line(display: &Display, job: &Job) -> String {
-    match rundir::read_summary(&job.dir) {
-        Ok(s) => format!(
-            "[{}/{}] {} done in {:.0} s: reward {:.4}, steady-state error {:.3e}, rate peak {:.3}",
-            display.main.position(),
-            display.main.length().unwrap_or(0),
-            job.name,
-            s.wall_seconds,
-            s.metrics.episodic_reward,
-            s.metrics.steady_state_error,
-            s.metrics.rate_peak
-        ),
-        Err(e) => format!("{} finished but {e:#}", job.name),
     }
 }
 

@@ -57,6 +57,34 @@ fn reduced(out: &Path, extra: &[&str]) -> Output {
     run(&a)
 }
 
+/// A one-seed `reproduce` of one model, `episodes` each, with a small learner, into `out`, then
+/// `extra`.
+fn one_seed(env: &str, episodes: &str, out: &Path, extra: &[&str]) -> Vec<String> {
+    let mut a: Vec<String> = ["reproduce", "--env", env, "--seeds", "1", "--jobs", "2", "--episodes", episodes]
+        .into_iter()
+        .chain(SMALL)
+        .chain(["--out", out.to_str().unwrap()])
+        .map(String::from)
+        .collect();
+    a.extend(extra.iter().map(|s| s.to_string()));
+    a
+}
+
+/// The learner of `one_seed` and of the runs trained alone to compare with.
+const SMALL: [&str; 4] = ["--set", "ddpg.warmup_steps=20", "--set", "ddpg.batch_size=16"];
+
+/// Run and expect a failure whose stderr holds every one of `needles`; stderr.
+#[track_caller]
+fn fails<S: AsRef<std::ffi::OsStr> + std::fmt::Debug>(args: &[S], needles: &[&str]) -> String {
+    let o = run(args);
+    let err = String::from_utf8_lossy(&o.stderr).into_owned();
+    assert!(!o.status.success(), "{args:?} must fail:\n{err}");
+    for n in needles {
+        assert!(err.contains(n), "stderr lacks `{n}`:\n{err}");
+    }
+    err
+}
+
 fn json(path: &Path) -> serde_json::Value {
     let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     serde_json::from_str(&text).unwrap()
@@ -129,9 +157,9 @@ fn a_reproduction_through_slurm_equals_the_local_one() {
     assert!(d.contains("submitted Slurm job") && d.contains("detached"), "{d}");
     assert!(!cluster.join("report.md").exists(), "a detached command writes no results");
     // While that job is in the queue, a local run of the same directory is refused.
-    let o = reduced(&cluster, &[]);
-    let err = String::from_utf8_lossy(&o.stderr);
-    assert!(!o.status.success() && err.contains("being worked on by Slurm job"), "{err}");
+    let mut local_too: Vec<&str> = REDUCED.to_vec();
+    local_too.extend(["--out", cluster.to_str().unwrap()]);
+    fails(&local_too, &["being worked on by Slurm job"]);
     let c = ok(&reduced(&cluster, &["--backend", "slurm"]));
     ok(&l.join().unwrap());
     assert!(c.contains("following Slurm job") && !c.contains("submitted Slurm job"), "{c}");
@@ -230,11 +258,8 @@ fn a_task_stopped_by_sigterm_resumes_bit_identical() {
     }
     let root = scratch("requeue");
     let out = root.join("sweep");
-    let common = ["--episodes", "30", "--set", "ddpg.warmup_steps=20", "--set", "ddpg.batch_size=16"];
-    let mut args = vec!["reproduce", "--env", "acc", "--seeds", "1", "--jobs", "2", "--workers", "1"];
-    args.extend(["--set", "train.checkpoint_every=2"]);
-    args.extend(common);
-    args.extend(["--out", out.to_str().unwrap(), "--backend", "slurm"]);
+    let every = ["--set", "train.checkpoint_every=2"];
+    let args = one_seed("acc", "30", &out, &[&every[..], &["--workers", "1", "--backend", "slurm"]].concat());
     let child = Command::new(BIN)
         .args(&args)
         .stdin(Stdio::null())
@@ -270,11 +295,8 @@ fn a_task_stopped_by_sigterm_resumes_bit_identical() {
 
     // The same run trained alone, in-process and uninterrupted.
     let alone = root.join("alone");
-    let mut a = vec!["train", "--env", "acc", "--reward", "qua", "--seed", "0"];
-    a.extend(["--set", "train.checkpoint_every=2"]);
-    a.extend(common);
-    a.extend(["--out", alone.to_str().unwrap()]);
-    ok(&run(&a));
+    let train = ["train", "--env", "acc", "--reward", "qua", "--episodes", "30", "--out", alone.to_str().unwrap()];
+    ok(&run(&[&train[..], &every, &SMALL].concat()));
     same_run(&run_dir, &alone);
     let _ = std::fs::remove_dir_all(&root);
 }
@@ -285,27 +307,8 @@ fn ctrl_c_while_waiting_cancels_the_job_and_the_same_command_resumes() {
         return;
     }
     let out = scratch("cancel");
-    let d = out.to_str().unwrap();
-    let args = [
-        "reproduce",
-        "--env",
-        "lane",
-        "--seeds",
-        "1",
-        "--jobs",
-        "2",
-        "--episodes",
-        "30",
-        "--set",
-        "train.checkpoint_every=2",
-        "--set",
-        "ddpg.warmup_steps=20",
-        "--out",
-        d,
-        "--backend",
-        "slurm",
-    ];
-    let child = Command::new(BIN).args(args).stdin(Stdio::null()).stderr(Stdio::piped()).spawn().unwrap();
+    let args = one_seed("lane", "30", &out, &["--set", "train.checkpoint_every=2", "--backend", "slurm"]);
+    let child = Command::new(BIN).args(&args).stdin(Stdio::null()).stderr(Stdio::piped()).spawn().unwrap();
     let run_dir = out.join("runs/lane-qua-seed0");
     wait_for(120, "the first checkpoint of lane-qua-seed0", || run_dir.join("checkpoint.bin").exists());
     let job = json(&out.join("claim.json"))["job"].as_str().unwrap().to_string();
@@ -337,24 +340,8 @@ fn a_failing_task_fails_the_command_with_its_log() {
     let bad = out.join("runs/acc-pi1-seed0");
     std::fs::create_dir_all(&bad).unwrap();
     std::fs::write(bad.join("checkpoint.bin"), b"not a checkpoint").unwrap();
-    let o = run(&[
-        "reproduce",
-        "--env",
-        "acc",
-        "--seeds",
-        "1",
-        "--episodes",
-        "2",
-        "--set",
-        "ddpg.warmup_steps=20",
-        "--out",
-        out.to_str().unwrap(),
-        "--backend",
-        "slurm",
-    ]);
-    let err = String::from_utf8_lossy(&o.stderr);
-    assert!(!o.status.success(), "{err}");
-    assert!(err.contains("acc-pi1-seed0 failed as task") && err.contains("/slurm/") && err.contains(".log"), "{err}");
+    let needles = ["acc-pi1-seed0 failed as task", "/slurm/", ".log", "last lines"];
+    let err = fails(&one_seed("acc", "2", &out, &["--backend", "slurm"]), &needles);
     assert!(err.contains("checkpoint"), "the log's last lines should say why:\n{err}");
     // The other runs completed and are in the results.
     assert!(out.join("runs/acc-qua-seed0/summary.json").exists() && out.join("table.csv").exists());
@@ -368,24 +355,8 @@ fn a_job_sbatch_refuses_is_reported_with_its_message() {
     }
     let out = scratch("refused");
     // `--slurm-arg` reaches sbatch as it is, and overrides the script's lines.
-    let o = run(&[
-        "reproduce",
-        "--env",
-        "lane",
-        "--seeds",
-        "1",
-        "--episodes",
-        "1",
-        "--backend",
-        "slurm",
-        "--slurm-arg",
-        "--partition=no-such-partition",
-        "--out",
-        out.to_str().unwrap(),
-    ]);
-    let err = String::from_utf8_lossy(&o.stderr);
-    assert!(!o.status.success());
-    assert!(err.contains("sbatch refused the job array") && err.contains("invalid partition"), "{err}");
+    let args = one_seed("lane", "1", &out, &["--backend", "slurm", "--slurm-arg", "--partition=no-such-partition"]);
+    fails(&args, &["sbatch refused the job array", "invalid partition"]);
     assert!(!out.join("claim.json").exists(), "a refused job claims nothing");
     let _ = std::fs::remove_dir_all(&out);
 }
@@ -394,8 +365,7 @@ fn a_job_sbatch_refuses_is_reported_with_its_message() {
 fn without_sbatch_the_command_says_what_to_do() {
     let out = scratch("nosbatch");
     let o = Command::new(BIN)
-        .args(["reproduce", "--env", "lane", "--seeds", "1", "--episodes", "1", "--backend", "slurm", "--out"])
-        .arg(&out)
+        .args(one_seed("lane", "1", &out, &["--backend", "slurm"]))
         .env("PATH", "/nonexistent")
         .output()
         .unwrap();
@@ -413,22 +383,8 @@ fn a_sweep_directory_claimed_by_a_live_local_run_is_refused() {
     let claim = serde_json::json!({"backend": "local", "host": host, "pid": std::process::id()});
     std::fs::write(out.join("claim.json"), claim.to_string()).unwrap();
     for backend in ["slurm", "local"] {
-        let o = run(&[
-            "reproduce",
-            "--env",
-            "lane",
-            "--seeds",
-            "1",
-            "--episodes",
-            "1",
-            "--backend",
-            backend,
-            "--out",
-            out.to_str().unwrap(),
-        ]);
-        let err = String::from_utf8_lossy(&o.stderr);
-        assert!(!o.status.success(), "{backend}: {err}");
-        assert!(err.contains(&format!("pid {}", std::process::id())) && err.contains("claim.json"), "{backend}: {err}");
+        let pid = format!("pid {}", std::process::id());
+        fails(&one_seed("lane", "1", &out, &["--backend", backend]), &[&pid, "claim.json"]);
         assert!(!out.join("runs/lane-qua-seed0").exists(), "{backend}: nothing may start");
     }
     let _ = std::fs::remove_dir_all(&out);
@@ -438,12 +394,8 @@ fn a_sweep_directory_claimed_by_a_live_local_run_is_refused() {
 fn the_plan_runs_on_another_engine_and_the_results_follow() {
     let out = scratch("plan");
     let d = out.to_str().unwrap();
-    let sweep =
-        ["reproduce", "--env", "lane", "--seeds", "1", "--episodes", "2", "--set", "ddpg.warmup_steps=20", "--out", d];
     // Write the plan only: nothing trains.
-    let mut a = sweep.to_vec();
-    a.extend(["--backend", "plan"]);
-    let said = ok(&run(&a));
+    let said = ok(&run(&one_seed("lane", "2", &out, &["--backend", "plan"])));
     assert!(said.contains("jobs.tsv") && said.contains("4 of 4"), "{said}");
     assert!(!out.join("runs/lane-qua-seed0/summary.json").exists());
     // `sh` stands in for GNU parallel: one command a line.
@@ -459,48 +411,23 @@ fn the_plan_runs_on_another_engine_and_the_results_follow() {
     let foreign = out.join("foreign");
     std::fs::create_dir_all(&foreign).unwrap();
     std::fs::write(foreign.join("notes.txt"), "mine").unwrap();
-    let o = run(&[
-        "train",
-        "--env",
-        "lane",
-        "--reward",
-        "qua",
-        "--episodes",
-        "1",
-        "--if-needed",
-        "--out",
-        foreign.to_str().unwrap(),
-    ]);
-    let err = String::from_utf8_lossy(&o.stderr);
-    assert!(!o.status.success() && err.contains("no pireward run"), "{err}");
+    let train = ["train", "--env", "lane", "--reward", "qua", "--episodes", "1", "--if-needed", "--out"];
+    fails(&[&train[..], &[foreign.to_str().unwrap()]].concat(), &["no pireward run"]);
     assert!(foreign.join("notes.txt").exists());
     // A result that is not what its line makes is caught by a rerun.
     let summary = out.join("runs/lane-abs-seed0/summary.json");
     let mut s = json(&summary);
     s["params_digest"] = "0".repeat(64).into();
     std::fs::write(&summary, s.to_string()).unwrap();
-    let o = run(&["jobs", "--plan", d, "--check", "3"]);
-    let err = String::from_utf8_lossy(&o.stderr);
-    assert!(!o.status.success() && err.contains("the rerun differs") && err.contains("lane-abs-seed0"), "{err}");
+    fails(&["jobs", "--plan", d, "--check", "3"], &["the rerun differs", "lane-abs-seed0"]);
     // The same reproduce command now only writes the results.
-    let report = ok(&run(&sweep));
+    let report = ok(&run(&one_seed("lane", "2", &out, &[])));
     assert!(report.contains("skipping 4 complete run(s)"), "{report}");
     assert!(out.join("report.md").exists());
     // And a run made by the plan is the run trained alone.
     let alone = out.join("alone");
-    ok(&run(&[
-        "train",
-        "--env",
-        "lane",
-        "--reward",
-        "pi2",
-        "--episodes",
-        "2",
-        "--set",
-        "ddpg.warmup_steps=20",
-        "--out",
-        alone.to_str().unwrap(),
-    ]));
+    let train = ["train", "--env", "lane", "--reward", "pi2", "--episodes", "2", "--out", alone.to_str().unwrap()];
+    ok(&run(&[&train[..], &SMALL].concat()));
     same_run(&out.join("runs/lane-pi2-seed0"), &alone);
     let _ = std::fs::remove_dir_all(&out);
 }
