@@ -259,7 +259,7 @@ fn a_task_stopped_by_sigterm_resumes_bit_identical() {
     let root = scratch("requeue");
     let out = root.join("sweep");
     let every = ["--set", "train.checkpoint_every=2"];
-    let args = one_seed("acc", "30", &out, &[&every[..], &["--workers", "1", "--backend", "slurm"]].concat());
+    let args = one_seed("acc", "60", &out, &[&every[..], &["--workers", "1", "--backend", "slurm"]].concat());
     let child = Command::new(BIN)
         .args(&args)
         .stdin(Stdio::null())
@@ -295,7 +295,7 @@ fn a_task_stopped_by_sigterm_resumes_bit_identical() {
 
     // The same run trained alone, in-process and uninterrupted.
     let alone = root.join("alone");
-    let train = ["train", "--env", "acc", "--reward", "qua", "--episodes", "30", "--out", alone.to_str().unwrap()];
+    let train = ["train", "--env", "acc", "--reward", "qua", "--episodes", "60", "--out", alone.to_str().unwrap()];
     ok(&run(&[&train[..], &every, &SMALL].concat()));
     same_run(&run_dir, &alone);
     let _ = std::fs::remove_dir_all(&root);
