@@ -150,7 +150,7 @@ pub fn run(spec: &RunSpec, resume: bool, progress: Progress, make_stepper: Stepp
     checkpoint::write_atomic(&dir.join("config.toml"), crate::config::to_text(cfg).as_bytes())?;
     let mut stepper = make_stepper(spec, &env, &trainer)?;
     let updates_before = trainer.learner.updates;
-    let label = format!("{} {} seed {}", cfg.env.name(), spec.kind().name(), spec.seed());
+    let label = format!("{} {} seed {}", cfg.env().name(), spec.kind().name(), spec.seed());
 
     let bar = (progress == Progress::Auto && std::io::stderr().is_terminal()).then(|| {
         let b = indicatif::ProgressBar::new(cfg.train.episodes);
@@ -245,7 +245,7 @@ fn finish(spec: &RunSpec, env: &Env, trainer: &Trainer, wall_seconds: f64, updat
     }
     rundir::write_curve_csv(&dir.join("curve.csv"), &trainer.curve)?;
     let summary = Summary {
-        env: cfg.env.name().into(),
+        env: cfg.env().name().into(),
         reward: spec.kind().name().into(),
         learner: format!("{:?}", cfg.ddpg.learner).to_lowercase(),
         seed: spec.seed(),
@@ -281,7 +281,7 @@ pub fn eval_command(a: &EvalArgs) -> Result<()> {
     let actor = if a.best { trainer.best_actor() } else { trainer.learner.actor.clone() };
     let (_, m) = evaluate(spec.cfg(), &env, spec.kind(), &actor);
     let which = if a.best { "best" } else { "final" };
-    let (env_name, reward) = (spec.cfg().env.name(), spec.kind().name());
+    let (env_name, reward) = (spec.cfg().env().name(), spec.kind().name());
     if a.json {
         let mut v = serde_json::json!({
             "env": env_name, "reward": reward, "seed": spec.seed(), "policy": which,
