@@ -307,10 +307,10 @@ fn ctrl_c_while_waiting_cancels_the_job_and_the_same_command_resumes() {
         return;
     }
     let out = scratch("cancel");
-    let args = one_seed("lane", "30", &out, &["--set", "train.checkpoint_every=2", "--backend", "slurm"]);
+    let args = one_seed("acc", "30", &out, &["--set", "train.checkpoint_every=2", "--backend", "slurm"]);
     let child = Command::new(BIN).args(&args).stdin(Stdio::null()).stderr(Stdio::piped()).spawn().unwrap();
-    let run_dir = out.join("runs/lane-qua-seed0");
-    wait_for(120, "the first checkpoint of lane-qua-seed0", || run_dir.join("checkpoint.bin").exists());
+    let run_dir = out.join("runs/acc-qua-seed0");
+    wait_for(120, "the first checkpoint of acc-qua-seed0", || run_dir.join("checkpoint.bin").exists());
     let job = json(&out.join("claim.json"))["job"].as_str().unwrap().to_string();
     // SAFETY: kill(2) with the pid of our own live child.
     unsafe {
@@ -325,7 +325,10 @@ fn ctrl_c_while_waiting_cancels_the_job_and_the_same_command_resumes() {
     assert!(!out.join("claim.json").exists(), "a cancelled job no longer claims the directory");
     // The same command again: resumes what was stopped (from the checkpoints written on SIGTERM).
     let again = ok(&run(&args));
-    assert!(again.contains("submitted Slurm job") && again.contains("resumed"), "{again}");
+    assert!(
+        again.contains("submitted Slurm job") && again.contains(" resumed") && !again.contains(" 0 resumed"),
+        "{again}"
+    );
     assert!(out.join("report.md").exists());
     let _ = std::fs::remove_dir_all(&out);
 }
