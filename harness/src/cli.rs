@@ -491,6 +491,24 @@ pub struct BackendArgs {
     pub detach: bool,
 }
 
+impl BackendArgs {
+    /// Refuse a Slurm flag given with another backend (it would be silently ignored).
+    pub fn check(&self) -> Result<()> {
+        if self.backend != BackendKind::Slurm {
+            let slurm_only = [
+                ("--slurm-partition", self.slurm_partition.is_some()),
+                ("--slurm-time", self.slurm_time.is_some()),
+                ("--slurm-arg", !self.slurm_arg.is_empty()),
+                ("--detach", self.detach),
+            ];
+            if let Some((flag, _)) = slurm_only.iter().find(|(_, given)| *given) {
+                bail!("{flag} applies to --backend slurm only");
+            }
+        }
+        Ok(())
+    }
+}
+
 /// Flags of `pireward jobs`.
 #[derive(Args, Debug)]
 pub struct JobsArgs {

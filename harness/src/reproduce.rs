@@ -30,6 +30,7 @@ pub fn run_name(env: EnvKind, kind: RewardKind, seed: u64) -> String {
 /// `pireward reproduce`.
 pub fn run(args: ReproduceArgs) -> Result<()> {
     let started = Instant::now();
+    args.backend.check()?;
     if args.seeds == 0 {
         bail!("--seeds must be at least 1");
     }

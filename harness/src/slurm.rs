@@ -343,6 +343,7 @@ pub fn run_plan(
     title: &str,
     cpus_per_task: usize,
 ) -> Result<Option<Report>> {
+    flags.check()?;
     fs::create_dir_all(sweep_dir).with_context(|| format!("cannot create {}", sweep_dir.display()))?;
     let text = plan.to_tsv()?;
     match flags.backend {
@@ -402,6 +403,10 @@ fn plan_path(sweep_dir: &Path) -> PathBuf {
 
 /// How often the waiting command asks squeue and looks at the run directories.
 const POLL: Duration = Duration::from_secs(2);
+
+/// How long squeue may keep failing (a controller restarting, a network hiccup) before the
+/// waiting command gives up; the job itself is not touched.
+const SQUEUE_PATIENCE: Duration = Duration::from_secs(120);
 
 /// How long a task may be gone from the queue, its run incomplete and its log without an
 /// `error:` line, before it counts as failed: on a network filesystem the files a node wrote
@@ -510,11 +515,27 @@ fn wait(plan: &Plan, dir: &Path, job: &str, tasks: &[usize], display: &Display) 
     display.main.set_position(outcomes.iter().filter(|o| o.is_some()).count() as u64);
     let mut gone_since: Vec<Option<Instant>> = vec![None; tasks.len()];
     let mut last_counts = String::new();
+    let mut squeue_ok = Instant::now();
     loop {
         if let Some(signal) = rundir::stop_requested() {
             return stop(plan, job, tasks, outcomes, display, signal);
         }
-        let queued = queue(job)?;
+        let queued = match queue(job) {
+            Ok(q) => {
+                squeue_ok = Instant::now();
+                q
+            }
+            Err(e) if squeue_ok.elapsed() < SQUEUE_PATIENCE => {
+                display.main.set_message(format!("Slurm job {job}: squeue failed, retrying ({e:#})"));
+                sleep_unless_stopped(POLL);
+                continue;
+            }
+            Err(e) => {
+                return Err(e.context(format!(
+                    "cannot follow Slurm job {job} any more; it may still be running: run the same command again to follow it"
+                )))
+            }
+        };
         let (mut running, mut pending) = (0, 0);
         for (t, &line) in tasks.iter().enumerate() {
             if outcomes[line].is_some() {

@@ -102,6 +102,7 @@ struct Sweep<'a> {
 
 /// `pireward sweep`.
 pub fn run(a: &SweepArgs) -> Result<()> {
+    a.backend.check()?;
     let axes = a.set.iter().map(|x| parse_axis(x)).collect::<Result<Vec<_>>>()?;
     let sw = Sweep { env: a.env.into(), reward: a.reward.into(), seeds: a.seeds, axes, out: &a.out };
     let source = Source::file_or_default(sw.env, a.config.as_deref());

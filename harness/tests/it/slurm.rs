@@ -397,6 +397,9 @@ fn a_sweep_directory_claimed_by_a_live_local_run_is_refused() {
 fn the_plan_runs_on_another_engine_and_the_results_follow() {
     let out = scratch("plan");
     let d = out.to_str().unwrap();
+    // A Slurm flag with another backend is refused before anything starts.
+    fails(&one_seed("lane", "2", &out, &["--detach"]), &["--detach applies to --backend slurm only"]);
+    assert!(!out.join("runs").exists());
     // Write the plan only: nothing trains.
     let said = ok(&run(&one_seed("lane", "2", &out, &["--backend", "plan"])));
     assert!(said.contains("jobs.tsv") && said.contains("4 of 4"), "{said}");
