@@ -555,11 +555,20 @@ fn wait(plan: &Plan, dir: &Path, job: &str, tasks: &[usize], display: &Display) 
                 None => {
                     let log = task_log(dir, job, t);
                     let since = *gone_since[t].get_or_insert_with(Instant::now);
-                    let said_error = fs::read_to_string(&log).is_ok_and(|l| l.lines().any(|l| l.starts_with("error:")));
+                    let text = fs::read_to_string(&log).unwrap_or_default();
+                    let said_error = text.lines().any(|l| l.starts_with("error:"));
                     if said_error || since.elapsed() >= GONE_GRACE {
                         display.main.inc(1);
+                        // A run stopped by SIGTERM (time limit, preemption, scancel) kept its
+                        // checkpoint: it is a resumable stop, not a broken run.
+                        let hint = if text.contains("by SIGTERM; checkpoint written") {
+                            "; it was stopped by SIGTERM (the time limit, a preemption or scancel) and kept its \
+                             checkpoint: the same command again resumes it (a longer --slurm-time lets it finish)"
+                        } else {
+                            ""
+                        };
                         let msg = format!(
-                            "{} failed as task {t} of Slurm job {job} in {}; log {}, last lines:\n{}",
+                            "{} failed as task {t} of Slurm job {job} in {}{hint}; log {}, last lines:\n{}",
                             j.name,
                             j.dir.display(),
                             log.display(),
