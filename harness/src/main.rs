@@ -5,6 +5,8 @@
 //! - commands: `train_cmd` (train, eval, and the training loop `verify` reuses), `sweep`,
 //!   `reproduce`, `verify`, `cmd_baseline` (optimal, simulate), `bench`, `shm_tools`;
 //! - `report` and `figures`, side by side → `results` (run data, statistics, paper numbers);
+//! - `slurm` (the backends: local, a Slurm job array, a plan file; claims; `pireward jobs`) →
+//!   `scheduler`, `cli`, `rundir`, `checkpoint`;
 //! - `scheduler` (child processes behind the `Backend` seam) → `rundir`;
 //! - `cli` (every clap type, the config resolver) → `rundir`, `config`; it names the hidden
 //!   subcommands' flags in `mp` and `shm_tools`;
@@ -27,6 +29,7 @@ mod rundir;
 mod scheduler;
 mod shm;
 mod shm_tools;
+mod slurm;
 #[allow(dead_code)] // wired into the report by the next commit series (issue 13); remove then
 mod stats;
 mod sweep;
@@ -53,6 +56,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Optimal(args) => cmd_baseline::optimal(args),
         Command::Simulate(args) => cmd_baseline::simulate(args),
         Command::Reproduce(args) => reproduce::run(args),
+        Command::Jobs(args) => slurm::jobs_command(&args),
         Command::Shm(c) => shm_tools::run_command(c),
         Command::TrainWorker(a) => mp::run_worker(a),
     }

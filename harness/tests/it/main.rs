@@ -8,6 +8,7 @@ mod cli;
 mod mp;
 mod reproduce;
 mod shm;
+mod slurm;
 mod sweep;
 mod train;
 mod verify;
