@@ -35,26 +35,49 @@ pub struct Metrics {
     pub rate_peak: f64,
     /// Root mean square of the rate.
     pub rate_rms: f64,
+    /// `max |rate_t|` over `t ≥ ⌊T/10⌋`: the peak after the initial transient (docs/spec.md §5;
+    /// `rate_peak` is the first step's jerk on every ACC policy). Absent from files written
+    /// before it existed: read as NaN.
+    #[serde(default = "nan")]
+    pub rate_peak_after_transient: f64,
+    /// `Σ_t |rate_{t+1} − rate_t|`, the rate's total variation: how much it fluctuates.
+    #[serde(default = "nan")]
+    pub rate_total_variation: f64,
+}
+
+fn nan() -> f64 {
+    f64::NAN
 }
 
 impl Metrics {
-    /// The six metric names in declaration order: the field names, the columns of `curve.csv`
-    /// and `summary.json`, and the order in which the curve digest hashes them. Every list of
-    /// the metrics (harness reports, sweeps, summaries) derives from this one.
-    pub const NAMES: [&'static str; 6] = [
+    /// The metric names in declaration order: the field names, the columns of `curve.csv` and
+    /// `summary.json`. Every list of the metrics (harness reports, sweeps, summaries) derives
+    /// from this one.
+    pub const NAMES: [&'static str; Metrics::COUNT] = [
         "steady_state_error",
         "steady_state_error_tail",
         "episodic_reward",
         "training_return",
         "rate_peak",
         "rate_rms",
+        "rate_peak_after_transient",
+        "rate_total_variation",
     ];
 
+    /// How many metrics there are.
+    pub const COUNT: usize = 8;
+
+    /// How many leading metrics the curve digest hashes: the original six. The later ones are
+    /// functions of the same evaluation trajectory as the six, which is itself a function of the
+    /// parameters the params digest pins, so leaving them out of the curve digest loses no
+    /// coverage and keeps every pinned digest where it was when they were added (issue 13).
+    pub const DIGESTED: usize = 6;
+
     /// Every metric NaN: the stand-in where a policy was never evaluated.
-    pub const NAN: Metrics = Metrics::from_values([f64::NAN; 6]);
+    pub const NAN: Metrics = Metrics::from_values([f64::NAN; Metrics::COUNT]);
 
     /// The values in the order of [`Metrics::NAMES`].
-    pub const fn values(&self) -> [f64; 6] {
+    pub const fn values(&self) -> [f64; Metrics::COUNT] {
         [
             self.steady_state_error,
             self.steady_state_error_tail,
@@ -62,11 +85,19 @@ impl Metrics {
             self.training_return,
             self.rate_peak,
             self.rate_rms,
+            self.rate_peak_after_transient,
+            self.rate_total_variation,
         ]
     }
 
+    /// The values the curve digest hashes, in order (see [`Metrics::DIGESTED`]).
+    pub fn digested_values(&self) -> [f64; Metrics::DIGESTED] {
+        let v = self.values();
+        std::array::from_fn(|i| v[i])
+    }
+
     /// The inverse of [`Metrics::values`].
-    pub const fn from_values(v: [f64; 6]) -> Metrics {
+    pub const fn from_values(v: [f64; Metrics::COUNT]) -> Metrics {
         Metrics {
             steady_state_error: v[0],
             steady_state_error_tail: v[1],
@@ -74,6 +105,8 @@ impl Metrics {
             training_return: v[3],
             rate_peak: v[4],
             rate_rms: v[5],
+            rate_peak_after_transient: v[6],
+            rate_total_variation: v[7],
         }
     }
 }
@@ -82,6 +115,9 @@ impl Trajectory {
     pub fn metrics(&self, env: &Env) -> Metrics {
         let n = self.states.len();
         let tail = (env.horizon / 10).max(1).min(n);
+        // The transient is the first ⌊T/10⌋ steps, the same tenth the steady-state tail uses
+        // at the other end (ACC: T = 600, steps 0…59; lane change: T = 150, steps 0…14).
+        let transient = (env.horizon / 10).min(self.rates.len());
         let tail_sum: f64 = self.states[n - tail..].iter().map(|s| env.error(s).abs()).sum();
         let rate_sq: f64 = self.rates.iter().map(|r| r * r).sum();
         Metrics {
@@ -91,6 +127,8 @@ impl Trajectory {
             training_return: self.rewards.iter().sum(),
             rate_peak: self.rates.iter().fold(0.0, |m, r| m.max(r.abs())),
             rate_rms: if self.rates.is_empty() { 0.0 } else { (rate_sq / self.rates.len() as f64).sqrt() },
+            rate_peak_after_transient: self.rates[transient..].iter().fold(0.0, |m, r| m.max(r.abs())),
+            rate_total_variation: self.rates.windows(2).map(|w| (w[1] - w[0]).abs()).sum(),
         }
     }
 }

@@ -436,7 +436,8 @@ impl Trainer {
     }
 
     /// Lower-case hex SHA-256 of the learning curve: per point, `episode` and `env_steps` as u64
-    /// little-endian, then the metrics in their declaration order as f64 little-endian.
+    /// little-endian, then the first [`Metrics::DIGESTED`] metrics in their declaration order as
+    /// f64 little-endian.
     pub fn curve_digest(&self) -> String {
         curve_digest(&self.curve)
     }
@@ -448,7 +449,7 @@ pub fn curve_digest(curve: &[CurvePoint]) -> String {
     for p in curve {
         h.update(p.episode.to_le_bytes());
         h.update(p.env_steps.to_le_bytes());
-        for x in p.metrics.values() {
+        for x in p.metrics.digested_values() {
             h.update(x.to_le_bytes());
         }
     }

@@ -8,6 +8,8 @@ mod config;
 mod env;
 // The PI1/PI2 accumulators on hand-made error sequences.
 mod reward;
+// The metrics on a hand-made trajectory; the fluctuation metrics on the optimal baselines.
+mod metrics;
 // The optimal-control baseline against docs/spec.md §6, and the lane Jacobians against finite differences.
 mod optimal;
 // insta snapshots of every model × reward variant on the smoke configs, and the baseline rows.

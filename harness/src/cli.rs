@@ -110,24 +110,6 @@ impl From<RewardArg> for RewardKind {
     }
 }
 
-/// A base cost on the command line (the optimal baseline exists for these only).
-#[derive(Clone, Copy, Debug, ValueEnum)]
-pub enum BaseRewardArg {
-    /// Quadratic cost C_qua (a QP on ACC).
-    Qua,
-    /// Absolute-value cost C_abs (an LP on ACC).
-    Abs,
-}
-
-impl From<BaseRewardArg> for RewardKind {
-    fn from(r: BaseRewardArg) -> Self {
-        match r {
-            BaseRewardArg::Qua => RewardKind::Qua,
-            BaseRewardArg::Abs => RewardKind::Abs,
-        }
-    }
-}
-
 /// Which models a reproduction covers.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 pub enum EnvChoice {
@@ -344,9 +326,11 @@ pub struct OptimalArgs {
     /// Which model.
     #[arg(long, value_enum)]
     pub env: EnvArg,
-    /// Which base cost to minimise (the PI variants have no baseline of their own).
+    /// Which cost to minimise: qua or abs (the paper's IPO rows), or pi1/pi2 (the PI-augmented
+    /// cost itself, rows "IPO-pi1"/"IPO-pi2": what the integral term costs at the optimum).
+    /// episodic_reward is always the base cost (C_abs for abs, else C_qua).
     #[arg(long, value_enum)]
-    pub reward: BaseRewardArg,
+    pub reward: RewardArg,
     /// Configuration file (TOML, the format `pireward config` prints); default: the built-in one.
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,

@@ -58,17 +58,17 @@ type TableRow<'a> = (
     Option<u64>,
     Option<u64>,
     Option<&'a str>,
-    [Option<f64>; 6],
+    [Option<f64>; Metrics::COUNT],
     Option<u64>,
-    [Option<f64>; 6],
+    [Option<f64>; Metrics::COUNT],
     Option<f64>,
     Option<f64>,
     Option<f64>,
 );
 
-/// The six cells of an optional metrics block.
-fn cells(m: Option<Metrics>) -> [Option<f64>; 6] {
-    m.map_or([None; 6], |m| m.values().map(Some))
+/// The cells of an optional metrics block.
+fn cells(m: Option<Metrics>) -> [Option<f64>; Metrics::COUNT] {
+    m.map_or([None; Metrics::COUNT], |m| m.values().map(Some))
 }
 
 /// Write `table.csv`: one row per (model, method, seed); the optimal baseline's rows have method
@@ -88,7 +88,7 @@ pub fn write_table_csv(sweep: &SweepData, path: &Path) -> Result<()> {
                     None,
                     cells(Some(o.metrics)),
                     None,
-                    [None; 6],
+                    [None; Metrics::COUNT],
                     None,
                     paper.map(|p| p.0),
                     paper.map(|p| p.1),

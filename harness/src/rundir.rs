@@ -156,24 +156,42 @@ pub fn write_curve_csv(path: &Path, curve: &[CurvePoint]) -> Result<()> {
     write().with_context(|| format!("cannot write {}", path.display()))
 }
 
-/// Read `curve.csv` back into the points it was written from (bit for bit).
+/// Read `curve.csv` back into the points it was written from (bit for bit). A file written
+/// before the later metrics existed (its header ends after the first [`Metrics::DIGESTED`]) reads
+/// with those metrics NaN.
 pub fn read_curve_csv(path: &Path) -> Result<Vec<CurvePoint>> {
     let mut r = csv::Reader::from_path(path).with_context(|| format!("cannot read {}", path.display()))?;
     let header = r.headers().with_context(|| format!("cannot read {}", path.display()))?.clone();
-    if header.iter().ne(curve_header()) {
+    let full = curve_header();
+    let old = &full[..2 + Metrics::DIGESTED];
+    let n = if header.iter().eq(full.iter().copied()) {
+        Metrics::COUNT
+    } else if header.iter().eq(old.iter().copied()) {
+        Metrics::DIGESTED
+    } else {
         bail!(
             "{}: unexpected header `{}` (expected `{}`)",
             path.display(),
             header.iter().collect::<Vec<_>>().join(","),
-            curve_header().join(",")
+            full.join(",")
         );
+    };
+    let mut curve = Vec::new();
+    for record in r.records() {
+        let record = record.with_context(|| format!("cannot read {}", path.display()))?;
+        let line = record.position().map_or(0, |p| p.line());
+        let bad = |what: &str| anyhow!("{}: line {line}: {what}", path.display());
+        if record.len() != 2 + n {
+            return Err(bad(&format!("{} fields, the header has {}", record.len(), 2 + n)));
+        }
+        let int = |i: usize| record[i].parse::<u64>().map_err(|_| bad(&format!("`{}` is not a count", &record[i])));
+        let mut v = [f64::NAN; Metrics::COUNT];
+        for (slot, cell) in v.iter_mut().zip(record.iter().skip(2)) {
+            *slot = cell.parse().map_err(|_| bad(&format!("`{cell}` is not a number")))?;
+        }
+        curve.push(CurvePoint { episode: int(0)?, env_steps: int(1)?, metrics: Metrics::from_values(v) });
     }
-    r.deserialize::<(u64, u64, [f64; 6])>()
-        .map(|row| {
-            let (episode, env_steps, v) = row.with_context(|| format!("{}", path.display()))?;
-            Ok(CurvePoint { episode, env_steps, metrics: Metrics::from_values(v) })
-        })
-        .collect()
+    Ok(curve)
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -245,7 +263,7 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("pireward-curve-{}", std::process::id()));
         fs::create_dir_all(&dir).unwrap();
         let path = dir.join("curve.csv");
-        let m = |x: f64| Metrics::from_values([x, -x, 1.0 / 3.0 * x, 1e-300 * x, f64::MAX / x, 0.1 + x]);
+        let m = |x: f64| Metrics::from_values([x, -x, 1.0 / 3.0 * x, 1e-300 * x, f64::MAX / x, 0.1 + x, 2.0 * x, 5e-7 * x]);
         let curve: Vec<CurvePoint> =
             (1..5).map(|i| CurvePoint { episode: i, env_steps: 100 * i, metrics: m(i as f64 * 0.7) }).collect();
         write_curve_csv(&path, &curve).unwrap();
@@ -253,6 +271,20 @@ mod tests {
         assert!(text.starts_with("episode,env_steps,steady_state_error,steady_state_error_tail,"), "{text}");
         let back = read_curve_csv(&path).unwrap();
         assert_eq!(pireward::train::curve_digest(&back), pireward::train::curve_digest(&curve));
+        let bits = |c: &[CurvePoint]| c.iter().flat_map(|p| p.metrics.values().map(f64::to_bits)).collect::<Vec<_>>();
+        assert_eq!(bits(&back), bits(&curve), "every metric, digested or not");
+
+        // A file from before the later metrics: the first six columns, read with NaN for the rest.
+        let old: String = text
+            .lines()
+            .map(|l| l.split(',').take(2 + Metrics::DIGESTED).collect::<Vec<_>>().join(",") + "\n")
+            .collect();
+        fs::write(&path, old).unwrap();
+        let back = read_curve_csv(&path).unwrap();
+        assert_eq!(pireward::train::curve_digest(&back), pireward::train::curve_digest(&curve));
+        assert!(back.iter().all(|p| p.metrics.rate_total_variation.is_nan()));
+        fs::write(&path, text.replace("rate_rms,", "rate_rms_x,")).unwrap();
+        assert!(format!("{:#}", read_curve_csv(&path).unwrap_err()).contains("unexpected header"));
         let _ = fs::remove_dir_all(&dir);
     }
 
@@ -267,7 +299,7 @@ mod tests {
             env_steps: 3,
             updates: 4,
             rounds: 5,
-            metrics: Metrics::from_values([0.1, 0.2, -0.3, -0.4, 0.5, 0.6]),
+            metrics: Metrics::from_values([0.1, 0.2, -0.3, -0.4, 0.5, 0.6, 0.7, 0.8]),
             best_episode: None,
             best: None,
             params_digest: "p".into(),
@@ -280,6 +312,15 @@ mod tests {
         for (name, x) in Metrics::NAMES.iter().zip(s.metrics.values()) {
             assert_eq!(v[name].as_f64(), Some(x), "{name} at the top level");
         }
-        assert_eq!(serde_json::from_value::<Summary>(v).unwrap(), s);
+        assert_eq!(serde_json::from_value::<Summary>(v.clone()).unwrap(), s);
+
+        // A summary from before the later metrics reads, with them NaN.
+        let mut old = v;
+        for name in &Metrics::NAMES[Metrics::DIGESTED..] {
+            old.as_object_mut().unwrap().remove(*name);
+        }
+        let back: Summary = serde_json::from_value(old).unwrap();
+        assert_eq!(back.metrics.digested_values(), s.metrics.digested_values());
+        assert!(back.metrics.rate_peak_after_transient.is_nan() && back.metrics.rate_total_variation.is_nan());
     }
 }

@@ -39,8 +39,8 @@ const FIGURES: [&str; 6] = [
     "fig6_lane_wheel_angle_rate.svg",
     "learning_lane.svg",
 ];
-/// The six metrics, as the core names them.
-const METRICS: [&str; 6] = pireward::Metrics::NAMES;
+/// The metrics, as the core names them.
+const METRICS: [&str; pireward::Metrics::COUNT] = pireward::Metrics::NAMES;
 
 #[test]
 fn reduced_sweep_writes_everything_and_skips_on_rerun() {
