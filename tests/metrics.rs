@@ -16,12 +16,28 @@ fn every_metric_on_a_hand_made_trajectory() {
     // Error 1 m in every state except the last 60, which carry 0.5 m, and the final one 0.25 m.
     let mut states = vec![[0.0; 6]; t + 1];
     for (i, s) in states.iter_mut().enumerate() {
-        s[0] = if i == t { 0.25 } else if i > t - 60 { 0.5 } else { 1.0 };
+        s[0] = if i == t {
+            0.25
+        } else if i > t - 60 {
+            0.5
+        } else {
+            1.0
+        };
         assert_eq!(env.error(s), s[0], "ACC's error is the first state component");
     }
     // The rate: 5 at step 0 (the transient's jerk), −2 at step 59 (still the transient), then a
     // square wave ±0.5 from step 60 on with one spike of −3 at step 300.
-    let mut rates: Vec<f64> = (0..t).map(|i| if i < 60 { 0.0 } else if i % 2 == 0 { 0.5 } else { -0.5 }).collect();
+    let mut rates: Vec<f64> = (0..t)
+        .map(|i| {
+            if i < 60 {
+                0.0
+            } else if i % 2 == 0 {
+                0.5
+            } else {
+                -0.5
+            }
+        })
+        .collect();
     rates[0] = 5.0;
     rates[59] = -2.0;
     rates[300] = -3.0;

@@ -372,14 +372,18 @@ pub struct SimulateArgs {
     pub out: Option<PathBuf>,
 }
 
+/// The default `reproduce --seeds`.
+pub const DEFAULT_SEEDS: u64 = 10;
+
 /// Flags of `pireward reproduce`.
 #[derive(Args, Debug)]
 pub struct ReproduceArgs {
     /// Which models to run.
     #[arg(long, value_enum, default_value_t = EnvChoice::All)]
     pub env: EnvChoice,
-    /// Number of seeds; runs use seeds 0..S-1.
-    #[arg(long, default_value_t = 5)]
+    /// Number of seeds; runs use seeds 0..S-1 (default: 10, the minimum per cell for
+    /// intervals that can say anything).
+    #[arg(long, default_value_t = DEFAULT_SEEDS)]
     pub seeds: u64,
     /// Training runs at a time (default: the available cores).
     #[arg(long)]

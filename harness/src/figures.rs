@@ -1,7 +1,8 @@
 //! The sweep's figures as SVG (plotters' SVG backend writes text as `<text>` elements, so no font
 //! files are needed): the paper's Figs. 3–6 (error and rate over time, every variant and the
-//! optimal baseline on one chart, the median seed's curve with a band over seeds) and a learning
-//! curve per model.
+//! optimal baseline on one chart, the median seed's curve with a band over seeds), a learning
+//! curve per model, and a per-seed dot plot of the steady-state error per model (beside the
+//! report's tables: every seed is visible, not only the summary statistics).
 
 use std::path::Path;
 
@@ -12,7 +13,7 @@ use plotters::prelude::*;
 
 use pireward::train::CurvePoint;
 
-use crate::results::{method_label, model_title, rate_unit, Figure, Policy, Series, SweepData};
+use crate::results::{method_label, model_title, paper_ddpg, rate_unit, Figure, Policy, Series, SweepData};
 
 /// One drawn curve with its optional band (min and max per point over seeds).
 struct Line {
@@ -329,9 +330,84 @@ fn learning_curves(path: &Path, sweep: &SweepData, env: EnvKind) -> Result<()> {
     root.present().map_err(|e| anyhow!("{}: {e}", path.display()))
 }
 
+/// The per-seed dot plot of one model: the steady-state error of every seed, one column per
+/// variant, on a log axis; filled dots are the final policies, hollow ones (to the right) the best
+/// policies, a cross the paper's single run.
+pub fn seed_dots(path: &Path, sweep: &SweepData, env: EnvKind) -> Result<()> {
+    let err = |e: &dyn std::fmt::Display| anyhow!("{}: {e}", path.display());
+    let root = SVGBackend::new(path, (960, 520)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(&e))?;
+    // (x, y, kind, policy) of every dot; the x spread within a column keeps equal values apart.
+    let mut dots: Vec<(f64, f64, RewardKind, Policy)> = Vec::new();
+    for (col, kind) in RewardKind::ALL.into_iter().enumerate() {
+        for (offset, policy) in [(-0.17, Policy::Final), (0.17, Policy::Best)] {
+            let runs: Vec<f64> = sweep
+                .runs_of(env, kind)
+                .iter()
+                .filter_map(|r| r.metrics(policy))
+                .map(|m| m.steady_state_error)
+                .collect();
+            let n = runs.len().max(1) as f64;
+            for (i, v) in runs.into_iter().enumerate() {
+                let jitter = (i as f64 + 0.5) / n * 0.2 - 0.1;
+                dots.push((col as f64 + offset + jitter, magnitude(v), kind, policy));
+            }
+        }
+    }
+    let paper: Vec<(f64, f64, RewardKind)> =
+        RewardKind::ALL.into_iter().enumerate().map(|(c, k)| (c as f64, paper_ddpg(env, k).0, k)).collect();
+    let all = dots.iter().map(|d| d.1).chain(paper.iter().map(|p| p.1));
+    let (lo, hi) = all.fold((f64::INFINITY, 0.0f64), |(a, b), v| (a.min(v), b.max(v)));
+    let (lo, hi) = if lo.is_finite() && hi > 0.0 { (lo / 3.0, hi * 3.0) } else { (1e-6, 1.0) };
+    let names: Vec<&str> = RewardKind::ALL.iter().map(|k| method_label(*k)).collect();
+    let label = |x: &f64| {
+        let i = x.round();
+        if (x - i).abs() < 1e-6 && i >= 0.0 && (i as usize) < names.len() {
+            names[i as usize].to_string()
+        } else {
+            String::new()
+        }
+    };
+    let decade = |v: &f64| format!("{v:.0e}");
+    let mut chart = ChartBuilder::on(&root)
+        .caption(
+            format!("{}: steady-state error per seed (filled: final policy, hollow: best, ×: paper)", model_title(env)),
+            ("sans-serif", 18),
+        )
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(70)
+        .build_cartesian_2d(-0.5f64..3.5f64, (lo..hi).log_scale())
+        .map_err(|e| err(&e))?;
+    chart
+        .configure_mesh()
+        .x_labels(4)
+        .x_label_formatter(&label)
+        .y_label_formatter(&decade)
+        .y_desc("steady-state error |err_T| [m] (log)")
+        .disable_x_mesh()
+        .light_line_style(RGBColor(235, 235, 235))
+        .draw()
+        .map_err(|e| err(&e))?;
+    chart
+        .draw_series(dots.iter().map(|&(x, y, kind, policy)| {
+            let c = variant_color(kind);
+            let style = if policy == Policy::Final { c.filled() } else { c.stroke_width(2) };
+            Circle::new((x, y), 5, style)
+        }))
+        .map_err(|e| err(&e))?;
+    chart
+        .draw_series(paper.iter().map(|&(x, y, _)| Cross::new((x, y), 7, BLACK.stroke_width(2))))
+        .map_err(|e| err(&e))?;
+    if dots.is_empty() {
+        root.draw_text("no runs", &("sans-serif", 18).into_text_style(&root), (120, 80)).map_err(|e| err(&e))?;
+    }
+    root.present().map_err(|e| err(&e))
+}
+
 /// Write every figure of the sweep into `dir`; returns them in report order. The time-series
 /// figures exist for the final policies (`fig*.svg`, embedded in the report) and for the best
-/// ones (`fig*_best.svg`); the learning curves are one per model.
+/// ones (`fig*_best.svg`); the per-seed dot plots and the learning curves are one per model.
 pub fn write_all(sweep: &SweepData, dir: &Path) -> Result<Vec<Figure>> {
     let mut figs = Vec::new();
     for env in sweep.envs() {
@@ -368,6 +444,7 @@ pub fn write_all(sweep: &SweepData, dir: &Path) -> Result<Vec<Figure>> {
             time_series(&dir.join(&file), &title, &log_title, &err_label, &lines, true, steps, dt)?;
             figs.push(Figure {
                 file,
+                beside_tables: None,
                 policy,
                 caption: format!(
                     "{title}, the paper's Fig. {}: first {steps} steps; below, its magnitude on a log axis.",
@@ -380,14 +457,27 @@ pub fn write_all(sweep: &SweepData, dir: &Path) -> Result<Vec<Figure>> {
             time_series(&dir.join(&file), &title, "", &rate_label, &lines, false, steps, dt)?;
             figs.push(Figure {
                 file,
+                beside_tables: None,
                 policy,
                 caption: format!("{title}, the paper's Fig. {}: first {steps} steps.", paper_figs.1),
             });
         }
+        let file = format!("seeds_{}.svg", env.name());
+        seed_dots(&dir.join(&file), sweep, env)?;
+        figs.push(Figure {
+            file,
+            beside_tables: Some(env),
+            policy: Policy::Final,
+            caption: format!(
+                "{}: steady-state error of every seed and variant (log axis); filled dots: final policies, hollow: best policies, ×: the paper's single run.",
+                model_title(env)
+            ),
+        });
         let file = format!("learning_{}.svg", env.name());
         learning_curves(&dir.join(&file), sweep, env)?;
         figs.push(Figure {
             file,
+            beside_tables: None,
             policy: Policy::Final,
             caption: format!(
                 "{}: learning curves (deterministic evaluations every {} episodes); the line is the seed whose final episodic reward is the median, the band spans all seeds.",

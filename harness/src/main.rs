@@ -27,7 +27,6 @@ mod rundir;
 mod scheduler;
 mod shm;
 mod shm_tools;
-#[allow(dead_code)] // wired into the report by the next commit series (issue 13); remove then
 mod stats;
 mod sweep;
 mod train_cmd;

@@ -1,6 +1,10 @@
-//! The sweep's results as the paper shows them: `table.csv` (every number, one row per model,
-//! method and seed) and `report.md` (the paper's Tables III and IV beside ours, per-seed values,
-//! rate peaks, wall time and a verdict computed from the numbers).
+//! The sweep's results as the paper shows them, with the statistics of Agarwal et al. 2021
+//! (`stats`): `table.csv` (every number, one row per model, method and seed) and `report.md` —
+//! the paper's Tables III and IV beside per-cell median and IQM with 95 % stratified-bootstrap
+//! percentile intervals, the probability of improvement of each PI variant over qua (and of abs
+//! over qua on the fluctuation metrics) with intervals, per-seed success rates, the optimum under
+//! each objective (IPO-pi1, IPO-pi2), the ablation table, and a verdict computed from the
+//! intervals.
 
 use std::fmt::Write as _;
 use std::fs;
@@ -9,7 +13,18 @@ use std::path::Path;
 use anyhow::{Context, Result};
 use pireward::{EnvKind, Metrics, RewardKind};
 
-use crate::results::{method_label, model_title, paper_ddpg, paper_ipo, rate_unit, Figure, Policy, Stats, SweepData};
+use crate::results::{
+    is_success, method_label, model_title, paper_ddpg, paper_ipo, rate_unit, Figure, Policy, SweepData, SUCCESS_GAP,
+};
+use crate::stats::{self, Better, Direction, Interval};
+
+/// Bootstrap resamples per interval (rliable's examples use 2000 to 50000; 2000 keeps the report
+/// fast and the percentile ends stable to about a percent of the interval).
+pub const REPS: usize = 2000;
+
+/// The paper's "little reward cost": its PI variants' episodic reward is within about 2.5 % of
+/// qua's (ACC pi2 −9.44 vs −9.24 is 2.2 %).
+pub const COST_LIMIT_PCT: f64 = 2.5;
 
 fn sse(m: &Metrics) -> f64 {
     m.steady_state_error
@@ -17,8 +32,14 @@ fn sse(m: &Metrics) -> f64 {
 fn reward(m: &Metrics) -> f64 {
     m.episodic_reward
 }
-fn peak(m: &Metrics) -> f64 {
-    m.rate_peak
+fn peak_after(m: &Metrics) -> f64 {
+    m.rate_peak_after_transient
+}
+fn total_variation(m: &Metrics) -> f64 {
+    m.rate_total_variation
+}
+fn mean(xs: &[f64]) -> Option<f64> {
+    (!xs.is_empty()).then(|| xs.iter().sum::<f64>() / xs.len() as f64)
 }
 
 /// Steady-state errors as the paper prints them (`2.7e-1`).
@@ -28,12 +49,24 @@ fn fmt_e(x: f64) -> String {
 fn fmt_r(x: f64) -> String {
     format!("{x:.3}")
 }
-fn fmt_stats(s: Option<Stats>, f: fn(f64) -> String) -> String {
-    match s {
+fn fmt_p(x: f64) -> String {
+    format!("{x:.2}")
+}
+
+/// `estimate [lo, hi]`, or the estimate alone for a single run (an interval of one value says
+/// nothing), or a dash.
+fn fmt_interval(i: Option<Interval>, n: usize, f: fn(f64) -> String) -> String {
+    match i {
         None => "—".into(),
-        Some(s) if s.n == 1 => f(s.median),
-        Some(s) => format!("{} ({} – {})", f(s.median), f(s.min), f(s.max)),
+        Some(i) if n == 1 => f(i.estimate),
+        Some(i) => format!("{} [{}, {}]", f(i.estimate), f(i.lo), f(i.hi)),
     }
+}
+
+/// The label of a cell's interval: it names the cell, so each interval draws its own stream and
+/// adding or removing a cell moves no other (`stats::stream_for`).
+fn label(env: EnvKind, what: &str, policy: Policy, metric: &str, stat: &str) -> String {
+    format!("{}/{what}/{}/{metric}/{stat}", env.name(), policy.name())
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -123,36 +156,168 @@ pub fn write_table_csv(sweep: &SweepData, path: &Path) -> Result<()> {
 }
 
 // ---------------------------------------------------------------------------------------------
-// report.md
+// report.md: the statistics
+
+/// A PI variant's (or abs's) comparison with qua on one model and policy.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Comparison {
+    /// P(candidate improves on qua) with its interval; `None` when either side has no runs.
+    pub improvement: Option<Interval>,
+    /// Runs per side (candidate, qua).
+    pub n: (usize, usize),
+}
+
+fn compare(
+    sweep: &SweepData,
+    env: EnvKind,
+    kind: RewardKind,
+    policy: Policy,
+    f: fn(&Metrics) -> f64,
+    better: Better,
+    metric: &str,
+) -> Comparison {
+    let c = sweep.sample(env, kind, policy, f);
+    let q = sweep.sample(env, RewardKind::Qua, policy, f);
+    let what = format!("{}-vs-qua", kind.name());
+    Comparison {
+        improvement: stats::improvement_interval(&c, &q, better, REPS, &label(env, &what, policy, metric, "poi")),
+        n: (c.len(), q.len()),
+    }
+}
+
+/// The verdict on one claim.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Outcome {
+    Reproduced,
+    Contradicted,
+    /// Undecided; the number of seeds per variant that would be expected to decide it (`None`:
+    /// a tie, which no number of seeds separates).
+    Inconclusive(Option<usize>),
+    /// No runs to compare.
+    NotAssessable,
+}
+
+impl Outcome {
+    pub fn text(&self) -> String {
+        match self {
+            Outcome::Reproduced => "reproduced".into(),
+            Outcome::Contradicted => "contradicted".into(),
+            Outcome::Inconclusive(Some(n)) => format!("inconclusive (≈ {n} seeds per variant would decide it)"),
+            Outcome::Inconclusive(None) => "inconclusive (a tie: more seeds would not decide it)".into(),
+            Outcome::NotAssessable => "not assessable (no runs)".into(),
+        }
+    }
+}
+
+/// The relative episodic-reward cost of `kind` against qua in percent, from the medians
+/// (positive: the variant's reward is worse).
+fn reward_cost_pct(sweep: &SweepData, env: EnvKind, kind: RewardKind, policy: Policy) -> Option<f64> {
+    let p = stats::median(&sweep.sample(env, kind, policy, reward))?;
+    let q = stats::median(&sweep.sample(env, RewardKind::Qua, policy, reward))?;
+    Some((q - p) / q.abs() * 100.0)
+}
+
+/// The PI claim for one variant: "reproduced" only when the interval of P(sse_PI < sse_qua) lies
+/// above 0.5 and the median reward cost is at most [`COST_LIMIT_PCT`]; "contradicted" when that
+/// interval lies below 0.5, or lies above it at a larger cost while the interval of
+/// P(reward_PI > reward_qua) lies below 0.5 (lower error, but reliably at a real cost);
+/// otherwise "inconclusive" with the seeds that would decide the undecided interval.
+pub fn pi_outcome(sweep: &SweepData, env: EnvKind, kind: RewardKind, policy: Policy) -> Outcome {
+    let e = compare(sweep, env, kind, policy, sse, Better::Lower, "steady_state_error");
+    let r = compare(sweep, env, kind, policy, reward, Better::Higher, "episodic_reward");
+    let (Some(ei), Some(ri), Some(cost)) = (e.improvement, r.improvement, reward_cost_pct(sweep, env, kind, policy))
+    else {
+        return Outcome::NotAssessable;
+    };
+    let n = e.n.0.min(e.n.1);
+    match stats::direction(&ei) {
+        Direction::Worse => Outcome::Contradicted,
+        Direction::Better if cost <= COST_LIMIT_PCT => Outcome::Reproduced,
+        Direction::Better => match stats::direction(&ri) {
+            Direction::Worse => Outcome::Contradicted,
+            _ => Outcome::Inconclusive(stats::seeds_needed(n, &ri)),
+        },
+        Direction::Undecided => Outcome::Inconclusive(stats::seeds_needed(n, &ei)),
+    }
+}
+
+/// The abs claim: abs fluctuates more than qua, on both fluctuation metrics (docs/spec.md §5):
+/// "reproduced" when both intervals of P(abs > qua) lie above 0.5, "contradicted" when both lie
+/// below, otherwise "inconclusive" (with the larger of the seed counts of the undecided ones).
+pub fn abs_outcome(sweep: &SweepData, env: EnvKind, policy: Policy) -> Outcome {
+    let mut dirs = Vec::new();
+    let mut needed: Option<usize> = None;
+    let mut tie = false;
+    for (f, name) in
+        [(peak_after as fn(&Metrics) -> f64, "rate_peak_after_transient"), (total_variation, "rate_total_variation")]
+    {
+        // "Improvement" here is the paper's claimed direction: abs larger.
+        let c = compare(sweep, env, RewardKind::Abs, policy, f, Better::Higher, name);
+        let Some(i) = c.improvement else { return Outcome::NotAssessable };
+        let d = stats::direction(&i);
+        if d == Direction::Undecided {
+            match stats::seeds_needed(c.n.0.min(c.n.1), &i) {
+                Some(k) => needed = Some(needed.map_or(k, |m| m.max(k))),
+                None => tie = true,
+            }
+        }
+        dirs.push(d);
+    }
+    if dirs.iter().all(|d| *d == Direction::Better) {
+        Outcome::Reproduced
+    } else if dirs.iter().all(|d| *d == Direction::Worse) {
+        Outcome::Contradicted
+    } else {
+        Outcome::Inconclusive(if tie { None } else { needed })
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// report.md: the sections
+
+/// Median and IQM with intervals of one cell.
+fn cell_stats(
+    sweep: &SweepData,
+    env: EnvKind,
+    kind: RewardKind,
+    policy: Policy,
+    metric: &str,
+    f: fn(&Metrics) -> f64,
+    fmt: fn(f64) -> String,
+) -> (String, String, usize) {
+    let xs = sweep.sample(env, kind, policy, f);
+    let what = kind.name();
+    let med = stats::interval_of(&xs, stats::median, REPS, &label(env, what, policy, metric, "median"));
+    let iqm = stats::interval_of(&xs, stats::iqm, REPS, &label(env, what, policy, metric, "iqm"));
+    (fmt_interval(med, xs.len(), fmt), fmt_interval(iqm, xs.len(), fmt), xs.len())
+}
 
 fn paper_table(out: &mut String, sweep: &SweepData, env: EnvKind, policy: Policy) {
     let _ = writeln!(
         out,
-        "| Method | Steady-state error [m], ours | paper | Undiscounted episodic reward, ours | paper | seeds |"
+        "| Method | Steady-state error [m]: median [95 % CI] | IQM [95 % CI] | paper | Episodic reward: median [95 % CI] | IQM [95 % CI] | paper | seeds |"
     );
-    let _ = writeln!(out, "| --- | --- | --- | --- | --- | --- |");
+    let _ = writeln!(out, "| --- | --- | --- | --- | --- | --- | --- | --- |");
     let ipo_row = |out: &mut String, kind: RewardKind| {
-        let (pe, pr) = paper_ipo(env, kind).expect("qua and abs have a paper IPO row");
+        let paper = paper_ipo(env, kind);
+        let pe = paper.map_or("—".into(), |p| fmt_e(p.0));
+        let pr = paper.map_or("—".into(), |p| format!("{:.2}", p.1));
         let (e, r) = match sweep.optimal_of(env, kind) {
             Some(o) => (fmt_e(o.metrics.steady_state_error), fmt_r(o.metrics.episodic_reward)),
-            None => ("—".into(), "—".into()),
+            None => return,
         };
-        let _ = writeln!(out, "| IPO-{} (optimal) | {e} | {} | {r} | {:.2} | — |", kind.name(), fmt_e(pe), pr);
+        let _ = writeln!(out, "| IPO-{} (optimal) | {e} | — | {pe} | {r} | — | {pr} | — |", kind.name());
     };
     let ddpg_row = |out: &mut String, kind: RewardKind| {
         let (pe, pr) = paper_ddpg(env, kind);
-        let n = sweep.runs_of(env, kind).iter().filter(|r| r.metrics(policy).is_some()).count();
-        let _ = writeln!(
-            out,
-            "| {} | {} | {} | {} | {:.2} | {n} |",
-            method_label(kind),
-            fmt_stats(sweep.stats(env, kind, policy, sse), fmt_e),
-            fmt_e(pe),
-            fmt_stats(sweep.stats(env, kind, policy, reward), fmt_r),
-            pr
-        );
+        let (em, ei, n) = cell_stats(sweep, env, kind, policy, "steady_state_error", sse, fmt_e);
+        let (rm, ri, _) = cell_stats(sweep, env, kind, policy, "episodic_reward", reward, fmt_r);
+        let _ =
+            writeln!(out, "| {} | {em} | {ei} | {} | {rm} | {ri} | {:.2} | {n} |", method_label(kind), fmt_e(pe), pr);
     };
-    ipo_row(out, RewardKind::Qua);
+    for k in [RewardKind::Qua, RewardKind::Pi1, RewardKind::Pi2] {
+        ipo_row(out, k);
+    }
     for k in [RewardKind::Qua, RewardKind::Pi1, RewardKind::Pi2] {
         ddpg_row(out, k);
     }
@@ -161,166 +326,265 @@ fn paper_table(out: &mut String, sweep: &SweepData, env: EnvKind, policy: Policy
     out.push('\n');
 }
 
-/// "larger/smaller" wording of a ratio.
-fn times(f: f64) -> String {
-    if f >= 100.0 {
-        format!("{f:.0}×")
-    } else if f >= 10.0 {
-        format!("{f:.1}×")
-    } else {
-        format!("{f:.2}×")
+/// The probability-of-improvement table of one model.
+fn improvement_table(out: &mut String, sweep: &SweepData, env: EnvKind) {
+    let _ = writeln!(out, "| Comparison | Metric | Policy | probability of improvement [95 % CI] | runs |");
+    let _ = writeln!(out, "| --- | --- | --- | --- | --- |");
+    let rows: [(RewardKind, &str, &str, fn(&Metrics) -> f64, Better); 6] = [
+        (RewardKind::Pi1, "P(sse_pi1 < sse_qua)", "steady_state_error", sse, Better::Lower),
+        (RewardKind::Pi1, "P(reward_pi1 > reward_qua)", "episodic_reward", reward, Better::Higher),
+        (RewardKind::Pi2, "P(sse_pi2 < sse_qua)", "steady_state_error", sse, Better::Lower),
+        (RewardKind::Pi2, "P(reward_pi2 > reward_qua)", "episodic_reward", reward, Better::Higher),
+        (RewardKind::Abs, "P(peak_abs > peak_qua)", "rate_peak_after_transient", peak_after, Better::Higher),
+        (RewardKind::Abs, "P(TV_abs > TV_qua)", "rate_total_variation", total_variation, Better::Higher),
+    ];
+    for (kind, what, metric, f, better) in rows {
+        for policy in [Policy::Final, Policy::Best] {
+            let c = compare(sweep, env, kind, policy, f, better, metric);
+            let _ = writeln!(
+                out,
+                "| {} vs DDPG-qua | {what} (`{metric}`) | {} | {} | {} vs {} |",
+                method_label(kind),
+                policy.name(),
+                fmt_interval(c.improvement, 2, fmt_p),
+                c.n.0,
+                c.n.1
+            );
+        }
     }
+    out.push('\n');
 }
 
-fn pct(x: f64) -> String {
-    format!("{x:+.1} %")
-}
-
-/// The verdict of one model and policy; returns the outcome of the PI claim and of the abs claim.
-fn verdict(out: &mut String, sweep: &SweepData, env: EnvKind, policy: Policy) -> (&'static str, &'static str) {
-    let q_sse = sweep.stats(env, RewardKind::Qua, policy, sse);
-    let q_rew = sweep.stats(env, RewardKind::Qua, policy, reward);
-    let (Some(q_sse), Some(q_rew)) = (q_sse, q_rew) else {
-        let _ = writeln!(out, "- no {} DDPG-qua results: nothing to compare", policy.name());
-        return ("not assessable", "not assessable");
-    };
-    let (paper_q_sse, paper_q_rew) = paper_ddpg(env, RewardKind::Qua);
-    if let Some(o) = sweep.optimal_of(env, RewardKind::Qua) {
-        let gap = (q_rew.median - o.metrics.episodic_reward) / o.metrics.episodic_reward.abs() * 100.0;
-        let paper_gap =
-            paper_ipo(env, RewardKind::Qua).map_or(0.0, |(_, ipo_rew)| (paper_q_rew - ipo_rew) / ipo_rew.abs() * 100.0);
-        let quality = if gap > -10.0 {
-            "close to the optimum"
-        } else if gap > -50.0 {
-            "clearly short of the optimum"
-        } else {
-            "far from the optimum: DDPG did not learn this model well, so the comparisons below are between poorly trained policies"
-        };
-        let _ = writeln!(
-            out,
-            "- Learning: DDPG-qua's median episodic reward is {} against the optimum's {} ({}; paper: {}) — {quality}.",
-            fmt_r(q_rew.median),
-            fmt_r(o.metrics.episodic_reward),
-            pct(gap),
-            pct(paper_gap)
-        );
-    }
-    // Per PI variant: the paper's effect in full (≥ 10× lower error, reward within 2.5 %), or in
-    // part (≥ 2× lower error, reward at most 10 % worse).
-    let mut full = 0;
-    let mut partial = 0;
-    for kind in [RewardKind::Pi1, RewardKind::Pi2] {
-        let (Some(p_sse), Some(p_rew)) = (sweep.stats(env, kind, policy, sse), sweep.stats(env, kind, policy, reward))
-        else {
-            let _ = writeln!(out, "- {}: no results.", method_label(kind));
-            continue;
-        };
-        let (paper_sse, paper_rew) = paper_ddpg(env, kind);
-        let factor = q_sse.median / p_sse.median;
-        let paper_factor = paper_q_sse / paper_sse;
-        let d_rew = (p_rew.median - q_rew.median) / q_rew.median.abs() * 100.0;
-        let paper_d_rew = (paper_rew - paper_q_rew) / paper_q_rew.abs() * 100.0;
-        // Seed-by-seed: the same seed of qua and of the PI variant.
-        let qua_runs = sweep.runs_of(env, RewardKind::Qua);
-        let mut pairs = 0;
-        let mut lower = 0;
-        for r in sweep.runs_of(env, kind) {
-            let (Some(m), Some(qm)) =
-                (r.metrics(policy), qua_runs.iter().find(|q| q.seed == r.seed).and_then(|q| q.metrics(policy)))
-            else {
-                continue;
-            };
-            pairs += 1;
-            if m.steady_state_error < qm.steady_state_error {
-                lower += 1;
+/// Success rates of one model: final and best policies.
+fn success_table(out: &mut String, sweep: &SweepData, env: EnvKind) {
+    let _ =
+        writeln!(out, "| Method | base optimum | final: successes [rate, 95 % CI] | best: successes [rate, 95 % CI] |");
+    let _ = writeln!(out, "| --- | --- | --- | --- |");
+    for kind in RewardKind::ALL {
+        let Some(opt) = sweep.base_optimum(env, kind) else { continue };
+        let o = opt.metrics.episodic_reward;
+        let cell = |policy: Policy| {
+            let hits: Vec<f64> = sweep
+                .sample(env, kind, policy, reward)
+                .iter()
+                .map(|&r| f64::from(u8::from(is_success(r, o))))
+                .collect();
+            if hits.is_empty() {
+                return "—".to_string();
             }
-        }
-        let effect = if factor >= 10.0 {
-            format!("yes, by a factor of {}", times(factor))
-        } else if factor > 1.0 {
-            format!("only by a factor of {} (less than the paper's one to two orders)", times(factor))
-        } else {
-            format!("no: its median steady-state error is {} that of DDPG-qua", times(1.0 / factor))
+            let k = hits.iter().sum::<f64>() as usize;
+            let i = stats::interval_of(&hits, mean, REPS, &label(env, kind.name(), policy, "success", "rate"));
+            format!("{k} of {} [{}]", hits.len(), fmt_interval(i, 2, fmt_p))
         };
-        if factor >= 10.0 && d_rew.abs() <= 2.5 {
-            full += 1;
-        }
-        if factor >= 2.0 && d_rew >= -10.0 {
-            partial += 1;
-        }
         let _ = writeln!(
             out,
-            "- Does {} cut DDPG-qua's steady-state error? {effect} (median {} vs {}; paper: {} vs {}, a factor of {}); lower than qua's in {lower} of {pairs} seeds. Episodic reward change: {} (median {} vs {}; paper: {}).",
+            "| {} | IPO-{} {} | {} | {} |",
             method_label(kind),
-            fmt_e(p_sse.median),
-            fmt_e(q_sse.median),
-            fmt_e(paper_sse),
-            fmt_e(paper_q_sse),
-            times(paper_factor),
-            pct(d_rew),
-            fmt_r(p_rew.median),
-            fmt_r(q_rew.median),
-            pct(paper_d_rew),
+            opt.kind.name(),
+            fmt_r(o),
+            cell(Policy::Final),
+            cell(Policy::Best)
         );
     }
-    let mut abs_spikes = false;
-    let mut abs_clear_spikes = false;
-    if let (Some(a), Some(q)) =
-        (sweep.stats(env, RewardKind::Abs, policy, peak), sweep.stats(env, RewardKind::Qua, policy, peak))
+    out.push('\n');
+}
+
+/// The optimum under each objective (issue 13 item 7): what the integral term costs at the
+/// optimum, the yardstick for "at little reward cost".
+fn optimum_table(out: &mut String, sweep: &SweepData, env: EnvKind) {
+    let Some(q) = sweep.optimal_of(env, RewardKind::Qua) else { return };
+    let _ = writeln!(out, "| Problem | base episodic reward (−Σ C_qua) | cost vs IPO-qua | objective Σ r_t (training_return) | steady-state error [m] |");
+    let _ = writeln!(out, "| --- | --- | --- | --- | --- |");
+    for kind in [RewardKind::Qua, RewardKind::Pi1, RewardKind::Pi2] {
+        let Some(o) = sweep.optimal_of(env, kind) else { continue };
+        let m = &o.metrics;
+        let cost = (q.metrics.episodic_reward - m.episodic_reward) / q.metrics.episodic_reward.abs() * 100.0;
+        let _ = writeln!(
+            out,
+            "| IPO-{} | {:.6} | {cost:.3} % | {:.6} | {:.1e} |",
+            kind.name(),
+            m.episodic_reward,
+            m.training_return,
+            m.steady_state_error
+        );
+    }
+    out.push('\n');
+}
+
+/// The verdict of one model and policy, one line per claim.
+fn verdict(out: &mut String, sweep: &SweepData, env: EnvKind, policy: Policy) -> Vec<(String, Outcome)> {
+    let mut outcomes = Vec::new();
+    if let (Some(o), Some(q)) =
+        (sweep.optimal_of(env, RewardKind::Qua), stats::median(&sweep.sample(env, RewardKind::Qua, policy, reward)))
     {
-        let g = a.median / q.median;
-        abs_spikes = g > 1.0;
-        abs_clear_spikes = g >= 1.5;
-        let word = if g >= 1.5 {
-            format!("yes, {} larger", times(g))
-        } else if g > 1.0 {
-            format!("slightly, {} larger", times(g))
-        } else {
-            format!("no: {} of qua's", times(g))
-        };
-        let ipo = match (sweep.optimal_of(env, RewardKind::Abs), sweep.optimal_of(env, RewardKind::Qua)) {
-            (Some(oa), Some(oq)) => format!(
-                "; for the optimal baseline IPO-abs's peak is {} IPO-qua's ({:.3} vs {:.3})",
-                times(oa.metrics.rate_peak / oq.metrics.rate_peak),
-                oa.metrics.rate_peak,
-                oq.metrics.rate_peak
+        let gap = (q - o.metrics.episodic_reward) / o.metrics.episodic_reward.abs() * 100.0;
+        let _ = writeln!(
+            out,
+            "- Learning: DDPG-qua's median episodic reward is {} against the optimum's {} ({gap:+.1} %; the issue's goal: within 10 % for the final policy, 5 % for the best).",
+            fmt_r(q),
+            fmt_r(o.metrics.episodic_reward)
+        );
+    }
+    for kind in [RewardKind::Pi1, RewardKind::Pi2] {
+        let e = compare(sweep, env, kind, policy, sse, Better::Lower, "steady_state_error");
+        let r = compare(sweep, env, kind, policy, reward, Better::Higher, "episodic_reward");
+        let cost = reward_cost_pct(sweep, env, kind, policy);
+        let ipo = match (sweep.optimal_of(env, kind), sweep.optimal_of(env, RewardKind::Qua)) {
+            (Some(p), Some(q)) => format!(
+                "; at the optimum the integral term costs {:.3} % (IPO-{} vs IPO-qua)",
+                (q.metrics.episodic_reward - p.metrics.episodic_reward) / q.metrics.episodic_reward.abs() * 100.0,
+                kind.name()
             ),
             _ => String::new(),
         };
+        let outcome = pi_outcome(sweep, env, kind, policy);
         let _ = writeln!(
             out,
-            "- Is DDPG-abs's rate peak larger than DDPG-qua's? {word} (median {:.3} vs {:.3} {}){ipo}.",
-            a.median,
-            q.median,
-            rate_unit(env)
+            "- {}: P(sse < qua's) = {}, P(reward > qua's) = {}, median reward cost {}{ipo} — **{}**.",
+            method_label(kind),
+            fmt_interval(e.improvement, 2, fmt_p),
+            fmt_interval(r.improvement, 2, fmt_p),
+            cost.map_or("—".into(), |c| format!("{c:+.2} %")),
+            outcome.text()
         );
+        outcomes.push((format!("{} cuts qua's steady-state error at little reward cost", method_label(kind)), outcome));
     }
-    let pi_outcome = if full == 2 {
-        "reproduced"
-    } else if partial > 0 {
-        "partly reproduced"
-    } else {
-        "not reproduced"
+    let p = compare(sweep, env, RewardKind::Abs, policy, peak_after, Better::Higher, "rate_peak_after_transient");
+    let t = compare(sweep, env, RewardKind::Abs, policy, total_variation, Better::Higher, "rate_total_variation");
+    let ipo = match (sweep.optimal_of(env, RewardKind::Abs), sweep.optimal_of(env, RewardKind::Qua)) {
+        (Some(a), Some(q)) => format!(
+            "; the optimal baselines: peak {:.3} vs {:.3}, total variation {:.3} vs {:.3} {}",
+            a.metrics.rate_peak_after_transient,
+            q.metrics.rate_peak_after_transient,
+            a.metrics.rate_total_variation,
+            q.metrics.rate_total_variation,
+            rate_unit(env)
+        ),
+        _ => String::new(),
     };
-    let abs_outcome = if abs_clear_spikes {
-        "reproduced"
-    } else if abs_spikes {
-        "weak"
-    } else {
-        "not reproduced"
-    };
-    let single = if sweep.seeds == 1 { " (a single seed: not conclusive)" } else { "" };
+    let outcome = abs_outcome(sweep, env, policy);
     let _ = writeln!(
         out,
-        "- **{} ({} policy): PI cuts the steady-state error at little cost — {pi_outcome}; abs has larger rate peaks — {abs_outcome}{single}.** Criteria: PI \"reproduced\" when both PI variants cut the median steady-state error at least 10× with the median episodic reward within 2.5 % of DDPG-qua's, \"partly\" when one cuts it at least 2× at a reward at most 10 % worse; abs \"reproduced\" when its median rate peak is at least 1.5× DDPG-qua's, \"weak\" when merely larger.",
-        model_title(env),
-        policy.name()
+        "- DDPG-abs: P(rate peak after the transient > qua's) = {}, P(rate total variation > qua's) = {}{ipo} — **{}**.",
+        fmt_interval(p.improvement, 2, fmt_p),
+        fmt_interval(t.improvement, 2, fmt_p),
+        outcome.text()
     );
-    (pi_outcome, abs_outcome)
+    outcomes.push(("DDPG-abs fluctuates more than DDPG-qua".into(), outcome));
+    out.push('\n');
+    outcomes
+}
+
+/// The ablation table: each option's sweep × variant, beside the main runs.
+fn ablation_section(out: &mut String, sweep: &SweepData, envs: &[EnvKind]) {
+    let _ = writeln!(out, "## Ablations\n");
+    if sweep.ablations.is_empty() {
+        let _ = writeln!(
+            out,
+            "No ablation sweeps were found (a directory `ablations/<option>/` beside `runs/`, each a `pireward reproduce --out DIR/ablations/<option> --set <option's key>=…` over the same seeds): no numbers.\n"
+        );
+        return;
+    }
+    let _ = writeln!(
+        out,
+        "Each option switched on for all four variants, final policies; `main runs` are this sweep's own. P(sse < qua's) compares with DDPG-qua **of the same option**.\n"
+    );
+    let _ = writeln!(out, "| Model | Option | Method | seeds | sse median [95 % CI] | reward median [95 % CI] | P(sse < qua's) [95 % CI] | successes |");
+    let _ = writeln!(out, "| --- | --- | --- | --- | --- | --- | --- | --- |");
+    let policy = Policy::Final;
+    let main_seeds: Vec<u64> = (0..sweep.seeds).collect();
+    for env in envs {
+        let mut options: Vec<(String, Vec<(RewardKind, Vec<(u64, Metrics)>)>)> = vec![(
+            "main runs".into(),
+            RewardKind::ALL
+                .into_iter()
+                .map(|k| {
+                    let v = sweep.runs_of(*env, k).iter().filter_map(|r| Some((r.seed, r.metrics(policy)?))).collect();
+                    (k, v)
+                })
+                .collect(),
+        )];
+        for a in &sweep.ablations {
+            options.push((
+                a.option.clone(),
+                RewardKind::ALL.into_iter().map(|k| (k, a.metrics(*env, k, policy))).collect(),
+            ));
+        }
+        for (option, cells) in &options {
+            let qua: Vec<f64> = cells
+                .iter()
+                .find(|(k, _)| *k == RewardKind::Qua)
+                .map_or(vec![], |(_, v)| v.iter().map(|(_, m)| sse(m)).collect());
+            for (kind, runs) in cells {
+                if runs.is_empty() {
+                    continue;
+                }
+                let seeds: Vec<u64> = runs.iter().map(|(s, _)| *s).collect();
+                let same = if seeds == main_seeds { String::new() } else { " (not the main seeds)".into() };
+                let e: Vec<f64> = runs.iter().map(|(_, m)| sse(m)).collect();
+                let r: Vec<f64> = runs.iter().map(|(_, m)| reward(m)).collect();
+                let what = format!("ablation-{option}-{}", kind.name());
+                let em = stats::interval_of(
+                    &e,
+                    stats::median,
+                    REPS,
+                    &label(*env, &what, policy, "steady_state_error", "median"),
+                );
+                let rm = stats::interval_of(
+                    &r,
+                    stats::median,
+                    REPS,
+                    &label(*env, &what, policy, "episodic_reward", "median"),
+                );
+                let poi = if *kind == RewardKind::Qua {
+                    "—".into()
+                } else {
+                    let i = stats::improvement_interval(
+                        &e,
+                        &qua,
+                        Better::Lower,
+                        REPS,
+                        &label(*env, &what, policy, "steady_state_error", "poi"),
+                    );
+                    fmt_interval(i, 2, fmt_p)
+                };
+                let ok = sweep.base_optimum(*env, *kind).map_or("—".into(), |o| {
+                    format!(
+                        "{} of {}",
+                        r.iter().filter(|&&x| is_success(x, o.metrics.episodic_reward)).count(),
+                        r.len()
+                    )
+                });
+                let _ = writeln!(
+                    out,
+                    "| {} | {option} | {} | {}{same} | {} | {} | {poi} | {ok} |",
+                    model_title(*env),
+                    method_label(*kind),
+                    runs.len(),
+                    fmt_interval(em, e.len(), fmt_e),
+                    fmt_interval(rm, r.len(), fmt_r),
+                );
+            }
+        }
+    }
+    out.push('\n');
+}
+
+fn seeds_text(seeds: u64) -> String {
+    if seeds == 1 {
+        "0".into()
+    } else {
+        format!("0–{}", seeds - 1)
+    }
 }
 
 /// Write `report.md`.
 pub fn write_report(sweep: &SweepData, figures: &[Figure], path: &Path) -> Result<()> {
+    fs::write(path, report_text(sweep, figures)).with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// The text of `report.md`.
+pub fn report_text(sweep: &SweepData, figures: &[Figure]) -> String {
     let mut o = String::new();
     let envs: Vec<EnvKind> = sweep.envs().collect();
     let _ = writeln!(o, "# Reproduction of the paper's Tables III and IV\n");
@@ -331,8 +595,8 @@ pub fn write_report(sweep: &SweepData, figures: &[Figure], path: &Path) -> Resul
     let _ = writeln!(o, "- Models: {}", envs.iter().map(|e| model_title(*e)).collect::<Vec<_>>().join(", "));
     let _ = writeln!(
         o,
-        "- Seeds: 0–{} ({} per variant), {} training runs at a time",
-        sweep.seeds - 1,
+        "- Seeds: {} ({} per variant), {} training runs at a time",
+        seeds_text(sweep.seeds),
         sweep.seeds,
         sweep.jobs
     );
@@ -340,10 +604,9 @@ pub fn write_report(sweep: &SweepData, figures: &[Figure], path: &Path) -> Resul
         let c = sweep.config(*env);
         let _ = writeln!(
             o,
-            "- {}: {} episodes per run (default: {}), evaluation every {} episodes, actor lr {:e}, critic lr {:e}, γ {} (every value: each run's config.toml)",
+            "- {}: {} episodes per run, evaluation every {} episodes, actor lr {:e}, critic lr {:e}, γ {} (every value: each run's config.toml)",
             model_title(*env),
             c.train.episodes,
-            if *env == EnvKind::Acc { 200 } else { 400 },
             c.train.eval_every,
             c.ddpg.actor_lr,
             c.ddpg.critic_lr,
@@ -355,66 +618,101 @@ pub fn write_report(sweep: &SweepData, figures: &[Figure], path: &Path) -> Resul
     }
     let _ = writeln!(
         o,
-        "- DDPG cells: median over seeds with (min – max); the paper reports a single run. Steady-state error = |err_T| of the final state; episodic reward = −Σ C_base (C_qua for qua/pi1/pi2, C_abs for abs).\n- **Policy shown:** the headline tables use the **final** policy (the actor at the end of training). A second pair of tables shows the **best** policy (the actor with the best base episodic reward over the evaluations; selected by reward only, never by steady-state error, so it is fair across variants).\n"
+        "- **Statistics** (Agarwal et al., \"Deep RL at the edge of the statistical precipice\", NeurIPS 2021; the estimators of their `rliable` library): per cell the **median** and the **IQM** (interquartile mean, the 25 % trimmed mean) over seeds, each with a **95 % stratified-bootstrap percentile interval** ({REPS} resamples, drawn from a stream named after the cell, so the report is bit-reproducible); the **probability of improvement** P(X < Y) of one variant's runs over qua's (the Mann–Whitney U statistic over n·m, ties counted as one half) with its bootstrap interval. The paper reports a single run per cell.\n- Steady-state error = |err_T| of the final state; episodic reward = −Σ C_base (C_qua for qua/pi1/pi2, C_abs for abs); the fluctuation metrics (docs/spec.md §5): the rate's peak after the initial transient (t ≥ T/10) and its total variation Σ|rate_(t+1) − rate_t|.\n- **Success** of a run: its base episodic reward within {:.0} % of its variant's base optimum (IPO-qua for qua, pi1 and pi2; IPO-abs for abs).\n- **Policy shown:** the headline tables use the **final** policy (the actor at the end of training); the best policy (the best base episodic reward over the evaluations, selected by reward only, never by steady-state error) follows.\n",
+        SUCCESS_GAP * 100.0
     );
 
     // The verdicts are computed first so their one-word outcomes can lead the report.
-    let mut verdicts = String::from("## Verdict (computed from the data)\n\n");
+    let mut verdicts = String::from("## Verdict (computed from the intervals)\n\n");
+    let _ = writeln!(
+        verdicts,
+        "A PI variant's claim is **reproduced** only when the 95 % interval of P(sse_PI < sse_qua) lies above 0.5 and its median episodic reward is within {COST_LIMIT_PCT} % of DDPG-qua's (the paper's cost); **contradicted** when that interval lies below 0.5 (or above it while the interval of P(reward_PI > reward_qua) lies below 0.5 at a larger cost); otherwise **inconclusive**, with the seeds per variant that would be expected to decide it if the interval shrank as 1/√n around the same estimate. The abs claim is reproduced when both intervals of P(abs > qua) on the fluctuation metrics lie above 0.5, contradicted when both lie below.\n"
+    );
     let mut outcomes = Vec::new();
     for env in &envs {
         for policy in [Policy::Final, Policy::Best] {
             let _ = writeln!(verdicts, "### {} — {} policy\n", model_title(*env), policy.name());
             outcomes.push((*env, policy, verdict(&mut verdicts, sweep, *env, policy)));
-            verdicts.push('\n');
         }
     }
     let _ = writeln!(o, "**Outcome** (details in the Verdict section):\n");
-    for (env, policy, (pi, abs)) in &outcomes {
-        let _ = writeln!(
-            o,
-            "- {}, {} policy: PI cuts qua's steady-state error at little reward cost — **{pi}**; abs shows larger rate peaks than qua — **{abs}**",
-            model_title(*env),
-            policy.name()
-        );
+    for (env, policy, list) in &outcomes {
+        let items: Vec<String> =
+            list.iter().map(|(claim, outcome)| format!("{claim} — **{}**", outcome.text())).collect();
+        let _ = writeln!(o, "- {}, {} policy: {}", model_title(*env), policy.name(), items.join("; "));
     }
     if sweep.seeds == 1 {
-        let _ = writeln!(o, "- a single seed per variant: not conclusive");
+        let _ = writeln!(o, "- a single seed per variant: no interval says anything");
     }
     o.push('\n');
 
     for env in &envs {
         let n = if *env == EnvKind::Acc { "III" } else { "IV" };
-        let _ = writeln!(o, "## Table {n} — {} (final policy)\n", model_title(*env));
-        paper_table(&mut o, sweep, *env, Policy::Final);
-    }
-    for env in &envs {
-        let n = if *env == EnvKind::Acc { "III" } else { "IV" };
-        let _ = writeln!(o, "## Table {n} — {} (best policy)\n", model_title(*env));
-        paper_table(&mut o, sweep, *env, Policy::Best);
+        for policy in [Policy::Final, Policy::Best] {
+            let _ = writeln!(o, "## Table {n} — {} ({} policy)\n", model_title(*env), policy.name());
+            paper_table(&mut o, sweep, *env, policy);
+        }
+        for f in figures.iter().filter(|f| f.beside_tables == Some(*env)) {
+            let _ = writeln!(o, "![{}](figures/{})\n\n*{}*\n", f.caption, f.file, f.caption);
+        }
+        let _ = writeln!(o, "### {}: probability of improvement over DDPG-qua\n", model_title(*env));
+        improvement_table(&mut o, sweep, *env);
+        let _ = writeln!(
+            o,
+            "### {}: success rates (base episodic reward within {:.0} % of the base optimum)\n",
+            model_title(*env),
+            SUCCESS_GAP * 100.0
+        );
+        success_table(&mut o, sweep, *env);
+        let _ = writeln!(o, "### {}: the optimum under each objective\n", model_title(*env));
+        let _ = writeln!(
+            o,
+            "IPO-pi1 and IPO-pi2 minimise the PI-augmented cost itself (docs/spec.md §6): the base reward they give up against IPO-qua is what the integral term costs a perfect learner, the yardstick for \"at little reward cost\".\n"
+        );
+        optimum_table(&mut o, sweep, *env);
     }
 
     o.push_str(&verdicts);
+    ablation_section(&mut o, sweep, &envs);
 
-    let _ = writeln!(o, "## Rate peaks\n");
-    let _ = writeln!(o, "max |jerk| (ACC, m/s³) and max |wheel-angle rate| (lane change, rad/s) of the evaluation episode; median (min – max) over seeds.\n");
-    let _ = writeln!(o, "| Model | Method | final policy | best policy |");
-    let _ = writeln!(o, "| --- | --- | --- | --- |");
-    let f3 = |x: f64| format!("{x:.3}");
+    let _ = writeln!(o, "## Rate fluctuations\n");
+    let _ = writeln!(
+        o,
+        "The rate is the jerk (ACC, m/s³) or the wheel-angle rate (lane change, rad/s) of the evaluation episode; median over seeds. `rate_peak` is the plain max |rate| (on ACC always the first step's 5 m/s³), `after transient` the max over t ≥ T/10, `TV` the total variation.\n"
+    );
+    let _ = writeln!(
+        o,
+        "| Model | Method | peak final | after transient final | TV final | after transient best | TV best |"
+    );
+    let _ = writeln!(o, "| --- | --- | --- | --- | --- | --- | --- |");
+    let f3 = |x: Option<f64>| x.map_or("—".into(), |x| format!("{x:.3}"));
     for env in &envs {
-        for kind in [RewardKind::Qua, RewardKind::Abs] {
+        for kind in RewardKind::ALL {
             if let Some(opt) = sweep.optimal_of(*env, kind) {
-                let _ =
-                    writeln!(o, "| {} | IPO-{} | {:.3} | — |", model_title(*env), kind.name(), opt.metrics.rate_peak);
+                let m = &opt.metrics;
+                let _ = writeln!(
+                    o,
+                    "| {} | IPO-{} | {:.3} | {:.3} | {:.3} | — | — |",
+                    model_title(*env),
+                    kind.name(),
+                    m.rate_peak,
+                    m.rate_peak_after_transient,
+                    m.rate_total_variation
+                );
             }
         }
         for kind in RewardKind::ALL {
+            let med = |p: Policy, f: fn(&Metrics) -> f64| stats::median(&sweep.sample(*env, kind, p, f));
             let _ = writeln!(
                 o,
-                "| {} | {} | {} | {} |",
+                "| {} | {} | {} | {} | {} | {} | {} |",
                 model_title(*env),
                 method_label(kind),
-                fmt_stats(sweep.stats(*env, kind, Policy::Final, peak), f3),
-                fmt_stats(sweep.stats(*env, kind, Policy::Best, peak), f3)
+                f3(med(Policy::Final, |m| m.rate_peak)),
+                f3(med(Policy::Final, peak_after)),
+                f3(med(Policy::Final, total_variation)),
+                f3(med(Policy::Best, peak_after)),
+                f3(med(Policy::Best, total_variation))
             );
         }
     }
@@ -425,7 +723,7 @@ pub fn write_report(sweep: &SweepData, figures: &[Figure], path: &Path) -> Resul
         o,
         "Each variant's line is its median seed (the seed whose episodic reward is the median, lower middle for an even count); the shaded band spans all seeds (min to max per step). The optimal baselines are the black (IPO-qua) and dashed grey (IPO-abs) lines. The embedded figures show the final policies; the best policies' versions are linked below them.\n"
     );
-    for f in figures.iter().filter(|f| f.policy == Policy::Final) {
+    for f in figures.iter().filter(|f| f.policy == Policy::Final && f.beside_tables.is_none()) {
         let _ = writeln!(o, "![{}](figures/{})\n\n*{}*\n", f.caption, f.file, f.caption);
     }
     let best: Vec<String> = figures
@@ -440,7 +738,7 @@ pub fn write_report(sweep: &SweepData, figures: &[Figure], path: &Path) -> Resul
     let _ = writeln!(o, "## Per-seed values\n");
     let _ = writeln!(
         o,
-        "| Model | Method | seed | sse final [m] | reward final | rate peak final | best episode | sse best [m] | reward best | rate peak best | run wall [s] |"
+        "| Model | Method | seed | sse final [m] | reward final | peak after transient final | TV final | best episode | sse best [m] | reward best | run wall [s] |"
     );
     let _ = writeln!(o, "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |");
     for env in &envs {
@@ -450,24 +748,23 @@ pub fn write_report(sweep: &SweepData, figures: &[Figure], path: &Path) -> Resul
                 let b = r.metrics(Policy::Best);
                 let _ = writeln!(
                     o,
-                    "| {} | {} | {} | {:.3e} | {:.4} | {:.3} | {} | {} | {} | {} | {:.1} |",
+                    "| {} | {} | {} | {:.3e} | {:.4} | {:.3} | {:.3} | {} | {} | {} | {:.1} |",
                     model_title(*env),
                     method_label(kind),
                     r.seed,
                     f.steady_state_error,
                     f.episodic_reward,
-                    f.rate_peak,
+                    f.rate_peak_after_transient,
+                    f.rate_total_variation,
                     r.summary.best_episode.map_or("—".into(), |e| e.to_string()),
                     b.map_or("—".into(), |b| format!("{:.3e}", b.steady_state_error)),
                     b.map_or("—".into(), |b| format!("{:.4}", b.episodic_reward)),
-                    b.map_or("—".into(), |b| format!("{:.3}", b.rate_peak)),
                     r.summary.wall_seconds
                 );
             }
         }
     }
     o.push('\n');
-
     let t = &sweep.timing;
     let run_seconds: f64 = sweep.runs.iter().map(|r| r.summary.wall_seconds).sum();
     let _ = writeln!(o, "## Wall time\n");
@@ -490,7 +787,7 @@ pub fn write_report(sweep: &SweepData, figures: &[Figure], path: &Path) -> Resul
         run_seconds / 60.0
     );
     let is_default = envs.len() == 2
-        && sweep.seeds == 5
+        && sweep.seeds == crate::cli::DEFAULT_SEEDS
         && sweep.overrides.is_empty()
         && envs.iter().all(|e| sweep.config(*e).train.episodes == if *e == EnvKind::Acc { 200 } else { 400 });
     if t.skipped > 0 || t.resumed > 0 {
@@ -527,5 +824,233 @@ pub fn write_report(sweep: &SweepData, figures: &[Figure], path: &Path) -> Resul
             opt.kind.name()
         );
     }
-    fs::write(path, o).with_context(|| format!("cannot write {}", path.display()))
+    o
+}
+
+#[cfg(test)]
+mod tests {
+    use pireward::{Metrics, RewardKind};
+
+    use super::*;
+    use crate::config::{self, Source};
+    use crate::results::{OptimalData, RunData, Series, SweepTiming};
+    use crate::rundir::Summary;
+
+    fn metrics(sse: f64, reward: f64, peak: f64, tv: f64) -> Metrics {
+        Metrics::from_values([sse, sse, reward, reward, 5.0, 1.0, peak, tv])
+    }
+
+    fn summary(env: EnvKind, kind: RewardKind, seed: u64, m: Metrics) -> Summary {
+        Summary {
+            env: env.name().into(),
+            reward: kind.name().into(),
+            learner: "ddpg".into(),
+            seed,
+            episodes: 3,
+            env_steps: 1800,
+            updates: 100,
+            rounds: 3,
+            metrics: m,
+            best_episode: Some(2),
+            best: Some(m),
+            params_digest: "p".into(),
+            curve_digest: "c".into(),
+            config_hash: "h".into(),
+            wall_seconds: 1.0,
+            updates_per_second: 100.0,
+        }
+    }
+
+    /// Ten seeds per variant on ACC: `f(kind, seed)` gives each run's metrics.
+    fn sweep(f: impl Fn(RewardKind, u64) -> Metrics) -> SweepData {
+        let env = EnvKind::Acc;
+        let cfg = config::load(env, &Source::Default(env), &[]).unwrap();
+        let mut runs = Vec::new();
+        for kind in RewardKind::ALL {
+            for seed in 0..10 {
+                let m = f(kind, seed);
+                runs.push(RunData {
+                    env,
+                    kind,
+                    seed,
+                    summary: summary(env, kind, seed, m),
+                    curve: Vec::new(),
+                    final_traj: Series::default(),
+                    best_traj: None,
+                });
+            }
+        }
+        // The measured optima (docs/spec.md §5, §6).
+        let optimal = [
+            (RewardKind::Qua, metrics(7.9e-8, -9.110979, 0.2397, 7.037)),
+            (RewardKind::Abs, metrics(1.6e-6, -19.785839, 3.2326, 27.264)),
+            (RewardKind::Pi1, metrics(3.0e-9, -9.117641, 0.2425, 7.101)),
+            (RewardKind::Pi2, metrics(2.0e-8, -9.110979, 0.2397, 7.037)),
+        ]
+        .map(|(kind, metrics)| OptimalData { env, kind, metrics, converged: true, traj: Series::default() })
+        .to_vec();
+        SweepData {
+            seeds: 10,
+            jobs: 2,
+            configs: vec![(env, cfg)],
+            overrides: Vec::new(),
+            runs,
+            optimal,
+            missing: Vec::new(),
+            timing: SweepTiming::default(),
+            ablations: Vec::new(),
+        }
+    }
+
+    /// qua: errors 0.1 … 1.0, rewards −9.30 … −9.39; abs fluctuates 10× more than qua.
+    fn qua(seed: u64) -> Metrics {
+        let s = seed as f64;
+        metrics(0.1 * (s + 1.0), -9.30 - 0.01 * s, 0.2 + 0.01 * s, 7.0 + 0.1 * s)
+    }
+    fn abs(seed: u64) -> Metrics {
+        let s = seed as f64;
+        metrics(0.05 * (s + 1.0), -21.0 - 0.1 * s, 3.0 + 0.1 * s, 27.0 + s)
+    }
+
+    #[test]
+    fn pi_clearly_better_at_little_cost_is_reproduced() {
+        let s = sweep(|kind, seed| match kind {
+            RewardKind::Qua => qua(seed),
+            RewardKind::Abs => abs(seed),
+            // 100× lower errors, rewards 0.2 % worse.
+            _ => {
+                let q = qua(seed);
+                metrics(q.steady_state_error / 100.0, q.episodic_reward * 1.002, 0.3, 7.5)
+            }
+        });
+        for policy in [Policy::Final, Policy::Best] {
+            assert_eq!(pi_outcome(&s, EnvKind::Acc, RewardKind::Pi1, policy), Outcome::Reproduced);
+            assert_eq!(pi_outcome(&s, EnvKind::Acc, RewardKind::Pi2, policy), Outcome::Reproduced);
+            assert_eq!(abs_outcome(&s, EnvKind::Acc, policy), Outcome::Reproduced);
+        }
+        let text = report_text(&s, &[]);
+        for needle in [
+            "Table III — ACC (final policy)",
+            "Table III — ACC (best policy)",
+            "IQM [95 % CI]",
+            "probability of improvement",
+            "Agarwal et al.",
+            "| IPO-pi1 (optimal) |",
+            "| IPO-pi2 (optimal) |",
+            "P(sse_pi1 < sse_qua)",
+            "P(TV_abs > TV_qua)",
+            "success rates",
+            "No ablation sweeps were found",
+            "DDPG-qua-pi1 cuts qua's steady-state error at little reward cost — **reproduced**",
+            "DDPG-abs fluctuates more than DDPG-qua — **reproduced**",
+        ] {
+            assert!(text.contains(needle), "report lacks `{needle}`");
+        }
+        // P(sse_pi1 < sse_qua) is 1 in every resample: the interval is the point.
+        assert!(text.contains("| DDPG-qua-pi1 vs DDPG-qua | P(sse_pi1 < sse_qua) (`steady_state_error`) | final | 1.00 [1.00, 1.00] | 10 vs 10 |"), "{text}");
+        // qua's rewards −9.30 … −9.39 are all within 10 % of −9.111: ten successes; abs's
+        // −21.0 … −21.9 are not within 10 % of −19.786 (−21.76): eight.
+        assert!(text.contains("| DDPG-qua | IPO-qua -9.111 | 10 of 10 [1.00 [1.00, 1.00]]"), "{text}");
+        assert!(text.contains("| DDPG-abs | IPO-abs -19.786 | 8 of 10"), "{text}");
+        // The optimum under each objective: pi1's cost against IPO-qua.
+        assert!(text.contains("| IPO-pi1 | -9.117641 | 0.073 % |"), "{text}");
+    }
+
+    #[test]
+    fn equal_variants_are_inconclusive_with_a_seed_count() {
+        // pi1 is qua shifted by half a step: P(sse_pi1 < sse_qua) = 55/100, undecided.
+        let s = sweep(|kind, seed| match kind {
+            RewardKind::Pi1 => {
+                let q = qua(seed);
+                metrics(q.steady_state_error - 0.005, q.episodic_reward, 0.3, 7.5)
+            }
+            RewardKind::Pi2 | RewardKind::Qua => qua(seed),
+            RewardKind::Abs => qua(seed),
+        });
+        let i = compare(&s, EnvKind::Acc, RewardKind::Pi1, Policy::Final, sse, Better::Lower, "steady_state_error")
+            .improvement
+            .unwrap();
+        assert!((i.estimate - 0.55).abs() < 1e-12 && i.lo < 0.5 && i.hi > 0.5, "{i:?}");
+        match pi_outcome(&s, EnvKind::Acc, RewardKind::Pi1, Policy::Final) {
+            Outcome::Inconclusive(Some(n)) => assert!(n > 10, "{n}"),
+            other => panic!("{other:?}"),
+        }
+        // Identical samples: a tie, which no number of seeds decides.
+        assert_eq!(pi_outcome(&s, EnvKind::Acc, RewardKind::Pi2, Policy::Final), Outcome::Inconclusive(None));
+        assert_eq!(abs_outcome(&s, EnvKind::Acc, Policy::Final), Outcome::Inconclusive(None));
+        assert!(report_text(&s, &[]).contains("**inconclusive (≈ "));
+    }
+
+    #[test]
+    fn pi_worse_or_costly_is_contradicted() {
+        let s = sweep(|kind, seed| {
+            let q = qua(seed);
+            match kind {
+                // 10× larger errors.
+                RewardKind::Pi1 => metrics(q.steady_state_error * 10.0, q.episodic_reward, 0.3, 7.5),
+                // 100× lower errors, but every reward 20 % worse than every qua reward.
+                RewardKind::Pi2 => metrics(q.steady_state_error / 100.0, -11.5 - 0.01 * seed as f64, 0.3, 7.5),
+                RewardKind::Qua => q,
+                // abs fluctuates less than qua.
+                RewardKind::Abs => metrics(0.1, -21.0, 0.01, 1.0),
+            }
+        });
+        assert_eq!(pi_outcome(&s, EnvKind::Acc, RewardKind::Pi1, Policy::Final), Outcome::Contradicted);
+        assert_eq!(pi_outcome(&s, EnvKind::Acc, RewardKind::Pi2, Policy::Final), Outcome::Contradicted);
+        assert_eq!(abs_outcome(&s, EnvKind::Acc, Policy::Final), Outcome::Contradicted);
+    }
+
+    #[test]
+    fn intervals_are_stable_per_cell() {
+        // The same cell's interval is the same whatever else the sweep holds.
+        let a = sweep(|kind, seed| if kind == RewardKind::Abs { abs(seed) } else { qua(seed) });
+        let b = sweep(|kind, seed| if kind == RewardKind::Pi2 { abs(seed) } else { qua(seed) });
+        let cell = |s: &SweepData| {
+            cell_stats(s, EnvKind::Acc, RewardKind::Qua, Policy::Final, "steady_state_error", sse, fmt_e)
+        };
+        assert_eq!(cell(&a), cell(&b));
+        assert_eq!(report_text(&a, &[]), report_text(&a, &[]), "bit-reproducible");
+    }
+
+    #[test]
+    fn ablation_sweeps_are_read_and_tabled() {
+        let dir = std::env::temp_dir().join(format!("pireward-ablation-{}", std::process::id()));
+        let _ = fs::remove_dir_all(&dir);
+        for kind in [RewardKind::Qua, RewardKind::Pi1] {
+            for seed in 0..3 {
+                let run = dir.join("huber_loss").join("runs").join(format!("acc-{}-seed{seed}", kind.name()));
+                fs::create_dir_all(&run).unwrap();
+                let m = if kind == RewardKind::Qua { qua(seed) } else { metrics(1e-3, -9.4, 0.3, 7.5) };
+                crate::rundir::write_summary(&run, &summary(EnvKind::Acc, kind, seed, m)).unwrap();
+            }
+        }
+        // An unfinished run (no summary) is left out.
+        fs::create_dir_all(dir.join("huber_loss/runs/acc-pi2-seed0")).unwrap();
+        let ablations = crate::results::load_ablations(&dir).unwrap();
+        assert_eq!(ablations.len(), 1);
+        assert_eq!(ablations[0].option, "huber_loss");
+        assert_eq!(ablations[0].runs.len(), 6);
+        let mut s = sweep(|kind, seed| if kind == RewardKind::Abs { abs(seed) } else { qua(seed) });
+        s.ablations = ablations;
+        let text = report_text(&s, &[]);
+        assert!(text.contains("| ACC | huber_loss | DDPG-qua-pi1 | 3 (not the main seeds) |"), "{text}");
+        assert!(text.contains("| ACC | main runs | DDPG-qua | 10 |"), "{text}");
+        assert!(crate::results::load_ablations(&dir.join("absent")).unwrap().is_empty());
+        let _ = fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn the_dot_plot_draws_every_seed() {
+        let s = sweep(|kind, seed| if kind == RewardKind::Abs { abs(seed) } else { qua(seed) });
+        let dir = std::env::temp_dir().join(format!("pireward-dots-{}", std::process::id()));
+        fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("seeds_acc.svg");
+        crate::figures::seed_dots(&path, &s, EnvKind::Acc).unwrap();
+        let svg = fs::read_to_string(&path).unwrap();
+        assert!(svg.starts_with("<svg") && !svg.contains("NaN"));
+        // 4 variants × 10 seeds × (final, best) dots.
+        assert_eq!(svg.matches("<circle").count(), 80, "{svg}");
+        assert!(svg.contains("DDPG-qua-pi2"), "the variants label the axis");
+        let _ = fs::remove_dir_all(&dir);
+    }
 }

@@ -76,11 +76,12 @@ pub fn run(args: ReproduceArgs) -> Result<()> {
     fs::write(out.join("jobs.tsv"), plan.to_tsv())
         .with_context(|| format!("cannot write {}/jobs.tsv", out.display()))?;
 
-    // The optimal baseline: deterministic and well under a second per problem.
+    // The optimal baseline, and the optimum under each PI objective (rows IPO-pi1, IPO-pi2):
+    // deterministic and about a second per problem.
     let mut optimal_data = Vec::new();
     for (env_kind, cfg) in &configs {
         let env = Env::from_config(cfg)?;
-        for kind in [RewardKind::Qua, RewardKind::Abs] {
+        for kind in RewardKind::ALL {
             let sol = optimal::solve(cfg, kind)
                 .with_context(|| format!("optimal baseline for {} {}", env_kind.name(), kind.name()))?;
             let dir = out.join("optimal").join(format!("{}-{}", env_kind.name(), kind.name()));
@@ -138,6 +139,7 @@ pub fn run(args: ReproduceArgs) -> Result<()> {
         optimal: optimal_data,
         missing: missing.clone(),
         timing: SweepTiming { wall_seconds: started.elapsed().as_secs_f64(), ..timing.clone() },
+        ablations: results::load_ablations(&out.join("ablations"))?,
     };
     let figures = crate::figures::write_all(&sweep, &out.join("figures"))?;
     report::write_table_csv(&sweep, &out.join("table.csv"))?;

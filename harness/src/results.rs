@@ -1,9 +1,11 @@
 //! The results of runs, beneath the report and the figures: a finished run directory's data
-//! (summary, learning curve, trajectories), the optimal baseline's, a whole sweep's, the statistics
-//! over seeds (median, min, max), and the paper's reference numbers and labels. Nothing here
-//! writes a file.
+//! (summary, learning curve, trajectories), the optimal baseline's, a whole sweep's (with the
+//! ablation sweeps beside it), the per-cell samples over seeds that `stats` summarises, the
+//! success criterion, and the paper's reference numbers and labels. Nothing here writes a file.
 
 use std::path::Path;
+
+use std::fs;
 
 use anyhow::{bail, Context, Result};
 use pireward::train::CurvePoint;
@@ -181,6 +183,82 @@ pub struct OptimalData {
     pub traj: Series,
 }
 
+/// One ablation sweep: a reproduce-shaped directory `ablations/<option>/` (its `runs/` holds
+/// `<env>-<reward>-seed<S>/summary.json`), trained with one stabiliser or beyond-paper option
+/// switched on for every variant. Only the summaries are read.
+#[derive(Clone, Debug)]
+pub struct Ablation {
+    /// The directory's name: the option it switches on.
+    pub option: String,
+    pub runs: Vec<(EnvKind, RewardKind, u64, Summary)>,
+}
+
+impl Ablation {
+    /// The metrics of one variant's runs, in seed order.
+    pub fn metrics(&self, env: EnvKind, kind: RewardKind, policy: Policy) -> Vec<(u64, Metrics)> {
+        let mut v: Vec<(u64, Metrics)> = self
+            .runs
+            .iter()
+            .filter(|(e, k, _, _)| *e == env && *k == kind)
+            .filter_map(|(_, _, seed, s)| {
+                let m = match policy {
+                    Policy::Final => Some(s.metrics),
+                    Policy::Best => s.best,
+                };
+                Some((*seed, m?))
+            })
+            .collect();
+        v.sort_by_key(|(seed, _)| *seed);
+        v
+    }
+}
+
+/// Parse a run directory's name `<env>-<reward>-seed<S>`.
+pub fn parse_run_name(name: &str) -> Option<(EnvKind, RewardKind, u64)> {
+    let (head, seed) = name.rsplit_once("-seed")?;
+    let (env, kind) = head.split_once('-')?;
+    let env = [EnvKind::Acc, EnvKind::Lane].into_iter().find(|e| e.name() == env)?;
+    let kind = RewardKind::ALL.into_iter().find(|k| k.name() == kind)?;
+    Some((env, kind, seed.parse().ok()?))
+}
+
+/// Every ablation sweep under `dir` (`dir/<option>/runs/<env>-<reward>-seed<S>/summary.json`),
+/// sorted by option name; runs without a summary are left out (not finished). A missing `dir`
+/// is no ablation at all; an unreadable summary is an error naming the file.
+pub fn load_ablations(dir: &Path) -> Result<Vec<Ablation>> {
+    if !dir.is_dir() {
+        return Ok(Vec::new());
+    }
+    let names = |d: &Path| -> Result<Vec<String>> {
+        let mut v = Vec::new();
+        for entry in fs::read_dir(d).with_context(|| format!("cannot list {}", d.display()))? {
+            let entry = entry.with_context(|| format!("cannot list {}", d.display()))?;
+            if entry.path().is_dir() {
+                v.push(entry.file_name().to_string_lossy().into_owned());
+            }
+        }
+        v.sort();
+        Ok(v)
+    };
+    let mut out = Vec::new();
+    for option in names(dir)? {
+        let runs_dir = dir.join(&option).join("runs");
+        if !runs_dir.is_dir() {
+            continue;
+        }
+        let mut runs = Vec::new();
+        for name in names(&runs_dir)? {
+            let Some((env, kind, seed)) = parse_run_name(&name) else { continue };
+            let run = runs_dir.join(&name);
+            if rundir::summary_path(&run).exists() {
+                runs.push((env, kind, seed, rundir::read_summary(&run)?));
+            }
+        }
+        out.push(Ablation { option, runs });
+    }
+    Ok(out)
+}
+
 /// What the sweep's invocation did and how long it took.
 #[derive(Clone, Debug, Default)]
 pub struct SweepTiming {
@@ -203,6 +281,8 @@ pub struct SweepData {
     pub optimal: Vec<OptimalData>,
     pub missing: Vec<String>,
     pub timing: SweepTiming,
+    /// The ablation sweeps found beside this one (`DIR/ablations/`), possibly none.
+    pub ablations: Vec<Ablation>,
 }
 
 impl SweepData {
@@ -237,29 +317,24 @@ impl SweepData {
         Some(v[(v.len() - 1) / 2].0)
     }
 
-    /// Statistics over seeds of one metric of one variant.
-    pub fn stats(&self, env: EnvKind, kind: RewardKind, policy: Policy, f: fn(&Metrics) -> f64) -> Option<Stats> {
-        Stats::of(&self.runs_of(env, kind).iter().filter_map(|r| r.metrics(policy).map(|m| f(&m))).collect::<Vec<_>>())
+    /// One metric of one variant's runs, in seed order (runs without that policy left out).
+    pub fn sample(&self, env: EnvKind, kind: RewardKind, policy: Policy, f: fn(&Metrics) -> f64) -> Vec<f64> {
+        self.runs_of(env, kind).iter().filter_map(|r| r.metrics(policy).map(|m| f(&m))).collect()
+    }
+
+    /// The base optimum a variant is judged against: IPO-abs for abs, IPO-qua for the others
+    /// (qua, pi1 and pi2 share the base cost C_qua).
+    pub fn base_optimum(&self, env: EnvKind, kind: RewardKind) -> Option<&OptimalData> {
+        self.optimal_of(env, if kind == RewardKind::Abs { RewardKind::Abs } else { RewardKind::Qua })
     }
 }
 
-/// Median, minimum and maximum over seeds.
-#[derive(Clone, Copy, Debug)]
-pub struct Stats {
-    pub median: f64,
-    pub min: f64,
-    pub max: f64,
-    pub n: usize,
-}
+/// The success criterion of a run (issue 13): its base episodic reward is within
+/// [`SUCCESS_GAP`] of its variant's base optimum (`reward ≥ optimum − 10 %·|optimum|`).
+pub const SUCCESS_GAP: f64 = 0.10;
 
-impl Stats {
-    pub fn of(v: &[f64]) -> Option<Stats> {
-        if v.is_empty() {
-            return None;
-        }
-        let (min, max) = min_max(v);
-        Some(Stats { median: median(v), min, max, n: v.len() })
-    }
+pub fn is_success(reward: f64, optimum: f64) -> bool {
+    reward >= optimum - SUCCESS_GAP * optimum.abs()
 }
 
 /// The median (the mean of the two middle values for an even count; NaN for none): the one
@@ -278,6 +353,8 @@ pub fn min_max(v: &[f64]) -> (f64, f64) {
 pub struct Figure {
     /// File name inside the figures directory.
     pub file: String,
+    /// Shown beside the model's tables (the per-seed dot plot), not in the Figures section.
+    pub beside_tables: Option<EnvKind>,
     /// Which policies' trajectories it shows (learning curves: `Final`).
     pub policy: Policy,
     pub caption: String,
@@ -292,6 +369,15 @@ mod tests {
         assert_eq!(median(&[3.0, 1.0, 2.0]), 2.0);
         assert_eq!(median(&[4.0, 1.0, 3.0, 2.0]), 2.5);
         assert!(median(&[]).is_nan());
-        assert_eq!(Stats::of(&[2.0, -1.0]).map(|s| (s.min, s.max, s.n)), Some((-1.0, 2.0, 2)));
+        assert_eq!(min_max(&[2.0, -1.0]), (-1.0, 2.0));
+    }
+
+    #[test]
+    fn run_names_and_success() {
+        assert_eq!(parse_run_name("lane-pi2-seed12"), Some((EnvKind::Lane, RewardKind::Pi2, 12)));
+        assert_eq!(parse_run_name("acc-qua-seedx"), None);
+        assert_eq!(parse_run_name("bus-qua-seed1"), None);
+        assert!(is_success(-10.0, -9.11) && !is_success(-10.03, -9.11));
+        assert!(is_success(-6.5, -6.076) && !is_success(-6.7, -6.076));
     }
 }

@@ -263,7 +263,8 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("pireward-curve-{}", std::process::id()));
         fs::create_dir_all(&dir).unwrap();
         let path = dir.join("curve.csv");
-        let m = |x: f64| Metrics::from_values([x, -x, 1.0 / 3.0 * x, 1e-300 * x, f64::MAX / x, 0.1 + x, 2.0 * x, 5e-7 * x]);
+        let m =
+            |x: f64| Metrics::from_values([x, -x, 1.0 / 3.0 * x, 1e-300 * x, f64::MAX / x, 0.1 + x, 2.0 * x, 5e-7 * x]);
         let curve: Vec<CurvePoint> =
             (1..5).map(|i| CurvePoint { episode: i, env_steps: 100 * i, metrics: m(i as f64 * 0.7) }).collect();
         write_curve_csv(&path, &curve).unwrap();
