@@ -52,6 +52,15 @@ fn fmt_r(x: f64) -> String {
 fn fmt_p(x: f64) -> String {
     format!("{x:.2}")
 }
+/// A percentage with `digits` decimals, never "-0.000".
+fn fmt_pct(x: f64, digits: usize, signed: bool) -> String {
+    let x = if x.abs() < 0.5 * 10f64.powi(-(digits as i32)) { 0.0 } else { x };
+    if signed {
+        format!("{x:+.digits$} %")
+    } else {
+        format!("{x:.digits$} %")
+    }
+}
 
 /// `estimate [lo, hi]`, or the estimate alone for a single run (an interval of one value says
 /// nothing), or a dash.
@@ -203,7 +212,9 @@ impl Outcome {
             Outcome::Reproduced => "reproduced".into(),
             Outcome::Contradicted => "contradicted".into(),
             Outcome::Inconclusive(Some(n)) => format!("inconclusive (≈ {n} seeds per variant would decide it)"),
-            Outcome::Inconclusive(None) => "inconclusive (a tie: more seeds would not decide it)".into(),
+            Outcome::Inconclusive(None) => {
+                "inconclusive (the estimate is exactly 0.5: no seed count can be extrapolated from it)".into()
+            }
             Outcome::NotAssessable => "not assessable (no runs)".into(),
         }
     }
@@ -326,11 +337,17 @@ fn paper_table(out: &mut String, sweep: &SweepData, env: EnvKind, policy: Policy
     out.push('\n');
 }
 
+/// One row of the improvement table: candidate, its wording, metric name, metric, direction.
+type ImprovementRow = (RewardKind, &'static str, &'static str, fn(&Metrics) -> f64, Better);
+
+/// One option's runs of one model: per variant, (seed, metrics) in seed order.
+type OptionRuns = (String, Vec<(RewardKind, Vec<(u64, Metrics)>)>);
+
 /// The probability-of-improvement table of one model.
 fn improvement_table(out: &mut String, sweep: &SweepData, env: EnvKind) {
     let _ = writeln!(out, "| Comparison | Metric | Policy | probability of improvement [95 % CI] | runs |");
     let _ = writeln!(out, "| --- | --- | --- | --- | --- |");
-    let rows: [(RewardKind, &str, &str, fn(&Metrics) -> f64, Better); 6] = [
+    let rows: [ImprovementRow; 6] = [
         (RewardKind::Pi1, "P(sse_pi1 < sse_qua)", "steady_state_error", sse, Better::Lower),
         (RewardKind::Pi1, "P(reward_pi1 > reward_qua)", "episodic_reward", reward, Better::Higher),
         (RewardKind::Pi2, "P(sse_pi2 < sse_qua)", "steady_state_error", sse, Better::Lower),
@@ -357,8 +374,10 @@ fn improvement_table(out: &mut String, sweep: &SweepData, env: EnvKind) {
 
 /// Success rates of one model: final and best policies.
 fn success_table(out: &mut String, sweep: &SweepData, env: EnvKind) {
-    let _ =
-        writeln!(out, "| Method | base optimum | final: successes [rate, 95 % CI] | best: successes [rate, 95 % CI] |");
+    let _ = writeln!(
+        out,
+        "| Method | base optimum | final: successes (rate [95 % CI]) | best: successes (rate [95 % CI]) |"
+    );
     let _ = writeln!(out, "| --- | --- | --- | --- |");
     for kind in RewardKind::ALL {
         let Some(opt) = sweep.base_optimum(env, kind) else { continue };
@@ -374,7 +393,7 @@ fn success_table(out: &mut String, sweep: &SweepData, env: EnvKind) {
             }
             let k = hits.iter().sum::<f64>() as usize;
             let i = stats::interval_of(&hits, mean, REPS, &label(env, kind.name(), policy, "success", "rate"));
-            format!("{k} of {} [{}]", hits.len(), fmt_interval(i, 2, fmt_p))
+            format!("{k} of {} ({})", hits.len(), fmt_interval(i, 2, fmt_p))
         };
         let _ = writeln!(
             out,
@@ -401,8 +420,9 @@ fn optimum_table(out: &mut String, sweep: &SweepData, env: EnvKind) {
         let cost = (q.metrics.episodic_reward - m.episodic_reward) / q.metrics.episodic_reward.abs() * 100.0;
         let _ = writeln!(
             out,
-            "| IPO-{} | {:.6} | {cost:.3} % | {:.6} | {:.1e} |",
+            "| IPO-{} | {:.6} | {} | {:.6} | {:.1e} |",
             kind.name(),
+            fmt_pct(cost, 3, false),
             m.episodic_reward,
             m.training_return,
             m.steady_state_error
@@ -431,8 +451,12 @@ fn verdict(out: &mut String, sweep: &SweepData, env: EnvKind, policy: Policy) ->
         let cost = reward_cost_pct(sweep, env, kind, policy);
         let ipo = match (sweep.optimal_of(env, kind), sweep.optimal_of(env, RewardKind::Qua)) {
             (Some(p), Some(q)) => format!(
-                "; at the optimum the integral term costs {:.3} % (IPO-{} vs IPO-qua)",
-                (q.metrics.episodic_reward - p.metrics.episodic_reward) / q.metrics.episodic_reward.abs() * 100.0,
+                "; at the optimum the integral term costs {} (IPO-{} vs IPO-qua)",
+                fmt_pct(
+                    (q.metrics.episodic_reward - p.metrics.episodic_reward) / q.metrics.episodic_reward.abs() * 100.0,
+                    3,
+                    false
+                ),
                 kind.name()
             ),
             _ => String::new(),
@@ -440,11 +464,11 @@ fn verdict(out: &mut String, sweep: &SweepData, env: EnvKind, policy: Policy) ->
         let outcome = pi_outcome(sweep, env, kind, policy);
         let _ = writeln!(
             out,
-            "- {}: P(sse < qua's) = {}, P(reward > qua's) = {}, median reward cost {}{ipo} — **{}**.",
+            "- {}: P(sse < qua's) = {}, P(reward > qua's) = {}, median reward cost against qua {} (positive: worse){ipo} — **{}**.",
             method_label(kind),
             fmt_interval(e.improvement, 2, fmt_p),
             fmt_interval(r.improvement, 2, fmt_p),
-            cost.map_or("—".into(), |c| format!("{c:+.2} %")),
+            cost.map_or("—".into(), |c| fmt_pct(c, 2, true)),
             outcome.text()
         );
         outcomes.push((format!("{} cuts qua's steady-state error at little reward cost", method_label(kind)), outcome));
@@ -494,7 +518,7 @@ fn ablation_section(out: &mut String, sweep: &SweepData, envs: &[EnvKind]) {
     let policy = Policy::Final;
     let main_seeds: Vec<u64> = (0..sweep.seeds).collect();
     for env in envs {
-        let mut options: Vec<(String, Vec<(RewardKind, Vec<(u64, Metrics)>)>)> = vec![(
+        let mut options: Vec<OptionRuns> = vec![(
             "main runs".into(),
             RewardKind::ALL
                 .into_iter()
@@ -950,7 +974,7 @@ mod tests {
         assert!(text.contains("| DDPG-qua-pi1 vs DDPG-qua | P(sse_pi1 < sse_qua) (`steady_state_error`) | final | 1.00 [1.00, 1.00] | 10 vs 10 |"), "{text}");
         // qua's rewards −9.30 … −9.39 are all within 10 % of −9.111: ten successes; abs's
         // −21.0 … −21.9 are not within 10 % of −19.786 (−21.76): eight.
-        assert!(text.contains("| DDPG-qua | IPO-qua -9.111 | 10 of 10 [1.00 [1.00, 1.00]]"), "{text}");
+        assert!(text.contains("| DDPG-qua | IPO-qua -9.111 | 10 of 10 (1.00 [1.00, 1.00])"), "{text}");
         assert!(text.contains("| DDPG-abs | IPO-abs -19.786 | 8 of 10"), "{text}");
         // The optimum under each objective: pi1's cost against IPO-qua.
         assert!(text.contains("| IPO-pi1 | -9.117641 | 0.073 % |"), "{text}");

@@ -39,7 +39,7 @@ fn optimal_json_reports_the_spec_value() {
 }
 
 #[test]
-fn optimal_table_row_and_pi_refusal() {
+fn optimal_table_row_and_reward_refusal() {
     let o = run(&["optimal", "--env", "lane", "--reward", "qua"]);
     assert!(o.status.success(), "{}", stderr(&o));
     let text = stdout(&o);
@@ -49,7 +49,31 @@ fn optimal_table_row_and_pi_refusal() {
         assert!(lines[0].contains(col), "{text}");
     }
     assert!(lines[1].contains("lane") && lines[1].contains("-3.78"), "{text}");
-    refused(&["optimal", "--env", "acc", "--reward", "pi1"], &["pi1"]);
+    refused(&["optimal", "--env", "acc", "--reward", "pi3"], &["pi3", "qua", "pi1"]);
+}
+
+/// The optimum under each PI objective (issue 13): the independent values of the issue, within
+/// 0.1 %, and what the integral term costs against IPO-qua (ACC −9.1176 vs −9.1110).
+#[test]
+fn optimal_under_the_pi_objectives() {
+    for (env, kind, want, objective) in [
+        ("acc", "pi1", -9.117641, Some(-9.118098)),
+        ("acc", "pi2", -9.110979, None),
+        ("lane", "pi1", -3.796763, Some(-3.797971)),
+        ("lane", "pi2", -3.788056, None),
+    ] {
+        let v = json_of(&run(&["optimal", "--env", env, "--reward", kind, "--json"]));
+        assert_eq!(v["reward"], kind);
+        let r = v["episodic_reward"].as_f64().unwrap();
+        assert!((r - want).abs() <= 1e-3 * want.abs(), "{env} {kind}: {r}");
+        if let Some(o) = objective {
+            let t = v["training_return"].as_f64().unwrap();
+            assert!((t - o).abs() <= 1e-3 * o.abs(), "{env} {kind} objective: {t}");
+            assert!(t <= r, "the PI term only adds cost");
+        }
+        assert!(v["steady_state_error"].as_f64().unwrap() < 1e-6, "{env} {kind}");
+        assert_eq!(v["converged"], true);
+    }
 }
 
 #[test]

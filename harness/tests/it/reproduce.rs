@@ -31,12 +31,14 @@ fn bits(v: &serde_json::Value) -> Option<u64> {
     v.as_f64().map(f64::to_bits)
 }
 
-const FIGURES: [&str; 6] = [
+const FIGURES: [&str; 8] = [
     "fig3_acc_spacing_error.svg",
     "fig4_acc_jerk.svg",
+    "seeds_acc.svg",
     "learning_acc.svg",
     "fig5_lane_lateral_offset.svg",
     "fig6_lane_wheel_angle_rate.svg",
+    "seeds_lane.svg",
     "learning_lane.svg",
 ];
 /// The metrics, as the core names them.
@@ -49,7 +51,21 @@ fn reduced_sweep_writes_everything_and_skips_on_rerun() {
     assert!(first.contains("8 trained"), "{first}");
 
     let report = std::fs::read_to_string(out.join("report.md")).unwrap();
-    for needle in ["Table III", "Table IV", "IPO-qua", "DDPG-qua-pi1", "DDPG-abs", "Verdict", "Wall time", "Per-seed"] {
+    for needle in [
+        "Table III",
+        "Table IV",
+        "IPO-qua",
+        "IPO-pi1",
+        "DDPG-qua-pi1",
+        "DDPG-abs",
+        "IQM",
+        "probability of improvement",
+        "success rates",
+        "Ablations",
+        "Verdict",
+        "Wall time",
+        "Per-seed",
+    ] {
         assert!(report.contains(needle), "report.md lacks `{needle}`");
     }
     for f in FIGURES {
@@ -86,7 +102,8 @@ fn reduced_sweep_writes_everything_and_skips_on_rerun() {
         assert_eq!(cell(&row, &header, "wall_seconds"), bits(&s["wall_seconds"]));
         assert_eq!(row[header.iter().position(|h| *h == "config_hash").unwrap()], s["config_hash"].as_str().unwrap());
     }
-    assert_eq!((n_runs, n_optimal), (8, 4));
+    // The optimum of every variant's objective: IPO-qua, IPO-abs, IPO-pi1, IPO-pi2 per model.
+    assert_eq!((n_runs, n_optimal), (8, 8));
 
     // A sweep's run is the run trained alone.
     let alone = out.join("alone");
