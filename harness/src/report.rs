@@ -422,8 +422,8 @@ fn optimum_table(out: &mut String, sweep: &SweepData, env: EnvKind) {
             out,
             "| IPO-{} | {:.6} | {} | {:.6} | {:.1e} |",
             kind.name(),
-            fmt_pct(cost, 3, false),
             m.episodic_reward,
+            fmt_pct(cost, 3, false),
             m.training_return,
             m.steady_state_error
         );
