@@ -157,13 +157,16 @@ struct OptimalRow {
     rate_peak: f64,
 }
 
-/// The optimal baseline's SPEC §6 rows (rounded: the solver's last digits are not the contract;
+/// The optimal baseline's SPEC §6 rows, IPO-pi1 and IPO-pi2 after them (rounded: the solver's last digits are not the contract;
 /// `tests/optimal.rs` checks the tolerances).
 #[test]
 fn optimal_baseline_rows() {
     let mut rows = Vec::new();
-    for env_kind in [EnvKind::Acc, EnvKind::Lane] {
-        for kind in [RewardKind::Qua, RewardKind::Abs] {
+    // The paper's IPO rows first, then the optimum under each PI objective (issue 13), appended
+    // so the first four rows stay as they were pinned.
+    let problems = [[RewardKind::Qua, RewardKind::Abs], [RewardKind::Pi1, RewardKind::Pi2]];
+    for kinds in problems {
+        for (env_kind, kind) in [EnvKind::Acc, EnvKind::Lane].into_iter().flat_map(|e| kinds.map(|k| (e, k))) {
             let cfg = crate::common::config(env_kind);
             let sol = pireward::optimal::solve(&cfg, kind).expect("the baseline solves");
             rows.push(OptimalRow {
