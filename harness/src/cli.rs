@@ -115,24 +115,6 @@ impl From<RewardArg> for RewardKind {
     }
 }
 
-/// A base cost on the command line (the optimal baseline exists for these only).
-#[derive(Clone, Copy, Debug, ValueEnum)]
-pub enum BaseRewardArg {
-    /// Quadratic cost C_qua (a QP on ACC).
-    Qua,
-    /// Absolute-value cost C_abs (an LP on ACC).
-    Abs,
-}
-
-impl From<BaseRewardArg> for RewardKind {
-    fn from(r: BaseRewardArg) -> Self {
-        match r {
-            BaseRewardArg::Qua => RewardKind::Qua,
-            BaseRewardArg::Abs => RewardKind::Abs,
-        }
-    }
-}
-
 /// Which models a reproduction covers.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 pub enum EnvChoice {
@@ -356,9 +338,11 @@ pub struct OptimalArgs {
     /// Which model.
     #[arg(long, value_enum)]
     pub env: EnvArg,
-    /// Which base cost to minimise (the PI variants have no baseline of their own).
+    /// Which cost to minimise: qua or abs (the paper's IPO rows), or pi1/pi2 (the PI-augmented
+    /// cost itself, rows "IPO-pi1"/"IPO-pi2": what the integral term costs at the optimum).
+    /// episodic_reward is always the base cost (C_abs for abs, else C_qua).
     #[arg(long, value_enum)]
-    pub reward: BaseRewardArg,
+    pub reward: RewardArg,
     /// Configuration file (TOML, the format `pireward config` prints); default: the built-in one.
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
@@ -400,14 +384,18 @@ pub struct SimulateArgs {
     pub out: Option<PathBuf>,
 }
 
+/// The default `reproduce --seeds`.
+pub const DEFAULT_SEEDS: u64 = 10;
+
 /// Flags of `pireward reproduce`.
 #[derive(Args, Debug)]
 pub struct ReproduceArgs {
     /// Which models to run.
     #[arg(long, value_enum, default_value_t = EnvChoice::All)]
     pub env: EnvChoice,
-    /// Number of seeds; runs use seeds 0..S-1.
-    #[arg(long, default_value_t = 5)]
+    /// Number of seeds; runs use seeds 0..S-1 (default: 10, the minimum per cell for
+    /// intervals that can say anything).
+    #[arg(long, default_value_t = DEFAULT_SEEDS)]
     pub seeds: u64,
     /// Training runs at a time (default: the available cores).
     #[arg(long)]
