@@ -76,6 +76,8 @@ pub struct Config {
     pub pi1: Pi1Config,
     /// PI2's parameters (`[pi2]`).
     pub pi2: Pi2Config,
+    /// What both PI variants share (`[pi]`): the PI-weight curriculum (docs/spec.md §8.1).
+    pub pi: PiConfig,
     /// Learner hyper-parameters (`[ddpg]`).
     pub ddpg: DdpgConfig,
     /// Training budget and plumbing (`[train]`).
@@ -116,6 +118,10 @@ struct ConfigText {
     cost: CostConfig,
     pi1: Pi1Config,
     pi2: Pi2Config,
+    // A section whose every key is off is left out of the canonical text, so the text (and the
+    // config hash over it) of a configuration that uses no stabiliser is what it was before.
+    #[serde(default, skip_serializing_if = "PiConfig::is_off")]
+    pi: PiConfig,
     ddpg: DdpgConfig,
     train: TrainConfig,
 }
@@ -147,6 +153,7 @@ impl TryFrom<ConfigText> for Config {
             cost: t.cost,
             pi1: t.pi1,
             pi2: t.pi2,
+            pi: t.pi,
             ddpg: t.ddpg,
             train: t.train,
         })
@@ -169,6 +176,7 @@ impl From<Config> for ConfigText {
             cost: c.cost,
             pi1: c.pi1,
             pi2: c.pi2,
+            pi: c.pi,
             ddpg: c.ddpg,
             train: c.train,
         }
@@ -194,6 +202,18 @@ pub struct ModelConfig {
     pub action_map: ActionMap,
     /// The policy sees `state / obs_scale`, component by component.
     pub obs_scale: Vec<f64>,
+    /// Beyond the paper (docs/spec.md §8.1 e), off by default: append `t/T` and `c_I/c_nmax` to
+    /// the observation (two more actor and critic inputs). The paper's policy observes neither.
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub observe_time_and_integral: bool,
+}
+
+fn is_false(v: &bool) -> bool {
+    !*v
+}
+
+fn is_zero(v: &f64) -> bool {
+    *v == 0.0
 }
 
 /// ACC vehicle parameters (docs/spec.md §2).
@@ -236,6 +256,17 @@ pub struct EnvelopeConfig {
     pub max_abs: Vec<f64>,
     /// The terminal penalty: "base" (docs/spec.md §8) or "variant".
     pub penalty: EnvelopePenalty,
+    /// Clip the terminal penalty to at most this (docs/spec.md §8.1 d); 0 or `inf` = off (the
+    /// default). A stabiliser: exit penalties reach 1e5–1e6 against per-step costs of 1e-4.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub penalty_cap: f64,
+}
+
+impl EnvelopeConfig {
+    /// The cap in force, if any (`penalty_cap` 0 or `inf` is off).
+    pub fn cap(&self) -> Option<f64> {
+        (self.penalty_cap > 0.0 && self.penalty_cap.is_finite()).then_some(self.penalty_cap)
+    }
 }
 
 /// What the terminal transition of an envelope exit is charged.
@@ -287,6 +318,35 @@ pub struct Pi2Config {
     pub a: f64,
     /// Weight `ω4` of the integral term.
     pub omega4: f64,
+}
+
+/// What both PI variants share (docs/spec.md §8.1).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PiConfig {
+    /// PI-weight curriculum: `ω4` ramps linearly from 0 to its configured value over this
+    /// fraction of the training budget (the schedules' progress), then stays; 0 = off (the
+    /// default). The integral term matters only once the transient is learnt.
+    #[serde(default)]
+    pub omega4_ramp_fraction: f64,
+}
+
+impl PiConfig {
+    /// Every key at its off value (the section is then left out of the canonical text).
+    pub fn is_off(&self) -> bool {
+        *self == PiConfig::default()
+    }
+
+    /// The factor on `ω4` at training progress `p ∈ [0, 1]`: `min(1, p/f)` with
+    /// `f = omega4_ramp_fraction`, exactly 1 when the ramp is off.
+    pub fn omega4_factor(&self, progress: f64) -> f64 {
+        let f = self.omega4_ramp_fraction;
+        if f > 0.0 {
+            (progress / f).min(1.0)
+        } else {
+            1.0
+        }
+    }
 }
 
 /// Learner hyper-parameters (docs/spec.md §8).
@@ -470,6 +530,12 @@ impl Config {
         self.env().state_dim()
     }
 
+    /// Number of observation components: the state's, plus `t/T` and `c_I/c_nmax` when
+    /// `model.observe_time_and_integral` is on.
+    pub fn obs_dim(&self) -> usize {
+        self.state_dim() + if self.model.observe_time_and_integral { 2 } else { 0 }
+    }
+
     /// `updates_per_round` with 0 resolved to `n_envs × steps_per_round`.
     pub fn updates_per_round(&self) -> usize {
         if self.train.updates_per_round == 0 {
@@ -562,6 +628,10 @@ impl Config {
         positive("pi2.c_nmax", self.pi2.c_nmax)?;
         positive("pi2.a", self.pi2.a)?;
         non_negative("pi2.omega4", self.pi2.omega4)?;
+        in_unit("pi.omega4_ramp_fraction", self.pi.omega4_ramp_fraction, false)?;
+        if self.envelope.penalty_cap.is_nan() || self.envelope.penalty_cap < 0.0 {
+            return Err(config_err("envelope.penalty_cap", "must be >= 0 (0 or inf = off)", self.envelope.penalty_cap));
+        }
         let d = &self.ddpg;
         if d.hidden.is_empty() || d.hidden.len() > limits::HIDDEN_LAYERS {
             return Err(config_err(

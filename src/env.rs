@@ -8,6 +8,10 @@ use crate::error::Result;
 /// Largest state dimension of any model; unused trailing components stay 0.
 pub const MAX_STATE: usize = 6;
 
+/// Largest observation dimension: the state plus `t/T` and `c_I/c_nmax`
+/// (`model.observe_time_and_integral`).
+pub const MAX_OBS: usize = MAX_STATE + 2;
+
 /// A state vector; the first `Env::dim()` components are meaningful.
 pub type State = [f64; MAX_STATE];
 
@@ -46,6 +50,8 @@ pub struct Env {
     pub action_map: ActionMap,
     /// Per-component observation divisors, padded with ones.
     pub obs_scale: State,
+    /// Append `t/T` and `c_I/c_nmax` to the observation (beyond the paper, docs/spec.md §8.1 e).
+    pub observe_time_and_integral: bool,
     /// `Some(max_abs)` when the training envelope is on.
     pub envelope: Option<State>,
     /// Stage-cost weights `(w1, w2, w3)`.
@@ -95,6 +101,7 @@ impl Env {
             u_max: m.u_max,
             action_map: m.action_map,
             obs_scale,
+            observe_time_and_integral: m.observe_time_and_integral,
             envelope: if cfg.envelope.enabled {
                 let mut b = [f64::INFINITY; MAX_STATE];
                 b[..cfg.envelope.max_abs.len()].copy_from_slice(&cfg.envelope.max_abs);
@@ -120,6 +127,12 @@ impl Env {
     /// Number of meaningful state components.
     pub fn dim(&self) -> usize {
         self.kind().state_dim()
+    }
+
+    /// Number of observation components (the actor's input size): [`Env::dim`], plus two with
+    /// `model.observe_time_and_integral`.
+    pub fn obs_dim(&self) -> usize {
+        self.dim() + if self.observe_time_and_integral { 2 } else { 0 }
     }
 
     /// Map the actor's output `a` (clipped to [-1, 1]) onto a physical action within the bounds.
@@ -181,10 +194,18 @@ impl Env {
         n
     }
 
-    /// The policy's observation: the state divided by the configured scales.
-    pub fn observe(&self, s: &State, out: &mut [f64]) {
-        for i in 0..self.dim() {
+    /// The policy's observation of state `s` after `t` steps of the episode, with the reward's
+    /// scaled accumulator `integral_obs = c_I/c_nmax` ([`crate::Reward::integral_observation`]):
+    /// the state divided by the configured scales, then (only with
+    /// `model.observe_time_and_integral`) `t/T` and `integral_obs`. Writes `obs_dim()` values.
+    pub fn observe(&self, s: &State, t: usize, integral_obs: f64, out: &mut [f64]) {
+        let d = self.dim();
+        for i in 0..d {
             out[i] = s[i] / self.obs_scale[i];
+        }
+        if self.observe_time_and_integral {
+            out[d] = t as f64 / self.horizon as f64;
+            out[d + 1] = integral_obs;
         }
     }
 

@@ -68,10 +68,10 @@ pub fn rollout(env: &Env, kind: RewardKind, reward: &mut Reward, mut policy: imp
         rewards: Vec::with_capacity(t_len),
     };
     let mut s = env.initial_state;
-    let mut obs = vec![0.0; env.dim()];
+    let mut obs = vec![0.0; env.obs_dim()];
     traj.states.push(s);
     for t in 0..t_len {
-        env.observe(&s, &mut obs);
+        env.observe(&s, t, reward.integral_observation(), &mut obs);
         let u = policy(&obs).clamp(env.u_min, env.u_max);
         let rate = env.rate(&s, u);
         let r = reward.step(t, env.error(&s), env.stage_cost(env.error(&s), u, rate));

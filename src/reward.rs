@@ -54,9 +54,11 @@ impl RewardKind {
 pub struct Reward {
     /// Which variant.
     pub kind: RewardKind,
-    /// `(c_nmax, ω4)` of the active PI term (unused for qua/abs).
+    /// `(c_nmax, ω4)` of the active PI term (unused for qua/abs); `omega4` is the weight in
+    /// force, `omega4_configured` times the curriculum's factor (docs/spec.md §8.1 a).
     c_nmax: f64,
     omega4: f64,
+    omega4_configured: f64,
     t_threshold: usize,
     /// `T/2 + ln a`, the sigmoid's centre for PI2.
     pi2_centre: f64,
@@ -100,6 +102,7 @@ impl Reward {
             kind,
             c_nmax,
             omega4,
+            omega4_configured: omega4,
             t_threshold: cfg.pi1.t_threshold,
             pi2_centre: cfg.model.horizon as f64 / 2.0 + libm::log(cfg.pi2.a),
             c_integral: 0.0,
@@ -123,6 +126,24 @@ impl Reward {
                 (t..t + steps).map(|k| -r.step(k, err, cost).reward).sum()
             }
         }
+    }
+
+    /// Set the weight in force to `factor × ω4` (the PI-weight curriculum, docs/spec.md §8.1 a;
+    /// factor 1 is the configured weight, bit for bit). Lasts until the next call: it is not
+    /// per-episode state and is not reset by [`Reward::reset`].
+    pub fn set_omega4_factor(&mut self, factor: f64) {
+        self.omega4 = self.omega4_configured * factor;
+    }
+
+    /// The weight `ω4` in force (0 for qua and abs).
+    pub fn omega4(&self) -> f64 {
+        self.omega4
+    }
+
+    /// The accumulator as the policy may observe it, `c_I/c_nmax` (0 for qua and abs, which
+    /// have none), for `model.observe_time_and_integral`.
+    pub fn integral_observation(&self) -> f64 {
+        self.c_integral / self.c_nmax
     }
 
     /// Restore the accumulator (from an environment snapshot).

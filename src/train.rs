@@ -9,7 +9,7 @@ use sha2::{Digest, Sha256};
 
 use crate::config::{Config, EnvelopePenalty};
 use crate::ddpg::Learner;
-use crate::env::{Env, State, MAX_STATE};
+use crate::env::{Env, State, MAX_OBS, MAX_STATE};
 use crate::error::{Error, Result};
 use crate::metrics::{rollout, Metrics, Trajectory};
 use crate::nn::Mlp;
@@ -24,13 +24,18 @@ pub struct RoundCommand {
     pub warmup: bool,
     /// Standard deviation of the exploration noise this round.
     pub noise_sigma: f64,
+    /// The PI-weight curriculum's factor on `ω4` this round (docs/spec.md §8.1 a); exactly 1
+    /// when `pi.omega4_ramp_fraction` is off. Sent with the round so that worker processes
+    /// charge the same weight as in-process stepping.
+    pub omega4_factor: f64,
 }
 
 /// One environment step as the learner receives it.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct Transition {
-    pub obs: [f64; MAX_STATE],
-    pub next_obs: [f64; MAX_STATE],
+    /// The first `Env::obs_dim()` components are meaningful; the rest stay 0.
+    pub obs: [f64; MAX_OBS],
+    pub next_obs: [f64; MAX_OBS],
     /// The executed actor-space action in [-1, 1] (noise included).
     pub action: f64,
     /// The variant's reward, the envelope penalty included.
@@ -87,6 +92,8 @@ pub struct EnvRunner {
     episode_return: f64,
     extra_step_work: u64,
     penalty: EnvelopePenalty,
+    /// `envelope.penalty_cap` in force, if any.
+    penalty_cap: Option<f64>,
 }
 
 impl EnvRunner {
@@ -102,6 +109,7 @@ impl EnvRunner {
             episode_return: 0.0,
             extra_step_work: cfg.train.extra_step_work,
             penalty: cfg.envelope.penalty,
+            penalty_cap: cfg.envelope.cap(),
         }
     }
 
@@ -130,10 +138,11 @@ impl EnvRunner {
     }
 
     /// One step with the actor (or a random warm-up action); resets itself after an episode end.
-    pub fn step(&mut self, cmd: &RoundCommand, actor: &Mlp, obs: &mut [f64; MAX_STATE]) -> Transition {
+    pub fn step(&mut self, cmd: &RoundCommand, actor: &Mlp, obs: &mut [f64; MAX_OBS]) -> Transition {
         let env = &self.env;
-        let d = env.dim();
-        env.observe(&self.state, &mut obs[..d]);
+        let d = env.obs_dim();
+        self.reward.set_omega4_factor(cmd.omega4_factor);
+        env.observe(&self.state, self.t, self.reward.integral_observation(), &mut obs[..d]);
         let a = if cmd.warmup {
             self.rng.uniform_in(-1.0, 1.0)
         } else {
@@ -155,10 +164,11 @@ impl EnvRunner {
             // so that leaving the envelope is never rewarded.
             let remaining = env.horizon - self.t;
             let stay = env.stage_cost(env.error(&next), 0.0, 0.0);
-            reward -= match self.penalty {
+            let penalty = match self.penalty {
                 EnvelopePenalty::Base => remaining as f64 * self.reward.kind.base_cost(stay),
                 EnvelopePenalty::Variant => self.reward.cost_of_staying(self.t, env.error(&next), stay, remaining),
             };
+            reward -= capped_penalty(penalty, self.penalty_cap);
         }
         self.episode_return += reward;
         let mut tr = Transition {
@@ -171,7 +181,7 @@ impl EnvRunner {
             env_index: self.index,
             ..Transition::default()
         };
-        env.observe(&next, &mut tr.next_obs[..d]);
+        env.observe(&next, self.t, self.reward.integral_observation(), &mut tr.next_obs[..d]);
         if terminal || truncated {
             tr.episode_return = self.episode_return;
             tr.episode_len = self.t;
@@ -183,6 +193,16 @@ impl EnvRunner {
             self.state = next;
         }
         tr
+    }
+}
+
+/// The envelope-exit penalty clipped to `cap` (docs/spec.md §8.1 d); unchanged without a cap.
+/// A NaN penalty stays NaN (the round's finiteness check then names it) rather than becoming
+/// the cap, as `f64::min` would make it.
+pub fn capped_penalty(penalty: f64, cap: Option<f64>) -> f64 {
+    match cap {
+        Some(c) if penalty > c => c,
+        _ => penalty,
     }
 }
 
@@ -241,7 +261,7 @@ impl Stepper for LocalStepper {
     fn step_round(&mut self, cmd: &RoundCommand, actor: &Mlp, out: &mut RoundOutput) -> Result<()> {
         out.transitions.clear();
         out.snapshots.clear();
-        let mut obs = [0.0; MAX_STATE];
+        let mut obs = [0.0; MAX_OBS];
         for r in &mut self.runners {
             for _ in 0..self.steps_per_round {
                 out.transitions.push(r.step(cmd, actor, &mut obs));
@@ -305,7 +325,7 @@ impl Trainer {
         Trainer {
             kind,
             seed,
-            learner: Learner::new(&cfg.ddpg, env.dim(), seed),
+            learner: Learner::new(&cfg.ddpg, env.obs_dim(), seed),
             round: 0,
             env_steps: 0,
             episodes_done: 0,
@@ -343,7 +363,14 @@ impl Trainer {
             round: self.round,
             warmup: self.env_steps < cfg.ddpg.warmup_steps,
             noise_sigma: cfg.ddpg.noise_sigma * self.schedule_factor(cfg, cfg.ddpg.noise_final_fraction),
+            omega4_factor: self.omega4_factor(cfg),
         }
+    }
+
+    /// The PI-weight curriculum's factor this round (docs/spec.md §8.1 a): `min(1, p/f)` over the
+    /// schedules' progress `p` (the one [`Trainer::schedule_factor`] uses), exactly 1 when off.
+    pub fn omega4_factor(&self, cfg: &Config) -> f64 {
+        cfg.pi.omega4_factor(self.progress(cfg))
     }
 
     /// Run one round: step through `stepper`, store the transitions in environment order,
@@ -363,7 +390,7 @@ impl Trainer {
         }
         let mut events = RoundEvents::default();
         let episodes_before = self.episodes_done;
-        let d = env.dim();
+        let d = env.obs_dim();
         for tr in &out.transitions {
             let finite = tr.obs.iter().chain(&tr.next_obs).all(|v| v.is_finite())
                 && tr.reward.is_finite()

@@ -109,7 +109,7 @@ pub fn stepper(workers: usize, cfg: &Config, run_dir: &Path, env: &Env, trainer:
 }
 
 fn actor_sizes(cfg: &Config, env: &Env) -> Vec<usize> {
-    let mut s = vec![env.dim()];
+    let mut s = vec![env.obs_dim()];
     s.extend(&cfg.ddpg.hidden);
     s.push(1);
     s

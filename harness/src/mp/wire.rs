@@ -5,13 +5,13 @@
 //! field added there fails to compile here instead of being dropped.
 
 use anyhow::{bail, Result};
-use pireward::env::MAX_STATE;
+use pireward::env::{MAX_OBS, MAX_STATE};
 use pireward::train::{EnvSnapshot, RoundCommand, Transition};
 
 use crate::shm::Plain;
 
 /// 64-bit words of an encoded [`Transition`].
-pub const TRANSITION_WORDS: usize = 2 * MAX_STATE + 8;
+pub const TRANSITION_WORDS: usize = 2 * MAX_OBS + 8;
 /// 64-bit words of an encoded [`EnvSnapshot`].
 pub const SNAPSHOT_WORDS: usize = MAX_STATE + 6;
 const RECORD_WORDS: usize = if TRANSITION_WORDS > SNAPSHOT_WORDS { TRANSITION_WORDS } else { SNAPSHOT_WORDS };
@@ -27,9 +27,11 @@ pub struct WireCommand {
     /// 1 = warm-up (uniformly random actions), 0 = the actor plus noise.
     pub warmup: u64,
     pub noise_sigma: f64,
+    /// The PI-weight curriculum's factor on `ω4` (1 when off).
+    pub omega4_factor: f64,
 }
 
-// SAFETY: `repr(C)` of three 8-byte fields (no padding); integers and a float, so every bit
+// SAFETY: `repr(C)` of four 8-byte fields (no padding); integers and floats, so every bit
 // pattern is a valid value and nothing points outside the record.
 unsafe impl Plain for WireCommand {
     const TYPE_NAME: &'static str = "pireward::mp::WireCommand";
@@ -37,14 +39,19 @@ unsafe impl Plain for WireCommand {
 
 impl From<&RoundCommand> for WireCommand {
     fn from(c: &RoundCommand) -> WireCommand {
-        let RoundCommand { round, warmup, noise_sigma } = *c;
-        WireCommand { round, warmup: warmup as u64, noise_sigma }
+        let RoundCommand { round, warmup, noise_sigma, omega4_factor } = *c;
+        WireCommand { round, warmup: warmup as u64, noise_sigma, omega4_factor }
     }
 }
 
 impl WireCommand {
     pub fn decode(&self) -> Result<RoundCommand> {
-        Ok(RoundCommand { round: self.round, warmup: flag(self.warmup, "warmup")?, noise_sigma: self.noise_sigma })
+        Ok(RoundCommand {
+            round: self.round,
+            warmup: flag(self.warmup, "warmup")?,
+            noise_sigma: self.noise_sigma,
+            omega4_factor: self.omega4_factor,
+        })
     }
 }
 
@@ -173,8 +180,8 @@ impl Record {
         }
         let mut r = Reader { w: &self.words, i: 0 };
         Ok(Transition {
-            obs: r.fs::<MAX_STATE>(),
-            next_obs: r.fs::<MAX_STATE>(),
+            obs: r.fs::<MAX_OBS>(),
+            next_obs: r.fs::<MAX_OBS>(),
             action: r.f(),
             reward: r.f(),
             base_cost: r.f(),
@@ -209,8 +216,8 @@ mod tests {
 
     fn transition() -> Transition {
         Transition {
-            obs: [1.0, -0.0, f64::MIN_POSITIVE, 3.5, 1e300, -7.25],
-            next_obs: [0.1, 0.2, 0.3, 0.4, 0.5, f64::from_bits(0x7ff8_0000_0000_1234)],
+            obs: [1.0, -0.0, f64::MIN_POSITIVE, 3.5, 1e300, -7.25, 0.5, 1.25],
+            next_obs: [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, f64::from_bits(0x7ff8_0000_0000_1234)],
             action: -0.999,
             reward: -12.5,
             base_cost: 0.25,
@@ -239,14 +246,14 @@ mod tests {
         for (terminal, episode_end) in [(true, true), (false, true), (false, false)] {
             let t = Transition { terminal, episode_end, ..t };
             let back = Record::transition(&t).decode_transition().unwrap();
-            assert_eq!(back.next_obs[5].to_bits(), t.next_obs[5].to_bits());
+            assert_eq!(back.next_obs[7].to_bits(), t.next_obs[7].to_bits());
             assert_eq!(format!("{back:?}"), format!("{t:?}"));
         }
         let s = snapshot();
         assert_eq!(Record::snapshot(&s).decode_snapshot().unwrap(), s);
         for c in [
-            RoundCommand { round: 7, warmup: true, noise_sigma: 0.0 },
-            RoundCommand { round: u64::MAX, warmup: false, noise_sigma: 0.1 + 0.2 },
+            RoundCommand { round: 7, warmup: true, noise_sigma: 0.0, omega4_factor: 1.0 },
+            RoundCommand { round: u64::MAX, warmup: false, noise_sigma: 0.1 + 0.2, omega4_factor: 1.0 / 3.0 },
         ] {
             assert_eq!(WireCommand::from(&c).decode().unwrap(), c);
         }
@@ -259,9 +266,9 @@ mod tests {
         assert!(t.decode_snapshot().unwrap_err().to_string().contains("kind 1"));
         assert!(s.decode_transition().unwrap_err().to_string().contains("kind 2"));
         let mut bad = t;
-        bad.words[2 * MAX_STATE + 3] = 2;
+        bad.words[2 * MAX_OBS + 3] = 2;
         assert!(bad.decode_transition().unwrap_err().to_string().contains("terminal is 2"));
-        let c = WireCommand { round: 0, warmup: 3, noise_sigma: 0.0 };
+        let c = WireCommand { round: 0, warmup: 3, noise_sigma: 0.0, omega4_factor: 1.0 };
         assert!(c.decode().unwrap_err().to_string().contains("warmup is 3"));
     }
 
