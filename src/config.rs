@@ -536,6 +536,15 @@ impl Config {
         self.state_dim() + if self.model.observe_time_and_integral { 2 } else { 0 }
     }
 
+    /// Whether anything is laid over the training budget (a learning-rate or noise schedule, or
+    /// the PI-weight curriculum): a run with another budget is then another run, so `--resume`
+    /// may not extend it.
+    pub fn schedules_follow_budget(&self) -> bool {
+        self.ddpg.lr_final_fraction != 1.0
+            || self.ddpg.noise_final_fraction != 1.0
+            || self.pi.omega4_ramp_fraction > 0.0
+    }
+
     /// `updates_per_round` with 0 resolved to `n_envs × steps_per_round`.
     pub fn updates_per_round(&self) -> usize {
         if self.train.updates_per_round == 0 {

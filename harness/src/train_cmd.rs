@@ -59,11 +59,11 @@ pub struct RunSpec {
 impl RunSpec {
     /// SHA-256 over what a run is a function of: the canonical config text, the reward variant
     /// and the seed. The episode budget is left out (so `--resume` may extend a run) unless a
-    /// learning-rate or noise schedule is on: the schedules are laid over the budget, so a run
-    /// with another budget is another run.
+    /// learning-rate or noise schedule or the PI-weight curriculum is on: they are laid over the
+    /// budget, so a run with another budget is another run.
     pub fn config_hash(&self) -> [u8; 32] {
         let mut c = self.cfg.clone();
-        if c.ddpg.lr_final_fraction == 1.0 && c.ddpg.noise_final_fraction == 1.0 {
+        if !c.schedules_follow_budget() {
             c.train.episodes = 0;
         }
         let mut h = Sha256::new();
