@@ -24,27 +24,60 @@ impl Adam {
 
     /// One update of `params` with gradient `grad` at learning rate `lr`:
     /// `p ← p − (lr / (1 − β1ᵗ))·m / (√v / √(1 − β2ᵗ) + ε)`.
+    ///
+    /// The moments keep PyTorch's separately rounded products (`β1·m + (1 − β1)·g`): fused, they
+    /// drift from the numpy transcription of PyTorch (3e-15 relative on a cancelling element
+    /// after 20 steps, `tests/adam.rs`) and save nothing measurable, since the loop is bound by
+    /// the division and square root.
+    ///
+    /// `f64::sqrt` is IEEE 754's exactly rounded square root, the same bits on every CPU (and
+    /// the same as `libm::sqrt`, which the reference test checks); unlike a `libm` call it
+    /// vectorises, as do the divisions, so the loop runs at the vector units' rate.
     pub fn step(&mut self, params: &mut DVector<f64>, grad: &[f64], lr: f64) {
         self.step += 1;
         let t = self.step as f64;
         let bias1 = 1.0 - libm::pow(self.beta1, t);
         let bias2 = 1.0 - libm::pow(self.beta2, t);
         let step_size = lr / bias1;
-        let bias2_sqrt = libm::sqrt(bias2);
-        let (b1, b2) = (self.beta1, self.beta2);
+        let bias2_sqrt = bias2.sqrt();
+        let (b1, b2, eps) = (self.beta1, self.beta2, self.eps);
+        let (c1, c2) = (1.0 - b1, 1.0 - b2);
+        let n = params.len();
+        assert!(grad.len() == n && self.m.len() == n && self.v.len() == n, "Adam: lengths differ");
         for (((p, &g), m), v) in params.iter_mut().zip(grad).zip(&mut self.m).zip(&mut self.v) {
-            *m = b1 * *m + (1.0 - b1) * g;
-            *v = b2 * *v + (1.0 - b2) * (g * g);
-            let denom = libm::sqrt(*v) / bias2_sqrt + self.eps;
+            *m = b1 * *m + c1 * g;
+            *v = b2 * *v + c2 * (g * g);
+            let denom = v.sqrt() / bias2_sqrt + eps;
             *p -= step_size * (*m / denom);
         }
     }
 }
 
+/// Lanes of the gradient norm's sum of squares: element `i` goes to partial sum `i mod NORM_LANES`
+/// (ascending `i`, one fused multiply-add each), and the partial sums are then added in ascending
+/// lane order. A documented order like every other sum (SPEC §9), with enough independent sums
+/// to keep the vector units busy instead of one chain of dependent additions.
+pub const NORM_LANES: usize = 32;
+
+/// `Σ g²` in the order [`NORM_LANES`] documents.
+pub fn sum_of_squares(grad: &[f64]) -> f64 {
+    let mut lanes = [0.0f64; NORM_LANES];
+    let mut chunks = grad.chunks_exact(NORM_LANES);
+    for c in &mut chunks {
+        for (l, &g) in lanes.iter_mut().zip(c) {
+            *l = g.mul_add(g, *l);
+        }
+    }
+    for (l, &g) in lanes.iter_mut().zip(chunks.remainder()) {
+        *l = g.mul_add(g, *l);
+    }
+    lanes.iter().fold(0.0, |s, &l| s + l)
+}
+
 /// Scale `grad` so that its Euclidean norm is at most `max_norm` (0 = off); returns the norm
-/// before clipping.
+/// before clipping, `√(sum_of_squares(grad))`.
 pub fn clip_grad_norm(grad: &mut [f64], max_norm: f64) -> f64 {
-    let norm = libm::sqrt(grad.iter().map(|g| g * g).sum::<f64>());
+    let norm = sum_of_squares(grad).sqrt();
     if max_norm > 0.0 && norm > max_norm {
         let scale = max_norm / (norm + 1e-12);
         for g in grad.iter_mut() {

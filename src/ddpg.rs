@@ -127,7 +127,9 @@ impl Critic {
         self.net.backward_into(&sc.tape_q, &sc.dq, Some(&mut sc.grad), false, &mut sc.backward);
         clip_grad_norm(&mut sc.grad, clip);
         self.opt.step(&mut self.net.params, &sc.grad, lr);
-        check_finite(&format!("{name} parameters"), self.net.params.as_slice(), round)?;
+        if !self.net.params.iter().all(|p| p.is_finite()) {
+            return Err(Error::NonFinite { round, what: format!("{name} parameters") });
+        }
         Ok(loss)
     }
 }
@@ -244,13 +246,10 @@ impl Learner {
             }
             sc.dq.clear();
             sc.dq.resize(n, -1.0 / n as f64);
-            let dx = self
-                .critic
-                .net
-                .backward_into(&sc.tape_q, &sc.dq, None, true, &mut sc.backward)
-                .expect("input gradient requested");
+            // Only the action's row of the critic's input gradient (row `d` of `[obs; a]`).
+            let da = self.critic.net.backward_input_row_into(&sc.tape_q, &sc.dq, d, &mut sc.backward);
             sc.da.clear();
-            sc.da.extend(dx.chunks_exact(d + 1).map(|c| c[d]));
+            sc.da.extend_from_slice(da);
             sc.grad.clear();
             sc.grad.resize(self.actor.params.len(), 0.0);
             self.actor.backward_into(&sc.tape_a, &sc.da, Some(&mut sc.grad), false, &mut sc.backward);

@@ -5,12 +5,14 @@
 //! digests, checkpoints and shared-memory transfer all see one flat slice. Activations are
 //! `features × batch` column-major: one sample is one contiguous column.
 //!
-//! Every product goes through the three kernels below. Each output element is a sum in one fixed
-//! order (bias first, then the input index ascending, or the batch index ascending for weight
-//! gradients); the inner loops run over independent output elements (outputs, samples or input
-//! rows of one tile), which the compiler may vectorise at any width without changing a bit.
-//! No fused multiply-add, no runtime CPU-feature dispatch (SPEC §9). `tests/nn.rs` checks every kernel
-//! bit for bit against naive loops in this order.
+//! Every product goes through the kernels below. Each output element is a sum in one fixed order
+//! (bias first, then the input index ascending, or the batch index ascending for weight
+//! gradients), and every term is one explicit fused multiply-add (`f64::mul_add`: exactly
+//! rounded, so the same bits with a hardware FMA or the software routine of a CPU without one).
+//! The inner loops run over independent output elements (outputs, samples or input rows of one
+//! tile), which the compiler may vectorise at any width without changing a bit. No implicit
+//! contraction, no runtime CPU-feature dispatch (SPEC §9). `tests/nn.rs` checks every kernel bit
+//! for bit against naive `mul_add` loops in this order.
 
 use nalgebra::{DMatrix, DMatrixView, DVector};
 use serde::{Deserialize, Serialize};
@@ -50,6 +52,15 @@ impl Tape {
     }
 }
 
+/// Which input gradient a backward pass computes.
+#[derive(Clone, Copy)]
+enum InputGrad {
+    None,
+    All,
+    /// One row (one input feature) for every sample.
+    Row(usize),
+}
+
 /// Buffers of one backward pass, kept between calls so that repeated passes allocate nothing.
 #[derive(Clone, Debug, Default)]
 pub struct BackwardScratch {
@@ -58,21 +69,54 @@ pub struct BackwardScratch {
     wt: Vec<f64>,
 }
 
-/// Output elements per tile (two AVX-512 registers of f64, four AVX2 registers).
-const TILE_OUT: usize = 16;
-/// Samples (or input rows) per tile: each loaded weight vector is used this many times.
+/// Output elements per tile of the product kernel (four AVX-512 registers of f64).
+const TILE_OUT: usize = 32;
+/// Samples per tile of the product kernel: each loaded weight vector is used this many times.
 const TILE_ROWS: usize = 4;
+/// Input rows per tile of the weight gradient, and its output elements per tile.
+const PARAMS_ROWS: usize = 8;
+const PARAMS_OUT: usize = 16;
+/// The narrowest tile: outputs past the last one are the narrow path's.
+const TILE_MIN: usize = 16;
 
 /// Samples computed together for the outputs past the last full tile (all outputs of a narrow
-/// layer such as the critic's last): enough independent sums to hide the adder's latency.
-const NARROW_SAMPLES: usize = 32;
+/// layer such as the critic's last): eight vector sums in flight, enough to hide the latency of
+/// the fused multiply-add.
+const NARROW_SAMPLES: usize = 64;
 /// Inputs transposed at a time for those samples (a stack buffer of `NARROW_K × NARROW_SAMPLES`).
-const NARROW_K: usize = 64;
+const NARROW_K: usize = 32;
 
-/// One `R × TILE_OUT` block of the product: samples `s0..s0 + R`, outputs `j0..j0 + TILE_OUT`.
+/// The one inner loop of every tiled kernel: for `i` in `0..len` ascending and every lane,
+/// `acc[r][t] = fma(a[r·a_row + i·a_step], b[i·b_step + t], acc[r][t])`. Each accumulator is one
+/// output element, so its terms are added in ascending `i` whatever `R` and `T` are; the lanes
+/// `t` are independent, which is what the compiler vectorises.
+#[inline(always)]
+fn fma_tile<const R: usize, const T: usize>(
+    a: &[f64],
+    a_row: usize,
+    a_step: usize,
+    b: &[f64],
+    b_step: usize,
+    len: usize,
+    acc: &mut [[f64; T]; R],
+) {
+    for i in 0..len {
+        let bv: &[f64; T] = b[i * b_step..i * b_step + T].try_into().expect("tile");
+        // Each row's scalar is read inside the row loop: reading the `R` scalars as one array
+        // lets LLVM vectorise across rows with gathers, which is much slower.
+        for (r, row) in acc.iter_mut().enumerate() {
+            let av = a[r * a_row + i * a_step];
+            for (acc_v, &bv) in row.iter_mut().zip(bv) {
+                *acc_v = av.mul_add(bv, *acc_v);
+            }
+        }
+    }
+}
+
+/// One `R × T` block of the product: samples `s0..s0 + R`, outputs `j0..j0 + T`.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn product_tile<const R: usize>(
+fn product_tile<const R: usize, const T: usize>(
     m: &[f64],
     init: Option<&[f64]>,
     x: &[f64],
@@ -82,31 +126,46 @@ fn product_tile<const R: usize>(
     n_in: usize,
     n_out: usize,
 ) {
-    let xr: [&[f64]; R] = std::array::from_fn(|r| &x[(s0 + r) * n_in..(s0 + r + 1) * n_in]);
-    let mut acc = [[0.0f64; TILE_OUT]; R];
+    let mut acc = [[0.0f64; T]; R];
     if let Some(b) = init {
         for row in acc.iter_mut() {
-            row.copy_from_slice(&b[j0..j0 + TILE_OUT]);
+            row.copy_from_slice(&b[j0..j0 + T]);
         }
     }
-    for (k, col) in m.chunks_exact(n_out).enumerate() {
-        let w: &[f64; TILE_OUT] = col[j0..j0 + TILE_OUT].try_into().expect("tile");
-        for (row, xs) in acc.iter_mut().zip(&xr) {
-            let xv = xs[k];
-            for (a, &wv) in row.iter_mut().zip(w) {
-                *a += xv * wv;
-            }
-        }
-    }
+    fma_tile(&x[s0 * n_in..], n_in, 1, &m[j0..], n_out, n_in, &mut acc);
     for (r, row) in acc.iter().enumerate() {
-        y[(s0 + r) * n_out + j0..(s0 + r) * n_out + j0 + TILE_OUT].copy_from_slice(row);
+        y[(s0 + r) * n_out + j0..(s0 + r) * n_out + j0 + T].copy_from_slice(row);
     }
+}
+
+/// Samples `s0..s0 + R` of the product for every output in full tiles (`T` wide, then
+/// `TILE_MIN` wide); returns the first output past them.
+#[inline(always)]
+fn product_rows<const R: usize>(
+    m: &[f64],
+    init: Option<&[f64]>,
+    x: &[f64],
+    y: &mut [f64],
+    s0: usize,
+    n_in: usize,
+    n_out: usize,
+) -> usize {
+    let mut j0 = 0;
+    while j0 + TILE_OUT <= n_out {
+        product_tile::<R, TILE_OUT>(m, init, x, y, s0, j0, n_in, n_out);
+        j0 += TILE_OUT;
+    }
+    while j0 + TILE_MIN <= n_out {
+        product_tile::<R, TILE_MIN>(m, init, x, y, s0, j0, n_in, n_out);
+        j0 += TILE_MIN;
+    }
+    j0
 }
 
 /// The one product kernel: `y[:, s] = init + Σ_k x[k, s]·m[:, k]` for each sample `s`, with
 /// `m` an `n_out × n_in` column-major matrix and `init` the bias (or zero). Each output element
-/// is `init` plus the terms in ascending `k`; tiles only decide which elements are computed
-/// together, never the order of one element's sum.
+/// starts from `init` and takes one fused multiply-add per term, in ascending `k`; tiles only
+/// decide which elements are computed together, never the order of one element's sum.
 fn product_kernel(m: &[f64], init: Option<&[f64]>, x: &[f64], y: &mut [f64], n_in: usize, n_out: usize, batch: usize) {
     assert_eq!(m.len(), n_in * n_out);
     assert_eq!(x.len(), n_in * batch);
@@ -114,53 +173,80 @@ fn product_kernel(m: &[f64], init: Option<&[f64]>, x: &[f64], y: &mut [f64], n_i
     if let Some(b) = init {
         assert_eq!(b.len(), n_out);
     }
-    let full_j = n_out - n_out % TILE_OUT;
-    if full_j > 0 {
-        let mut s0 = 0;
-        while s0 < batch {
-            let ns = TILE_ROWS.min(batch - s0);
-            for j0 in (0..full_j).step_by(TILE_OUT) {
-                match ns {
-                    4 => product_tile::<4>(m, init, x, y, s0, j0, n_in, n_out),
-                    3 => product_tile::<3>(m, init, x, y, s0, j0, n_in, n_out),
-                    2 => product_tile::<2>(m, init, x, y, s0, j0, n_in, n_out),
-                    _ => product_tile::<1>(m, init, x, y, s0, j0, n_in, n_out),
-                }
-            }
-            s0 += ns;
-        }
+    let mut full_j = 0;
+    let mut s0 = 0;
+    while s0 < batch {
+        let ns = TILE_ROWS.min(batch - s0);
+        full_j = match ns {
+            4 => product_rows::<4>(m, init, x, y, s0, n_in, n_out),
+            3 => product_rows::<3>(m, init, x, y, s0, n_in, n_out),
+            2 => product_rows::<2>(m, init, x, y, s0, n_in, n_out),
+            _ => product_rows::<1>(m, init, x, y, s0, n_in, n_out),
+        };
+        s0 += ns;
     }
     // The outputs past the last full tile, NARROW_SAMPLES samples at a time: their inputs are
-    // transposed into a stack buffer so that one weight multiplies a vector of samples. Lanes
-    // past the last sample compute on stale values and are never stored.
-    let nj = n_out - full_j;
-    if nj == 0 {
+    // transposed into a stack buffer so that one weight multiplies a vector of samples, and each
+    // output keeps its vector of sums in registers across the input blocks. Lanes past the last
+    // sample compute on stale values and are never stored.
+    if full_j == n_out {
         return;
     }
-    let mut xt = [[0.0f64; NARROW_SAMPLES]; NARROW_K];
+    NARROW_BUFFERS.with_borrow_mut(|bufs| narrow_outputs(m, init, x, y, full_j, n_in, n_out, batch, bufs));
+}
+
+/// The stack-sized buffers of the narrow path, kept per thread so that a call neither allocates
+/// nor zeroes 24 KiB (which cost more than the arithmetic of a one-output layer).
+struct NarrowBuffers {
+    xt: [[f64; NARROW_SAMPLES]; NARROW_K],
+    acc: [[f64; NARROW_SAMPLES]; TILE_MIN],
+}
+
+thread_local! {
+    static NARROW_BUFFERS: std::cell::RefCell<Box<NarrowBuffers>> = std::cell::RefCell::new(Box::new(NarrowBuffers {
+        xt: [[0.0; NARROW_SAMPLES]; NARROW_K],
+        acc: [[0.0; NARROW_SAMPLES]; TILE_MIN],
+    }));
+}
+
+/// Outputs `full_j..n_out` of [`product_kernel`] (fewer than `TILE_MIN`), in the same order.
+#[allow(clippy::too_many_arguments)]
+fn narrow_outputs(
+    m: &[f64],
+    init: Option<&[f64]>,
+    x: &[f64],
+    y: &mut [f64],
+    full_j: usize,
+    n_in: usize,
+    n_out: usize,
+    batch: usize,
+    bufs: &mut NarrowBuffers,
+) {
+    let nj = n_out - full_j;
+    let NarrowBuffers { xt, acc } = bufs;
     let mut s0 = 0;
     while s0 < batch {
         let ns = NARROW_SAMPLES.min(batch - s0);
-        let mut acc = [[0.0f64; NARROW_SAMPLES]; TILE_OUT];
         for (jj, a) in acc[..nj].iter_mut().enumerate() {
             *a = [init.map_or(0.0, |b| b[full_j + jj]); NARROW_SAMPLES];
         }
         let mut k0 = 0;
         while k0 < n_in {
             let nk = NARROW_K.min(n_in - k0);
-            for r in 0..ns {
-                let xs = &x[(s0 + r) * n_in + k0..(s0 + r) * n_in + k0 + nk];
-                for (row, &v) in xt.iter_mut().zip(xs) {
-                    row[r] = v;
+            for (kk, row) in xt[..nk].iter_mut().enumerate() {
+                for (r, v) in row[..ns].iter_mut().enumerate() {
+                    *v = x[(s0 + r) * n_in + k0 + kk];
                 }
             }
             for (jj, a) in acc[..nj].iter_mut().enumerate() {
+                let mut sums = *a;
                 for (kk, xs) in xt[..nk].iter().enumerate() {
                     let wv = m[(k0 + kk) * n_out + full_j + jj];
-                    for (av, &xv) in a.iter_mut().zip(xs) {
-                        *av += xv * wv;
+                    for (av, &xv) in sums.iter_mut().zip(xs) {
+                        *av = xv.mul_add(wv, *av);
                     }
                 }
+                *a = sums;
             }
             k0 += nk;
         }
@@ -173,17 +259,17 @@ fn product_kernel(m: &[f64], init: Option<&[f64]>, x: &[f64], y: &mut [f64], n_i
     }
 }
 
-/// `y[:, s] = b + Σ_k x[k, s]·W[:, k]` for each sample `s`, the sum in ascending `k`.
+/// `y[:, s] = b + Σ_k x[k, s]·W[:, k]` for each sample `s`: from `b`, one fused multiply-add per
+/// input, ascending `k`.
 pub fn dense_forward(w: &[f64], b: &[f64], x: &[f64], y: &mut [f64], n_in: usize, n_out: usize, batch: usize) {
     product_kernel(w, Some(b), x, y, n_in, n_out, batch);
 }
 
-/// One `R × TILE_OUT` block of the weight gradient: input rows `k0..k0 + R`, outputs
-/// `j0..j0 + TILE_OUT`, each element starting from what `dw` holds and adding the samples in
-/// ascending `s`.
+/// One `R × T` block of the weight gradient: input rows `k0..k0 + R`, outputs `j0..j0 + T`, each
+/// element starting from what `dw` holds and taking one fused multiply-add per sample, ascending.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn params_tile<const R: usize>(
+fn params_tile<const R: usize, const T: usize>(
     x: &[f64],
     dy: &[f64],
     dw: &mut [f64],
@@ -193,26 +279,37 @@ fn params_tile<const R: usize>(
     n_out: usize,
     batch: usize,
 ) {
-    let mut acc = [[0.0f64; TILE_OUT]; R];
+    let mut acc = [[0.0f64; T]; R];
     for (r, row) in acc.iter_mut().enumerate() {
-        row.copy_from_slice(&dw[(k0 + r) * n_out + j0..(k0 + r) * n_out + j0 + TILE_OUT]);
+        row.copy_from_slice(&dw[(k0 + r) * n_out + j0..(k0 + r) * n_out + j0 + T]);
     }
-    for s in 0..batch {
-        let d: &[f64; TILE_OUT] = dy[s * n_out + j0..s * n_out + j0 + TILE_OUT].try_into().expect("tile");
-        for (r, row) in acc.iter_mut().enumerate() {
-            let xv = x[s * n_in + k0 + r];
-            for (a, &dv) in row.iter_mut().zip(d) {
-                *a += xv * dv;
-            }
-        }
-    }
+    fma_tile(&x[k0..], 1, n_in, &dy[j0..], n_out, batch, &mut acc);
     for (r, row) in acc.iter().enumerate() {
-        dw[(k0 + r) * n_out + j0..(k0 + r) * n_out + j0 + TILE_OUT].copy_from_slice(row);
+        dw[(k0 + r) * n_out + j0..(k0 + r) * n_out + j0 + T].copy_from_slice(row);
     }
 }
 
-/// Weight and bias gradients: `dW[j, k] += Σ_s x[k, s]·dy[j, s]`, `db += Σ_s dy[:, s]`, each
-/// sum starting from what `dw`/`db` hold and adding the samples in ascending `s`.
+/// Input rows `k0..k0 + R` of the weight gradient for every output in full tiles.
+#[inline(always)]
+fn params_rows<const R: usize>(
+    x: &[f64],
+    dy: &[f64],
+    dw: &mut [f64],
+    k0: usize,
+    n_in: usize,
+    n_out: usize,
+    batch: usize,
+) {
+    let mut j0 = 0;
+    while j0 + PARAMS_OUT <= n_out {
+        params_tile::<R, PARAMS_OUT>(x, dy, dw, k0, j0, n_in, n_out, batch);
+        j0 += PARAMS_OUT;
+    }
+}
+
+/// Weight and bias gradients: `dW[j, k] += Σ_s x[k, s]·dy[j, s]` (from what `dw` holds, one
+/// fused multiply-add per sample, ascending `s`) and `db += Σ_s dy[:, s]` (plain additions from
+/// what `db` holds, ascending `s`).
 pub fn dense_backward_params(
     x: &[f64],
     dy: &[f64],
@@ -226,44 +323,46 @@ pub fn dense_backward_params(
     assert_eq!(dy.len(), n_out * batch);
     assert_eq!(dw.len(), n_in * n_out);
     assert_eq!(db.len(), n_out);
-    let full_j = n_out - n_out % TILE_OUT;
-    // Full output tiles, TILE_ROWS input rows at a time (fewer for the last rows).
+    let full_j = n_out - n_out % PARAMS_OUT;
+    // Full output tiles, PARAMS_ROWS input rows at a time (fewer for the last rows).
     let mut k0 = 0;
     while k0 < n_in {
-        let nk = TILE_ROWS.min(n_in - k0);
-        for j0 in (0..full_j).step_by(TILE_OUT) {
-            match nk {
-                4 => params_tile::<4>(x, dy, dw, k0, j0, n_in, n_out, batch),
-                3 => params_tile::<3>(x, dy, dw, k0, j0, n_in, n_out, batch),
-                2 => params_tile::<2>(x, dy, dw, k0, j0, n_in, n_out, batch),
-                _ => params_tile::<1>(x, dy, dw, k0, j0, n_in, n_out, batch),
-            }
+        let left = n_in - k0;
+        let nk = if left >= PARAMS_ROWS { PARAMS_ROWS } else { 1 << left.ilog2() };
+        match nk {
+            8 => params_rows::<8>(x, dy, dw, k0, n_in, n_out, batch),
+            4 => params_rows::<4>(x, dy, dw, k0, n_in, n_out, batch),
+            2 => params_rows::<2>(x, dy, dw, k0, n_in, n_out, batch),
+            _ => params_rows::<1>(x, dy, dw, k0, n_in, n_out, batch),
         }
         k0 += nk;
     }
     // The outputs past the last full tile (all of them for a narrow layer): computed together
-    // across up to TILE_OUT input rows, whose values are contiguous within a sample.
+    // across up to NARROW_ROWS input rows, whose values are contiguous within a sample, so that a
+    // full block keeps NARROW_ROWS / 8 independent vector sums in flight.
+    const NARROW_ROWS: usize = 64;
     for j in full_j..n_out {
         let mut k0 = 0;
         while k0 < n_in {
-            let nk = TILE_OUT.min(n_in - k0);
-            let mut acc = [0.0f64; TILE_OUT];
+            let nk = NARROW_ROWS.min(n_in - k0);
+            let mut acc = [0.0f64; NARROW_ROWS];
             for (r, a) in acc[..nk].iter_mut().enumerate() {
                 *a = dw[(k0 + r) * n_out + j];
             }
-            if nk == TILE_OUT {
+            if nk == NARROW_ROWS {
                 for s in 0..batch {
                     let dv = dy[s * n_out + j];
-                    let xs: &[f64; TILE_OUT] = x[s * n_in + k0..s * n_in + k0 + TILE_OUT].try_into().expect("tile");
+                    let xs: &[f64; NARROW_ROWS] =
+                        x[s * n_in + k0..s * n_in + k0 + NARROW_ROWS].try_into().expect("tile");
                     for (a, &xv) in acc.iter_mut().zip(xs) {
-                        *a += xv * dv;
+                        *a = xv.mul_add(dv, *a);
                     }
                 }
             } else {
                 for s in 0..batch {
                     let dv = dy[s * n_out + j];
                     for (a, &xv) in acc[..nk].iter_mut().zip(&x[s * n_in + k0..s * n_in + k0 + nk]) {
-                        *a += xv * dv;
+                        *a = xv.mul_add(dv, *a);
                     }
                 }
             }
@@ -280,10 +379,18 @@ pub fn dense_backward_params(
     }
 }
 
-/// Input gradient `dx[:, s] = Σ_j dy[j, s]·Wᵀ[:, j]`, the sum in ascending `j`; `wt` is `W`
-/// transposed (`in × out` column-major, i.e. row `j` of `W` contiguous).
+/// Input gradient `dx[:, s] = Σ_j dy[j, s]·Wᵀ[:, j]`: from 0, one fused multiply-add per output
+/// `j`, ascending; `wt` is `W` transposed (`in × out` column-major, i.e. row `j` of `W`
+/// contiguous).
 pub fn dense_backward_input(wt: &[f64], dy: &[f64], dx: &mut [f64], n_in: usize, n_out: usize, batch: usize) {
     product_kernel(wt, None, dy, dx, n_out, n_in, batch);
+}
+
+/// One row `k` of the input gradient, `dx[k, s] = Σ_j dy[j, s]·W[j, k]`, in the same order as
+/// [`dense_backward_input`] (so the same bits as its row `k`): `w_col` is column `k` of `W`,
+/// contiguous in the column-major weights.
+pub fn dense_backward_input_row(w_col: &[f64], dy: &[f64], dx_row: &mut [f64], n_out: usize, batch: usize) {
+    product_kernel(w_col, None, dy, dx_row, n_out, 1, batch);
 }
 
 impl Mlp {
@@ -390,8 +497,34 @@ impl Mlp {
         &self,
         tape: &Tape,
         d_out: &[f64],
-        mut grad: Option<&mut [f64]>,
+        grad: Option<&mut [f64]>,
         want_input_grad: bool,
+        scratch: &'s mut BackwardScratch,
+    ) -> Option<&'s [f64]> {
+        let input = if want_input_grad { InputGrad::All } else { InputGrad::None };
+        self.backward_impl(tape, d_out, grad, input, scratch)
+    }
+
+    /// Only row `k` of the input gradient (`batch` values, the same bits as row `k` of
+    /// [`Mlp::backward_into`]'s), without parameter gradients: what the actor step needs of the
+    /// critic (the action's row), at a fraction of the first layer's cost.
+    pub fn backward_input_row_into<'s>(
+        &self,
+        tape: &Tape,
+        d_out: &[f64],
+        k: usize,
+        scratch: &'s mut BackwardScratch,
+    ) -> &'s [f64] {
+        assert!(k < self.n_in(), "input row {k} of a network with {} inputs", self.n_in());
+        self.backward_impl(tape, d_out, None, InputGrad::Row(k), scratch).expect("an input row was asked for")
+    }
+
+    fn backward_impl<'s>(
+        &self,
+        tape: &Tape,
+        d_out: &[f64],
+        mut grad: Option<&mut [f64]>,
+        input: InputGrad,
         scratch: &'s mut BackwardScratch,
     ) -> Option<&'s [f64]> {
         let p = self.params.as_slice();
@@ -412,10 +545,18 @@ impl Mlp {
                 let (gw, gb) = g[off..off + n_in * n_out + n_out].split_at_mut(n_in * n_out);
                 dense_backward_params(&tape.acts[l], dy, gw, gb, n_in, n_out, batch);
             }
-            if l == 0 && !want_input_grad {
-                return None;
-            }
             let w = &p[off..off + n_in * n_out];
+            if l == 0 {
+                match input {
+                    InputGrad::None => return None,
+                    InputGrad::Row(k) => {
+                        dx.resize(batch, 0.0);
+                        dense_backward_input_row(&w[k * n_out..(k + 1) * n_out], dy, dx, n_out, batch);
+                        return Some(&scratch.dx);
+                    }
+                    InputGrad::All => {}
+                }
+            }
             wt.resize(n_in * n_out, 0.0);
             for (k, col) in w.chunks_exact(n_out).enumerate() {
                 for (j, &v) in col.iter().enumerate() {

@@ -1,7 +1,8 @@
-//! Adam against a reference implementation of PyTorch's formula, and gradient-norm clipping.
+//! Adam against a reference implementation of PyTorch's formula, and gradient-norm clipping in
+//! its documented summation order.
 
 use nalgebra::DVector;
-use pireward::adam::{clip_grad_norm, Adam};
+use pireward::adam::{clip_grad_norm, sum_of_squares, Adam, NORM_LANES};
 
 // The reference values below were produced by this numpy script (numpy 2.4.6, float64) with
 // `python3 adam_ref.py`; its output is pasted underneath.
@@ -171,6 +172,28 @@ fn norm(g: &[f64]) -> f64 {
     g.iter().map(|x| x * x).sum::<f64>().sqrt()
 }
 
+/// The norm's documented order written out naively: partial sum `i mod NORM_LANES` takes
+/// `fma(g_i, g_i, ·)` in ascending `i`, then the partial sums are added in ascending lane order.
+fn naive_sum_of_squares(g: &[f64]) -> f64 {
+    let mut lanes = vec![0.0f64; NORM_LANES];
+    for (i, &x) in g.iter().enumerate() {
+        lanes[i % NORM_LANES] = x.mul_add(x, lanes[i % NORM_LANES]);
+    }
+    let mut s = 0.0;
+    for l in lanes {
+        s += l;
+    }
+    s
+}
+
+#[test]
+fn sum_of_squares_follows_the_documented_order() {
+    for n in [0, 1, 5, 31, 32, 33, 64, 100, 4481] {
+        let g: Vec<f64> = (0..n).map(|i| (i as f64 * 0.731).sin() * libm::exp2((i % 13) as f64 - 6.0)).collect();
+        assert_eq!(sum_of_squares(&g).to_bits(), naive_sum_of_squares(&g).to_bits(), "length {n}");
+    }
+}
+
 #[test]
 fn clipping_caps_the_norm_and_keeps_the_direction() {
     let g0: Vec<f64> = (0..50).map(|i| (i as f64 * 0.37).sin() * 3.0).collect();
@@ -179,7 +202,7 @@ fn clipping_caps_the_norm_and_keeps_the_direction() {
     for max in [0.5, 1.0, 7.5] {
         let mut g = g0.clone();
         let before = clip_grad_norm(&mut g, max);
-        assert_eq!(before.to_bits(), libm::sqrt(g0.iter().map(|x| x * x).sum::<f64>()).to_bits());
+        assert_eq!(before.to_bits(), libm::sqrt(naive_sum_of_squares(&g0)).to_bits());
         let after = norm(&g);
         assert!(after <= max, "max {max}: norm {after} after clipping");
         assert!(after > max * (1.0 - 1e-9), "max {max}: clipped to {after}, far below the cap");

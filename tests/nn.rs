@@ -1,8 +1,11 @@
 //! The network: the three tiled kernels bit for bit against naive loops in the documented
-//! summation order, and backpropagation (parameter and input gradients, tanh and identity
+//! summation order (each term one explicit `mul_add`), and backpropagation (parameter and input gradients, tanh and identity
 //! outputs) against central finite differences.
 
-use pireward::nn::{dense_backward_input, dense_backward_params, dense_forward, Mlp, OutputActivation};
+use pireward::nn::{
+    dense_backward_input, dense_backward_input_row, dense_backward_params, dense_forward, BackwardScratch, Mlp,
+    OutputActivation,
+};
 use pireward::rng::Stream;
 
 /// Values of mixed sign and magnitude (so that a different summation order changes bits).
@@ -10,14 +13,15 @@ fn random_vec(rng: &mut Stream, n: usize) -> Vec<f64> {
     (0..n).map(|_| rng.uniform_in(-1.0, 1.0) * libm::exp2(rng.uniform_in(-6.0, 6.0).round())).collect()
 }
 
-/// `y[j, s] = b[j] + x[0, s]·W[j, 0] + x[1, s]·W[j, 1] + …`, left to right.
+/// `y[j, s] = fma(x[n−1, s], W[j, n−1], … fma(x[1, s], W[j, 1], fma(x[0, s], W[j, 0], b[j])))`:
+/// `b[j]` first, then one fused multiply-add per input, ascending.
 fn naive_forward(w: &[f64], b: &[f64], x: &[f64], n_in: usize, n_out: usize, batch: usize) -> Vec<f64> {
     let mut y = vec![0.0; n_out * batch];
     for s in 0..batch {
         for j in 0..n_out {
             let mut a = b[j];
             for k in 0..n_in {
-                a += x[s * n_in + k] * w[k * n_out + j];
+                a = x[s * n_in + k].mul_add(w[k * n_out + j], a);
             }
             y[s * n_out + j] = a;
         }
@@ -25,7 +29,8 @@ fn naive_forward(w: &[f64], b: &[f64], x: &[f64], n_in: usize, n_out: usize, bat
     y
 }
 
-/// `dW[j, k] = dW[j, k] + x[k, 0]·dy[j, 0] + x[k, 1]·dy[j, 1] + …`, `db[j] = db[j] + dy[j, 0] + …`.
+/// `dW[j, k]` from what it holds, one fused multiply-add `x[k, s]·dy[j, s]` per sample, ascending;
+/// `db[j] = db[j] + dy[j, 0] + …` (plain additions).
 fn naive_backward_params(
     x: &[f64],
     dy: &[f64],
@@ -39,7 +44,7 @@ fn naive_backward_params(
         for j in 0..n_out {
             let mut a = dw[k * n_out + j];
             for s in 0..batch {
-                a += x[s * n_in + k] * dy[s * n_out + j];
+                a = x[s * n_in + k].mul_add(dy[s * n_out + j], a);
             }
             dw[k * n_out + j] = a;
         }
@@ -53,14 +58,15 @@ fn naive_backward_params(
     }
 }
 
-/// `dx[k, s] = 0 + dy[0, s]·W[0, k] + dy[1, s]·W[1, k] + …` with `W` itself (not transposed).
+/// `dx[k, s]` from 0, one fused multiply-add `dy[j, s]·W[j, k]` per output, ascending, with `W`
+/// itself (not transposed).
 fn naive_backward_input(w: &[f64], dy: &[f64], n_in: usize, n_out: usize, batch: usize) -> Vec<f64> {
     let mut dx = vec![0.0; n_in * batch];
     for s in 0..batch {
         for k in 0..n_in {
             let mut a = 0.0;
             for j in 0..n_out {
-                a += dy[s * n_out + j] * w[k * n_out + j];
+                a = dy[s * n_out + j].mul_add(w[k * n_out + j], a);
             }
             dx[s * n_in + k] = a;
         }
@@ -85,7 +91,7 @@ fn assert_bits(what: &str, got: &[f64], want: &[f64], shape: (usize, usize, usiz
     }
 }
 
-const DIMS: [usize; 11] = [1, 2, 3, 4, 5, 7, 8, 15, 16, 17, 64];
+const DIMS: [usize; 12] = [1, 2, 3, 4, 5, 7, 8, 15, 16, 17, 48, 64];
 const BATCHES: [usize; 7] = [1, 3, 4, 5, 8, 9, 128];
 
 #[test]
@@ -117,7 +123,15 @@ fn kernels_equal_the_naive_order_bit_for_bit() {
 
                 let mut dx = vec![f64::NAN; n_in * batch];
                 dense_backward_input(&transpose(&w, n_in, n_out), &dy, &mut dx, n_in, n_out, batch);
-                assert_bits("dense_backward_input", &dx, &naive_backward_input(&w, &dy, n_in, n_out, batch), shape);
+                let dx_ref = naive_backward_input(&w, &dy, n_in, n_out, batch);
+                assert_bits("dense_backward_input", &dx, &dx_ref, shape);
+                // One row alone: the same bits as that row of the whole input gradient.
+                for k in 0..n_in {
+                    let mut row = vec![f64::NAN; batch];
+                    dense_backward_input_row(&w[k * n_out..(k + 1) * n_out], &dy, &mut row, n_out, batch);
+                    let want: Vec<f64> = (0..batch).map(|s| dx_ref[s * n_in + k]).collect();
+                    assert_bits(&format!("dense_backward_input_row {k}"), &row, &want, shape);
+                }
                 shapes += 1;
             }
         }
@@ -164,12 +178,35 @@ fn the_bit_test_data_are_order_sensitive() {
         for j in 0..n_out {
             let mut a = b[j];
             for k in (0..n_in).rev() {
-                a += x[s * n_in + k] * w[k * n_out + j];
+                a = x[s * n_in + k].mul_add(w[k * n_out + j], a);
             }
             differ += usize::from(a.to_bits() != y[s * n_out + j].to_bits());
         }
     }
     assert!(differ > n_out * batch / 4, "only {differ} of {} sums depend on the order", n_out * batch);
+}
+
+/// The reference is also sensitive to fusion: the same order with a separately rounded product
+/// changes bits somewhere, so a kernel that multiplied and added in two steps would fail above.
+#[test]
+fn the_bit_test_data_tell_fused_from_unfused() {
+    let mut rng = Stream::new(7, 1002);
+    let (n_in, n_out, batch) = (64, 64, 8);
+    let w = random_vec(&mut rng, n_in * n_out);
+    let b = random_vec(&mut rng, n_out);
+    let x = random_vec(&mut rng, n_in * batch);
+    let y = naive_forward(&w, &b, &x, n_in, n_out, batch);
+    let mut differ = 0;
+    for s in 0..batch {
+        for j in 0..n_out {
+            let mut a = b[j];
+            for k in 0..n_in {
+                a += x[s * n_in + k] * w[k * n_out + j];
+            }
+            differ += usize::from(a.to_bits() != y[s * n_out + j].to_bits());
+        }
+    }
+    assert!(differ > n_out * batch / 4, "only {differ} of {} sums depend on fusion", n_out * batch);
 }
 
 /// A network with every parameter `U(±scale)`: larger than the default output-layer init, so
@@ -262,6 +299,27 @@ fn small_odd_network_gradients_match_finite_differences() {
 fn default_size_network_gradients_match_finite_differences() {
     for output in [OutputActivation::Tanh, OutputActivation::Identity] {
         check_gradients(&[4, 64, 64, 1], output, 6, 13);
+    }
+}
+
+/// The actor step's shortcut: one row of a network's input gradient, bit for bit that row of the
+/// whole input gradient, for every row and both output activations.
+#[test]
+fn one_input_row_equals_that_row_of_the_whole_gradient() {
+    for output in [OutputActivation::Tanh, OutputActivation::Identity] {
+        let net = random_net(&[4, 64, 64, 1], output, 15, 0.5);
+        let mut rng = Stream::new(15, 2003);
+        let batch = 128;
+        let x: Vec<f64> = (0..4 * batch).map(|_| rng.uniform_in(-1.0, 1.0)).collect();
+        let d_out: Vec<f64> = (0..batch).map(|_| rng.uniform_in(-1.0, 1.0)).collect();
+        let tape = net.forward(&x, batch);
+        let full = net.backward(&tape, &d_out, None, true).expect("input gradient requested");
+        let mut scratch = BackwardScratch::default();
+        for k in 0..4 {
+            let row = net.backward_input_row_into(&tape, &d_out, k, &mut scratch);
+            let want: Vec<f64> = full.chunks_exact(4).map(|c| c[k]).collect();
+            assert_bits(&format!("{output:?} input row {k}"), row, &want, (4, 1, batch));
+        }
     }
 }
 
