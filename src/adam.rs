@@ -44,7 +44,8 @@ impl Adam {
         let (c1, c2) = (1.0 - b1, 1.0 - b2);
         let n = params.len();
         assert!(grad.len() == n && self.m.len() == n && self.v.len() == n, "Adam: lengths differ");
-        for (((p, &g), m), v) in params.iter_mut().zip(grad).zip(&mut self.m).zip(&mut self.v) {
+        // Plain slices: nalgebra's element iterator is strided and does not vectorise.
+        for (((p, &g), m), v) in params.as_mut_slice().iter_mut().zip(grad).zip(&mut self.m).zip(&mut self.v) {
             *m = b1 * *m + c1 * g;
             *v = b2 * *v + c2 * (g * g);
             let denom = v.sqrt() / bias2_sqrt + eps;

@@ -80,32 +80,22 @@ const PARAMS_OUT: usize = 16;
 const TILE_MIN: usize = 16;
 
 /// Samples computed together for the outputs past the last full tile (all outputs of a narrow
-/// layer such as the critic's last): eight vector sums in flight, enough to hide the latency of
-/// the fused multiply-add.
-const NARROW_SAMPLES: usize = 64;
-/// Inputs transposed at a time for those samples (a stack buffer of `NARROW_K × NARROW_SAMPLES`).
-const NARROW_K: usize = 32;
+/// layer such as the critic's last).
+const NARROW_SAMPLES: usize = 8;
 
-/// The one inner loop of every tiled kernel: for `i` in `0..len` ascending and every lane,
-/// `acc[r][t] = fma(a[r·a_row + i·a_step], b[i·b_step + t], acc[r][t])`. Each accumulator is one
-/// output element, so its terms are added in ascending `i` whatever `R` and `T` are; the lanes
-/// `t` are independent, which is what the compiler vectorises.
+/// The inner loop of the product tiles: for `i` in `0..len` ascending and every lane,
+/// `acc[r][t] = fma(rows[r][i], b[i·b_step + t], acc[r][t])`. Each accumulator is one output
+/// element, so its terms are added in ascending `i` whatever `R` and `T` are; the lanes `t` are
+/// independent, which is what the compiler vectorises.
 #[inline(always)]
-fn fma_tile<const R: usize, const T: usize>(
-    a: &[f64],
-    a_row: usize,
-    a_step: usize,
-    b: &[f64],
-    b_step: usize,
-    len: usize,
-    acc: &mut [[f64; T]; R],
-) {
+fn fma_tile<const R: usize, const T: usize>(rows: [&[f64]; R], b: &[f64], b_step: usize, acc: &mut [[f64; T]; R]) {
+    let len = rows[0].len();
     for i in 0..len {
         let bv: &[f64; T] = b[i * b_step..i * b_step + T].try_into().expect("tile");
         // Each row's scalar is read inside the row loop: reading the `R` scalars as one array
         // lets LLVM vectorise across rows with gathers, which is much slower.
-        for (r, row) in acc.iter_mut().enumerate() {
-            let av = a[r * a_row + i * a_step];
+        for (row, xs) in acc.iter_mut().zip(&rows) {
+            let av = xs[i];
             for (acc_v, &bv) in row.iter_mut().zip(bv) {
                 *acc_v = av.mul_add(bv, *acc_v);
             }
@@ -132,7 +122,8 @@ fn product_tile<const R: usize, const T: usize>(
             row.copy_from_slice(&b[j0..j0 + T]);
         }
     }
-    fma_tile(&x[s0 * n_in..], n_in, 1, &m[j0..], n_out, n_in, &mut acc);
+    let rows: [&[f64]; R] = std::array::from_fn(|r| &x[(s0 + r) * n_in..(s0 + r + 1) * n_in]);
+    fma_tile(rows, &m[j0..], n_out, &mut acc);
     for (r, row) in acc.iter().enumerate() {
         y[(s0 + r) * n_out + j0..(s0 + r) * n_out + j0 + T].copy_from_slice(row);
     }
@@ -185,31 +176,16 @@ fn product_kernel(m: &[f64], init: Option<&[f64]>, x: &[f64], y: &mut [f64], n_i
         };
         s0 += ns;
     }
-    // The outputs past the last full tile, NARROW_SAMPLES samples at a time: their inputs are
-    // transposed into a stack buffer so that one weight multiplies a vector of samples, and each
-    // output keeps its vector of sums in registers across the input blocks. Lanes past the last
-    // sample compute on stale values and are never stored.
     if full_j == n_out {
         return;
     }
-    NARROW_BUFFERS.with_borrow_mut(|bufs| narrow_outputs(m, init, x, y, full_j, n_in, n_out, batch, bufs));
+    narrow_outputs(m, init, x, y, full_j, n_in, n_out, batch);
 }
 
-/// The stack-sized buffers of the narrow path, kept per thread so that a call neither allocates
-/// nor zeroes 24 KiB (which cost more than the arithmetic of a one-output layer).
-struct NarrowBuffers {
-    xt: [[f64; NARROW_SAMPLES]; NARROW_K],
-    acc: [[f64; NARROW_SAMPLES]; TILE_MIN],
-}
-
-thread_local! {
-    static NARROW_BUFFERS: std::cell::RefCell<Box<NarrowBuffers>> = std::cell::RefCell::new(Box::new(NarrowBuffers {
-        xt: [[0.0; NARROW_SAMPLES]; NARROW_K],
-        acc: [[0.0; NARROW_SAMPLES]; TILE_MIN],
-    }));
-}
-
-/// Outputs `full_j..n_out` of [`product_kernel`] (fewer than `TILE_MIN`), in the same order.
+/// Outputs `full_j..n_out` of [`product_kernel`] (fewer than `TILE_MIN`), in the same order:
+/// `NARROW_SAMPLES` samples at a time as independent scalar sums, enough to keep both FMA units
+/// busy. (Transposing the inputs so that one weight multiplies a vector of samples was slower:
+/// the transposition cost more than the arithmetic, docs/performance.md.)
 #[allow(clippy::too_many_arguments)]
 fn narrow_outputs(
     m: &[f64],
@@ -220,42 +196,33 @@ fn narrow_outputs(
     n_in: usize,
     n_out: usize,
     batch: usize,
-    bufs: &mut NarrowBuffers,
 ) {
-    let nj = n_out - full_j;
-    let NarrowBuffers { xt, acc } = bufs;
     let mut s0 = 0;
-    while s0 < batch {
-        let ns = NARROW_SAMPLES.min(batch - s0);
-        for (jj, a) in acc[..nj].iter_mut().enumerate() {
-            *a = [init.map_or(0.0, |b| b[full_j + jj]); NARROW_SAMPLES];
-        }
-        let mut k0 = 0;
-        while k0 < n_in {
-            let nk = NARROW_K.min(n_in - k0);
-            for (kk, row) in xt[..nk].iter_mut().enumerate() {
-                for (r, v) in row[..ns].iter_mut().enumerate() {
-                    *v = x[(s0 + r) * n_in + k0 + kk];
+    while s0 + NARROW_SAMPLES <= batch {
+        let xs: [&[f64]; NARROW_SAMPLES] = std::array::from_fn(|r| &x[(s0 + r) * n_in..(s0 + r + 1) * n_in]);
+        for j in full_j..n_out {
+            let mut acc = [init.map_or(0.0, |b| b[j]); NARROW_SAMPLES];
+            for k in 0..n_in {
+                let wv = m[k * n_out + j];
+                for (a, xr) in acc.iter_mut().zip(&xs) {
+                    *a = xr[k].mul_add(wv, *a);
                 }
             }
-            for (jj, a) in acc[..nj].iter_mut().enumerate() {
-                let mut sums = *a;
-                for (kk, xs) in xt[..nk].iter().enumerate() {
-                    let wv = m[(k0 + kk) * n_out + full_j + jj];
-                    for (av, &xv) in sums.iter_mut().zip(xs) {
-                        *av = xv.mul_add(wv, *av);
-                    }
-                }
-                *a = sums;
-            }
-            k0 += nk;
-        }
-        for (jj, a) in acc[..nj].iter().enumerate() {
-            for (r, &v) in a[..ns].iter().enumerate() {
-                y[(s0 + r) * n_out + full_j + jj] = v;
+            for (r, &a) in acc.iter().enumerate() {
+                y[(s0 + r) * n_out + j] = a;
             }
         }
-        s0 += ns;
+        s0 += NARROW_SAMPLES;
+    }
+    for s in s0..batch {
+        let xr = &x[s * n_in..(s + 1) * n_in];
+        for j in full_j..n_out {
+            let mut a = init.map_or(0.0, |b| b[j]);
+            for (k, &xv) in xr.iter().enumerate() {
+                a = xv.mul_add(m[k * n_out + j], a);
+            }
+            y[s * n_out + j] = a;
+        }
     }
 }
 
@@ -283,7 +250,16 @@ fn params_tile<const R: usize, const T: usize>(
     for (r, row) in acc.iter_mut().enumerate() {
         row.copy_from_slice(&dw[(k0 + r) * n_out + j0..(k0 + r) * n_out + j0 + T]);
     }
-    fma_tile(&x[k0..], 1, n_in, &dy[j0..], n_out, batch, &mut acc);
+    for s in 0..batch {
+        let d: &[f64; T] = dy[s * n_out + j0..s * n_out + j0 + T].try_into().expect("tile");
+        // Each row's input is read inside the row loop (see `fma_tile`).
+        for (r, row) in acc.iter_mut().enumerate() {
+            let xv = x[s * n_in + k0 + r];
+            for (a, &dv) in row.iter_mut().zip(d) {
+                *a = xv.mul_add(dv, *a);
+            }
+        }
+    }
     for (r, row) in acc.iter().enumerate() {
         dw[(k0 + r) * n_out + j0..(k0 + r) * n_out + j0 + T].copy_from_slice(row);
     }
@@ -581,7 +557,7 @@ impl Mlp {
 
     /// `self ← (1 − τ)·self + τ·source`, element by element.
     pub fn polyak_from(&mut self, source: &Mlp, tau: f64) {
-        for (t, &s) in self.params.iter_mut().zip(source.params.iter()) {
+        for (t, &s) in self.params.as_mut_slice().iter_mut().zip(source.params.as_slice()) {
             *t = (1.0 - tau) * *t + tau * s;
         }
     }
