@@ -243,3 +243,61 @@ fn td3_runs_are_deterministic_too() {
     assert_eq!(curve_bits(&a), curve_bits(&b));
     assert_eq!(a.learner.param_vectors().len(), 6);
 }
+
+/// Counts the allocations of the current thread, so that a test can see whether a call allocates
+/// while other tests run on other threads.
+struct CountingAlloc;
+
+thread_local! {
+    static ALLOCATIONS: std::cell::Cell<u64> = const { std::cell::Cell::new(0) };
+}
+
+// SAFETY: every call is forwarded to the system allocator unchanged; the counter is a
+// const-initialised thread-local `Cell`, which never allocates.
+unsafe impl std::alloc::GlobalAlloc for CountingAlloc {
+    unsafe fn alloc(&self, layout: std::alloc::Layout) -> *mut u8 {
+        ALLOCATIONS.with(|c| c.set(c.get() + 1));
+        unsafe { std::alloc::System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: std::alloc::Layout) {
+        unsafe { std::alloc::System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: std::alloc::Layout, new_size: usize) -> *mut u8 {
+        ALLOCATIONS.with(|c| c.set(c.get() + 1));
+        unsafe { std::alloc::System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static COUNTING: CountingAlloc = CountingAlloc;
+
+/// After the first update has sized every buffer, an update allocates nothing (DDPG and TD3 at
+/// the bench's sizes, with clipping on).
+#[test]
+fn an_update_allocates_nothing_once_warm() {
+    for kind in [LearnerKind::Ddpg, LearnerKind::Td3] {
+        let mut cfg = config(EnvKind::Acc).ddpg;
+        cfg.hidden = vec![64, 64];
+        cfg.batch_size = 128;
+        cfg.grad_clip_norm = 1.0;
+        cfg.learner = kind;
+        let mut l = Learner::new(&cfg, OBS_DIM, 5);
+        let mut rng = Stream::new(5, 3001);
+        for _ in 0..500 {
+            let o: Vec<f64> = (0..OBS_DIM).map(|_| rng.uniform_in(-1.0, 1.0)).collect();
+            let n: Vec<f64> = (0..OBS_DIM).map(|_| rng.uniform_in(-1.0, 1.0)).collect();
+            l.replay.push(&o, rng.uniform_in(-1.0, 1.0), -rng.uniform(), &n, false);
+        }
+        let cold = ALLOCATIONS.with(|c| c.get());
+        l.update(1e-3, 1e-3, 0).expect("finite");
+        // The counter sees this thread's allocations: the first update sizes the buffers.
+        assert!(ALLOCATIONS.with(|c| c.get()) > cold, "{kind:?}: the first update allocated nothing?");
+        l.update(1e-3, 1e-3, 1).expect("finite");
+        let before = ALLOCATIONS.with(|c| c.get());
+        for round in 2..12 {
+            l.update(1e-3, 1e-3, round).expect("finite");
+        }
+        let allocated = ALLOCATIONS.with(|c| c.get()) - before;
+        assert_eq!(allocated, 0, "{kind:?}: 10 warm updates allocated {allocated} times");
+    }
+}

@@ -1,5 +1,5 @@
 //! `pireward bench`: the learner's gradient updates per second (batch 128, hidden [64, 64], ACC),
-//! its FLOP count and GFLOP/s, environment steps per second for both models, and the policy's
+//! its FLOP count, GFLOP/s and fraction of the CPU's assumed f64 peak, environment steps per second for both models, and the policy's
 //! single-observation forward pass. Each figure is the median of several repetitions after a
 //! warm-up, so a noisy shared machine moves it less.
 
@@ -38,7 +38,9 @@ pub fn flops_per_update(obs_dim: usize, hidden: &[usize], batch: usize) -> f64 {
     let fwd = |s: &[usize]| pass_flops(s, batch, false);
     // Target: actor' and critic' forward. Critic step: forward, parameter gradient, input
     // gradients of layers above the first. Actor step: actor forward, critic forward, critic input
-    // gradients through every layer, actor parameter gradient and input gradients above layer 0.
+    // gradients above the first layer plus the first layer's action row only, actor parameter
+    // gradient and input gradients above layer 0.
+    let action_row = 2.0 * (critic[1] * batch) as f64;
     fwd(&actor)
         + fwd(&critic)
         + fwd(&critic)
@@ -46,10 +48,17 @@ pub fn flops_per_update(obs_dim: usize, hidden: &[usize], batch: usize) -> f64 {
         + pass_flops(&critic, batch, true)
         + fwd(&actor)
         + fwd(&critic)
-        + pass_flops(&critic, batch, false)
+        + pass_flops(&critic, batch, true)
+        + action_row
         + pass_flops(&actor, batch, false)
         + pass_flops(&actor, batch, true)
 }
+
+/// The f64 peak this figure is compared with: 2.6 GHz (the nominal clock `/proc/cpuinfo` reports
+/// on the machines this was written on) × 2 FMA units × 8 f64 lanes (AVX-512) × 2 FLOP per fused
+/// multiply-add. A loop of independent `vfmadd231pd zmm` measured about 71 GFLOP/s on the same
+/// vCPU (docs/performance.md), so the nominal peak is not reachable in practice.
+pub const PEAK_GFLOPS_F64: f64 = 2.6 * 2.0 * 8.0 * 2.0;
 
 /// This thread's CPU time [s]: unlike wall time it does not count time other processes took
 /// the core away, so it moves less on a loaded shared machine.
@@ -137,6 +146,8 @@ pub fn run(json: bool, reps: usize) -> Result<()> {
             "updates_per_cpu_second": updates_per_cpu_second,
             "flops_per_update": flops,
             "gflops": gflops,
+            "peak_gflops_f64": PEAK_GFLOPS_F64,
+            "fraction_of_peak": gflops / PEAK_GFLOPS_F64,
             "env_steps_per_second_acc": acc_steps,
             "env_steps_per_second_lane": lane_steps,
             "policy_forward_per_second": forward_per_second,
@@ -151,7 +162,10 @@ pub fn run(json: bool, reps: usize) -> Result<()> {
         println!(
             "  learner updates/s (ACC, batch 128, hidden [64, 64]): {updates_per_second:.0} per wall second, {updates_per_cpu_second:.0} per CPU second"
         );
-        println!("  FLOP per update: {flops:.3e}  ->  {gflops:.2} GFLOP/s");
+        println!(
+            "  FLOP per update: {flops:.3e}  ->  {gflops:.2} GFLOP/s, {:.0} % of the assumed f64 peak ({PEAK_GFLOPS_F64:.1} GFLOP/s)",
+            100.0 * gflops / PEAK_GFLOPS_F64
+        );
         println!("  env steps/s: ACC {acc_steps:.3e}, lane change {lane_steps:.3e}");
         println!("  policy forward (1 observation): {:.2} us", 1e6 / forward_per_second);
     }
