@@ -72,7 +72,7 @@ pub struct BackwardScratch {
 /// Output elements per tile of the product kernel (four AVX-512 registers of f64).
 const TILE_OUT: usize = 32;
 /// Samples per tile of the product kernel: each loaded weight vector is used this many times.
-const TILE_ROWS: usize = 4;
+const TILE_ROWS: usize = 6;
 /// Input rows per tile of the weight gradient, and its output elements per tile.
 const PARAMS_ROWS: usize = 8;
 const PARAMS_OUT: usize = 16;
@@ -167,10 +167,11 @@ fn product_kernel(m: &[f64], init: Option<&[f64]>, x: &[f64], y: &mut [f64], n_i
     let mut full_j = 0;
     let mut s0 = 0;
     while s0 < batch {
-        let ns = TILE_ROWS.min(batch - s0);
+        let left = batch - s0;
+        let ns = if left >= TILE_ROWS { TILE_ROWS } else { 1 << left.ilog2() };
         full_j = match ns {
+            TILE_ROWS => product_rows::<TILE_ROWS>(m, init, x, y, s0, n_in, n_out),
             4 => product_rows::<4>(m, init, x, y, s0, n_in, n_out),
-            3 => product_rows::<3>(m, init, x, y, s0, n_in, n_out),
             2 => product_rows::<2>(m, init, x, y, s0, n_in, n_out),
             _ => product_rows::<1>(m, init, x, y, s0, n_in, n_out),
         };
@@ -277,6 +278,13 @@ fn params_rows<const R: usize>(
     batch: usize,
 ) {
     let mut j0 = 0;
+    // One or two rows: 64 outputs at a time, so that at least eight vector sums are in flight.
+    if R <= 2 {
+        while j0 + 4 * PARAMS_OUT <= n_out {
+            params_tile::<R, { 4 * PARAMS_OUT }>(x, dy, dw, k0, j0, n_in, n_out, batch);
+            j0 += 4 * PARAMS_OUT;
+        }
+    }
     while j0 + PARAMS_OUT <= n_out {
         params_tile::<R, PARAMS_OUT>(x, dy, dw, k0, j0, n_in, n_out, batch);
         j0 += PARAMS_OUT;
@@ -534,9 +542,10 @@ impl Mlp {
                 }
             }
             wt.resize(n_in * n_out, 0.0);
-            for (k, col) in w.chunks_exact(n_out).enumerate() {
-                for (j, &v) in col.iter().enumerate() {
-                    wt[j * n_in + k] = v;
+            // Contiguous writes, strided reads (faster here than the other way round).
+            for (j, row) in wt.chunks_exact_mut(n_in).enumerate() {
+                for (k, v) in row.iter_mut().enumerate() {
+                    *v = w[k * n_out + j];
                 }
             }
             // Every element is overwritten by the kernel.
