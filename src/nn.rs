@@ -83,6 +83,34 @@ const TILE_MIN: usize = 16;
 /// layer such as the critic's last).
 const NARROW_SAMPLES: usize = 8;
 
+/// What a product's store does to each finished sum (a const parameter, so that each kernel is
+/// compiled for one of them): nothing, the hidden layers' ReLU, or the backward pass's ReLU mask
+/// (zero where `mask`, the layer's input laid out like the output, is ≤ 0). Applied while the
+/// tile is still in registers, instead of another pass over the output.
+const POST_NONE: u8 = 0;
+const POST_RELU: u8 = 1;
+const POST_MASK: u8 = 2;
+
+/// Stores `vals` at `y[o..o + N]` through `P`.
+#[inline(always)]
+fn store<const P: u8, const N: usize>(y: &mut [f64], o: usize, vals: &[f64; N], mask: &[f64]) {
+    let dst: &mut [f64; N] = (&mut y[o..o + N]).try_into().expect("tile");
+    match P {
+        POST_RELU => {
+            for (d, &v) in dst.iter_mut().zip(vals) {
+                *d = v.max(0.0);
+            }
+        }
+        POST_MASK => {
+            let mk: &[f64; N] = mask[o..o + N].try_into().expect("tile");
+            for ((d, &v), &a) in dst.iter_mut().zip(vals).zip(mk) {
+                *d = if a <= 0.0 { 0.0 } else { v };
+            }
+        }
+        _ => dst.copy_from_slice(vals),
+    }
+}
+
 /// The inner loop of the product tiles: for `i` in `0..len` ascending and every lane,
 /// `acc[r][t] = fma(rows[r][i], b[i·b_step + t], acc[r][t])`. Each accumulator is one output
 /// element, so its terms are added in ascending `i` whatever `R` and `T` are; the lanes `t` are
@@ -106,9 +134,10 @@ fn fma_tile<const R: usize, const T: usize>(rows: [&[f64]; R], b: &[f64], b_step
 /// One `R × T` block of the product: samples `s0..s0 + R`, outputs `j0..j0 + T`.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn product_tile<const R: usize, const T: usize>(
+fn product_tile<const P: u8, const R: usize, const T: usize>(
     m: &[f64],
     init: Option<&[f64]>,
+    mask: &[f64],
     x: &[f64],
     y: &mut [f64],
     s0: usize,
@@ -125,16 +154,18 @@ fn product_tile<const R: usize, const T: usize>(
     let rows: [&[f64]; R] = std::array::from_fn(|r| &x[(s0 + r) * n_in..(s0 + r + 1) * n_in]);
     fma_tile(rows, &m[j0..], n_out, &mut acc);
     for (r, row) in acc.iter().enumerate() {
-        y[(s0 + r) * n_out + j0..(s0 + r) * n_out + j0 + T].copy_from_slice(row);
+        store::<P, T>(y, (s0 + r) * n_out + j0, row, mask);
     }
 }
 
 /// Samples `s0..s0 + R` of the product for every output in full tiles (`T` wide, then
 /// `TILE_MIN` wide); returns the first output past them.
 #[inline(always)]
-fn product_rows<const R: usize>(
+#[allow(clippy::too_many_arguments)]
+fn product_rows<const P: u8, const R: usize>(
     m: &[f64],
     init: Option<&[f64]>,
+    mask: &[f64],
     x: &[f64],
     y: &mut [f64],
     s0: usize,
@@ -143,11 +174,11 @@ fn product_rows<const R: usize>(
 ) -> usize {
     let mut j0 = 0;
     while j0 + TILE_OUT <= n_out {
-        product_tile::<R, TILE_OUT>(m, init, x, y, s0, j0, n_in, n_out);
+        product_tile::<P, R, TILE_OUT>(m, init, mask, x, y, s0, j0, n_in, n_out);
         j0 += TILE_OUT;
     }
     while j0 + TILE_MIN <= n_out {
-        product_tile::<R, TILE_MIN>(m, init, x, y, s0, j0, n_in, n_out);
+        product_tile::<P, R, TILE_MIN>(m, init, mask, x, y, s0, j0, n_in, n_out);
         j0 += TILE_MIN;
     }
     j0
@@ -157,7 +188,17 @@ fn product_rows<const R: usize>(
 /// `m` an `n_out × n_in` column-major matrix and `init` the bias (or zero). Each output element
 /// starts from `init` and takes one fused multiply-add per term, in ascending `k`; tiles only
 /// decide which elements are computed together, never the order of one element's sum.
-fn product_kernel(m: &[f64], init: Option<&[f64]>, x: &[f64], y: &mut [f64], n_in: usize, n_out: usize, batch: usize) {
+#[allow(clippy::too_many_arguments)]
+fn product_kernel<const P: u8>(
+    m: &[f64],
+    init: Option<&[f64]>,
+    mask: &[f64],
+    x: &[f64],
+    y: &mut [f64],
+    n_in: usize,
+    n_out: usize,
+    batch: usize,
+) {
     assert_eq!(m.len(), n_in * n_out);
     assert_eq!(x.len(), n_in * batch);
     assert_eq!(y.len(), n_out * batch);
@@ -170,17 +211,17 @@ fn product_kernel(m: &[f64], init: Option<&[f64]>, x: &[f64], y: &mut [f64], n_i
         let left = batch - s0;
         let ns = if left >= TILE_ROWS { TILE_ROWS } else { 1 << left.ilog2() };
         full_j = match ns {
-            TILE_ROWS => product_rows::<TILE_ROWS>(m, init, x, y, s0, n_in, n_out),
-            4 => product_rows::<4>(m, init, x, y, s0, n_in, n_out),
-            2 => product_rows::<2>(m, init, x, y, s0, n_in, n_out),
-            _ => product_rows::<1>(m, init, x, y, s0, n_in, n_out),
+            TILE_ROWS => product_rows::<P, TILE_ROWS>(m, init, mask, x, y, s0, n_in, n_out),
+            4 => product_rows::<P, 4>(m, init, mask, x, y, s0, n_in, n_out),
+            2 => product_rows::<P, 2>(m, init, mask, x, y, s0, n_in, n_out),
+            _ => product_rows::<P, 1>(m, init, mask, x, y, s0, n_in, n_out),
         };
         s0 += ns;
     }
     if full_j == n_out {
         return;
     }
-    narrow_outputs(m, init, x, y, full_j, n_in, n_out, batch);
+    narrow_outputs::<P>(m, init, mask, x, y, full_j, n_in, n_out, batch);
 }
 
 /// Outputs `full_j..n_out` of [`product_kernel`] (fewer than `TILE_MIN`), in the same order:
@@ -188,9 +229,10 @@ fn product_kernel(m: &[f64], init: Option<&[f64]>, x: &[f64], y: &mut [f64], n_i
 /// busy. (Transposing the inputs so that one weight multiplies a vector of samples was slower:
 /// the transposition cost more than the arithmetic, docs/performance.md.)
 #[allow(clippy::too_many_arguments)]
-fn narrow_outputs(
+fn narrow_outputs<const P: u8>(
     m: &[f64],
     init: Option<&[f64]>,
+    mask: &[f64],
     x: &[f64],
     y: &mut [f64],
     full_j: usize,
@@ -209,8 +251,8 @@ fn narrow_outputs(
                     *a = xr[k].mul_add(wv, *a);
                 }
             }
-            for (r, &a) in acc.iter().enumerate() {
-                y[(s0 + r) * n_out + j] = a;
+            for (r, a) in acc.iter().enumerate() {
+                store::<P, 1>(y, (s0 + r) * n_out + j, &[*a], mask);
             }
         }
         s0 += NARROW_SAMPLES;
@@ -222,7 +264,7 @@ fn narrow_outputs(
             for (k, &xv) in xr.iter().enumerate() {
                 a = xv.mul_add(m[k * n_out + j], a);
             }
-            y[s * n_out + j] = a;
+            store::<P, 1>(y, s * n_out + j, &[a], mask);
         }
     }
 }
@@ -230,7 +272,12 @@ fn narrow_outputs(
 /// `y[:, s] = b + Σ_k x[k, s]·W[:, k]` for each sample `s`: from `b`, one fused multiply-add per
 /// input, ascending `k`.
 pub fn dense_forward(w: &[f64], b: &[f64], x: &[f64], y: &mut [f64], n_in: usize, n_out: usize, batch: usize) {
-    product_kernel(w, Some(b), x, y, n_in, n_out, batch);
+    product_kernel::<POST_NONE>(w, Some(b), &[], x, y, n_in, n_out, batch);
+}
+
+/// [`dense_forward`] followed by `max(·, 0)` on every output (the hidden layers).
+pub fn dense_forward_relu(w: &[f64], b: &[f64], x: &[f64], y: &mut [f64], n_in: usize, n_out: usize, batch: usize) {
+    product_kernel::<POST_RELU>(w, Some(b), &[], x, y, n_in, n_out, batch);
 }
 
 /// One `R × T` block of the weight gradient: input rows `k0..k0 + R`, outputs `j0..j0 + T`, each
@@ -367,14 +414,29 @@ pub fn dense_backward_params(
 /// `j`, ascending; `wt` is `W` transposed (`in × out` column-major, i.e. row `j` of `W`
 /// contiguous).
 pub fn dense_backward_input(wt: &[f64], dy: &[f64], dx: &mut [f64], n_in: usize, n_out: usize, batch: usize) {
-    product_kernel(wt, None, dy, dx, n_out, n_in, batch);
+    product_kernel::<POST_NONE>(wt, None, &[], dy, dx, n_out, n_in, batch);
+}
+
+/// [`dense_backward_input`] through the ReLU below: `dx` is set to 0 wherever `x` (the layer's
+/// input, `n_in × batch`, the ReLU's output) is ≤ 0.
+pub fn dense_backward_input_relu(
+    wt: &[f64],
+    dy: &[f64],
+    x: &[f64],
+    dx: &mut [f64],
+    n_in: usize,
+    n_out: usize,
+    batch: usize,
+) {
+    assert_eq!(x.len(), n_in * batch);
+    product_kernel::<POST_MASK>(wt, None, x, dy, dx, n_out, n_in, batch);
 }
 
 /// One row `k` of the input gradient, `dx[k, s] = Σ_j dy[j, s]·W[j, k]`, in the same order as
 /// [`dense_backward_input`] (so the same bits as its row `k`): `w_col` is column `k` of `W`,
 /// contiguous in the column-major weights.
 pub fn dense_backward_input_row(w_col: &[f64], dy: &[f64], dx_row: &mut [f64], n_out: usize, batch: usize) {
-    product_kernel(w_col, None, dy, dx_row, n_out, 1, batch);
+    product_kernel::<POST_NONE>(w_col, None, &[], dy, dx_row, n_out, 1, batch);
 }
 
 impl Mlp {
@@ -444,12 +506,12 @@ impl Mlp {
             let y = &mut rest[0];
             // Every element is overwritten by the kernel.
             y.resize(n_out * batch, 0.0);
-            dense_forward(w, b, &done[l], y, n_in, n_out, batch);
             if l + 1 < n_layers {
-                for v in y.iter_mut() {
-                    *v = v.max(0.0);
-                }
-            } else if self.output == OutputActivation::Tanh {
+                dense_forward_relu(w, b, &done[l], y, n_in, n_out, batch);
+            } else {
+                dense_forward(w, b, &done[l], y, n_in, n_out, batch);
+            }
+            if l + 1 == n_layers && self.output == OutputActivation::Tanh {
                 for v in y.iter_mut() {
                     *v = libm::tanh(*v);
                 }
@@ -550,14 +612,11 @@ impl Mlp {
             }
             // Every element is overwritten by the kernel.
             dx.resize(n_in * batch, 0.0);
-            dense_backward_input(wt, dy, dx, n_in, n_out, batch);
             if l > 0 {
                 // Through the ReLU of the layer below: its output is this layer's input.
-                for (d, &a) in dx.iter_mut().zip(&tape.acts[l]) {
-                    if a <= 0.0 {
-                        *d = 0.0;
-                    }
-                }
+                dense_backward_input_relu(wt, dy, &tape.acts[l], dx, n_in, n_out, batch);
+            } else {
+                dense_backward_input(wt, dy, dx, n_in, n_out, batch);
             }
             std::mem::swap(dy, dx);
         }
