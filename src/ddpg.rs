@@ -82,8 +82,14 @@ fn concat_obs_action(obs: &[f64], action: &[f64], d: usize, x: &mut Vec<f64>) {
     }
 }
 
+/// Whether every element is finite, without an early exit so that the loop vectorises (the
+/// answer is almost always yes, and the whole slice is read either way).
+fn all_finite(v: &[f64]) -> bool {
+    !v.iter().fold(false, |bad, x| bad | !x.is_finite())
+}
+
 fn check_finite(what: &str, v: &[f64], round: u64) -> Result<()> {
-    if v.iter().all(|x| x.is_finite()) {
+    if all_finite(v) {
         Ok(())
     } else {
         Err(Error::NonFinite { round, what: what.to_string() })
@@ -127,7 +133,7 @@ impl Critic {
         self.net.backward_into(&sc.tape_q, &sc.dq, Some(&mut sc.grad), false, &mut sc.backward);
         clip_grad_norm(&mut sc.grad, clip);
         self.opt.step(&mut self.net.params, &sc.grad, lr);
-        if !self.net.params.iter().all(|p| p.is_finite()) {
+        if !all_finite(self.net.params.as_slice()) {
             return Err(Error::NonFinite { round, what: format!("{name} parameters") });
         }
         Ok(loss)
