@@ -80,6 +80,8 @@ pub struct Config {
     pub pi: PiConfig,
     /// Learner hyper-parameters (`[ddpg]`).
     pub ddpg: DdpgConfig,
+    /// The critic's loss and value normalisation (`[critic]`, docs/spec.md §8.1 b, c).
+    pub critic: CriticConfig,
     /// Training budget and plumbing (`[train]`).
     pub train: TrainConfig,
 }
@@ -123,6 +125,8 @@ struct ConfigText {
     #[serde(default, skip_serializing_if = "PiConfig::is_off")]
     pi: PiConfig,
     ddpg: DdpgConfig,
+    #[serde(default, skip_serializing_if = "CriticConfig::is_off")]
+    critic: CriticConfig,
     train: TrainConfig,
 }
 
@@ -155,6 +159,7 @@ impl TryFrom<ConfigText> for Config {
             pi2: t.pi2,
             pi: t.pi,
             ddpg: t.ddpg,
+            critic: t.critic,
             train: t.train,
         })
     }
@@ -178,6 +183,7 @@ impl From<Config> for ConfigText {
             pi2: c.pi2,
             pi: c.pi,
             ddpg: c.ddpg,
+            critic: c.critic,
             train: c.train,
         }
     }
@@ -392,6 +398,77 @@ pub struct DdpgConfig {
     /// TD3: actor and targets update every this many critic updates; 1 to
     /// [`limits::TD3_POLICY_DELAY`].
     pub td3_policy_delay: u64,
+}
+
+/// The critic's regression loss.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum CriticLoss {
+    /// `mean (Q − y)²` (docs/spec.md §8, the default).
+    #[default]
+    Mse,
+    /// The Huber loss with threshold `critic.huber_delta`, scaled so that it equals the squared
+    /// error below the threshold (docs/spec.md §8.1 c).
+    Huber,
+}
+
+/// How the critic's targets are normalised.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ValueNorm {
+    /// Raw targets (the default).
+    #[default]
+    Off,
+    /// PopArt (van Hasselt et al. 2016): running target statistics, the critic's output layer
+    /// rescaled so its unnormalised outputs are preserved (docs/spec.md §8.1 b).
+    Popart,
+}
+
+/// The critic's loss and value normalisation (docs/spec.md §8.1 b, c): stabilisers, all off by
+/// default. Not part of `[ddpg]` because `DdpgConfig` travels inside checkpoints, whose binary
+/// encoding cannot leave a field out, while the canonical text must leave every off key out.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CriticConfig {
+    /// "mse" (the default) or "huber".
+    #[serde(default)]
+    pub loss: CriticLoss,
+    /// Huber threshold `δ` on the residual `Q − y` (normalised units with PopArt); > 0, `inf` is
+    /// the squared error. Default 1.
+    #[serde(default = "CriticConfig::default_huber_delta")]
+    pub huber_delta: f64,
+    /// "off" (the default) or "popart".
+    #[serde(default)]
+    pub value_norm: ValueNorm,
+    /// PopArt's step size `β` for the running moments of the targets, in (0, 1]. Default 1e-4.
+    #[serde(default = "CriticConfig::default_popart_beta")]
+    pub popart_beta: f64,
+}
+
+impl Default for CriticConfig {
+    fn default() -> CriticConfig {
+        CriticConfig {
+            loss: CriticLoss::Mse,
+            huber_delta: CriticConfig::default_huber_delta(),
+            value_norm: ValueNorm::Off,
+            popart_beta: CriticConfig::default_popart_beta(),
+        }
+    }
+}
+
+impl CriticConfig {
+    fn default_huber_delta() -> f64 {
+        1.0
+    }
+
+    fn default_popart_beta() -> f64 {
+        1e-4
+    }
+
+    /// Every key at its default (the section is then left out of the canonical text).
+    pub fn is_off(&self) -> bool {
+        *self == CriticConfig::default()
+    }
 }
 
 /// Training budget and plumbing (docs/spec.md §8 and §9).
@@ -691,6 +768,11 @@ impl Config {
         non_negative("ddpg.td3_target_noise", d.td3_target_noise)?;
         non_negative("ddpg.td3_noise_clip", d.td3_noise_clip)?;
         in_range("ddpg.td3_policy_delay", d.td3_policy_delay, 1, limits::TD3_POLICY_DELAY, "an update count")?;
+        let c = &self.critic;
+        if c.huber_delta.is_nan() || c.huber_delta <= 0.0 {
+            return Err(config_err("critic.huber_delta", "must be > 0 (inf = the squared error)", c.huber_delta));
+        }
+        in_unit("critic.popart_beta", c.popart_beta, true)?;
         let t = &self.train;
         in_range("train.episodes", t.episodes, 1, limits::EPISODES, "the learning curve grows with it")?;
         in_range("train.eval_every", t.eval_every, 1, limits::EVERY, "a cadence in episodes")?;

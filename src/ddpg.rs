@@ -5,9 +5,10 @@
 use serde::{Deserialize, Serialize};
 
 use crate::adam::{clip_grad_norm, Adam};
-use crate::config::{DdpgConfig, LearnerKind};
+use crate::config::{CriticConfig, CriticLoss, DdpgConfig, LearnerKind, ValueNorm};
 use crate::error::{Error, Result};
 use crate::nn::{BackwardScratch, Mlp, OutputActivation, Tape};
+use crate::popart::PopArt;
 use crate::replay::{Batch, Replay};
 use crate::rng::{
     Stream, STREAM_ACTOR_INIT, STREAM_CRITIC2_INIT, STREAM_CRITIC_INIT, STREAM_REPLAY, STREAM_TD3_TARGET,
@@ -37,6 +38,10 @@ pub struct Learner {
     pub td3_rng: Stream,
     /// Gradient updates taken.
     pub updates: u64,
+    /// The critic's loss and value normalisation (`[critic]`, docs/spec.md §8.1 b, c).
+    pub critic_cfg: CriticConfig,
+    /// PopArt's running target statistics, with `critic.value_norm = "popart"`.
+    pub popart: Option<PopArt>,
     #[serde(skip)]
     batch: Batch,
     /// Buffers reused from update to update (no numbers survive an update in them).
@@ -73,6 +78,17 @@ pub fn target_policy_noise(rng: &mut Stream, sigma: f64, clip: f64) -> f64 {
     (sigma * rng.normal()).clamp(-clip, clip)
 }
 
+/// One sample's critic loss term for the residual `diff = Q − y`: the squared error, or with
+/// `delta` the Huber loss scaled by 2 so that it equals the squared error for `|diff| ≤ δ`:
+/// `diff²` there, `δ·(2|diff| − δ)` beyond (docs/spec.md §8.1 c). Its derivative is
+/// `2·clamp(diff, −δ, δ)`.
+pub fn critic_loss_term(diff: f64, huber_delta: Option<f64>) -> f64 {
+    match huber_delta {
+        Some(delta) if diff.abs() > delta => delta * (2.0 * diff.abs() - delta),
+        _ => diff * diff,
+    }
+}
+
 /// `[obs; a]` per sample into `x`: `(d + 1) × batch` column-major.
 fn concat_obs_action(obs: &[f64], action: &[f64], d: usize, x: &mut Vec<f64>) {
     x.clear();
@@ -102,7 +118,8 @@ impl Critic {
         Critic { target: net.clone(), opt: Adam::new(net.params.len()), net }
     }
 
-    /// One regression step of `Q(s, a)` towards `y`; returns the mean squared error.
+    /// One regression step of `Q(s, a)` towards `y`; returns the mean loss (squared error, or
+    /// Huber with `huber_delta`, [`critic_loss_term`]).
     #[allow(clippy::too_many_arguments)]
     fn regress(
         &mut self,
@@ -110,6 +127,7 @@ impl Critic {
         y: &[f64],
         lr: f64,
         clip: f64,
+        huber_delta: Option<f64>,
         round: u64,
         name: &str,
         sc: &mut Scratch,
@@ -119,10 +137,21 @@ impl Critic {
         let q = sc.tape_q.output();
         let mut loss = 0.0;
         sc.dq.clear();
-        for s in 0..batch {
-            let diff = q[s] - y[s];
-            loss += diff * diff;
-            sc.dq.push(2.0 * diff / batch as f64);
+        match huber_delta {
+            None => {
+                for s in 0..batch {
+                    let diff = q[s] - y[s];
+                    loss += diff * diff;
+                    sc.dq.push(2.0 * diff / batch as f64);
+                }
+            }
+            Some(delta) => {
+                for s in 0..batch {
+                    let diff = q[s] - y[s];
+                    loss += critic_loss_term(diff, Some(delta));
+                    sc.dq.push(2.0 * diff.clamp(-delta, delta) / batch as f64);
+                }
+            }
         }
         loss /= batch as f64;
         if !loss.is_finite() {
@@ -167,9 +196,22 @@ impl Learner {
             replay_rng: Stream::new(seed, STREAM_REPLAY),
             td3_rng: Stream::new(seed, STREAM_TD3_TARGET),
             updates: 0,
+            critic_cfg: CriticConfig::default(),
+            popart: None,
             batch: Batch::default(),
             scratch: Scratch::default(),
         }
+    }
+
+    /// The same learner with the critic's loss and value normalisation of `critic` (`[critic]`;
+    /// [`Learner::new`] leaves them at their defaults, off).
+    pub fn with_critic_config(mut self, critic: &CriticConfig) -> Learner {
+        self.critic_cfg = critic.clone();
+        self.popart = match critic.value_norm {
+            ValueNorm::Off => None,
+            ValueNorm::Popart => Some(PopArt::new(critic.popart_beta)),
+        };
+        self
     }
 
     /// Whether the buffer holds enough transitions for one minibatch.
@@ -221,17 +263,37 @@ impl Learner {
                 *q = q.min(q2);
             }
         }
+        if let Some(p) = &self.popart {
+            // The critics learn normalised values; the target is formed in the reward's units.
+            p.denormalise(&mut sc.q_next);
+        }
         sc.y.clear();
         sc.y.extend(
             (0..n).map(|s| cfg.reward_scale * batch.reward[s] + cfg.gamma * (1.0 - batch.terminal[s]) * sc.q_next[s]),
         );
+        if let Some(p) = &mut self.popart {
+            // ART: fold the targets into the statistics; POP: rescale every critic's output layer
+            // (targets included) so its unnormalised outputs stay; then regress on normalised targets.
+            let old = p.update(&sc.y);
+            p.preserve(&mut self.critic.net, old);
+            p.preserve(&mut self.critic.target, old);
+            if let Some(c2) = &mut self.critic2 {
+                p.preserve(&mut c2.net, old);
+                p.preserve(&mut c2.target, old);
+            }
+            p.normalise(&mut sc.y);
+        }
 
         concat_obs_action(&batch.obs, &batch.action, d, &mut sc.x);
         let (x, y) = (std::mem::take(&mut sc.x), std::mem::take(&mut sc.y));
         let (clip, tau) = (cfg.grad_clip_norm, cfg.tau_polyak);
-        let critic_loss = self.critic.regress(&x, &y, critic_lr, clip, round, "critic", sc);
+        let huber = match self.critic_cfg.loss {
+            CriticLoss::Mse => None,
+            CriticLoss::Huber => Some(self.critic_cfg.huber_delta),
+        };
+        let critic_loss = self.critic.regress(&x, &y, critic_lr, clip, huber, round, "critic", sc);
         let critic_loss = match (critic_loss, &mut self.critic2) {
-            (Ok(l), Some(c2)) => c2.regress(&x, &y, critic_lr, clip, round, "second critic", sc).map(|_| l),
+            (Ok(l), Some(c2)) => c2.regress(&x, &y, critic_lr, clip, huber, round, "second critic", sc).map(|_| l),
             (r, _) => r,
         };
         (sc.x, sc.y) = (x, y);
@@ -242,7 +304,8 @@ impl Learner {
         let actor_due = cfg.learner == LearnerKind::Ddpg || self.updates.is_multiple_of(cfg.td3_policy_delay);
         let mut actor_loss = None;
         if actor_due {
-            // Deterministic policy gradient: ∇θ −mean Q(s, μθ(s)).
+            // Deterministic policy gradient: ∇θ −mean Q(s, μθ(s)); with PopArt the normalised
+            // critic's (the same direction, scaled by 1/σ, so the actor's step is scale-free too).
             self.actor.forward_into(&batch.obs, n, &mut sc.tape_a);
             concat_obs_action(&batch.obs, sc.tape_a.output(), d, &mut sc.x);
             self.critic.net.forward_into(&sc.x, n, &mut sc.tape_q);

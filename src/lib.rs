@@ -12,6 +12,7 @@ pub mod error;
 pub mod metrics;
 pub mod nn;
 pub mod optimal;
+pub mod popart;
 pub mod replay;
 pub mod reward;
 pub mod rng;

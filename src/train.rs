@@ -325,7 +325,7 @@ impl Trainer {
         Trainer {
             kind,
             seed,
-            learner: Learner::new(&cfg.ddpg, env.obs_dim(), seed),
+            learner: Learner::new(&cfg.ddpg, env.obs_dim(), seed).with_critic_config(&cfg.critic),
             round: 0,
             env_steps: 0,
             episodes_done: 0,

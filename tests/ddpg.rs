@@ -271,6 +271,11 @@ unsafe impl std::alloc::GlobalAlloc for CountingAlloc {
 #[global_allocator]
 static COUNTING: CountingAlloc = CountingAlloc;
 
+/// Allocations of the current thread so far (for other modules' no-allocation tests).
+pub(crate) fn allocations() -> u64 {
+    ALLOCATIONS.with(|c| c.get())
+}
+
 /// After the first update has sized every buffer, an update allocates nothing (DDPG and TD3 at
 /// the bench's sizes, with clipping on).
 #[test]

@@ -2,13 +2,15 @@
 //! documented values, TD3's target smoothing noise is clipped and comes from its own stream, and
 //! turning TD3 on changes the learner while DDPG runs ignore the TD3 keys; the issue-13
 //! stabilisers of docs/spec.md §8.1 (the PI-weight curriculum, the envelope penalty cap, the
-//! observation of `t/T` and `c_I/c_nmax`) give their documented values and are exactly inert
-//! when off.
+//! observation of `t/T` and `c_I/c_nmax`, the Huber critic loss, PopArt) give their documented
+//! values and are exactly inert when off.
 
-use pireward::config::Config;
-use pireward::ddpg::{target_policy_noise, Learner};
+use pireward::config::{Config, CriticConfig, CriticLoss, DdpgConfig, ValueNorm};
+use pireward::ddpg::{critic_loss_term, target_policy_noise, Learner};
 use pireward::env::{MAX_OBS, MAX_STATE};
 use pireward::nn::{Mlp, OutputActivation};
+use pireward::popart::{PopArt, SIGMA_MIN};
+use pireward::replay::Batch;
 use pireward::rng::{Stream, STREAM_TD3_TARGET};
 use pireward::train::{capped_penalty, EnvRunner, RoundCommand, Trainer, Transition};
 use pireward::{Env, EnvKind, Reward, RewardKind};
@@ -336,16 +338,274 @@ fn observing_time_and_integral_appends_t_over_horizon_and_the_scaled_accumulator
 fn a_stabiliser_key_that_is_on_appears_in_the_canonical_text_and_round_trips() {
     let mut cfg = config(EnvKind::Lane);
     let off = toml::to_string(&cfg).unwrap();
-    for key in ["omega4_ramp_fraction", "penalty_cap", "observe_time_and_integral", "[pi]"] {
+    for key in ["omega4_ramp_fraction", "penalty_cap", "observe_time_and_integral", "[pi]", "[critic]"] {
         assert!(!off.contains(key), "an off key stays out of the canonical text: {key}");
     }
     cfg.pi.omega4_ramp_fraction = 0.25;
     cfg.envelope.penalty_cap = 50.0;
     cfg.model.observe_time_and_integral = true;
+    cfg.critic.loss = CriticLoss::Huber;
+    cfg.critic.value_norm = ValueNorm::Popart;
     let on = toml::to_string(&cfg).unwrap();
-    for key in ["omega4_ramp_fraction = 0.25", "penalty_cap = 50.0", "observe_time_and_integral = true", "\n[pi]\n"] {
+    for key in [
+        "omega4_ramp_fraction = 0.25",
+        "penalty_cap = 50.0",
+        "observe_time_and_integral = true",
+        "\n[pi]\n",
+        "\n[critic]\n",
+        "loss = \"huber\"",
+        "value_norm = \"popart\"",
+    ] {
         assert!(on.contains(key), "{key} missing from:\n{on}");
     }
     let back: Config = toml::from_str(&on).unwrap();
     assert_eq!(back, cfg);
+}
+
+/// A learner on 3-dimensional observations whose networks are `U(±0.5)` everywhere (the default
+/// output layer is too small to test a gradient with) and whose buffer holds random transitions
+/// with rewards in [−20, 0], every third one terminal.
+fn wide_learner(cfg: &DdpgConfig, critic: &CriticConfig, seed: u64) -> Learner {
+    let mut l = Learner::new(cfg, 3, seed).with_critic_config(critic);
+    let mut rng = Stream::new(seed, 3000);
+    for net in [&mut l.actor, &mut l.actor_target, &mut l.critic.net, &mut l.critic.target] {
+        for p in net.params.iter_mut() {
+            *p = rng.uniform_in(-0.5, 0.5);
+        }
+    }
+    for i in 0..40 {
+        let o: Vec<f64> = (0..3).map(|_| rng.uniform_in(-1.0, 1.0)).collect();
+        let n: Vec<f64> = (0..3).map(|_| rng.uniform_in(-1.0, 1.0)).collect();
+        l.replay.push(&o, rng.uniform_in(-1.0, 1.0), rng.uniform_in(-20.0, 0.0), &n, i % 3 == 0);
+    }
+    l
+}
+
+fn small_ddpg() -> DdpgConfig {
+    let mut c = config(EnvKind::Acc).ddpg;
+    c.hidden = vec![5, 7];
+    c.batch_size = 9;
+    c.gamma = 0.9;
+    c.grad_clip_norm = 0.0;
+    c
+}
+
+/// `[obs; a]` per sample (3-dimensional observations).
+fn concat3(obs: &[f64], a: &[f64]) -> Vec<f64> {
+    a.iter().enumerate().flat_map(|(s, &a)| obs[s * 3..(s + 1) * 3].iter().copied().chain([a])).collect()
+}
+
+/// The minibatch `l`'s next update draws, and its critic targets with identity statistics.
+fn next_batch_and_targets(l: &Learner) -> (Batch, Vec<f64>) {
+    let mut b = Batch::default();
+    l.replay.sample(l.cfg.batch_size, &mut l.replay_rng.clone(), &mut b);
+    let a_next = l.actor_target.forward(&b.next_obs, b.size).output().to_vec();
+    let q_next = l.critic.target.forward(&concat3(&b.next_obs, &a_next), b.size).output().to_vec();
+    let y = (0..b.size)
+        .map(|s| l.cfg.reward_scale * b.reward[s] + l.cfg.gamma * (1.0 - b.terminal[s]) * q_next[s])
+        .collect();
+    (b, y)
+}
+
+#[test]
+fn huber_loss_term_is_the_squared_error_inside_delta_and_linear_outside() {
+    let delta = 0.5;
+    for diff in [-3.0, -0.75, -0.5, -0.2, 0.0, 0.3, 0.5, 0.9, 4.0] {
+        let got = critic_loss_term(diff, Some(delta));
+        let want = if f64::abs(diff) <= delta { diff * diff } else { 2.0 * delta * f64::abs(diff) - delta * delta };
+        assert!((got - want).abs() < 1e-15, "{diff}: {got} vs {want}");
+        assert_eq!(critic_loss_term(diff, None), diff * diff);
+        // Its derivative is 2·clamp(diff, −δ, δ) (central differences away from the kinks).
+        if (f64::abs(diff) - delta).abs() > 1e-3 {
+            let h = 1e-7;
+            let fd = (critic_loss_term(diff + h, Some(delta)) - critic_loss_term(diff - h, Some(delta))) / (2.0 * h);
+            assert!((fd - 2.0 * diff.clamp(-delta, delta)).abs() < 1e-6, "{diff}: derivative {fd}");
+        }
+    }
+}
+
+#[test]
+fn huber_critic_gradient_matches_finite_differences_of_the_loss() {
+    let cfg = small_ddpg();
+    let probe = wide_learner(&cfg, &CriticConfig::default(), 21);
+    let (b, y) = next_batch_and_targets(&probe);
+    let q0 = probe.critic.net.forward(&concat3(&b.obs, &b.action), b.size).output().to_vec();
+    // δ at the median residual: about half the samples are on each side of the kink.
+    let mut r: Vec<f64> = q0.iter().zip(&y).map(|(q, y)| (q - y).abs()).collect();
+    r.sort_by(f64::total_cmp);
+    let delta = 0.5 * (r[b.size / 2] + r[b.size / 2 - 1]);
+    let above = r.iter().filter(|&&x| x > delta).count();
+    assert!(above >= 2 && above <= b.size - 2, "residuals on both sides of δ: {r:?}");
+    let critic_cfg = CriticConfig { loss: CriticLoss::Huber, huber_delta: delta, ..CriticConfig::default() };
+    let mut l = wide_learner(&cfg, &critic_cfg, 21);
+    let critic0 = l.critic.net.clone();
+    let loss = |c: &Mlp| {
+        let q = c.forward(&concat3(&b.obs, &b.action), b.size).output().to_vec();
+        q.iter().zip(&y).map(|(q, y)| critic_loss_term(q - y, Some(delta))).sum::<f64>() / b.size as f64
+    };
+    let stats = l.update(1e-3, 1e-3, 0).unwrap();
+    assert_eq!(stats.critic_loss.to_bits(), loss(&critic0).to_bits(), "the reported loss is the Huber loss");
+    // After Adam's first step from zero moments m = (1 − β1)·g: the gradient the update used.
+    let g: Vec<f64> = l.critic.opt.m.iter().map(|m| m / (1.0 - l.critic.opt.beta1)).collect();
+    let h = 1e-6;
+    let mut scale = 0.0f64;
+    let fd: Vec<f64> = (0..critic0.params.len())
+        .map(|i| {
+            let (mut p, mut m) = (critic0.clone(), critic0.clone());
+            p.params[i] += h;
+            m.params[i] -= h;
+            let v = (loss(&p) - loss(&m)) / (2.0 * h);
+            scale = scale.max(v.abs());
+            v
+        })
+        .collect();
+    assert!(scale > 1e-2, "gradient too small to test ({scale:e})");
+    for (i, (a, n)) in g.iter().zip(&fd).enumerate() {
+        assert!((a - n).abs() <= 1e-6 * scale, "parameter {i}: update used {a:e}, finite difference {n:e}");
+    }
+    // And it is not the squared error's gradient.
+    let mut mse = wide_learner(&cfg, &CriticConfig::default(), 21);
+    mse.update(1e-3, 1e-3, 0).unwrap();
+    assert_ne!(mse.critic.opt.m, l.critic.opt.m);
+}
+
+#[test]
+fn huber_with_an_infinite_delta_is_the_squared_error_bit_for_bit() {
+    let cfg = small_ddpg();
+    let inf = CriticConfig { loss: CriticLoss::Huber, huber_delta: f64::INFINITY, ..CriticConfig::default() };
+    let (mut a, mut b) = (wide_learner(&cfg, &CriticConfig::default(), 4), wide_learner(&cfg, &inf, 4));
+    for _ in 0..5 {
+        let (sa, sb) = (a.update(1e-3, 1e-3, 0).unwrap(), b.update(1e-3, 1e-3, 0).unwrap());
+        assert_eq!(sa.critic_loss.to_bits(), sb.critic_loss.to_bits());
+    }
+    assert_eq!(a.param_vectors(), b.param_vectors());
+}
+
+#[test]
+fn popart_statistics_are_the_documented_running_moments() {
+    let mut p = PopArt::new(0.1);
+    assert_eq!((p.mean, p.sigma()), (0.0, 1.0), "identity statistics before the first batch");
+    // The first batch sets the moments.
+    assert_eq!(p.update(&[1.0, 2.0, 3.0]), (0.0, 1.0), "update returns the previous (μ, σ)");
+    assert_eq!(p.mean, 2.0);
+    assert!((p.second_moment - 14.0 / 3.0).abs() < 1e-15);
+    assert!((p.sigma() - (2.0f64 / 3.0).sqrt()).abs() < 1e-15);
+    // Later batches are folded in with step β.
+    let (m0, v0) = (p.mean, p.second_moment);
+    p.update(&[10.0, 20.0]);
+    let (m1, v1) = (0.9 * m0 + 0.1 * 15.0, 0.9 * v0 + 0.1 * 250.0);
+    assert!((p.mean - m1).abs() < 1e-14 && (p.second_moment - v1).abs() < 1e-13, "{p:?}");
+    assert!((p.sigma() - (v1 - m1 * m1).sqrt()).abs() < 1e-13);
+    // Normalising and denormalising are inverse: (y − μ)/σ and σ·ñ + μ.
+    let mut v = [-5.0, 0.0, 17.5];
+    p.normalise(&mut v);
+    assert!((v[2] - (17.5 - p.mean) / p.sigma()).abs() < 1e-15);
+    p.denormalise(&mut v);
+    assert!((v[0] + 5.0).abs() < 1e-12 && v[1].abs() < 1e-12 && (v[2] - 17.5).abs() < 1e-12, "{v:?}");
+    // Equal targets: σ stays at its floor instead of dividing by zero.
+    let mut c = PopArt::new(0.5);
+    c.update(&[-3.0; 8]);
+    assert_eq!(c.sigma(), SIGMA_MIN);
+}
+
+#[test]
+fn popart_rescaling_preserves_the_critics_unnormalised_outputs() {
+    let mut rng = Stream::new(9, 1);
+    let mut critic = Mlp::new(vec![4, 6, 5, 1], OutputActivation::Identity, &mut rng);
+    for p in critic.params.iter_mut() {
+        *p = rng.uniform_in(-0.5, 0.5);
+    }
+    let x: Vec<f64> = (0..4 * 20).map(|_| rng.uniform_in(-1.0, 1.0)).collect();
+    let mut p = PopArt::new(0.3);
+    p.update(&[-2.0, -1.0, -0.5]);
+    let mut before = critic.forward(&x, 20).output().to_vec();
+    p.denormalise(&mut before);
+    // Targets orders of magnitude away (an envelope-exit penalty) move μ and σ a lot.
+    let old = p.update(&[-9e5, -1e-4, -3.0, -7e4]);
+    assert!(p.sigma() > 1e4 * old.1, "the scale moved: {} -> {}", old.1, p.sigma());
+    p.preserve(&mut critic, old);
+    let mut after = critic.forward(&x, 20).output().to_vec();
+    p.denormalise(&mut after);
+    for (s, (a, b)) in after.iter().zip(&before).enumerate() {
+        assert!((a - b).abs() <= 1e-9 * b.abs().max(1.0), "sample {s}: {a} vs {b}");
+    }
+}
+
+#[test]
+fn popart_in_the_learner_tracks_its_targets_and_travels_in_checkpoints() {
+    let cfg = small_ddpg();
+    let popart = CriticConfig { value_norm: ValueNorm::Popart, popart_beta: 0.01, ..CriticConfig::default() };
+    let mut l = wide_learner(&cfg, &popart, 8);
+    assert!(wide_learner(&cfg, &CriticConfig::default(), 8).popart.is_none(), "off: no statistics");
+    // The first update's targets (identity statistics) set the moments, summed in sample order.
+    let (_, y) = next_batch_and_targets(&l);
+    l.update(1e-3, 1e-3, 0).unwrap();
+    let p = l.popart.clone().expect("popart on");
+    let n = y.len() as f64;
+    assert_eq!(p.mean.to_bits(), (y.iter().sum::<f64>() / n).to_bits());
+    assert_eq!(p.second_moment.to_bits(), (y.iter().fold(0.0, |a, &v| v.mul_add(v, a)) / n).to_bits());
+    assert!(p.sigma() > 1.0, "rewards in [−20, 0] give σ > 1: {}", p.sigma());
+    for _ in 0..5 {
+        l.update(1e-3, 1e-3, 0).unwrap();
+    }
+    // A serialised learner (what a checkpoint holds) continues bit for bit, statistics included.
+    let json = serde_json::to_string(&l).unwrap();
+    let mut back: Learner = serde_json::from_str(&json).unwrap();
+    assert_eq!(back.popart, l.popart);
+    assert_eq!(back.critic_cfg, l.critic_cfg);
+    for _ in 0..3 {
+        l.update(1e-3, 1e-3, 0).unwrap();
+        back.update(1e-3, 1e-3, 0).unwrap();
+    }
+    assert_eq!(back.param_vectors(), l.param_vectors());
+    assert_eq!(back.popart, l.popart);
+    // And the statistics change the learner: PopArt on is not PopArt off.
+    let mut off = wide_learner(&cfg, &CriticConfig::default(), 8);
+    for _ in 0..9 {
+        off.update(1e-3, 1e-3, 0).unwrap();
+    }
+    assert_ne!(off.critic.net.params, l.critic.net.params);
+}
+
+#[test]
+fn critic_keys_are_checked_by_name() {
+    let mut cfg = config(EnvKind::Acc);
+    for bad in [0.0, -1.0, f64::NAN] {
+        cfg.critic.huber_delta = bad;
+        let msg = cfg.validate().unwrap_err().to_string();
+        assert!(msg.contains("critic.huber_delta"), "{msg}");
+    }
+    cfg.critic.huber_delta = f64::INFINITY;
+    cfg.validate().unwrap();
+    for bad in [0.0, 1.5, f64::NAN] {
+        cfg.critic.popart_beta = bad;
+        let msg = cfg.validate().unwrap_err().to_string();
+        assert!(msg.contains("critic.popart_beta"), "{msg}");
+    }
+}
+
+/// The Huber loss and PopArt add no allocation to a warm update (DDPG and TD3, every critic
+/// setting at once), like the plain learner (`ddpg::an_update_allocates_nothing_once_warm`).
+#[test]
+fn critic_stabilisers_allocate_nothing_in_a_warm_update() {
+    let critic =
+        CriticConfig { loss: CriticLoss::Huber, huber_delta: 0.5, value_norm: ValueNorm::Popart, popart_beta: 1e-3 };
+    for kind in [pireward::config::LearnerKind::Ddpg, pireward::config::LearnerKind::Td3] {
+        let mut cfg = config(EnvKind::Acc).ddpg;
+        cfg.hidden = vec![64, 64];
+        cfg.batch_size = 128;
+        cfg.learner = kind;
+        let mut l = wide_learner(&cfg, &critic, 6);
+        for _ in 0..200 {
+            l.replay.push(&[0.1, 0.2, 0.3], 0.5, -1.0, &[0.2, 0.3, 0.4], false);
+        }
+        l.update(1e-3, 1e-3, 0).unwrap();
+        l.update(1e-3, 1e-3, 1).unwrap();
+        let before = crate::ddpg::allocations();
+        for round in 2..12 {
+            l.update(1e-3, 1e-3, round).unwrap();
+        }
+        assert_eq!(crate::ddpg::allocations() - before, 0, "{kind:?}: warm updates allocated");
+        assert!(l.popart.as_ref().is_some_and(|p| p.started));
+    }
 }

@@ -13,7 +13,8 @@ use sha2::{Digest, Sha256};
 /// The first eight bytes of every pireward checkpoint.
 pub const MAGIC: &[u8; 8] = b"PIRWCKPT";
 /// Bump whenever the payload layout changes; older files are then refused with a clear message.
-pub const FORMAT_VERSION: u32 = 1;
+/// Version 2: the learner carries its `[critic]` settings and PopArt statistics.
+pub const FORMAT_VERSION: u32 = 2;
 const HEADER_LEN: usize = 8 + 4 + 32 + 8 + 32;
 
 /// Encode `trainer` behind the header.
