@@ -3,21 +3,13 @@
 //! files), and damaged checkpoints, changed configurations and reused run directories are
 //! refused with their messages.
 
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output, Stdio};
+use std::path::Path;
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-const BIN: &str = env!("CARGO_BIN_EXE_pireward");
+use crate::common::{refused, run, scratch, stderr, BIN};
 
-/// A fresh scratch directory under the system temp dir, unique per process and test.
-fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("pireward-train-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
-
-/// A small ACC run: narrow networks, short warm-up, an evaluation and a checkpoint every episode.
+/// The flags of a small, fast training run into `out`.
 fn train_args(out: &Path, episodes: u64, extra: &[&str]) -> Vec<String> {
     let mut a: Vec<String> = [
         "train",
@@ -49,14 +41,6 @@ fn train_args(out: &Path, episodes: u64, extra: &[&str]) -> Vec<String> {
     a.extend(["--episodes".to_string(), episodes.to_string(), "--out".to_string(), out.display().to_string()]);
     a.extend(extra.iter().map(|s| s.to_string()));
     a
-}
-
-fn run(args: &[String]) -> Output {
-    Command::new(BIN).args(args).output().expect("the pireward binary runs")
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
 }
 
 fn train_ok(out: &Path, episodes: u64, extra: &[&str]) {
@@ -101,12 +85,27 @@ fn resumed_run_equals_the_uninterrupted_run() {
     assert_eq!(curve.lines().count(), 1 + 6, "a header and one row per episode:\n{curve}");
 }
 
-#[test]
-fn ctrl_c_checkpoints_exits_130_and_resume_is_bit_identical() {
-    let root = scratch("sigint");
+/// How a test stops a run.
+struct Stop {
+    signal: libc::c_int,
+    name: &'static str,
+    code: i32,
+    /// Extra train flags (the same for every run compared).
+    extra: &'static [&'static str],
+    /// Signal every process of the run (the learner and its workers, which have their own
+    /// process group), as a cluster's scheduler does, instead of the learner alone.
+    all_processes: bool,
+}
+
+/// Stop a long run with a signal once it has checkpointed: it must finish the round, write a
+/// checkpoint, exit with the signal's code, and `--resume` must end bit-identical to an
+/// uninterrupted run.
+fn stopped_by_signal_checkpoints_and_resumes_bit_identically(stop: Stop) {
+    let Stop { signal, name, code, extra, all_processes } = stop;
+    let root = scratch(&format!("{name}-{}", extra.len()));
     let (interrupted, whole) = (root.join("interrupted"), root.join("whole"));
     let mut child = Command::new(BIN)
-        .args(train_args(&interrupted, 1_000_000, &[]))
+        .args(train_args(&interrupted, 1_000_000, extra))
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
@@ -118,12 +117,21 @@ fn ctrl_c_checkpoints_exits_130_and_resume_is_bit_identical() {
         assert!(child.try_wait().unwrap().is_none(), "train ended before it was interrupted");
         std::thread::sleep(Duration::from_millis(5));
     }
-    // SAFETY: kill(2) on the pid of a child we spawned and have not reaped.
-    assert_eq!(unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGINT) }, 0);
+    let mut targets = vec![child.id()];
+    if all_processes {
+        let workers = children_of(child.id());
+        assert_eq!(workers.len(), 2, "the learner's worker processes: {workers:?}");
+        targets.extend(workers);
+    }
+    for pid in targets {
+        // SAFETY: kill(2) on the pid of a child we spawned (or of its child) that is running.
+        assert_eq!(unsafe { libc::kill(pid as libc::pid_t, signal) }, 0, "kill {pid}");
+    }
     let o = child.wait_with_output().unwrap();
     let err = stderr(&o);
-    assert_eq!(o.status.code(), Some(130), "stderr: {err}");
+    assert_eq!(o.status.code(), Some(code), "stderr: {err}");
     assert!(err.contains("interrupted after round") && err.contains("continue with --resume"), "{err}");
+    assert!(err.contains(&format!("by {name}")), "the message names the signal: {err}");
     // "interrupted after round R (E episodes)": resume to E + 3 and compare with a run of E + 3.
     let episodes: u64 = err
         .split("interrupted after round ")
@@ -136,20 +144,38 @@ fn ctrl_c_checkpoints_exits_130_and_resume_is_bit_identical() {
     assert!(interrupted.join("checkpoint.bin").exists());
     assert!(!interrupted.join("summary.json").exists(), "an interrupted run writes no summary");
     let total = episodes + 3;
-    train_ok(&interrupted, total, &["--resume"]);
-    train_ok(&whole, total, &[]);
+    train_ok(&interrupted, total, &[extra, &["--resume"]].concat());
+    train_ok(&whole, total, extra);
     assert_same_run(&whole, &interrupted);
 }
 
-/// Run and expect failure; every `needles` entry must appear in stderr.
-fn refused(args: &[String], needles: &[&str]) {
-    let o = run(args);
-    let err = stderr(&o);
-    assert!(!o.status.success(), "{args:?} must fail");
-    assert_eq!(o.status.code(), Some(1), "{err}");
-    for n in needles {
-        assert!(err.contains(n), "stderr lacks `{n}`:\n{err}");
-    }
+#[test]
+fn ctrl_c_checkpoints_exits_130_and_resume_is_bit_identical() {
+    let stop = Stop { signal: libc::SIGINT, name: "SIGINT", code: 130, extra: &[], all_processes: false };
+    stopped_by_signal_checkpoints_and_resumes_bit_identically(stop);
+}
+
+#[test]
+fn sigterm_checkpoints_exits_143_and_resume_is_bit_identical() {
+    let stop = Stop { signal: libc::SIGTERM, name: "SIGTERM", code: 143, extra: &[], all_processes: false };
+    stopped_by_signal_checkpoints_and_resumes_bit_identically(stop);
+}
+
+/// The child processes of `pid` (Linux: /proc).
+fn children_of(pid: u32) -> Vec<u32> {
+    let path = format!("/proc/{pid}/task/{pid}/children");
+    let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{path}: {e}"));
+    text.split_whitespace().map(|p| p.parse().unwrap()).collect()
+}
+
+/// A cluster stops a job by sending SIGTERM to all of its processes: the workers note it and keep
+/// stepping until the learner has finished its round and checkpointed. (The signal lands wherever
+/// the run is; this checks the whole path, it does not force it into the middle of a round.)
+#[test]
+fn sigterm_to_learner_and_workers_checkpoints_exits_143_and_resume_is_bit_identical() {
+    let extra = &["--envs", "2", "--workers", "2"];
+    let stop = Stop { signal: libc::SIGTERM, name: "SIGTERM", code: 143, extra, all_processes: true };
+    stopped_by_signal_checkpoints_and_resumes_bit_identically(stop);
 }
 
 /// A change applied to a checkpoint's bytes.
