@@ -336,6 +336,52 @@ impl Trainer {
         }
     }
 
+    /// Warm start (beyond the paper, docs/spec.md §8.1 f): take the networks of another run's
+    /// learner — actor, critic(s) and their targets, bit for bit, and PopArt's statistics when
+    /// both use it (the critic's outputs are in their units) — and keep everything else fresh:
+    /// empty replay, zero Adam moments and step counters, this run's own streams, counters,
+    /// curve and best policy. The shapes (observation size, hidden layers, learner kind) and the
+    /// value normalisation must agree; the error names what differs.
+    pub fn warm_start_from(&mut self, source: &Learner) -> Result<()> {
+        let l = &mut self.learner;
+        let shape = |what: &str, a: &[usize], b: &[usize]| -> Result<()> {
+            if a == b {
+                Ok(())
+            } else {
+                Err(Error::Shape { op: "warm start", expected: format!("{what} {a:?}"), got: format!("{b:?}") })
+            }
+        };
+        shape("actor sizes", &l.actor.sizes, &source.actor.sizes)?;
+        shape("critic sizes", &l.critic.net.sizes, &source.critic.net.sizes)?;
+        if l.critic2.is_some() != source.critic2.is_some() {
+            return Err(Error::Shape {
+                op: "warm start",
+                expected: format!("ddpg.learner = {:?}", l.cfg.learner),
+                got: format!("a {:?} learner", source.cfg.learner),
+            });
+        }
+        if l.popart.is_some() != source.popart.is_some() {
+            return Err(Error::Shape {
+                op: "warm start",
+                expected: format!("critic.value_norm = {:?}", l.critic_cfg.value_norm),
+                got: format!("a learner with critic.value_norm = {:?}", source.critic_cfg.value_norm),
+            });
+        }
+        l.actor.params.clone_from(&source.actor.params);
+        l.actor_target.params.clone_from(&source.actor_target.params);
+        l.critic.net.params.clone_from(&source.critic.net.params);
+        l.critic.target.params.clone_from(&source.critic.target.params);
+        if let (Some(c2), Some(s2)) = (&mut l.critic2, &source.critic2) {
+            c2.net.params.clone_from(&s2.net.params);
+            c2.target.params.clone_from(&s2.target.params);
+        }
+        if let (Some(p), Some(sp)) = (&mut l.popart, &source.popart) {
+            // This run's step size, the source's statistics.
+            (p.mean, p.second_moment, p.started) = (sp.mean, sp.second_moment, sp.started);
+        }
+        Ok(())
+    }
+
     /// The in-process stepper for this run's environments at their current state.
     pub fn local_stepper(&self, cfg: &Config, env: &Env) -> LocalStepper {
         LocalStepper::from_snapshots(cfg, env, self.kind, self.seed, &self.env_snapshots)

@@ -609,3 +609,39 @@ fn critic_stabilisers_allocate_nothing_in_a_warm_update() {
         assert!(l.popart.as_ref().is_some_and(|p| p.started));
     }
 }
+
+#[test]
+fn warm_start_takes_exactly_the_source_networks_and_nothing_else() {
+    let mut cfg = config(EnvKind::Acc);
+    cfg.ddpg = small_ddpg();
+    let env = Env::from_config(&cfg).unwrap();
+    // A source learner that has trained: moved networks, non-zero moments, a full buffer.
+    let mut source = wide_learner(&cfg.ddpg, &CriticConfig::default(), 12);
+    for _ in 0..4 {
+        source.update(1e-3, 1e-3, 0).unwrap();
+    }
+    let mut t = Trainer::new(&cfg, &env, RewardKind::Pi1, 3);
+    let fresh = Trainer::new(&cfg, &env, RewardKind::Pi1, 3);
+    t.warm_start_from(&source).unwrap();
+    assert_eq!(t.learner.param_vectors(), source.param_vectors(), "actor, critic and targets, bit for bit");
+    // Everything else is this run's own fresh state.
+    assert_eq!(t.learner.actor_opt, fresh.learner.actor_opt);
+    assert_eq!(t.learner.critic.opt, fresh.learner.critic.opt);
+    assert!(t.learner.replay.is_empty() && t.learner.updates == 0);
+    assert_eq!(t.learner.replay_rng.word_pos(), fresh.learner.replay_rng.word_pos());
+    assert_eq!((t.round, t.env_steps, t.episodes_done), (0, 0, 0));
+    // Another shape or value normalisation is refused by what differs.
+    let mut other = cfg.clone();
+    other.ddpg.hidden = vec![4, 4];
+    let mut t2 = Trainer::new(&other, &env, RewardKind::Pi1, 3);
+    assert!(t2.warm_start_from(&source).unwrap_err().to_string().contains("actor sizes"));
+    let mut pop = cfg.clone();
+    pop.critic.value_norm = ValueNorm::Popart;
+    let mut t3 = Trainer::new(&pop, &env, RewardKind::Pi1, 3);
+    assert!(t3.warm_start_from(&source).unwrap_err().to_string().contains("critic.value_norm"));
+    // With PopArt on both sides the statistics come along (the critic's outputs are in their units).
+    let mut pop_source = wide_learner(&cfg.ddpg, &pop.critic, 12);
+    pop_source.update(1e-3, 1e-3, 0).unwrap();
+    t3.warm_start_from(&pop_source).unwrap();
+    assert_eq!(t3.learner.popart, pop_source.popart);
+}

@@ -256,6 +256,11 @@ pub struct TrainArgs {
     /// Results are bit-identical for every count; at most --envs.
     #[arg(long, default_value_t = 0)]
     pub workers: usize,
+    /// BEYOND THE PAPER (docs/spec.md §8.1 f): start from the networks of the finished run in
+    /// this directory (actor, critic and their targets; e.g. a converged qua learner), with a
+    /// fresh replay buffer, fresh Adam moments and this run's own budget. Not with --resume.
+    #[arg(long, value_name = "DIR")]
+    pub init_from: Option<PathBuf>,
 }
 
 impl TrainArgs {

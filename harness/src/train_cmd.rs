@@ -60,7 +60,18 @@ pub fn command(args: &TrainArgs) -> Result<()> {
     let mut make_stepper = |spec: &RunSpec, env: &Env, trainer: &Trainer| {
         crate::mp::stepper(workers, spec.cfg(), spec.dir(), env, trainer)
     };
-    let s = run(&spec, args.resume, Progress::Auto, &mut make_stepper)?;
+    let resume = match &args.init_from {
+        Some(source) => {
+            if args.resume {
+                bail!("--init-from starts a fresh run; it cannot be combined with --resume");
+            }
+            warm_start(&spec, source)?;
+            // The warm-started round-0 checkpoint is now the run's; training continues from it.
+            true
+        }
+        None => args.resume,
+    };
+    let s = run(&spec, resume, Progress::Auto, &mut make_stepper)?;
     let m = &s.metrics;
     println!(
         "{} {} seed {}: {} episodes, {} updates in {:.1} s; final reward {:.4}, steady-state error {:.3e}, rate peak {:.3}; best {}",
@@ -77,6 +88,58 @@ pub fn command(args: &TrainArgs) -> Result<()> {
     );
     println!("params_digest {}\ncurve_digest  {}", s.params_digest, s.curve_digest);
     Ok(())
+}
+
+/// `--init-from SOURCE` (docs/spec.md §8.1 f): a fresh run of `spec` whose networks are those of
+/// the finished run in `SOURCE`, written as the run directory's round-0 checkpoint, with the
+/// provenance in `init_from.json` (the source's directory, reward, seed, budget and digests).
+fn warm_start(spec: &RunSpec, source: &std::path::Path) -> Result<()> {
+    let dir = spec.dir();
+    if spec.checkpoint_path().exists() || dir.join("config.toml").exists() {
+        bail!("{} already holds a run; --init-from starts a fresh one, choose another --out", dir.display());
+    }
+    let src_cfg = crate::config::read_run_config(source).context("--init-from")?;
+    let path = rundir::checkpoint_path(source);
+    let bytes = fs::read(&path).with_context(|| format!("--init-from: cannot read checkpoint {}", path.display()))?;
+    let probe = checkpoint::decode_unchecked(&bytes, &path)?;
+    let src_spec = RunSpec::new(src_cfg, probe.kind, probe.seed, source.to_path_buf());
+    let src = checkpoint::decode(&bytes, &src_spec.config_hash(), &path)?;
+    let src_cfg = src_spec.cfg();
+    if src_cfg.env() != spec.cfg().env() {
+        bail!(
+            "--init-from {}: the source is a run of `{}`, this run is of `{}`",
+            source.display(),
+            src_cfg.env().name(),
+            spec.cfg().env().name()
+        );
+    }
+    if !src.is_done(src_cfg) {
+        bail!(
+            "--init-from {}: the run is not finished ({} of {} episodes); finish it with --resume first",
+            source.display(),
+            src.episodes_done,
+            src_cfg.train.episodes
+        );
+    }
+    let env = Env::from_config(spec.cfg())?;
+    let mut trainer = Trainer::new(spec.cfg(), &env, spec.kind(), spec.seed());
+    trainer.warm_start_from(&src.learner).with_context(|| format!("--init-from {}", source.display()))?;
+    fs::create_dir_all(dir).with_context(|| format!("cannot create run directory {}", dir.display()))?;
+    let provenance = serde_json::json!({
+        "source": source.display().to_string(),
+        "source_reward": src.kind.name(),
+        "source_seed": src.seed,
+        "source_episodes": src.episodes_done,
+        "source_env_steps": src.env_steps,
+        "source_updates": src.learner.updates,
+        "source_params_digest": src.params_digest(),
+        "source_config_hash": src_spec.config_hash_hex(),
+        "kept": "actor, critic(s), their targets (and PopArt statistics); replay, Adam moments, streams and counters are fresh",
+    });
+    let text = serde_json::to_string_pretty(&provenance).expect("json serialises") + "\n";
+    fs::write(dir.join("init_from.json"), text)
+        .with_context(|| format!("cannot write {}/init_from.json", dir.display()))?;
+    spec.save_checkpoint(&trainer)
 }
 
 /// Train `spec` to its episode budget. `resume` continues from the directory's checkpoint;

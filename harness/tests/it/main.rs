@@ -11,3 +11,4 @@ mod shm;
 mod sweep;
 mod train;
 mod verify;
+mod warm_start;
