@@ -8,6 +8,7 @@ mod cli;
 mod mp;
 mod reproduce;
 mod shm;
+mod stabilisers;
 mod sweep;
 mod train;
 mod verify;
