@@ -128,9 +128,9 @@ impl Critic {
         if !loss.is_finite() {
             return Err(Error::NonFinite { round, what: format!("{name} loss") });
         }
-        sc.grad.clear();
+        // Written, not added to: no zeroing pass.
         sc.grad.resize(self.net.params.len(), 0.0);
-        self.net.backward_into(&sc.tape_q, &sc.dq, Some(&mut sc.grad), false, &mut sc.backward);
+        self.net.backward_params_into(&sc.tape_q, &sc.dq, &mut sc.grad, &mut sc.backward);
         clip_grad_norm(&mut sc.grad, clip);
         self.opt.step(&mut self.net.params, &sc.grad, lr);
         if !all_finite(self.net.params.as_slice()) {
@@ -256,9 +256,8 @@ impl Learner {
             let da = self.critic.net.backward_input_row_into(&sc.tape_q, &sc.dq, d, &mut sc.backward);
             sc.da.clear();
             sc.da.extend_from_slice(da);
-            sc.grad.clear();
             sc.grad.resize(self.actor.params.len(), 0.0);
-            self.actor.backward_into(&sc.tape_a, &sc.da, Some(&mut sc.grad), false, &mut sc.backward);
+            self.actor.backward_params_into(&sc.tape_a, &sc.da, &mut sc.grad, &mut sc.backward);
             clip_grad_norm(&mut sc.grad, cfg.grad_clip_norm);
             self.actor_opt.step(&mut self.actor.params, &sc.grad, actor_lr);
             check_finite("actor parameters", self.actor.params.as_slice(), round)?;

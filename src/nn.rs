@@ -284,7 +284,7 @@ pub fn dense_forward_relu(w: &[f64], b: &[f64], x: &[f64], y: &mut [f64], n_in: 
 /// element starting from what `dw` holds and taking one fused multiply-add per sample, ascending.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn params_tile<const R: usize, const T: usize>(
+fn params_tile<const ADD: bool, const R: usize, const T: usize>(
     x: &[f64],
     dy: &[f64],
     dw: &mut [f64],
@@ -295,8 +295,10 @@ fn params_tile<const R: usize, const T: usize>(
     batch: usize,
 ) {
     let mut acc = [[0.0f64; T]; R];
-    for (r, row) in acc.iter_mut().enumerate() {
-        row.copy_from_slice(&dw[(k0 + r) * n_out + j0..(k0 + r) * n_out + j0 + T]);
+    if ADD {
+        for (r, row) in acc.iter_mut().enumerate() {
+            row.copy_from_slice(&dw[(k0 + r) * n_out + j0..(k0 + r) * n_out + j0 + T]);
+        }
     }
     for s in 0..batch {
         let d: &[f64; T] = dy[s * n_out + j0..s * n_out + j0 + T].try_into().expect("tile");
@@ -315,7 +317,7 @@ fn params_tile<const R: usize, const T: usize>(
 
 /// Input rows `k0..k0 + R` of the weight gradient for every output in full tiles.
 #[inline(always)]
-fn params_rows<const R: usize>(
+fn params_rows<const ADD: bool, const R: usize>(
     x: &[f64],
     dy: &[f64],
     dw: &mut [f64],
@@ -328,12 +330,12 @@ fn params_rows<const R: usize>(
     // One or two rows: 64 outputs at a time, so that at least eight vector sums are in flight.
     if R <= 2 {
         while j0 + 4 * PARAMS_OUT <= n_out {
-            params_tile::<R, { 4 * PARAMS_OUT }>(x, dy, dw, k0, j0, n_in, n_out, batch);
+            params_tile::<ADD, R, { 4 * PARAMS_OUT }>(x, dy, dw, k0, j0, n_in, n_out, batch);
             j0 += 4 * PARAMS_OUT;
         }
     }
     while j0 + PARAMS_OUT <= n_out {
-        params_tile::<R, PARAMS_OUT>(x, dy, dw, k0, j0, n_in, n_out, batch);
+        params_tile::<ADD, R, PARAMS_OUT>(x, dy, dw, k0, j0, n_in, n_out, batch);
         j0 += PARAMS_OUT;
     }
 }
@@ -342,6 +344,33 @@ fn params_rows<const R: usize>(
 /// fused multiply-add per sample, ascending `s`) and `db += Σ_s dy[:, s]` (plain additions from
 /// what `db` holds, ascending `s`).
 pub fn dense_backward_params(
+    x: &[f64],
+    dy: &[f64],
+    dw: &mut [f64],
+    db: &mut [f64],
+    n_in: usize,
+    n_out: usize,
+    batch: usize,
+) {
+    params_kernel::<true>(x, dy, dw, db, n_in, n_out, batch);
+}
+
+/// [`dense_backward_params`] into buffers whose contents are ignored: each sum starts from +0.0,
+/// which gives the same bits as zeroing the buffers first and adding, without the zeroing pass.
+pub fn dense_backward_params_overwrite(
+    x: &[f64],
+    dy: &[f64],
+    dw: &mut [f64],
+    db: &mut [f64],
+    n_in: usize,
+    n_out: usize,
+    batch: usize,
+) {
+    params_kernel::<false>(x, dy, dw, db, n_in, n_out, batch);
+}
+
+/// The weight-gradient kernel: each sum starts from what the buffers hold (`ADD`) or from +0.0.
+fn params_kernel<const ADD: bool>(
     x: &[f64],
     dy: &[f64],
     dw: &mut [f64],
@@ -361,10 +390,10 @@ pub fn dense_backward_params(
         let left = n_in - k0;
         let nk = if left >= PARAMS_ROWS { PARAMS_ROWS } else { 1 << left.ilog2() };
         match nk {
-            8 => params_rows::<8>(x, dy, dw, k0, n_in, n_out, batch),
-            4 => params_rows::<4>(x, dy, dw, k0, n_in, n_out, batch),
-            2 => params_rows::<2>(x, dy, dw, k0, n_in, n_out, batch),
-            _ => params_rows::<1>(x, dy, dw, k0, n_in, n_out, batch),
+            8 => params_rows::<ADD, 8>(x, dy, dw, k0, n_in, n_out, batch),
+            4 => params_rows::<ADD, 4>(x, dy, dw, k0, n_in, n_out, batch),
+            2 => params_rows::<ADD, 2>(x, dy, dw, k0, n_in, n_out, batch),
+            _ => params_rows::<ADD, 1>(x, dy, dw, k0, n_in, n_out, batch),
         }
         k0 += nk;
     }
@@ -377,8 +406,10 @@ pub fn dense_backward_params(
         while k0 < n_in {
             let nk = NARROW_ROWS.min(n_in - k0);
             let mut acc = [0.0f64; NARROW_ROWS];
-            for (r, a) in acc[..nk].iter_mut().enumerate() {
-                *a = dw[(k0 + r) * n_out + j];
+            if ADD {
+                for (r, a) in acc[..nk].iter_mut().enumerate() {
+                    *a = dw[(k0 + r) * n_out + j];
+                }
             }
             if nk == NARROW_ROWS {
                 for s in 0..batch {
@@ -402,6 +433,9 @@ pub fn dense_backward_params(
             }
             k0 += nk;
         }
+    }
+    if !ADD {
+        db.fill(0.0);
     }
     for s in 0..batch {
         for (g, &d) in db.iter_mut().zip(&dy[s * n_out..(s + 1) * n_out]) {
@@ -548,7 +582,14 @@ impl Mlp {
         scratch: &'s mut BackwardScratch,
     ) -> Option<&'s [f64]> {
         let input = if want_input_grad { InputGrad::All } else { InputGrad::None };
-        self.backward_impl(tape, d_out, grad, input, scratch)
+        self.backward_impl(tape, d_out, grad, true, input, scratch)
+    }
+
+    /// The parameter gradient alone, written into `grad` (`params.len()` long; what it held is
+    /// ignored): the same bits as [`Mlp::backward_into`] into a zeroed buffer, without zeroing.
+    pub fn backward_params_into(&self, tape: &Tape, d_out: &[f64], grad: &mut [f64], scratch: &mut BackwardScratch) {
+        assert_eq!(grad.len(), self.params.len(), "a gradient buffer of the network's length");
+        self.backward_impl(tape, d_out, Some(grad), false, InputGrad::None, scratch);
     }
 
     /// Only row `k` of the input gradient (`batch` values, the same bits as row `k` of
@@ -562,7 +603,7 @@ impl Mlp {
         scratch: &'s mut BackwardScratch,
     ) -> &'s [f64] {
         assert!(k < self.n_in(), "input row {k} of a network with {} inputs", self.n_in());
-        self.backward_impl(tape, d_out, None, InputGrad::Row(k), scratch).expect("an input row was asked for")
+        self.backward_impl(tape, d_out, None, true, InputGrad::Row(k), scratch).expect("an input row was asked for")
     }
 
     fn backward_impl<'s>(
@@ -570,6 +611,7 @@ impl Mlp {
         tape: &Tape,
         d_out: &[f64],
         mut grad: Option<&mut [f64]>,
+        add: bool,
         input: InputGrad,
         scratch: &'s mut BackwardScratch,
     ) -> Option<&'s [f64]> {
@@ -589,7 +631,11 @@ impl Mlp {
             let off = self.offset(l);
             if let Some(g) = grad.as_deref_mut() {
                 let (gw, gb) = g[off..off + n_in * n_out + n_out].split_at_mut(n_in * n_out);
-                dense_backward_params(&tape.acts[l], dy, gw, gb, n_in, n_out, batch);
+                if add {
+                    dense_backward_params(&tape.acts[l], dy, gw, gb, n_in, n_out, batch);
+                } else {
+                    dense_backward_params_overwrite(&tape.acts[l], dy, gw, gb, n_in, n_out, batch);
+                }
             }
             let w = &p[off..off + n_in * n_out];
             if l == 0 {

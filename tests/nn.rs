@@ -3,8 +3,8 @@
 //! outputs) against central finite differences.
 
 use pireward::nn::{
-    dense_backward_input, dense_backward_input_row, dense_backward_params, dense_forward, BackwardScratch, Mlp,
-    OutputActivation,
+    dense_backward_input, dense_backward_input_row, dense_backward_params, dense_backward_params_overwrite,
+    dense_forward, BackwardScratch, Mlp, OutputActivation,
 };
 use pireward::rng::Stream;
 
@@ -120,6 +120,13 @@ fn kernels_equal_the_naive_order_bit_for_bit() {
                 naive_backward_params(&x, &dy, &mut dw_ref, &mut db_ref, n_in, n_out, batch);
                 assert_bits("dense_backward_params dW", &dw, &dw_ref, shape);
                 assert_bits("dense_backward_params db", &db, &db_ref, shape);
+                // Overwriting: the same bits as adding to zeros, whatever the buffers held.
+                let (mut dw, mut db) = (vec![f64::NAN; n_in * n_out], vec![f64::NAN; n_out]);
+                dense_backward_params_overwrite(&x, &dy, &mut dw, &mut db, n_in, n_out, batch);
+                let (mut dw_ref, mut db_ref) = (vec![0.0; n_in * n_out], vec![0.0; n_out]);
+                naive_backward_params(&x, &dy, &mut dw_ref, &mut db_ref, n_in, n_out, batch);
+                assert_bits("dense_backward_params_overwrite dW", &dw, &dw_ref, shape);
+                assert_bits("dense_backward_params_overwrite db", &db, &db_ref, shape);
 
                 let mut dx = vec![f64::NAN; n_in * batch];
                 dense_backward_input(&transpose(&w, n_in, n_out), &dy, &mut dx, n_in, n_out, batch);
@@ -276,6 +283,13 @@ fn check_gradients(sizes: &[usize], output: OutputActivation, batch: usize, seed
         })
         .collect();
     assert_close(&format!("{what}: input gradient"), &dx, &numeric_x, 1e-6);
+
+    // Written instead of added to (whatever the buffer held): the same bits as into zeros.
+    let mut zeroed = vec![0.0; net.params.len()];
+    net.backward(&tape, &c, Some(&mut zeroed), false);
+    let mut written = vec![f64::NAN; net.params.len()];
+    net.backward_params_into(&tape, &c, &mut written, &mut BackwardScratch::default());
+    assert_bits(&format!("{what}: written gradient"), &written, &zeroed, (n_in, n_out, batch));
 
     // Without the input gradient the parameter gradient is the same, bit for bit.
     let mut grad2 = offset.clone();
