@@ -131,20 +131,27 @@ fn fma_tile<const R: usize, const T: usize>(rows: [&[f64]; R], b: &[f64], b_step
     }
 }
 
+/// The fixed operands of one product: `m` (`n_out × n_in` column-major), the initial values of
+/// the sums (the bias, or none for zero) and the store's mask (empty unless `P` is `POST_MASK`).
+#[derive(Clone, Copy)]
+struct Product<'a> {
+    m: &'a [f64],
+    init: Option<&'a [f64]>,
+    mask: &'a [f64],
+    n_in: usize,
+    n_out: usize,
+}
+
 /// One `R × T` block of the product: samples `s0..s0 + R`, outputs `j0..j0 + T`.
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
 fn product_tile<const P: u8, const R: usize, const T: usize>(
-    m: &[f64],
-    init: Option<&[f64]>,
-    mask: &[f64],
+    p: Product<'_>,
     x: &[f64],
     y: &mut [f64],
     s0: usize,
     j0: usize,
-    n_in: usize,
-    n_out: usize,
 ) {
+    let Product { m, init, mask, n_in, n_out } = p;
     let mut acc = [[0.0f64; T]; R];
     if let Some(b) = init {
         for row in acc.iter_mut() {
@@ -161,24 +168,15 @@ fn product_tile<const P: u8, const R: usize, const T: usize>(
 /// Samples `s0..s0 + R` of the product for every output in full tiles (`T` wide, then
 /// `TILE_MIN` wide); returns the first output past them.
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
-fn product_rows<const P: u8, const R: usize>(
-    m: &[f64],
-    init: Option<&[f64]>,
-    mask: &[f64],
-    x: &[f64],
-    y: &mut [f64],
-    s0: usize,
-    n_in: usize,
-    n_out: usize,
-) -> usize {
+fn product_rows<const P: u8, const R: usize>(p: Product<'_>, x: &[f64], y: &mut [f64], s0: usize) -> usize {
+    let n_out = p.n_out;
     let mut j0 = 0;
     while j0 + TILE_OUT <= n_out {
-        product_tile::<P, R, TILE_OUT>(m, init, mask, x, y, s0, j0, n_in, n_out);
+        product_tile::<P, R, TILE_OUT>(p, x, y, s0, j0);
         j0 += TILE_OUT;
     }
     while j0 + TILE_MIN <= n_out {
-        product_tile::<P, R, TILE_MIN>(m, init, mask, x, y, s0, j0, n_in, n_out);
+        product_tile::<P, R, TILE_MIN>(p, x, y, s0, j0);
         j0 += TILE_MIN;
     }
     j0
@@ -205,41 +203,32 @@ fn product_kernel<const P: u8>(
     if let Some(b) = init {
         assert_eq!(b.len(), n_out);
     }
+    let p = Product { m, init, mask, n_in, n_out };
     let mut full_j = 0;
     let mut s0 = 0;
     while s0 < batch {
         let left = batch - s0;
         let ns = if left >= TILE_ROWS { TILE_ROWS } else { 1 << left.ilog2() };
         full_j = match ns {
-            TILE_ROWS => product_rows::<P, TILE_ROWS>(m, init, mask, x, y, s0, n_in, n_out),
-            4 => product_rows::<P, 4>(m, init, mask, x, y, s0, n_in, n_out),
-            2 => product_rows::<P, 2>(m, init, mask, x, y, s0, n_in, n_out),
-            _ => product_rows::<P, 1>(m, init, mask, x, y, s0, n_in, n_out),
+            TILE_ROWS => product_rows::<P, TILE_ROWS>(p, x, y, s0),
+            4 => product_rows::<P, 4>(p, x, y, s0),
+            2 => product_rows::<P, 2>(p, x, y, s0),
+            _ => product_rows::<P, 1>(p, x, y, s0),
         };
         s0 += ns;
     }
     if full_j == n_out {
         return;
     }
-    narrow_outputs::<P>(m, init, mask, x, y, full_j, n_in, n_out, batch);
+    narrow_outputs::<P>(p, x, y, full_j, batch);
 }
 
 /// Outputs `full_j..n_out` of [`product_kernel`] (fewer than `TILE_MIN`), in the same order:
 /// `NARROW_SAMPLES` samples at a time as independent scalar sums, enough to keep both FMA units
 /// busy. (Transposing the inputs so that one weight multiplies a vector of samples was slower:
 /// the transposition cost more than the arithmetic, docs/performance.md.)
-#[allow(clippy::too_many_arguments)]
-fn narrow_outputs<const P: u8>(
-    m: &[f64],
-    init: Option<&[f64]>,
-    mask: &[f64],
-    x: &[f64],
-    y: &mut [f64],
-    full_j: usize,
-    n_in: usize,
-    n_out: usize,
-    batch: usize,
-) {
+fn narrow_outputs<const P: u8>(p: Product<'_>, x: &[f64], y: &mut [f64], full_j: usize, batch: usize) {
+    let Product { m, init, mask, n_in, n_out } = p;
     let mut s0 = 0;
     while s0 + NARROW_SAMPLES <= batch {
         let xs: [&[f64]; NARROW_SAMPLES] = std::array::from_fn(|r| &x[(s0 + r) * n_in..(s0 + r + 1) * n_in]);
@@ -284,7 +273,8 @@ pub fn dense_forward_relu(w: &[f64], b: &[f64], x: &[f64], y: &mut [f64], n_in: 
 /// element starting from what `dw` holds and taking one fused multiply-add per sample, ascending.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn params_tile<const ADD: bool, const R: usize, const T: usize>(
+fn params_tile<const R: usize, const T: usize>(
+    add: bool,
     x: &[f64],
     dy: &[f64],
     dw: &mut [f64],
@@ -295,7 +285,7 @@ fn params_tile<const ADD: bool, const R: usize, const T: usize>(
     batch: usize,
 ) {
     let mut acc = [[0.0f64; T]; R];
-    if ADD {
+    if add {
         for (r, row) in acc.iter_mut().enumerate() {
             row.copy_from_slice(&dw[(k0 + r) * n_out + j0..(k0 + r) * n_out + j0 + T]);
         }
@@ -317,7 +307,8 @@ fn params_tile<const ADD: bool, const R: usize, const T: usize>(
 
 /// Input rows `k0..k0 + R` of the weight gradient for every output in full tiles.
 #[inline(always)]
-fn params_rows<const ADD: bool, const R: usize>(
+fn params_rows<const R: usize>(
+    add: bool,
     x: &[f64],
     dy: &[f64],
     dw: &mut [f64],
@@ -330,47 +321,32 @@ fn params_rows<const ADD: bool, const R: usize>(
     // One or two rows: 64 outputs at a time, so that at least eight vector sums are in flight.
     if R <= 2 {
         while j0 + 4 * PARAMS_OUT <= n_out {
-            params_tile::<ADD, R, { 4 * PARAMS_OUT }>(x, dy, dw, k0, j0, n_in, n_out, batch);
+            params_tile::<R, { 4 * PARAMS_OUT }>(add, x, dy, dw, k0, j0, n_in, n_out, batch);
             j0 += 4 * PARAMS_OUT;
         }
     }
     while j0 + PARAMS_OUT <= n_out {
-        params_tile::<ADD, R, PARAMS_OUT>(x, dy, dw, k0, j0, n_in, n_out, batch);
+        params_tile::<R, PARAMS_OUT>(add, x, dy, dw, k0, j0, n_in, n_out, batch);
         j0 += PARAMS_OUT;
     }
 }
 
-/// Weight and bias gradients: `dW[j, k] += Σ_s x[k, s]·dy[j, s]` (from what `dw` holds, one
-/// fused multiply-add per sample, ascending `s`) and `db += Σ_s dy[:, s]` (plain additions from
-/// what `db` holds, ascending `s`).
+/// Where the weight-gradient sums start.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum GradInit {
+    /// From what the buffers hold: the gradient is added to them.
+    Add,
+    /// From +0.0, whatever the buffers hold: the same bits as zeroing them first and adding,
+    /// without the zeroing pass.
+    Overwrite,
+}
+
+/// Weight and bias gradients: `dW[j, k] (+)= Σ_s x[k, s]·dy[j, s]` (one fused multiply-add per
+/// sample, ascending `s`) and `db (+)= Σ_s dy[:, s]` (plain additions, ascending `s`), each sum
+/// starting from what `dw`/`db` hold or from +0.0 as `init` says.
+#[allow(clippy::too_many_arguments)]
 pub fn dense_backward_params(
-    x: &[f64],
-    dy: &[f64],
-    dw: &mut [f64],
-    db: &mut [f64],
-    n_in: usize,
-    n_out: usize,
-    batch: usize,
-) {
-    params_kernel::<true>(x, dy, dw, db, n_in, n_out, batch);
-}
-
-/// [`dense_backward_params`] into buffers whose contents are ignored: each sum starts from +0.0,
-/// which gives the same bits as zeroing the buffers first and adding, without the zeroing pass.
-pub fn dense_backward_params_overwrite(
-    x: &[f64],
-    dy: &[f64],
-    dw: &mut [f64],
-    db: &mut [f64],
-    n_in: usize,
-    n_out: usize,
-    batch: usize,
-) {
-    params_kernel::<false>(x, dy, dw, db, n_in, n_out, batch);
-}
-
-/// The weight-gradient kernel: each sum starts from what the buffers hold (`ADD`) or from +0.0.
-fn params_kernel<const ADD: bool>(
+    init: GradInit,
     x: &[f64],
     dy: &[f64],
     dw: &mut [f64],
@@ -383,6 +359,7 @@ fn params_kernel<const ADD: bool>(
     assert_eq!(dy.len(), n_out * batch);
     assert_eq!(dw.len(), n_in * n_out);
     assert_eq!(db.len(), n_out);
+    let add = init == GradInit::Add;
     let full_j = n_out - n_out % PARAMS_OUT;
     // Full output tiles, PARAMS_ROWS input rows at a time (fewer for the last rows).
     let mut k0 = 0;
@@ -390,10 +367,10 @@ fn params_kernel<const ADD: bool>(
         let left = n_in - k0;
         let nk = if left >= PARAMS_ROWS { PARAMS_ROWS } else { 1 << left.ilog2() };
         match nk {
-            8 => params_rows::<ADD, 8>(x, dy, dw, k0, n_in, n_out, batch),
-            4 => params_rows::<ADD, 4>(x, dy, dw, k0, n_in, n_out, batch),
-            2 => params_rows::<ADD, 2>(x, dy, dw, k0, n_in, n_out, batch),
-            _ => params_rows::<ADD, 1>(x, dy, dw, k0, n_in, n_out, batch),
+            8 => params_rows::<8>(add, x, dy, dw, k0, n_in, n_out, batch),
+            4 => params_rows::<4>(add, x, dy, dw, k0, n_in, n_out, batch),
+            2 => params_rows::<2>(add, x, dy, dw, k0, n_in, n_out, batch),
+            _ => params_rows::<1>(add, x, dy, dw, k0, n_in, n_out, batch),
         }
         k0 += nk;
     }
@@ -406,7 +383,7 @@ fn params_kernel<const ADD: bool>(
         while k0 < n_in {
             let nk = NARROW_ROWS.min(n_in - k0);
             let mut acc = [0.0f64; NARROW_ROWS];
-            if ADD {
+            if add {
                 for (r, a) in acc[..nk].iter_mut().enumerate() {
                     *a = dw[(k0 + r) * n_out + j];
                 }
@@ -434,7 +411,7 @@ fn params_kernel<const ADD: bool>(
             k0 += nk;
         }
     }
-    if !ADD {
+    if !add {
         db.fill(0.0);
     }
     for s in 0..batch {
@@ -631,11 +608,8 @@ impl Mlp {
             let off = self.offset(l);
             if let Some(g) = grad.as_deref_mut() {
                 let (gw, gb) = g[off..off + n_in * n_out + n_out].split_at_mut(n_in * n_out);
-                if add {
-                    dense_backward_params(&tape.acts[l], dy, gw, gb, n_in, n_out, batch);
-                } else {
-                    dense_backward_params_overwrite(&tape.acts[l], dy, gw, gb, n_in, n_out, batch);
-                }
+                let init = if add { GradInit::Add } else { GradInit::Overwrite };
+                dense_backward_params(init, &tape.acts[l], dy, gw, gb, n_in, n_out, batch);
             }
             let w = &p[off..off + n_in * n_out];
             if l == 0 {

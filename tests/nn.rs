@@ -3,8 +3,8 @@
 //! outputs) against central finite differences.
 
 use pireward::nn::{
-    dense_backward_input, dense_backward_input_row, dense_backward_params, dense_backward_params_overwrite,
-    dense_forward, BackwardScratch, Mlp, OutputActivation,
+    dense_backward_input, dense_backward_input_row, dense_backward_params, dense_forward, BackwardScratch, GradInit,
+    Mlp, OutputActivation,
 };
 use pireward::rng::Stream;
 
@@ -115,14 +115,14 @@ fn kernels_equal_the_naive_order_bit_for_bit() {
                 let dw0 = random_vec(&mut rng, n_in * n_out);
                 let db0 = random_vec(&mut rng, n_out);
                 let (mut dw, mut db) = (dw0.clone(), db0.clone());
-                dense_backward_params(&x, &dy, &mut dw, &mut db, n_in, n_out, batch);
+                dense_backward_params(GradInit::Add, &x, &dy, &mut dw, &mut db, n_in, n_out, batch);
                 let (mut dw_ref, mut db_ref) = (dw0, db0);
                 naive_backward_params(&x, &dy, &mut dw_ref, &mut db_ref, n_in, n_out, batch);
                 assert_bits("dense_backward_params dW", &dw, &dw_ref, shape);
                 assert_bits("dense_backward_params db", &db, &db_ref, shape);
                 // Overwriting: the same bits as adding to zeros, whatever the buffers held.
                 let (mut dw, mut db) = (vec![f64::NAN; n_in * n_out], vec![f64::NAN; n_out]);
-                dense_backward_params_overwrite(&x, &dy, &mut dw, &mut db, n_in, n_out, batch);
+                dense_backward_params(GradInit::Overwrite, &x, &dy, &mut dw, &mut db, n_in, n_out, batch);
                 let (mut dw_ref, mut db_ref) = (vec![0.0; n_in * n_out], vec![0.0; n_out]);
                 naive_backward_params(&x, &dy, &mut dw_ref, &mut db_ref, n_in, n_out, batch);
                 assert_bits("dense_backward_params_overwrite dW", &dw, &dw_ref, shape);
@@ -156,7 +156,7 @@ fn kernels_equal_the_naive_order_bit_for_bit() {
         assert_bits("dense_forward", &y, &naive_forward(&w, &b, &x, n_in, n_out, batch), shape);
         let dy = random_vec(&mut rng, n_out * batch);
         let (mut dw, mut db) = (vec![0.5; n_in * n_out], vec![-0.25; n_out]);
-        dense_backward_params(&x, &dy, &mut dw, &mut db, n_in, n_out, batch);
+        dense_backward_params(GradInit::Add, &x, &dy, &mut dw, &mut db, n_in, n_out, batch);
         let (mut dw_ref, mut db_ref) = (vec![0.5; n_in * n_out], vec![-0.25; n_out]);
         naive_backward_params(&x, &dy, &mut dw_ref, &mut db_ref, n_in, n_out, batch);
         assert_bits("dense_backward_params dW", &dw, &dw_ref, shape);
@@ -170,50 +170,33 @@ fn kernels_equal_the_naive_order_bit_for_bit() {
     }
 }
 
-/// The reference is order-sensitive on these data: summing the same terms in descending `k`
-/// changes bits somewhere, so the bit-for-bit test above would notice a reordered kernel.
+/// The reference is sensitive to order and to fusion on these data: the same terms in descending
+/// `k`, or in ascending `k` with separately rounded products, change bits somewhere, so the
+/// bit-for-bit test above would notice a reordered kernel and one that did not fuse.
 #[test]
-fn the_bit_test_data_are_order_sensitive() {
+fn the_bit_test_data_tell_order_and_fusion_apart() {
     let mut rng = Stream::new(7, 1001);
     let (n_in, n_out, batch) = (64, 64, 8);
     let w = random_vec(&mut rng, n_in * n_out);
     let b = random_vec(&mut rng, n_out);
     let x = random_vec(&mut rng, n_in * batch);
     let y = naive_forward(&w, &b, &x, n_in, n_out, batch);
-    let mut differ = 0;
+    let (mut reordered, mut unfused) = (0, 0);
     for s in 0..batch {
         for j in 0..n_out {
-            let mut a = b[j];
-            for k in (0..n_in).rev() {
-                a = x[s * n_in + k].mul_add(w[k * n_out + j], a);
-            }
-            differ += usize::from(a.to_bits() != y[s * n_out + j].to_bits());
-        }
-    }
-    assert!(differ > n_out * batch / 4, "only {differ} of {} sums depend on the order", n_out * batch);
-}
-
-/// The reference is also sensitive to fusion: the same order with a separately rounded product
-/// changes bits somewhere, so a kernel that multiplied and added in two steps would fail above.
-#[test]
-fn the_bit_test_data_tell_fused_from_unfused() {
-    let mut rng = Stream::new(7, 1002);
-    let (n_in, n_out, batch) = (64, 64, 8);
-    let w = random_vec(&mut rng, n_in * n_out);
-    let b = random_vec(&mut rng, n_out);
-    let x = random_vec(&mut rng, n_in * batch);
-    let y = naive_forward(&w, &b, &x, n_in, n_out, batch);
-    let mut differ = 0;
-    for s in 0..batch {
-        for j in 0..n_out {
-            let mut a = b[j];
+            let (mut rev, mut sep) = (b[j], b[j]);
             for k in 0..n_in {
-                a += x[s * n_in + k] * w[k * n_out + j];
+                let kr = n_in - 1 - k;
+                rev = x[s * n_in + kr].mul_add(w[kr * n_out + j], rev);
+                sep += x[s * n_in + k] * w[k * n_out + j];
             }
-            differ += usize::from(a.to_bits() != y[s * n_out + j].to_bits());
+            reordered += usize::from(rev.to_bits() != y[s * n_out + j].to_bits());
+            unfused += usize::from(sep.to_bits() != y[s * n_out + j].to_bits());
         }
     }
-    assert!(differ > n_out * batch / 4, "only {differ} of {} sums depend on fusion", n_out * batch);
+    let n = n_out * batch;
+    assert!(reordered > n / 4, "only {reordered} of {n} sums depend on the order");
+    assert!(unfused > n / 4, "only {unfused} of {n} sums depend on fusion");
 }
 
 /// A network with every parameter `U(±scale)`: larger than the default output-layer init, so
