@@ -307,6 +307,7 @@ fn params_tile<const R: usize, const T: usize>(
 
 /// Input rows `k0..k0 + R` of the weight gradient for every output in full tiles.
 #[inline(always)]
+#[allow(clippy::too_many_arguments)]
 fn params_rows<const R: usize>(
     add: bool,
     x: &[f64],
