@@ -69,7 +69,49 @@ pub struct BackwardScratch {
     wt: Vec<f64>,
 }
 
-/// Output elements per tile of the product kernel (four AVX-512 registers of f64).
+/// The element types the kernels run in: `f64` (the learner) and `f32`. Only what the kernels
+/// need: IEEE arithmetic with an exactly rounded fused multiply-add (`mul_add`, which is
+/// `f64::mul_add` / `f32::mul_add`) and the ReLU's `max`.
+pub trait Float:
+    Copy + PartialOrd + std::fmt::Debug + std::ops::Add<Output = Self> + std::ops::AddAssign + Send + Sync + 'static
+{
+    const ZERO: Self;
+    /// Whether tiles are twice as many elements wide (f32: twice the lanes per register).
+    const WIDE: bool;
+    /// `self·a + b`, exactly rounded (IEEE 754 fusedMultiplyAdd).
+    fn mul_add(self, a: Self, b: Self) -> Self;
+    /// `max` as `f64::max` computes it (`max(NaN, 0) = 0`).
+    fn max(self, other: Self) -> Self;
+}
+
+impl Float for f64 {
+    const ZERO: f64 = 0.0;
+    const WIDE: bool = false;
+    #[inline(always)]
+    fn mul_add(self, a: f64, b: f64) -> f64 {
+        f64::mul_add(self, a, b)
+    }
+    #[inline(always)]
+    fn max(self, other: f64) -> f64 {
+        f64::max(self, other)
+    }
+}
+
+impl Float for f32 {
+    const ZERO: f32 = 0.0;
+    const WIDE: bool = true;
+    #[inline(always)]
+    fn mul_add(self, a: f32, b: f32) -> f32 {
+        f32::mul_add(self, a, b)
+    }
+    #[inline(always)]
+    fn max(self, other: f32) -> f32 {
+        f32::max(self, other)
+    }
+}
+
+/// Output elements per tile of the product kernel (four AVX-512 registers of f64; for f32 the
+/// tiles are twice as wide, the same four registers).
 const TILE_OUT: usize = 32;
 /// Samples per tile of the product kernel: each loaded weight vector is used this many times.
 const TILE_ROWS: usize = 6;
@@ -93,18 +135,18 @@ const POST_MASK: u8 = 2;
 
 /// Stores `vals` at `y[o..o + N]` through `P`.
 #[inline(always)]
-fn store<const P: u8, const N: usize>(y: &mut [f64], o: usize, vals: &[f64; N], mask: &[f64]) {
-    let dst: &mut [f64; N] = (&mut y[o..o + N]).try_into().expect("tile");
+fn store<F: Float, const P: u8, const N: usize>(y: &mut [F], o: usize, vals: &[F; N], mask: &[F]) {
+    let dst: &mut [F; N] = (&mut y[o..o + N]).try_into().expect("tile");
     match P {
         POST_RELU => {
             for (d, &v) in dst.iter_mut().zip(vals) {
-                *d = v.max(0.0);
+                *d = v.max(F::ZERO);
             }
         }
         POST_MASK => {
-            let mk: &[f64; N] = mask[o..o + N].try_into().expect("tile");
+            let mk: &[F; N] = mask[o..o + N].try_into().expect("tile");
             for ((d, &v), &a) in dst.iter_mut().zip(vals).zip(mk) {
-                *d = if a <= 0.0 { 0.0 } else { v };
+                *d = if a <= F::ZERO { F::ZERO } else { v };
             }
         }
         _ => dst.copy_from_slice(vals),
@@ -116,10 +158,10 @@ fn store<const P: u8, const N: usize>(y: &mut [f64], o: usize, vals: &[f64; N], 
 /// element, so its terms are added in ascending `i` whatever `R` and `T` are; the lanes `t` are
 /// independent, which is what the compiler vectorises.
 #[inline(always)]
-fn fma_tile<const R: usize, const T: usize>(rows: [&[f64]; R], b: &[f64], b_step: usize, acc: &mut [[f64; T]; R]) {
+fn fma_tile<F: Float, const R: usize, const T: usize>(rows: [&[F]; R], b: &[F], b_step: usize, acc: &mut [[F; T]; R]) {
     let len = rows[0].len();
     for i in 0..len {
-        let bv: &[f64; T] = b[i * b_step..i * b_step + T].try_into().expect("tile");
+        let bv: &[F; T] = b[i * b_step..i * b_step + T].try_into().expect("tile");
         // Each row's scalar is read inside the row loop: reading the `R` scalars as one array
         // lets LLVM vectorise across rows with gathers, which is much slower.
         for (row, xs) in acc.iter_mut().zip(&rows) {
@@ -134,49 +176,55 @@ fn fma_tile<const R: usize, const T: usize>(rows: [&[f64]; R], b: &[f64], b_step
 /// The fixed operands of one product: `m` (`n_out × n_in` column-major), the initial values of
 /// the sums (the bias, or none for zero) and the store's mask (empty unless `P` is `POST_MASK`).
 #[derive(Clone, Copy)]
-struct Product<'a> {
-    m: &'a [f64],
-    init: Option<&'a [f64]>,
-    mask: &'a [f64],
+struct Product<'a, F> {
+    m: &'a [F],
+    init: Option<&'a [F]>,
+    mask: &'a [F],
     n_in: usize,
     n_out: usize,
 }
 
 /// One `R × T` block of the product: samples `s0..s0 + R`, outputs `j0..j0 + T`.
 #[inline(always)]
-fn product_tile<const P: u8, const R: usize, const T: usize>(
-    p: Product<'_>,
-    x: &[f64],
-    y: &mut [f64],
+fn product_tile<F: Float, const P: u8, const R: usize, const T: usize>(
+    p: Product<'_, F>,
+    x: &[F],
+    y: &mut [F],
     s0: usize,
     j0: usize,
 ) {
     let Product { m, init, mask, n_in, n_out } = p;
-    let mut acc = [[0.0f64; T]; R];
+    let mut acc = [[F::ZERO; T]; R];
     if let Some(b) = init {
         for row in acc.iter_mut() {
             row.copy_from_slice(&b[j0..j0 + T]);
         }
     }
-    let rows: [&[f64]; R] = std::array::from_fn(|r| &x[(s0 + r) * n_in..(s0 + r + 1) * n_in]);
+    let rows: [&[F]; R] = std::array::from_fn(|r| &x[(s0 + r) * n_in..(s0 + r + 1) * n_in]);
     fma_tile(rows, &m[j0..], n_out, &mut acc);
     for (r, row) in acc.iter().enumerate() {
-        store::<P, T>(y, (s0 + r) * n_out + j0, row, mask);
+        store::<F, P, T>(y, (s0 + r) * n_out + j0, row, mask);
     }
 }
 
 /// Samples `s0..s0 + R` of the product for every output in full tiles (`T` wide, then
 /// `TILE_MIN` wide); returns the first output past them.
 #[inline(always)]
-fn product_rows<const P: u8, const R: usize>(p: Product<'_>, x: &[f64], y: &mut [f64], s0: usize) -> usize {
+fn product_rows<F: Float, const P: u8, const R: usize>(p: Product<'_, F>, x: &[F], y: &mut [F], s0: usize) -> usize {
     let n_out = p.n_out;
     let mut j0 = 0;
+    if F::WIDE {
+        while j0 + 2 * TILE_OUT <= n_out {
+            product_tile::<F, P, R, { 2 * TILE_OUT }>(p, x, y, s0, j0);
+            j0 += 2 * TILE_OUT;
+        }
+    }
     while j0 + TILE_OUT <= n_out {
-        product_tile::<P, R, TILE_OUT>(p, x, y, s0, j0);
+        product_tile::<F, P, R, TILE_OUT>(p, x, y, s0, j0);
         j0 += TILE_OUT;
     }
     while j0 + TILE_MIN <= n_out {
-        product_tile::<P, R, TILE_MIN>(p, x, y, s0, j0);
+        product_tile::<F, P, R, TILE_MIN>(p, x, y, s0, j0);
         j0 += TILE_MIN;
     }
     j0
@@ -186,13 +234,16 @@ fn product_rows<const P: u8, const R: usize>(p: Product<'_>, x: &[f64], y: &mut 
 /// `m` an `n_out × n_in` column-major matrix and `init` the bias (or zero). Each output element
 /// starts from `init` and takes one fused multiply-add per term, in ascending `k`; tiles only
 /// decide which elements are computed together, never the order of one element's sum.
+// Never inlined: inlined into `Mlp::backward_impl` beside the weight gradient, LLVM spilled the
+// tiles' accumulators (the learner ran at 40 % of its speed).
+#[inline(never)]
 #[allow(clippy::too_many_arguments)]
-fn product_kernel<const P: u8>(
-    m: &[f64],
-    init: Option<&[f64]>,
-    mask: &[f64],
-    x: &[f64],
-    y: &mut [f64],
+fn product_kernel<F: Float, const P: u8>(
+    m: &[F],
+    init: Option<&[F]>,
+    mask: &[F],
+    x: &[F],
+    y: &mut [F],
     n_in: usize,
     n_out: usize,
     batch: usize,
@@ -210,30 +261,30 @@ fn product_kernel<const P: u8>(
         let left = batch - s0;
         let ns = if left >= TILE_ROWS { TILE_ROWS } else { 1 << left.ilog2() };
         full_j = match ns {
-            TILE_ROWS => product_rows::<P, TILE_ROWS>(p, x, y, s0),
-            4 => product_rows::<P, 4>(p, x, y, s0),
-            2 => product_rows::<P, 2>(p, x, y, s0),
-            _ => product_rows::<P, 1>(p, x, y, s0),
+            TILE_ROWS => product_rows::<F, P, TILE_ROWS>(p, x, y, s0),
+            4 => product_rows::<F, P, 4>(p, x, y, s0),
+            2 => product_rows::<F, P, 2>(p, x, y, s0),
+            _ => product_rows::<F, P, 1>(p, x, y, s0),
         };
         s0 += ns;
     }
     if full_j == n_out {
         return;
     }
-    narrow_outputs::<P>(p, x, y, full_j, batch);
+    narrow_outputs::<F, P>(p, x, y, full_j, batch);
 }
 
 /// Outputs `full_j..n_out` of [`product_kernel`] (fewer than `TILE_MIN`), in the same order:
 /// `NARROW_SAMPLES` samples at a time as independent scalar sums, enough to keep both FMA units
 /// busy. (Transposing the inputs so that one weight multiplies a vector of samples was slower:
 /// the transposition cost more than the arithmetic, docs/performance.md.)
-fn narrow_outputs<const P: u8>(p: Product<'_>, x: &[f64], y: &mut [f64], full_j: usize, batch: usize) {
+fn narrow_outputs<F: Float, const P: u8>(p: Product<'_, F>, x: &[F], y: &mut [F], full_j: usize, batch: usize) {
     let Product { m, init, mask, n_in, n_out } = p;
     let mut s0 = 0;
     while s0 + NARROW_SAMPLES <= batch {
-        let xs: [&[f64]; NARROW_SAMPLES] = std::array::from_fn(|r| &x[(s0 + r) * n_in..(s0 + r + 1) * n_in]);
+        let xs: [&[F]; NARROW_SAMPLES] = std::array::from_fn(|r| &x[(s0 + r) * n_in..(s0 + r + 1) * n_in]);
         for j in full_j..n_out {
-            let mut acc = [init.map_or(0.0, |b| b[j]); NARROW_SAMPLES];
+            let mut acc = [init.map_or(F::ZERO, |b| b[j]); NARROW_SAMPLES];
             for k in 0..n_in {
                 let wv = m[k * n_out + j];
                 for (a, xr) in acc.iter_mut().zip(&xs) {
@@ -241,7 +292,7 @@ fn narrow_outputs<const P: u8>(p: Product<'_>, x: &[f64], y: &mut [f64], full_j:
                 }
             }
             for (r, a) in acc.iter().enumerate() {
-                store::<P, 1>(y, (s0 + r) * n_out + j, &[*a], mask);
+                store::<F, P, 1>(y, (s0 + r) * n_out + j, &[*a], mask);
             }
         }
         s0 += NARROW_SAMPLES;
@@ -249,49 +300,49 @@ fn narrow_outputs<const P: u8>(p: Product<'_>, x: &[f64], y: &mut [f64], full_j:
     for s in s0..batch {
         let xr = &x[s * n_in..(s + 1) * n_in];
         for j in full_j..n_out {
-            let mut a = init.map_or(0.0, |b| b[j]);
+            let mut a = init.map_or(F::ZERO, |b| b[j]);
             for (k, &xv) in xr.iter().enumerate() {
                 a = xv.mul_add(m[k * n_out + j], a);
             }
-            store::<P, 1>(y, s * n_out + j, &[a], mask);
+            store::<F, P, 1>(y, s * n_out + j, &[a], mask);
         }
     }
 }
 
 /// `y[:, s] = b + Σ_k x[k, s]·W[:, k]` for each sample `s`: from `b`, one fused multiply-add per
 /// input, ascending `k`.
-pub fn dense_forward(w: &[f64], b: &[f64], x: &[f64], y: &mut [f64], n_in: usize, n_out: usize, batch: usize) {
-    product_kernel::<POST_NONE>(w, Some(b), &[], x, y, n_in, n_out, batch);
+pub fn dense_forward<F: Float>(w: &[F], b: &[F], x: &[F], y: &mut [F], n_in: usize, n_out: usize, batch: usize) {
+    product_kernel::<F, POST_NONE>(w, Some(b), &[], x, y, n_in, n_out, batch);
 }
 
 /// [`dense_forward`] followed by `max(·, 0)` on every output (the hidden layers).
-pub fn dense_forward_relu(w: &[f64], b: &[f64], x: &[f64], y: &mut [f64], n_in: usize, n_out: usize, batch: usize) {
-    product_kernel::<POST_RELU>(w, Some(b), &[], x, y, n_in, n_out, batch);
+pub fn dense_forward_relu<F: Float>(w: &[F], b: &[F], x: &[F], y: &mut [F], n_in: usize, n_out: usize, batch: usize) {
+    product_kernel::<F, POST_RELU>(w, Some(b), &[], x, y, n_in, n_out, batch);
 }
 
 /// One `R × T` block of the weight gradient: input rows `k0..k0 + R`, outputs `j0..j0 + T`, each
 /// element starting from what `dw` holds and taking one fused multiply-add per sample, ascending.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn params_tile<const R: usize, const T: usize>(
+fn params_tile<F: Float, const R: usize, const T: usize>(
     add: bool,
-    x: &[f64],
-    dy: &[f64],
-    dw: &mut [f64],
+    x: &[F],
+    dy: &[F],
+    dw: &mut [F],
     k0: usize,
     j0: usize,
     n_in: usize,
     n_out: usize,
     batch: usize,
 ) {
-    let mut acc = [[0.0f64; T]; R];
+    let mut acc = [[F::ZERO; T]; R];
     if add {
         for (r, row) in acc.iter_mut().enumerate() {
             row.copy_from_slice(&dw[(k0 + r) * n_out + j0..(k0 + r) * n_out + j0 + T]);
         }
     }
     for s in 0..batch {
-        let d: &[f64; T] = dy[s * n_out + j0..s * n_out + j0 + T].try_into().expect("tile");
+        let d: &[F; T] = dy[s * n_out + j0..s * n_out + j0 + T].try_into().expect("tile");
         // Each row's input is read inside the row loop (see `fma_tile`).
         for (r, row) in acc.iter_mut().enumerate() {
             let xv = x[s * n_in + k0 + r];
@@ -308,11 +359,11 @@ fn params_tile<const R: usize, const T: usize>(
 /// Input rows `k0..k0 + R` of the weight gradient for every output in full tiles.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn params_rows<const R: usize>(
+fn params_rows<F: Float, const R: usize>(
     add: bool,
-    x: &[f64],
-    dy: &[f64],
-    dw: &mut [f64],
+    x: &[F],
+    dy: &[F],
+    dw: &mut [F],
     k0: usize,
     n_in: usize,
     n_out: usize,
@@ -322,12 +373,19 @@ fn params_rows<const R: usize>(
     // One or two rows: 64 outputs at a time, so that at least eight vector sums are in flight.
     if R <= 2 {
         while j0 + 4 * PARAMS_OUT <= n_out {
-            params_tile::<R, { 4 * PARAMS_OUT }>(add, x, dy, dw, k0, j0, n_in, n_out, batch);
+            params_tile::<F, R, { 4 * PARAMS_OUT }>(add, x, dy, dw, k0, j0, n_in, n_out, batch);
             j0 += 4 * PARAMS_OUT;
         }
     }
+    // f32: the same registers hold twice the elements.
+    if F::WIDE {
+        while j0 + 2 * PARAMS_OUT <= n_out {
+            params_tile::<F, R, { 2 * PARAMS_OUT }>(add, x, dy, dw, k0, j0, n_in, n_out, batch);
+            j0 += 2 * PARAMS_OUT;
+        }
+    }
     while j0 + PARAMS_OUT <= n_out {
-        params_tile::<R, PARAMS_OUT>(add, x, dy, dw, k0, j0, n_in, n_out, batch);
+        params_tile::<F, R, PARAMS_OUT>(add, x, dy, dw, k0, j0, n_in, n_out, batch);
         j0 += PARAMS_OUT;
     }
 }
@@ -345,13 +403,14 @@ pub enum GradInit {
 /// Weight and bias gradients: `dW[j, k] (+)= Σ_s x[k, s]·dy[j, s]` (one fused multiply-add per
 /// sample, ascending `s`) and `db (+)= Σ_s dy[:, s]` (plain additions, ascending `s`), each sum
 /// starting from what `dw`/`db` hold or from +0.0 as `init` says.
+#[inline(never)]
 #[allow(clippy::too_many_arguments)]
-pub fn dense_backward_params(
+pub fn dense_backward_params<F: Float>(
     init: GradInit,
-    x: &[f64],
-    dy: &[f64],
-    dw: &mut [f64],
-    db: &mut [f64],
+    x: &[F],
+    dy: &[F],
+    dw: &mut [F],
+    db: &mut [F],
     n_in: usize,
     n_out: usize,
     batch: usize,
@@ -368,10 +427,10 @@ pub fn dense_backward_params(
         let left = n_in - k0;
         let nk = if left >= PARAMS_ROWS { PARAMS_ROWS } else { 1 << left.ilog2() };
         match nk {
-            8 => params_rows::<8>(add, x, dy, dw, k0, n_in, n_out, batch),
-            4 => params_rows::<4>(add, x, dy, dw, k0, n_in, n_out, batch),
-            2 => params_rows::<2>(add, x, dy, dw, k0, n_in, n_out, batch),
-            _ => params_rows::<1>(add, x, dy, dw, k0, n_in, n_out, batch),
+            8 => params_rows::<F, 8>(add, x, dy, dw, k0, n_in, n_out, batch),
+            4 => params_rows::<F, 4>(add, x, dy, dw, k0, n_in, n_out, batch),
+            2 => params_rows::<F, 2>(add, x, dy, dw, k0, n_in, n_out, batch),
+            _ => params_rows::<F, 1>(add, x, dy, dw, k0, n_in, n_out, batch),
         }
         k0 += nk;
     }
@@ -383,7 +442,7 @@ pub fn dense_backward_params(
         let mut k0 = 0;
         while k0 < n_in {
             let nk = NARROW_ROWS.min(n_in - k0);
-            let mut acc = [0.0f64; NARROW_ROWS];
+            let mut acc = [F::ZERO; NARROW_ROWS];
             if add {
                 for (r, a) in acc[..nk].iter_mut().enumerate() {
                     *a = dw[(k0 + r) * n_out + j];
@@ -392,8 +451,7 @@ pub fn dense_backward_params(
             if nk == NARROW_ROWS {
                 for s in 0..batch {
                     let dv = dy[s * n_out + j];
-                    let xs: &[f64; NARROW_ROWS] =
-                        x[s * n_in + k0..s * n_in + k0 + NARROW_ROWS].try_into().expect("tile");
+                    let xs: &[F; NARROW_ROWS] = x[s * n_in + k0..s * n_in + k0 + NARROW_ROWS].try_into().expect("tile");
                     for (a, &xv) in acc.iter_mut().zip(xs) {
                         *a = xv.mul_add(dv, *a);
                     }
@@ -413,7 +471,7 @@ pub fn dense_backward_params(
         }
     }
     if !add {
-        db.fill(0.0);
+        db.fill(F::ZERO);
     }
     for s in 0..batch {
         for (g, &d) in db.iter_mut().zip(&dy[s * n_out..(s + 1) * n_out]) {
@@ -425,30 +483,30 @@ pub fn dense_backward_params(
 /// Input gradient `dx[:, s] = Σ_j dy[j, s]·Wᵀ[:, j]`: from 0, one fused multiply-add per output
 /// `j`, ascending; `wt` is `W` transposed (`in × out` column-major, i.e. row `j` of `W`
 /// contiguous).
-pub fn dense_backward_input(wt: &[f64], dy: &[f64], dx: &mut [f64], n_in: usize, n_out: usize, batch: usize) {
-    product_kernel::<POST_NONE>(wt, None, &[], dy, dx, n_out, n_in, batch);
+pub fn dense_backward_input<F: Float>(wt: &[F], dy: &[F], dx: &mut [F], n_in: usize, n_out: usize, batch: usize) {
+    product_kernel::<F, POST_NONE>(wt, None, &[], dy, dx, n_out, n_in, batch);
 }
 
 /// [`dense_backward_input`] through the ReLU below: `dx` is set to 0 wherever `x` (the layer's
 /// input, `n_in × batch`, the ReLU's output) is ≤ 0.
-pub fn dense_backward_input_relu(
-    wt: &[f64],
-    dy: &[f64],
-    x: &[f64],
-    dx: &mut [f64],
+pub fn dense_backward_input_relu<F: Float>(
+    wt: &[F],
+    dy: &[F],
+    x: &[F],
+    dx: &mut [F],
     n_in: usize,
     n_out: usize,
     batch: usize,
 ) {
     assert_eq!(x.len(), n_in * batch);
-    product_kernel::<POST_MASK>(wt, None, x, dy, dx, n_out, n_in, batch);
+    product_kernel::<F, POST_MASK>(wt, None, x, dy, dx, n_out, n_in, batch);
 }
 
 /// One row `k` of the input gradient, `dx[k, s] = Σ_j dy[j, s]·W[j, k]`, in the same order as
 /// [`dense_backward_input`] (so the same bits as its row `k`): `w_col` is column `k` of `W`,
 /// contiguous in the column-major weights.
-pub fn dense_backward_input_row(w_col: &[f64], dy: &[f64], dx_row: &mut [f64], n_out: usize, batch: usize) {
-    product_kernel::<POST_NONE>(w_col, None, &[], dy, dx_row, n_out, 1, batch);
+pub fn dense_backward_input_row<F: Float>(w_col: &[F], dy: &[F], dx_row: &mut [F], n_out: usize, batch: usize) {
+    product_kernel::<F, POST_NONE>(w_col, None, &[], dy, dx_row, n_out, 1, batch);
 }
 
 impl Mlp {

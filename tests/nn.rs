@@ -1,10 +1,10 @@
-//! The network: the three tiled kernels bit for bit against naive loops in the documented
-//! summation order (each term one explicit `mul_add`), and backpropagation (parameter and input gradients, tanh and identity
-//! outputs) against central finite differences.
+//! The network: the tiled kernels bit for bit against naive loops in the documented summation
+//! order (each term one explicit `mul_add`), in f64 and f32, and backpropagation (parameter and
+//! input gradients, tanh and identity outputs) against central finite differences.
 
 use pireward::nn::{
-    dense_backward_input, dense_backward_input_row, dense_backward_params, dense_forward, BackwardScratch, GradInit,
-    Mlp, OutputActivation,
+    dense_backward_input, dense_backward_input_row, dense_backward_params, dense_forward, BackwardScratch, Float,
+    GradInit, Mlp, OutputActivation,
 };
 use pireward::rng::Stream;
 
@@ -15,8 +15,8 @@ fn random_vec(rng: &mut Stream, n: usize) -> Vec<f64> {
 
 /// `y[j, s] = fma(x[n−1, s], W[j, n−1], … fma(x[1, s], W[j, 1], fma(x[0, s], W[j, 0], b[j])))`:
 /// `b[j]` first, then one fused multiply-add per input, ascending.
-fn naive_forward(w: &[f64], b: &[f64], x: &[f64], n_in: usize, n_out: usize, batch: usize) -> Vec<f64> {
-    let mut y = vec![0.0; n_out * batch];
+fn naive_forward<F: Float>(w: &[F], b: &[F], x: &[F], n_in: usize, n_out: usize, batch: usize) -> Vec<F> {
+    let mut y = vec![F::ZERO; n_out * batch];
     for s in 0..batch {
         for j in 0..n_out {
             let mut a = b[j];
@@ -31,11 +31,11 @@ fn naive_forward(w: &[f64], b: &[f64], x: &[f64], n_in: usize, n_out: usize, bat
 
 /// `dW[j, k]` from what it holds, one fused multiply-add `x[k, s]·dy[j, s]` per sample, ascending;
 /// `db[j] = db[j] + dy[j, 0] + …` (plain additions).
-fn naive_backward_params(
-    x: &[f64],
-    dy: &[f64],
-    dw: &mut [f64],
-    db: &mut [f64],
+fn naive_backward_params<F: Float>(
+    x: &[F],
+    dy: &[F],
+    dw: &mut [F],
+    db: &mut [F],
     n_in: usize,
     n_out: usize,
     batch: usize,
@@ -60,11 +60,11 @@ fn naive_backward_params(
 
 /// `dx[k, s]` from 0, one fused multiply-add `dy[j, s]·W[j, k]` per output, ascending, with `W`
 /// itself (not transposed).
-fn naive_backward_input(w: &[f64], dy: &[f64], n_in: usize, n_out: usize, batch: usize) -> Vec<f64> {
-    let mut dx = vec![0.0; n_in * batch];
+fn naive_backward_input<F: Float>(w: &[F], dy: &[F], n_in: usize, n_out: usize, batch: usize) -> Vec<F> {
+    let mut dx = vec![F::ZERO; n_in * batch];
     for s in 0..batch {
         for k in 0..n_in {
-            let mut a = 0.0;
+            let mut a = F::ZERO;
             for j in 0..n_out {
                 a = dy[s * n_out + j].mul_add(w[k * n_out + j], a);
             }
@@ -74,8 +74,8 @@ fn naive_backward_input(w: &[f64], dy: &[f64], n_in: usize, n_out: usize, batch:
     dx
 }
 
-fn transpose(w: &[f64], n_in: usize, n_out: usize) -> Vec<f64> {
-    let mut wt = vec![0.0; n_in * n_out];
+fn transpose<F: Float>(w: &[F], n_in: usize, n_out: usize) -> Vec<F> {
+    let mut wt = vec![F::ZERO; n_in * n_out];
     for k in 0..n_in {
         for j in 0..n_out {
             wt[j * n_in + k] = w[k * n_out + j];
@@ -84,9 +84,12 @@ fn transpose(w: &[f64], n_in: usize, n_out: usize) -> Vec<f64> {
     wt
 }
 
-fn assert_bits(what: &str, got: &[f64], want: &[f64], shape: (usize, usize, usize)) {
+/// Bit for bit, in either precision: widening to f64 is exact and keeps every f32 value apart
+/// (including the sign of zero).
+fn assert_bits<F: Float + Into<f64>>(what: &str, got: &[F], want: &[F], shape: (usize, usize, usize)) {
     assert_eq!(got.len(), want.len(), "{what} {shape:?}: length");
-    for (i, (g, w)) in got.iter().zip(want).enumerate() {
+    for (i, (&g, &w)) in got.iter().zip(want).enumerate() {
+        let (g, w): (f64, f64) = (g.into(), w.into());
         assert_eq!(g.to_bits(), w.to_bits(), "{what} (n_in, n_out, batch) = {shape:?}: element {i}: {g:e} vs {w:e}");
     }
 }
@@ -96,24 +99,37 @@ const BATCHES: [usize; 7] = [1, 3, 4, 5, 8, 9, 128];
 
 #[test]
 fn kernels_equal_the_naive_order_bit_for_bit() {
-    let mut rng = Stream::new(7, 1000);
+    check_kernels::<f64>(|v| v, 1000);
+}
+
+/// The same kernels in f32 (their tiles twice as wide), against the same naive loops in f32.
+#[test]
+fn f32_kernels_equal_the_naive_order_bit_for_bit() {
+    check_kernels::<f32>(|v| v as f32, 1001);
+}
+
+/// Every kernel on every shape of `DIMS × DIMS × BATCHES` and some long ones, in `F`.
+fn check_kernels<F: Float + Into<f64>>(from: fn(f64) -> F, stream: u64) {
+    let mut rng = Stream::new(7, stream);
+    let mut random_vec = |n: usize| -> Vec<F> { random_vec(&mut rng, n).into_iter().map(from).collect() };
+    let nan = from(f64::NAN);
     let mut shapes = 0;
     for &n_in in &DIMS {
         for &n_out in &DIMS {
             for &batch in &BATCHES {
                 let shape = (n_in, n_out, batch);
-                let w = random_vec(&mut rng, n_in * n_out);
-                let b = random_vec(&mut rng, n_out);
-                let x = random_vec(&mut rng, n_in * batch);
-                let dy = random_vec(&mut rng, n_out * batch);
+                let w = random_vec(n_in * n_out);
+                let b = random_vec(n_out);
+                let x = random_vec(n_in * batch);
+                let dy = random_vec(n_out * batch);
 
-                let mut y = vec![f64::NAN; n_out * batch];
+                let mut y = vec![nan; n_out * batch];
                 dense_forward(&w, &b, &x, &mut y, n_in, n_out, batch);
                 assert_bits("dense_forward", &y, &naive_forward(&w, &b, &x, n_in, n_out, batch), shape);
 
                 // The parameter gradient adds to what the buffers hold.
-                let dw0 = random_vec(&mut rng, n_in * n_out);
-                let db0 = random_vec(&mut rng, n_out);
+                let dw0 = random_vec(n_in * n_out);
+                let db0 = random_vec(n_out);
                 let (mut dw, mut db) = (dw0.clone(), db0.clone());
                 dense_backward_params(GradInit::Add, &x, &dy, &mut dw, &mut db, n_in, n_out, batch);
                 let (mut dw_ref, mut db_ref) = (dw0, db0);
@@ -121,22 +137,22 @@ fn kernels_equal_the_naive_order_bit_for_bit() {
                 assert_bits("dense_backward_params dW", &dw, &dw_ref, shape);
                 assert_bits("dense_backward_params db", &db, &db_ref, shape);
                 // Overwriting: the same bits as adding to zeros, whatever the buffers held.
-                let (mut dw, mut db) = (vec![f64::NAN; n_in * n_out], vec![f64::NAN; n_out]);
+                let (mut dw, mut db) = (vec![nan; n_in * n_out], vec![nan; n_out]);
                 dense_backward_params(GradInit::Overwrite, &x, &dy, &mut dw, &mut db, n_in, n_out, batch);
-                let (mut dw_ref, mut db_ref) = (vec![0.0; n_in * n_out], vec![0.0; n_out]);
+                let (mut dw_ref, mut db_ref) = (vec![F::ZERO; n_in * n_out], vec![F::ZERO; n_out]);
                 naive_backward_params(&x, &dy, &mut dw_ref, &mut db_ref, n_in, n_out, batch);
                 assert_bits("dense_backward_params_overwrite dW", &dw, &dw_ref, shape);
                 assert_bits("dense_backward_params_overwrite db", &db, &db_ref, shape);
 
-                let mut dx = vec![f64::NAN; n_in * batch];
+                let mut dx = vec![nan; n_in * batch];
                 dense_backward_input(&transpose(&w, n_in, n_out), &dy, &mut dx, n_in, n_out, batch);
                 let dx_ref = naive_backward_input(&w, &dy, n_in, n_out, batch);
                 assert_bits("dense_backward_input", &dx, &dx_ref, shape);
                 // One row alone: the same bits as that row of the whole input gradient.
                 for k in 0..n_in {
-                    let mut row = vec![f64::NAN; batch];
+                    let mut row = vec![nan; batch];
                     dense_backward_input_row(&w[k * n_out..(k + 1) * n_out], &dy, &mut row, n_out, batch);
-                    let want: Vec<f64> = (0..batch).map(|s| dx_ref[s * n_in + k]).collect();
+                    let want: Vec<F> = (0..batch).map(|s| dx_ref[s * n_in + k]).collect();
                     assert_bits(&format!("dense_backward_input_row {k}"), &row, &want, shape);
                 }
                 shapes += 1;
@@ -148,23 +164,23 @@ fn kernels_equal_the_naive_order_bit_for_bit() {
     // not multiples of its sample block.
     for (n_in, n_out, batch) in [(65, 1, 37), (130, 3, 64), (200, 17, 33), (129, 16, 70)] {
         let shape = (n_in, n_out, batch);
-        let w = random_vec(&mut rng, n_in * n_out);
-        let b = random_vec(&mut rng, n_out);
-        let x = random_vec(&mut rng, n_in * batch);
-        let mut y = vec![f64::NAN; n_out * batch];
+        let w = random_vec(n_in * n_out);
+        let b = random_vec(n_out);
+        let x = random_vec(n_in * batch);
+        let mut y = vec![nan; n_out * batch];
         dense_forward(&w, &b, &x, &mut y, n_in, n_out, batch);
         assert_bits("dense_forward", &y, &naive_forward(&w, &b, &x, n_in, n_out, batch), shape);
-        let dy = random_vec(&mut rng, n_out * batch);
-        let (mut dw, mut db) = (vec![0.5; n_in * n_out], vec![-0.25; n_out]);
+        let dy = random_vec(n_out * batch);
+        let (mut dw, mut db) = (vec![from(0.5); n_in * n_out], vec![from(-0.25); n_out]);
         dense_backward_params(GradInit::Add, &x, &dy, &mut dw, &mut db, n_in, n_out, batch);
-        let (mut dw_ref, mut db_ref) = (vec![0.5; n_in * n_out], vec![-0.25; n_out]);
+        let (mut dw_ref, mut db_ref) = (vec![from(0.5); n_in * n_out], vec![from(-0.25); n_out]);
         naive_backward_params(&x, &dy, &mut dw_ref, &mut db_ref, n_in, n_out, batch);
         assert_bits("dense_backward_params dW", &dw, &dw_ref, shape);
         assert_bits("dense_backward_params db", &db, &db_ref, shape);
         // Input gradient with the roles swapped: n_out inputs of the transposed product.
-        let dy2 = random_vec(&mut rng, n_in * batch);
-        let w2 = random_vec(&mut rng, n_out * n_in);
-        let mut dx = vec![f64::NAN; n_out * batch];
+        let dy2 = random_vec(n_in * batch);
+        let w2 = random_vec(n_out * n_in);
+        let mut dx = vec![nan; n_out * batch];
         dense_backward_input(&transpose(&w2, n_out, n_in), &dy2, &mut dx, n_out, n_in, batch);
         assert_bits("dense_backward_input", &dx, &naive_backward_input(&w2, &dy2, n_out, n_in, batch), shape);
     }

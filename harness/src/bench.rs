@@ -1,5 +1,6 @@
 //! `pireward bench`: the learner's gradient updates per second (batch 128, hidden [64, 64], ACC),
-//! its FLOP count, GFLOP/s and fraction of the CPU's assumed f64 peak, environment steps per second for both models, and the policy's
+//! its FLOP count, GFLOP/s and fraction of the CPU's assumed f64 peak, the kernels' GFLOP/s alone in
+//! f64 and f32, environment steps per second for both models, and the policy's
 //! single-observation forward pass. Each figure is the median of several repetitions after a
 //! warm-up, so a noisy shared machine moves it less.
 
@@ -7,7 +8,9 @@ use std::time::Instant;
 
 use anyhow::Result;
 use pireward::ddpg::Learner;
-use pireward::nn::{Mlp, OutputActivation};
+use pireward::nn::{
+    dense_backward_input_relu, dense_backward_params, dense_forward_relu, Float, GradInit, Mlp, OutputActivation,
+};
 use pireward::rng::Stream;
 use pireward::{Env, EnvKind};
 
@@ -85,6 +88,29 @@ fn time_reps(reps: usize, mut f: impl FnMut() -> u64) -> (f64, f64) {
     (median(wall), median(cpu))
 }
 
+/// GFLOP/s of the kernels alone in precision `F` on the learner's widest layer (64 → 64, batch
+/// 128): its forward pass with ReLU, its input gradient through the ReLU below, and its weight
+/// gradient, each 2·64·64·128 FLOP. The f32 figure is what an f32 learner's kernels would run at
+/// (the learner itself is f64 only).
+fn kernel_gflops<F: Float>(from: fn(f64) -> F, reps: usize) -> f64 {
+    let (n, batch) = (64usize, 128usize);
+    let mut rng = Stream::new(0, 98);
+    let mut v = |len: usize| -> Vec<F> { (0..len).map(|_| from(rng.uniform_in(-1.0, 1.0))).collect() };
+    let (w, b, x, dy) = (v(n * n), v(n), v(n * batch), v(n * batch));
+    let (mut y, mut dx, mut dw, mut db) = (v(n * batch), v(n * batch), v(n * n), v(n));
+    let rounds = 200u64;
+    let (per_second, _) = time_reps(reps, || {
+        for _ in 0..rounds {
+            dense_forward_relu(&w, &b, &x, &mut y, n, n, batch);
+            dense_backward_input_relu(&w, &dy, &y, &mut dx, n, n, batch);
+            dense_backward_params(GradInit::Overwrite, &x, &dx, &mut dw, &mut db, n, n, batch);
+        }
+        std::hint::black_box((&y, &dx, &dw, &db));
+        rounds
+    });
+    per_second * 3.0 * 2.0 * (n * n * batch) as f64 / 1e9
+}
+
 pub fn run(json: bool, reps: usize) -> Result<()> {
     let reps = reps.max(1);
     let cfg = crate::config::load(EnvKind::Acc, None, &[])?;
@@ -129,6 +155,9 @@ pub fn run(json: bool, reps: usize) -> Result<()> {
     let acc_steps = env_rate(EnvKind::Acc)?;
     let lane_steps = env_rate(EnvKind::Lane)?;
 
+    let kernel_f64 = kernel_gflops::<f64>(|v| v, reps);
+    let kernel_f32 = kernel_gflops::<f32>(|v| v as f32, reps);
+
     let actor = Mlp::new(vec![3, 64, 64, 1], OutputActivation::Tanh, &mut Stream::new(0, 1));
     let calls = 20_000u64;
     let (forward_per_second, _) = time_reps(reps, || {
@@ -148,6 +177,8 @@ pub fn run(json: bool, reps: usize) -> Result<()> {
             "gflops": gflops,
             "peak_gflops_f64": PEAK_GFLOPS_F64,
             "fraction_of_peak": gflops / PEAK_GFLOPS_F64,
+            "kernel_gflops_f64": kernel_f64,
+            "kernel_gflops_f32": kernel_f32,
             "env_steps_per_second_acc": acc_steps,
             "env_steps_per_second_lane": lane_steps,
             "policy_forward_per_second": forward_per_second,
@@ -165,6 +196,9 @@ pub fn run(json: bool, reps: usize) -> Result<()> {
         println!(
             "  FLOP per update: {flops:.3e}  ->  {gflops:.2} GFLOP/s, {:.0} % of the assumed f64 peak ({PEAK_GFLOPS_F64:.1} GFLOP/s)",
             100.0 * gflops / PEAK_GFLOPS_F64
+        );
+        println!(
+            "  kernels alone (64 -> 64, batch 128: forward, input and weight gradients): {kernel_f64:.1} GFLOP/s f64, {kernel_f32:.1} GFLOP/s f32"
         );
         println!("  env steps/s: ACC {acc_steps:.3e}, lane change {lane_steps:.3e}");
         println!("  policy forward (1 observation): {:.2} us", 1e6 / forward_per_second);
