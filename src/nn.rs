@@ -11,8 +11,9 @@
 //! rounded, so the same bits with a hardware FMA or the software routine of a CPU without one).
 //! The inner loops run over independent output elements (outputs, samples or input rows of one
 //! tile), which the compiler may vectorise at any width without changing a bit. No implicit
-//! contraction, no runtime CPU-feature dispatch (SPEC §9). `tests/nn.rs` checks every kernel bit
-//! for bit against naive `mul_add` loops in this order.
+//! contraction, no runtime CPU-feature dispatch (SPEC §9). The kernels are generic over [`Float`]
+//! (`f64`, which the network uses, and `f32`); `tests/nn.rs` checks every kernel bit for bit
+//! against naive `mul_add` loops in this order, in both precisions.
 
 use nalgebra::{DMatrix, DMatrixView, DVector};
 use serde::{Deserialize, Serialize};
