@@ -76,8 +76,12 @@ pub struct Config {
     pub pi1: Pi1Config,
     /// PI2's parameters (`[pi2]`).
     pub pi2: Pi2Config,
+    /// What both PI variants share (`[pi]`): the PI-weight curriculum (docs/spec.md §8.1).
+    pub pi: PiConfig,
     /// Learner hyper-parameters (`[ddpg]`).
     pub ddpg: DdpgConfig,
+    /// The critic's loss and value normalisation (`[critic]`, docs/spec.md §8.1 b, c).
+    pub critic: CriticConfig,
     /// Training budget and plumbing (`[train]`).
     pub train: TrainConfig,
 }
@@ -116,7 +120,13 @@ struct ConfigText {
     cost: CostConfig,
     pi1: Pi1Config,
     pi2: Pi2Config,
+    // A section whose every key is off is left out of the canonical text, so the text (and the
+    // config hash over it) of a configuration that uses no stabiliser is what it was before.
+    #[serde(default, skip_serializing_if = "PiConfig::is_off")]
+    pi: PiConfig,
     ddpg: DdpgConfig,
+    #[serde(default, skip_serializing_if = "CriticConfig::is_off")]
+    critic: CriticConfig,
     train: TrainConfig,
 }
 
@@ -147,7 +157,9 @@ impl TryFrom<ConfigText> for Config {
             cost: t.cost,
             pi1: t.pi1,
             pi2: t.pi2,
+            pi: t.pi,
             ddpg: t.ddpg,
+            critic: t.critic,
             train: t.train,
         })
     }
@@ -169,7 +181,9 @@ impl From<Config> for ConfigText {
             cost: c.cost,
             pi1: c.pi1,
             pi2: c.pi2,
+            pi: c.pi,
             ddpg: c.ddpg,
+            critic: c.critic,
             train: c.train,
         }
     }
@@ -194,6 +208,18 @@ pub struct ModelConfig {
     pub action_map: ActionMap,
     /// The policy sees `state / obs_scale`, component by component.
     pub obs_scale: Vec<f64>,
+    /// Beyond the paper (docs/spec.md §8.1 e), off by default: append `t/T` and `c_I/c_nmax` to
+    /// the observation (two more actor and critic inputs). The paper's policy observes neither.
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub observe_time_and_integral: bool,
+}
+
+fn is_false(v: &bool) -> bool {
+    !*v
+}
+
+fn is_zero(v: &f64) -> bool {
+    *v == 0.0
 }
 
 /// ACC vehicle parameters (docs/spec.md §2).
@@ -236,6 +262,17 @@ pub struct EnvelopeConfig {
     pub max_abs: Vec<f64>,
     /// The terminal penalty: "base" (docs/spec.md §8) or "variant".
     pub penalty: EnvelopePenalty,
+    /// Clip the terminal penalty to at most this (docs/spec.md §8.1 d); 0 or `inf` = off (the
+    /// default). A stabiliser: exit penalties reach 1e5–1e6 against per-step costs of 1e-4.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub penalty_cap: f64,
+}
+
+impl EnvelopeConfig {
+    /// The cap in force, if any (`penalty_cap` 0 or `inf` is off).
+    pub fn cap(&self) -> Option<f64> {
+        (self.penalty_cap > 0.0 && self.penalty_cap.is_finite()).then_some(self.penalty_cap)
+    }
 }
 
 /// What the terminal transition of an envelope exit is charged.
@@ -289,6 +326,35 @@ pub struct Pi2Config {
     pub omega4: f64,
 }
 
+/// What both PI variants share (docs/spec.md §8.1).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PiConfig {
+    /// PI-weight curriculum: `ω4` ramps linearly from 0 to its configured value over this
+    /// fraction of the training budget (the schedules' progress), then stays; 0 = off (the
+    /// default). The integral term matters only once the transient is learnt.
+    #[serde(default)]
+    pub omega4_ramp_fraction: f64,
+}
+
+impl PiConfig {
+    /// Every key at its off value (the section is then left out of the canonical text).
+    pub fn is_off(&self) -> bool {
+        *self == PiConfig::default()
+    }
+
+    /// The factor on `ω4` at training progress `p ∈ [0, 1]`: `min(1, p/f)` with
+    /// `f = omega4_ramp_fraction`, exactly 1 when the ramp is off.
+    pub fn omega4_factor(&self, progress: f64) -> f64 {
+        let f = self.omega4_ramp_fraction;
+        if f > 0.0 {
+            (progress / f).min(1.0)
+        } else {
+            1.0
+        }
+    }
+}
+
 /// Learner hyper-parameters (docs/spec.md §8).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -332,6 +398,77 @@ pub struct DdpgConfig {
     /// TD3: actor and targets update every this many critic updates; 1 to
     /// [`limits::TD3_POLICY_DELAY`].
     pub td3_policy_delay: u64,
+}
+
+/// The critic's regression loss.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum CriticLoss {
+    /// `mean (Q − y)²` (docs/spec.md §8, the default).
+    #[default]
+    Mse,
+    /// The Huber loss with threshold `critic.huber_delta`, scaled so that it equals the squared
+    /// error below the threshold (docs/spec.md §8.1 c).
+    Huber,
+}
+
+/// How the critic's targets are normalised.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ValueNorm {
+    /// Raw targets (the default).
+    #[default]
+    Off,
+    /// PopArt (van Hasselt et al. 2016): running target statistics, the critic's output layer
+    /// rescaled so its unnormalised outputs are preserved (docs/spec.md §8.1 b).
+    Popart,
+}
+
+/// The critic's loss and value normalisation (docs/spec.md §8.1 b, c): stabilisers, all off by
+/// default. Not part of `[ddpg]` because `DdpgConfig` travels inside checkpoints, whose binary
+/// encoding cannot leave a field out, while the canonical text must leave every off key out.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CriticConfig {
+    /// "mse" (the default) or "huber".
+    #[serde(default)]
+    pub loss: CriticLoss,
+    /// Huber threshold `δ` on the residual `Q − y` (normalised units with PopArt); > 0, `inf` is
+    /// the squared error. Default 1.
+    #[serde(default = "CriticConfig::default_huber_delta")]
+    pub huber_delta: f64,
+    /// "off" (the default) or "popart".
+    #[serde(default)]
+    pub value_norm: ValueNorm,
+    /// PopArt's step size `β` for the running moments of the targets, in (0, 1]. Default 1e-4.
+    #[serde(default = "CriticConfig::default_popart_beta")]
+    pub popart_beta: f64,
+}
+
+impl Default for CriticConfig {
+    fn default() -> CriticConfig {
+        CriticConfig {
+            loss: CriticLoss::Mse,
+            huber_delta: CriticConfig::default_huber_delta(),
+            value_norm: ValueNorm::Off,
+            popart_beta: CriticConfig::default_popart_beta(),
+        }
+    }
+}
+
+impl CriticConfig {
+    fn default_huber_delta() -> f64 {
+        1.0
+    }
+
+    fn default_popart_beta() -> f64 {
+        1e-4
+    }
+
+    /// Every key at its default (the section is then left out of the canonical text).
+    pub fn is_off(&self) -> bool {
+        *self == CriticConfig::default()
+    }
 }
 
 /// Training budget and plumbing (docs/spec.md §8 and §9).
@@ -482,6 +619,21 @@ impl Config {
         self.env().state_dim()
     }
 
+    /// Number of observation components: the state's, plus `t/T` and `c_I/c_nmax` when
+    /// `model.observe_time_and_integral` is on.
+    pub fn obs_dim(&self) -> usize {
+        self.state_dim() + if self.model.observe_time_and_integral { 2 } else { 0 }
+    }
+
+    /// Whether anything is laid over the training budget (a learning-rate or noise schedule, or
+    /// the PI-weight curriculum): a run with another budget is then another run, so `--resume`
+    /// may not extend it.
+    pub fn schedules_follow_budget(&self) -> bool {
+        self.ddpg.lr_final_fraction != 1.0
+            || self.ddpg.noise_final_fraction != 1.0
+            || self.pi.omega4_ramp_fraction > 0.0
+    }
+
     /// `updates_per_round` with 0 resolved to `n_envs × steps_per_round`.
     pub fn updates_per_round(&self) -> usize {
         if self.train.updates_per_round == 0 {
@@ -574,6 +726,10 @@ impl Config {
         positive("pi2.c_nmax", self.pi2.c_nmax)?;
         positive("pi2.a", self.pi2.a)?;
         non_negative("pi2.omega4", self.pi2.omega4)?;
+        in_unit("pi.omega4_ramp_fraction", self.pi.omega4_ramp_fraction, false)?;
+        if self.envelope.penalty_cap.is_nan() || self.envelope.penalty_cap < 0.0 {
+            return Err(config_err("envelope.penalty_cap", "must be >= 0 (0 or inf = off)", self.envelope.penalty_cap));
+        }
         let d = &self.ddpg;
         if d.hidden.is_empty() || d.hidden.len() > limits::HIDDEN_LAYERS {
             return Err(config_err(
@@ -624,6 +780,11 @@ impl Config {
         non_negative("ddpg.td3_target_noise", d.td3_target_noise)?;
         non_negative("ddpg.td3_noise_clip", d.td3_noise_clip)?;
         in_range("ddpg.td3_policy_delay", d.td3_policy_delay, 1, limits::TD3_POLICY_DELAY, "an update count")?;
+        let c = &self.critic;
+        if c.huber_delta.is_nan() || c.huber_delta <= 0.0 {
+            return Err(config_err("critic.huber_delta", "must be > 0 (inf = the squared error)", c.huber_delta));
+        }
+        in_unit("critic.popart_beta", c.popart_beta, true)?;
         let t = &self.train;
         in_range("train.episodes", t.episodes, 1, limits::EPISODES, "the learning curve grows with it")?;
         in_range("train.eval_every", t.eval_every, 1, limits::EVERY, "a cadence in episodes")?;

@@ -9,6 +9,8 @@ mod mp;
 mod reproduce;
 mod shm;
 mod slurm;
+mod stabilisers;
 mod sweep;
 mod train;
 mod verify;
+mod warm_start;
