@@ -321,7 +321,7 @@ pub struct DdpgConfig {
     pub grad_clip_norm: f64,
     /// Multiply every reward seen by the learner by this factor (1 = off).
     pub reward_scale: f64,
-    /// Learning rates decay linearly to `lr × lr_final_fraction` over the episode budget (1 = off).
+    /// Learning rates decay linearly to `lr × lr_final_fraction` over the step budget `train.env_steps` (1 = off).
     pub lr_final_fraction: f64,
     /// Exploration noise decays linearly to `σ × noise_final_fraction` over the budget (1 = off).
     pub noise_final_fraction: f64,
@@ -338,11 +338,15 @@ pub struct DdpgConfig {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TrainConfig {
-    /// Episode budget (warm-up episodes count); 1 to [`limits::EPISODES`] (the learning curve and
-    /// the per-episode records grow with it).
-    pub episodes: u64,
-    /// Evaluate the deterministic policy every this many finished episodes; 1 to [`limits::EVERY`].
-    pub eval_every: u64,
+    /// The budget in environment steps, summed over the `n_envs` instances (warm-up steps count),
+    /// like Stable-Baselines3's `total_timesteps`: every reward variant gets the same number of
+    /// transitions however its episodes end; episodes are counted, not budgeted. Training runs
+    /// whole rounds (`n_envs × steps_per_round` steps each) until the count reaches the budget,
+    /// so it may overshoot by less than one round. 1 to [`limits::ENV_STEPS`].
+    pub env_steps: u64,
+    /// Evaluate the deterministic policy at the end of the first round whose cumulative step
+    /// count crosses a multiple of this many environment steps; 1 to [`limits::EVERY`].
+    pub eval_every_steps: u64,
     /// Environment instances stepped in lockstep; 1 to [`limits::N_ENVS`] (one runner each).
     pub n_envs: usize,
     /// Steps each environment takes per round; 1 to [`limits::STEPS_PER_ROUND`], and
@@ -351,9 +355,9 @@ pub struct TrainConfig {
     /// Gradient updates per round; 0 means `n_envs × steps_per_round`; at most
     /// [`limits::UPDATES_PER_ROUND`].
     pub updates_per_round: usize,
-    /// Write a checkpoint every this many finished episodes (0: only at the end); at most
-    /// [`limits::EVERY`].
-    pub checkpoint_every: u64,
+    /// Write a checkpoint at the end of the first round whose cumulative step count crosses a
+    /// multiple of this many environment steps (0: only at the end); at most [`limits::EVERY`].
+    pub checkpoint_every_steps: u64,
     /// Extra computation per environment step, in units of 1,000 `libm::sin` calls whose result
     /// is discarded: a benchmark aid that makes stepping expensive. 0 = off; at most
     /// [`limits::EXTRA_STEP_WORK`].
@@ -439,12 +443,13 @@ pub mod limits {
     pub const WARMUP_STEPS: u64 = 1_000_000_000;
     /// `ddpg.td3_policy_delay`: critic updates per actor update (TD3 uses 2).
     pub const TD3_POLICY_DELAY: u64 = 1_000_000;
-    /// `train.episodes`: the learning curve and the per-episode records grow with it (the paper
-    /// uses 200 and 400 episodes).
-    pub const EPISODES: u64 = 1_000_000;
-    /// `train.eval_every` and `train.checkpoint_every`: cadences in episodes; a value above
-    /// `train.episodes` simply never fires, so the bound only keeps the number readable.
-    pub const EVERY: u64 = EPISODES;
+    /// `train.env_steps`: the learning curve and the per-episode records grow with it (the
+    /// paper's 200 and 400 episodes are at most 120,000 and 60,000 steps).
+    pub const ENV_STEPS: u64 = 10_000_000;
+    /// `train.eval_every_steps` and `train.checkpoint_every_steps`: cadences in environment
+    /// steps; a value above `train.env_steps` simply never fires, so the bound only keeps the
+    /// number readable.
+    pub const EVERY: u64 = ENV_STEPS;
     /// `train.n_envs`: one environment runner (state, reward accumulator, random stream) each;
     /// the multi-process benchmarks use at most 64.
     pub const N_ENVS: usize = 4096;
@@ -625,9 +630,14 @@ impl Config {
         non_negative("ddpg.td3_noise_clip", d.td3_noise_clip)?;
         in_range("ddpg.td3_policy_delay", d.td3_policy_delay, 1, limits::TD3_POLICY_DELAY, "an update count")?;
         let t = &self.train;
-        in_range("train.episodes", t.episodes, 1, limits::EPISODES, "the learning curve grows with it")?;
-        in_range("train.eval_every", t.eval_every, 1, limits::EVERY, "a cadence in episodes")?;
-        at_most("train.checkpoint_every", t.checkpoint_every, limits::EVERY, "a cadence in episodes")?;
+        in_range("train.env_steps", t.env_steps, 1, limits::ENV_STEPS, "the learning curve grows with it")?;
+        in_range("train.eval_every_steps", t.eval_every_steps, 1, limits::EVERY, "a cadence in environment steps")?;
+        at_most(
+            "train.checkpoint_every_steps",
+            t.checkpoint_every_steps,
+            limits::EVERY,
+            "a cadence in environment steps",
+        )?;
         in_range("train.n_envs", t.n_envs as u64, 1, limits::N_ENVS as u64, "one runner per environment")?;
         in_range(
             "train.steps_per_round",

@@ -276,7 +276,7 @@ pub struct RoundEvents {
     pub episodes_ended: Vec<(f64, u64)>,
     /// The evaluation run at the end of the round, if one was due.
     pub evaluation: Option<CurvePoint>,
-    /// A checkpoint is due (every `checkpoint_every` episodes).
+    /// A checkpoint is due (every `checkpoint_every_steps` environment steps).
     pub checkpoint_due: bool,
 }
 
@@ -321,18 +321,21 @@ impl Trainer {
         LocalStepper::from_snapshots(cfg, env, self.kind, self.seed, &self.env_snapshots)
     }
 
+    /// The step budget is reached: training runs whole rounds until `env_steps` is at least
+    /// `train.env_steps` (the last round may overshoot by less than one round's steps).
     pub fn is_done(&self, cfg: &Config) -> bool {
-        self.episodes_done >= cfg.train.episodes
+        self.env_steps >= cfg.train.env_steps
     }
 
-    /// Fraction of the episode budget used, for the schedules.
+    /// Fraction of the step budget used, `min(1, env_steps / train.env_steps)`: the one measure of
+    /// training progress every schedule reads (through [`Trainer::schedule_factor`]).
     fn progress(&self, cfg: &Config) -> f64 {
-        (self.episodes_done as f64 / cfg.train.episodes as f64).min(1.0)
+        (self.env_steps as f64 / cfg.train.env_steps as f64).min(1.0)
     }
 
-    /// The schedules' factor: linear from 1 at episode 0 to `final_fraction` at the end of the
-    /// episode budget (`train.episodes`), constant after. Learning rates use
-    /// `ddpg.lr_final_fraction`, the exploration noise `ddpg.noise_final_fraction`.
+    /// The schedules' factor: linear from 1 at step 0 to `final_fraction` at the end of the step
+    /// budget (`train.env_steps`), constant after. Learning rates use `ddpg.lr_final_fraction`,
+    /// the exploration noise `ddpg.noise_final_fraction`.
     pub fn schedule_factor(&self, cfg: &Config, final_fraction: f64) -> f64 {
         1.0 - (1.0 - final_fraction) * self.progress(cfg)
     }
@@ -362,7 +365,7 @@ impl Trainer {
             });
         }
         let mut events = RoundEvents::default();
-        let episodes_before = self.episodes_done;
+        let steps_before = self.env_steps;
         let d = env.dim();
         for tr in &out.transitions {
             let finite = tr.obs.iter().chain(&tr.next_obs).all(|v| v.is_finite())
@@ -390,8 +393,10 @@ impl Trainer {
             }
         }
         self.round += 1;
-        let crossed = |every: u64| every > 0 && self.episodes_done / every > episodes_before / every;
-        if crossed(cfg.train.eval_every) {
+        // Cadences count environment steps; a round adds `n_envs × steps_per_round` of them, so a
+        // cadence fires at the end of the first round whose cumulative count crosses a multiple.
+        let crossed = |every: u64| every > 0 && self.env_steps / every > steps_before / every;
+        if crossed(cfg.train.eval_every_steps) {
             let point = self.evaluate_point(cfg, env);
             self.curve.push(point);
             let better = self.best.as_ref().is_none_or(|b| point.metrics.episodic_reward > b.metrics.episodic_reward);
@@ -404,7 +409,7 @@ impl Trainer {
             }
             events.evaluation = Some(point);
         }
-        events.checkpoint_due = crossed(cfg.train.checkpoint_every);
+        events.checkpoint_due = crossed(cfg.train.checkpoint_every_steps);
         Ok(events)
     }
 

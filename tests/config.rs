@@ -19,13 +19,15 @@ fn sha256_hex(text: &str) -> String {
     Sha256::digest(text.as_bytes()).iter().map(|b| format!("{b:02x}")).collect()
 }
 
-/// SHA-256 of the canonical text of `configs/acc.toml` and `configs/lane.toml`, taken on `main`
-/// before `Config` held a `Vehicle` (commit b46012e). Run directories hash this text (plus reward
-/// and seed): if it changes, every existing run directory stops resuming. Never re-mint these
-/// to make a change pass; make the text match instead.
+/// SHA-256 of the canonical text of `configs/acc.toml` and `configs/lane.toml`. Run directories
+/// hash this text (plus reward and seed): if it changes, every existing run directory stops
+/// resuming. Never re-mint these to make a change pass; make the text match instead. Re-minted
+/// once, on purpose, when the budget moved to environment steps (issue 13: `train.episodes`,
+/// `eval_every`, `checkpoint_every` became `train.env_steps`, `eval_every_steps`,
+/// `checkpoint_every_steps`): runs of episode budgets are other runs.
 const CANONICAL_SHA256: [(EnvKind, &str); 2] = [
-    (EnvKind::Acc, "f406c24f7e68196ff50c6ed2a3a817cf658c75ecd9a84b85bc283911e684ed0f"),
-    (EnvKind::Lane, "bff9a0993c597e50d2d68f31a1c6f064a54bff9869888d9d487d968afda79fa2"),
+    (EnvKind::Acc, "0b22f91e80395f9de291e7e332c749107b7abd796ea09bc74e2c580a9a4dffc8"),
+    (EnvKind::Lane, "47f4fc40425094749034293dee21e9c3b53c00cfa773832f1f99cb8751c28b06"),
 ];
 
 #[test]
@@ -99,9 +101,9 @@ fn every_size_bound_accepts_its_limit_and_refuses_one_past_it() {
     check_bound("ddpg.replay_capacity", limits::REPLAY_CAPACITY as u64, |c, v| c.ddpg.replay_capacity = v as usize);
     check_bound("ddpg.warmup_steps", limits::WARMUP_STEPS, |c, v| c.ddpg.warmup_steps = v);
     check_bound("ddpg.td3_policy_delay", limits::TD3_POLICY_DELAY, |c, v| c.ddpg.td3_policy_delay = v);
-    check_bound("train.episodes", limits::EPISODES, |c, v| c.train.episodes = v);
-    check_bound("train.eval_every", limits::EVERY, |c, v| c.train.eval_every = v);
-    check_bound("train.checkpoint_every", limits::EVERY, |c, v| c.train.checkpoint_every = v);
+    check_bound("train.env_steps", limits::ENV_STEPS, |c, v| c.train.env_steps = v);
+    check_bound("train.eval_every_steps", limits::EVERY, |c, v| c.train.eval_every_steps = v);
+    check_bound("train.checkpoint_every_steps", limits::EVERY, |c, v| c.train.checkpoint_every_steps = v);
     check_bound("train.n_envs", limits::N_ENVS as u64, |c, v| c.train.n_envs = v as usize);
     check_bound("train.steps_per_round", limits::STEPS_PER_ROUND as u64, |c, v| c.train.steps_per_round = v as usize);
     check_bound("train.updates_per_round", limits::UPDATES_PER_ROUND as u64, |c, v| {

@@ -163,15 +163,15 @@ fn gradient_clipping_caps_the_norm_inside_an_update() {
     assert!(actor <= cfg.grad_clip_norm * (1.0 + 1e-12), "actor gradient norm {actor} above the cap");
 }
 
-/// A run small enough for a unit test: narrow networks, a short warm-up, evaluations every
-/// other episode.
+/// A run small enough for a unit test: narrow networks, a short warm-up, a budget of 1,500
+/// environment steps evaluated every 300.
 fn small_config(env: EnvKind) -> Config {
     let mut cfg = config(env);
     cfg.ddpg.hidden = vec![8, 8];
     cfg.ddpg.batch_size = 16;
     cfg.ddpg.warmup_steps = 100;
-    cfg.train.episodes = 10;
-    cfg.train.eval_every = 2;
+    cfg.train.env_steps = 1500;
+    cfg.train.eval_every_steps = 300;
     cfg.validate().unwrap();
     cfg
 }
@@ -242,4 +242,41 @@ fn td3_runs_are_deterministic_too() {
     assert_eq!(param_bits(&a), param_bits(&b));
     assert_eq!(curve_bits(&a), curve_bits(&b));
     assert_eq!(a.learner.param_vectors().len(), 6);
+}
+
+/// The budget and the cadences count environment steps summed over the instances, in whole
+/// rounds: with rounds of 2 × 3 = 6 steps, an evaluation every 10 steps runs at the end of the
+/// first round whose cumulative count crosses 10, 20, 30, …, and a budget of 50 ends after the
+/// round that reaches 54. Episodes are counted along the way, not budgeted.
+#[test]
+fn budget_and_cadences_count_environment_steps_in_whole_rounds() {
+    let mut cfg = small_config(EnvKind::Lane);
+    cfg.ddpg.warmup_steps = 20;
+    cfg.train.n_envs = 2;
+    cfg.train.steps_per_round = 3;
+    cfg.train.env_steps = 50;
+    cfg.train.eval_every_steps = 10;
+    cfg.train.checkpoint_every_steps = 25;
+    cfg.validate().unwrap();
+    let env = Env::from_config(&cfg).unwrap();
+    let mut t = Trainer::new(&cfg, &env, RewardKind::Qua, 0);
+    let mut stepper = t.local_stepper(&cfg, &env);
+    let mut checkpoints = Vec::new();
+    while !t.is_done(&cfg) {
+        let ev = t.run_round(&cfg, &env, &mut stepper).unwrap();
+        if ev.checkpoint_due {
+            checkpoints.push(t.env_steps);
+        }
+        assert_eq!(
+            ev.evaluation.map(|p| p.env_steps),
+            t.curve.last().filter(|p| p.env_steps == t.env_steps).map(|p| p.env_steps)
+        );
+    }
+    assert_eq!(t.env_steps, 54);
+    assert_eq!(t.round, 9);
+    assert_eq!(t.curve.iter().map(|p| p.env_steps).collect::<Vec<_>>(), [12, 24, 30, 42, 54]);
+    assert_eq!(checkpoints, [30, 54]);
+    // Each point records the episodes finished by then: counted, never decreasing.
+    assert!(t.curve.windows(2).all(|w| w[0].episode <= w[1].episode));
+    assert_eq!(t.curve.last().map(|p| p.episode), Some(t.episodes_done));
 }

@@ -8,6 +8,13 @@
 //! accept it with `cargo insta review`) or a bug (a broken determinism contract): never accept
 //! one you cannot explain. `pireward verify` checks the same digests in-process, across worker
 //! processes and across resume.
+//!
+//! The `default-*` snapshots pin seed 0 of every case at the default configurations
+//! (`configs/*.toml`), so that a changed default shows up in review, not only a change of
+//! numerics. Each is a full training run (tens of seconds), so `cargo test` does not check them:
+//! their tests are `#[ignore]`d, `pireward verify --defaults` checks their digests (in CI), and
+//! `INSTA_UPDATE=always cargo test --test tests snapshots::default -- --ignored --test-threads=1`
+//! re-mints them.
 
 use pireward::train::{evaluate, Trainer};
 use pireward::{Config, Env, EnvKind, RewardKind};
@@ -55,13 +62,37 @@ struct RunSnap {
     curve_digest: String,
 }
 
-fn train_smoke(env_kind: EnvKind, kind: RewardKind, seed: u64) -> (Trainer, Config, Env) {
-    let cfg = smoke_config(env_kind);
+/// Which configurations a snapshot trains.
+#[derive(Clone, Copy)]
+enum Suite {
+    Smoke,
+    Defaults,
+}
+
+impl Suite {
+    fn config(self, env: EnvKind) -> Config {
+        match self {
+            Suite::Smoke => smoke_config(env),
+            Suite::Defaults => crate::common::config(env),
+        }
+    }
+
+    /// The snapshot file's prefix (`pireward verify` embeds the same names).
+    fn prefix(self) -> &'static str {
+        match self {
+            Suite::Smoke => "smoke",
+            Suite::Defaults => "default",
+        }
+    }
+}
+
+fn train(suite: Suite, env_kind: EnvKind, kind: RewardKind, seed: u64) -> (Trainer, Config, Env) {
+    let cfg = suite.config(env_kind);
     let env = Env::from_config(&cfg).expect("valid env");
     let mut trainer = Trainer::new(&cfg, &env, kind, seed);
     let mut stepper = trainer.local_stepper(&cfg, &env);
     while !trainer.is_done(&cfg) {
-        trainer.run_round(&cfg, &env, &mut stepper).expect("a smoke round runs");
+        trainer.run_round(&cfg, &env, &mut stepper).expect("a round runs");
     }
     (trainer, cfg, env)
 }
@@ -76,8 +107,13 @@ fn settings() -> insta::Settings {
 
 #[track_caller]
 fn check(env_kind: EnvKind, kind: RewardKind) {
+    check_suite(Suite::Smoke, env_kind, kind);
+}
+
+#[track_caller]
+fn check_suite(suite: Suite, env_kind: EnvKind, kind: RewardKind) {
     let seed = 0;
-    let (trainer, cfg, env) = train_smoke(env_kind, kind, seed);
+    let (trainer, cfg, env) = train(suite, env_kind, kind, seed);
     let (_, m) = evaluate(&cfg, &env, kind, &trainer.learner.actor);
     let snap = RunSnap {
         env: env_kind.name(),
@@ -106,9 +142,10 @@ fn check(env_kind: EnvKind, kind: RewardKind) {
         params_digest: trainer.params_digest(),
         curve_digest: trainer.curve_digest(),
     };
-    assert!(snap.updates > 0, "the smoke run must reach the learning phase");
+    assert!(snap.updates > 0, "the run must reach the learning phase");
+    assert!(snap.env_steps >= cfg.train.env_steps, "the run must use its step budget");
     settings().bind(|| {
-        insta::assert_yaml_snapshot!(format!("smoke-{}-{}", env_kind.name(), kind.name()), snap, {
+        insta::assert_yaml_snapshot!(format!("{}-{}-{}", suite.prefix(), env_kind.name(), kind.name()), snap, {
             ".*" => insta::rounded_redaction(DECIMALS),
             ".curve[].*" => insta::rounded_redaction(DECIMALS),
         })
@@ -146,6 +183,49 @@ fn smoke_lane_pi1() {
 #[test]
 fn smoke_lane_pi2() {
     check(EnvKind::Lane, RewardKind::Pi2);
+}
+
+// Seed 0 at the default configurations: full training runs, not checked by `cargo test` (see the
+// module's doc); `pireward verify --defaults` checks the same digests.
+#[test]
+#[ignore = "a full training run; checked by `pireward verify --defaults`"]
+fn default_acc_qua() {
+    check_suite(Suite::Defaults, EnvKind::Acc, RewardKind::Qua);
+}
+#[test]
+#[ignore = "a full training run; checked by `pireward verify --defaults`"]
+fn default_acc_abs() {
+    check_suite(Suite::Defaults, EnvKind::Acc, RewardKind::Abs);
+}
+#[test]
+#[ignore = "a full training run; checked by `pireward verify --defaults`"]
+fn default_acc_pi1() {
+    check_suite(Suite::Defaults, EnvKind::Acc, RewardKind::Pi1);
+}
+#[test]
+#[ignore = "a full training run; checked by `pireward verify --defaults`"]
+fn default_acc_pi2() {
+    check_suite(Suite::Defaults, EnvKind::Acc, RewardKind::Pi2);
+}
+#[test]
+#[ignore = "a full training run; checked by `pireward verify --defaults`"]
+fn default_lane_qua() {
+    check_suite(Suite::Defaults, EnvKind::Lane, RewardKind::Qua);
+}
+#[test]
+#[ignore = "a full training run; checked by `pireward verify --defaults`"]
+fn default_lane_abs() {
+    check_suite(Suite::Defaults, EnvKind::Lane, RewardKind::Abs);
+}
+#[test]
+#[ignore = "a full training run; checked by `pireward verify --defaults`"]
+fn default_lane_pi1() {
+    check_suite(Suite::Defaults, EnvKind::Lane, RewardKind::Pi1);
+}
+#[test]
+#[ignore = "a full training run; checked by `pireward verify --defaults`"]
+fn default_lane_pi2() {
+    check_suite(Suite::Defaults, EnvKind::Lane, RewardKind::Pi2);
 }
 
 #[derive(Serialize)]

@@ -12,23 +12,23 @@ use crate::common::config;
 #[test]
 fn schedules_decay_linearly_over_the_budget() {
     let mut cfg = config(EnvKind::Acc);
-    cfg.train.episodes = 100;
+    cfg.train.env_steps = 100;
     cfg.ddpg.noise_sigma = 0.2;
     cfg.ddpg.noise_final_fraction = 0.1;
     cfg.ddpg.lr_final_fraction = 0.5;
     let env = Env::from_config(&cfg).unwrap();
     let mut t = Trainer::new(&cfg, &env, RewardKind::Qua, 0);
-    for (episodes, noise_factor, lr_factor) in [(0, 1.0, 1.0), (50, 0.55, 0.75), (100, 0.1, 0.5), (150, 0.1, 0.5)] {
-        t.episodes_done = episodes;
+    for (steps, noise_factor, lr_factor) in [(0, 1.0, 1.0), (50, 0.55, 0.75), (100, 0.1, 0.5), (150, 0.1, 0.5)] {
+        t.env_steps = steps;
         let got = t.schedule_factor(&cfg, cfg.ddpg.noise_final_fraction);
-        assert!((got - noise_factor).abs() < 1e-15, "noise factor at {episodes}: {got}");
+        assert!((got - noise_factor).abs() < 1e-15, "noise factor at {steps}: {got}");
         let sigma = t.next_command(&cfg).noise_sigma;
-        assert!((sigma - 0.2 * noise_factor).abs() < 1e-15, "sigma at {episodes}: {sigma}");
+        assert!((sigma - 0.2 * noise_factor).abs() < 1e-15, "sigma at {steps}: {sigma}");
         let lr = t.schedule_factor(&cfg, cfg.ddpg.lr_final_fraction);
-        assert!((lr - lr_factor).abs() < 1e-15, "lr factor at {episodes}: {lr}");
+        assert!((lr - lr_factor).abs() < 1e-15, "lr factor at {steps}: {lr}");
     }
     // Fraction 1 means off: constant.
-    t.episodes_done = 70;
+    t.env_steps = 70;
     assert_eq!(t.schedule_factor(&cfg, 1.0), 1.0);
 }
 

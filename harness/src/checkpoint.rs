@@ -64,7 +64,7 @@ fn decode_inner(bytes: &[u8], expected_hash: Option<&[u8; 32]>, origin: &Path) -
     if let Some(expected_hash) = expected_hash.filter(|h| **h != hash) {
         bail!(
             "checkpoint {o}: it was written with a different configuration (config hash {} , now {}); \
-             only train.episodes may change on --resume, and only while no learning-rate or noise schedule is on",
+             only train.env_steps (--env-steps) may change on --resume, and only while no learning-rate or noise schedule is on",
             hex(&hash),
             hex(expected_hash)
         );

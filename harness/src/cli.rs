@@ -1,5 +1,5 @@
 //! The command line: every clap type of `pireward`, and the one resolver that turns flags, a
-//! configuration file, `--set` overrides and `--episodes`/`--envs` into a validated `Config`
+//! configuration file, `--set` overrides and `--env-steps`/`--envs` into a validated `Config`
 //! (and, for `train`, the resolved run). Commands receive resolved values, never raw flags.
 
 use std::path::PathBuf;
@@ -32,7 +32,8 @@ pub enum Command {
     Sweep(SweepArgs),
     /// The reproducibility gate: train every smoke case in-process, with 2 worker processes and
     /// stopped-then-resumed, compare all digests with each other and with the committed
-    /// snapshots, print one table, exit non-zero on any mismatch.
+    /// snapshots, print one table, exit non-zero on any mismatch. With `--defaults`: seed 0 of
+    /// every case at the default configs, in-process, against snapshots/default-*.snap.
     Verify(VerifyArgs),
     /// (internal) A worker process of `train --workers N`.
     #[command(hide = true)]
@@ -156,7 +157,7 @@ pub enum Way {
     InProcess,
     /// Two worker processes over shared memory.
     Workers,
-    /// Half the episodes, stop, then `--resume` to the full budget.
+    /// Half the step budget, stop, then `--resume` to the full budget.
     Resume,
 }
 
@@ -178,8 +179,8 @@ impl Way {
 /// The flags that replace a configuration's run budget after the file and `--set`.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct Budget {
-    /// Replaces `train.episodes`.
-    pub episodes: Option<u64>,
+    /// Replaces `train.env_steps`.
+    pub env_steps: Option<u64>,
     /// Replaces `train.n_envs`.
     pub envs: Option<usize>,
 }
@@ -189,16 +190,16 @@ pub struct Budget {
 /// step so a refusal names the step (file, override or flag) and the key.
 pub fn resolve(env: EnvKind, source: &Source, sets: &[String], budget: Budget) -> Result<Config> {
     let mut cfg = config::load(env, source, sets)?;
-    if budget.episodes.is_none() && budget.envs.is_none() {
+    if budget.env_steps.is_none() && budget.envs.is_none() {
         return Ok(cfg);
     }
-    if let Some(e) = budget.episodes {
-        cfg.train.episodes = e;
+    if let Some(e) = budget.env_steps {
+        cfg.train.env_steps = e;
     }
     if let Some(n) = budget.envs {
         cfg.train.n_envs = n;
     }
-    cfg.validate().map_err(|e| anyhow!("command line (--episodes/--envs): {e}"))?;
+    cfg.validate().map_err(|e| anyhow!("command line (--env-steps/--envs): {e}"))?;
     Ok(cfg)
 }
 
@@ -240,9 +241,11 @@ pub struct TrainArgs {
     /// Run seed: every random stream of the run derives from it.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Episode budget (replaces train.episodes); with --resume, the total to reach.
-    #[arg(long)]
-    pub episodes: Option<u64>,
+    /// Budget in environment steps, summed over the environment instances (replaces
+    /// train.env_steps; it replaced the former --episodes: episodes are counted, not budgeted);
+    /// with --resume, the total to reach.
+    #[arg(long, value_name = "N")]
+    pub env_steps: Option<u64>,
     /// Environment instances stepped in lockstep (replaces train.n_envs).
     #[arg(long)]
     pub envs: Option<usize>,
@@ -261,7 +264,7 @@ pub struct TrainArgs {
 impl TrainArgs {
     /// The resolved run these flags describe.
     pub fn resolve(&self) -> Result<RunSpec> {
-        let cfg = self.config.resolve(Budget { episodes: self.episodes, envs: self.envs })?;
+        let cfg = self.config.resolve(Budget { env_steps: self.env_steps, envs: self.envs })?;
         Ok(RunSpec::new(cfg, self.reward.into(), self.seed, self.out.clone()))
     }
 }
@@ -291,14 +294,19 @@ pub struct SweepArgs {
     /// Base configuration file (default: the built-in one).
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
-    /// Episode budget of every run (replaces train.episodes).
-    #[arg(long)]
-    pub episodes: Option<u64>,
+    /// Budget of every run in environment steps (replaces train.env_steps; it replaced the
+    /// former --episodes: episodes are counted, not budgeted).
+    #[arg(long, value_name = "N")]
+    pub env_steps: Option<u64>,
 }
 
 /// Flags of `pireward verify`.
 #[derive(Args, Debug)]
 pub struct VerifyArgs {
+    /// Check seed 0 of every case at the default configs (configs/*.toml) instead of the smoke
+    /// configs, in-process only, against snapshots/default-*.snap (a full training run each).
+    #[arg(long)]
+    pub defaults: bool,
     /// Only these cases (`acc-qua`, …, `lane-pi2`; repeatable). Default: all eight.
     #[arg(long = "case")]
     pub cases: Vec<String>,
@@ -403,9 +411,10 @@ pub struct ReproduceArgs {
     /// Sweep directory: runs/, optimal/, logs/, figures/, report.md, table.csv.
     #[arg(long, value_name = "DIR", default_value = "runs/reproduce")]
     pub out: PathBuf,
-    /// Episode budget of every run (replaces train.episodes; default: each model's config).
-    #[arg(long)]
-    pub episodes: Option<u64>,
+    /// Budget of every run in environment steps (replaces train.env_steps; default: each
+    /// model's config; it replaced the former --episodes: episodes are counted, not budgeted).
+    #[arg(long, value_name = "N")]
+    pub env_steps: Option<u64>,
     /// Worker processes per run, passed to `pireward train --workers`.
     #[arg(long)]
     pub workers: Option<usize>,
@@ -465,9 +474,9 @@ mod tests {
     #[test]
     fn the_budget_replaces_the_file_and_is_validated() {
         let src = Source::Default(EnvKind::Acc);
-        let cfg = resolve(EnvKind::Acc, &src, &[], Budget { episodes: Some(7), envs: Some(3) }).unwrap();
-        assert_eq!((cfg.train.episodes, cfg.train.n_envs), (7, 3));
-        let err = resolve(EnvKind::Acc, &src, &[], Budget { episodes: None, envs: Some(0) }).unwrap_err();
+        let cfg = resolve(EnvKind::Acc, &src, &[], Budget { env_steps: Some(7), envs: Some(3) }).unwrap();
+        assert_eq!((cfg.train.env_steps, cfg.train.n_envs), (7, 3));
+        let err = resolve(EnvKind::Acc, &src, &[], Budget { env_steps: None, envs: Some(0) }).unwrap_err();
         assert!(format!("{err:#}").contains("train.n_envs"), "{err:#}");
     }
 }

@@ -139,18 +139,19 @@ fn apply(root: &mut Value, path: &[Seg], p: &Perturbation) {
 enum Outcome {
     /// Refused by the loader or `Config::validate`, naming the key.
     Refused,
-    /// Loaded and trained one episode.
+    /// Loaded and trained one horizon of steps.
     Trained,
     /// Loaded, and training stopped with `Error::NonFinite` (extreme physical values overflow).
     TrainingError,
 }
 
-/// The default config of `env` with a tiny budget: one episode, evaluated once, a few updates.
+/// The default config of `env` with a tiny budget: one horizon of steps, evaluated once, a few
+/// updates.
 fn base(env: EnvKind) -> Value {
     let mut v: Value = default_text(env).parse().expect("the default config is TOML");
     let horizon = v["model"]["horizon"].as_integer().expect("model.horizon is an integer");
-    v["train"]["episodes"] = Value::Integer(1);
-    v["train"]["eval_every"] = Value::Integer(1);
+    v["train"]["env_steps"] = Value::Integer(horizon);
+    v["train"]["eval_every_steps"] = Value::Integer(horizon);
     // Warm up for all but the last few steps, so the learner's update runs a few times.
     v["ddpg"]["warmup_steps"] = Value::Integer(horizon - 4);
     v
@@ -254,7 +255,7 @@ fn every_key_of_both_default_configs_perturbed_loads_and_trains_or_is_refused_by
         }
     }
     eprintln!(
-        "perturbed configs: {tried} cases, {refused} refused by name, {trained} trained one episode, \
+        "perturbed configs: {tried} cases, {refused} refused by name, {trained} trained one horizon of steps, \
          {training_errors} stopped training with a non-finite error (keys: {})",
         error_keys.into_iter().collect::<Vec<_>>().join(", ")
     );

@@ -106,7 +106,7 @@ fn curve_lines(sweep: &SweepData, env: EnvKind, f: fn(&CurvePoint) -> f64) -> Ve
         lines.push(Line {
             label: format!("{} (seed {})", method_label(kind), median.seed),
             color: variant_color(kind),
-            xs: median.curve.iter().map(|c| c.episode as f64).collect(),
+            xs: median.curve.iter().map(|c| c.env_steps as f64).collect(),
             ys: median.curve.iter().map(f).collect(),
             band: band_of(&seqs, median.curve.len()),
             dashed: false,
@@ -281,27 +281,28 @@ fn cost(v: f64) -> f64 {
     (-v).max(LOG_FLOOR)
 }
 
-/// The learning curves of one model: steady-state error and episodic cost against episodes.
+/// The learning curves of one model: steady-state error and episodic cost against environment
+/// steps (the budget's unit, the same for every variant).
 fn learning_curves(path: &Path, sweep: &SweepData, env: EnvKind) -> Result<()> {
     let root = SVGBackend::new(path, (960, 860)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| anyhow!("{}: {e}", path.display()))?;
     let (top, bottom) = root.split_vertically(430);
-    let episodes = sweep.config(env).train.episodes as f64;
+    let env_steps = sweep.config(env).train.env_steps as f64;
     let sse_lines = curve_lines(sweep, env, |c| c.metrics.steady_state_error);
     let (lo, hi) = log_y(&sse_lines, magnitude);
     panel(
         &top,
         &format!("{}: steady-state error of the evaluated policy", model_title(env)),
-        "episode",
+        "environment steps",
         "steady-state error |err_T| [m] (log)",
-        x_range(&sse_lines, episodes),
+        x_range(&sse_lines, env_steps),
         (lo..hi).log_scale(),
         &sse_lines,
         magnitude,
         true,
     )?;
     let mut cost_lines = curve_lines(sweep, env, |c| c.metrics.episodic_reward);
-    let x = x_range(&cost_lines, episodes);
+    let x = x_range(&cost_lines, env_steps);
     for (kind, color) in [(RewardKind::Qua, OPTIMAL_QUA), (RewardKind::Abs, OPTIMAL_ABS)] {
         if let Some(o) = sweep.optimal_of(env, kind) {
             cost_lines.push(Line {
@@ -318,7 +319,7 @@ fn learning_curves(path: &Path, sweep: &SweepData, env: EnvKind) -> Result<()> {
     panel(
         &bottom,
         &format!("{}: episodic cost of the evaluated policy", model_title(env)),
-        "episode",
+        "environment steps",
         "episodic cost −Σ C_base (log)",
         x,
         (lo..hi).log_scale(),
@@ -390,9 +391,9 @@ pub fn write_all(sweep: &SweepData, dir: &Path) -> Result<Vec<Figure>> {
             file,
             policy: Policy::Final,
             caption: format!(
-                "{}: learning curves (deterministic evaluations every {} episodes); the line is the seed whose final episodic reward is the median, the band spans all seeds.",
+                "{}: learning curves (deterministic evaluations every {} environment steps); the line is the seed whose final episodic reward is the median, the band spans all seeds.",
                 model_title(env),
-                sweep.config(env).train.eval_every
+                sweep.config(env).train.eval_every_steps
             ),
         });
     }

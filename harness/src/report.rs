@@ -36,17 +36,24 @@ fn fmt_stats(s: Option<Stats>, f: fn(f64) -> String) -> String {
     }
 }
 
+/// The step budget of a model's default configuration (configs/*.toml `train.env_steps`).
+fn default_env_steps(env: EnvKind) -> u64 {
+    crate::config::parse(crate::config::default_text(env), "the built-in default").map_or(0, |c| c.train.env_steps)
+}
+
 // ---------------------------------------------------------------------------------------------
 // table.csv
 
 /// The columns of `table.csv`: the run, the final policy's metrics, the best policy's, the wall
-/// time and the paper's two numbers.
+/// time, the paper's two numbers, then the run's step budget, the steps it took and its
+/// `params_digest` (so anyone can recompute the statistics and check a run against a rerun).
 fn table_header() -> Vec<String> {
     let mut h: Vec<String> = ["env", "method", "seed", "episodes", "config_hash"].map(String::from).to_vec();
     h.extend(Metrics::NAMES.iter().map(|n| format!("final_{n}")));
     h.push("best_episode".into());
     h.extend(Metrics::NAMES.iter().map(|n| format!("best_{n}")));
     h.extend(["wall_seconds", "paper_steady_state_error", "paper_episodic_reward"].map(String::from));
+    h.extend(["env_steps_budget", "env_steps", "params_digest"].map(String::from));
     h
 }
 
@@ -64,6 +71,9 @@ type TableRow<'a> = (
     Option<f64>,
     Option<f64>,
     Option<f64>,
+    Option<u64>,
+    Option<u64>,
+    Option<&'a str>,
 );
 
 /// The six cells of an optional metrics block.
@@ -92,6 +102,9 @@ pub fn write_table_csv(sweep: &SweepData, path: &Path) -> Result<()> {
                     None,
                     paper.map(|p| p.0),
                     paper.map(|p| p.1),
+                    None,
+                    None,
+                    None,
                 );
                 w.serialize(row)?;
             }
@@ -111,6 +124,9 @@ pub fn write_table_csv(sweep: &SweepData, path: &Path) -> Result<()> {
                         Some(sm.wall_seconds),
                         Some(paper.0),
                         Some(paper.1),
+                        Some(sm.env_steps_budget),
+                        Some(sm.env_steps),
+                        Some(&sm.params_digest),
                     );
                     w.serialize(row)?;
                 }
@@ -340,11 +356,11 @@ pub fn write_report(sweep: &SweepData, figures: &[Figure], path: &Path) -> Resul
         let c = sweep.config(*env);
         let _ = writeln!(
             o,
-            "- {}: {} episodes per run (default: {}), evaluation every {} episodes, actor lr {:e}, critic lr {:e}, γ {} (every value: each run's config.toml)",
+            "- {}: {} environment steps per run (default: {}), evaluation every {} steps, actor lr {:e}, critic lr {:e}, γ {} (every value: each run's config.toml)",
             model_title(*env),
-            c.train.episodes,
-            if *env == EnvKind::Acc { 200 } else { 400 },
-            c.train.eval_every,
+            c.train.env_steps,
+            default_env_steps(*env),
+            c.train.eval_every_steps,
             c.ddpg.actor_lr,
             c.ddpg.critic_lr,
             c.ddpg.gamma
@@ -492,7 +508,7 @@ pub fn write_report(sweep: &SweepData, figures: &[Figure], path: &Path) -> Resul
     let is_default = envs.len() == 2
         && sweep.seeds == 5
         && sweep.overrides.is_empty()
-        && envs.iter().all(|e| sweep.config(*e).train.episodes == if *e == EnvKind::Acc { 200 } else { 400 });
+        && envs.iter().all(|e| sweep.config(*e).train.env_steps == default_env_steps(*e));
     if t.skipped > 0 || t.resumed > 0 {
         let _ = writeln!(
             o,

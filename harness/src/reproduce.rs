@@ -35,7 +35,7 @@ pub fn run(args: ReproduceArgs) -> Result<()> {
     args.check_prefixes()?;
     let jobs = cli::jobs_or_cores(args.jobs);
     let out = &args.out;
-    let budget = Budget { episodes: args.episodes, envs: None };
+    let budget = Budget { env_steps: args.env_steps, envs: None };
     let mut configs = Vec::new();
     for env in args.env.envs() {
         configs.push((env, cli::resolve(env, &Source::Default(env), &args.overrides_for(env), budget)?));
@@ -60,7 +60,7 @@ pub fn run(args: ReproduceArgs) -> Result<()> {
                     dir,
                     config: None,
                     sets: args.overrides_for(*env),
-                    episodes: Some(cfg.train.episodes),
+                    env_steps: Some(cfg.train.env_steps),
                     workers: args.workers,
                 };
                 match Job::train(name.clone(), &spec, &cmd, out.join("logs").join(format!("{name}.log"))) {
@@ -122,7 +122,7 @@ pub fn run(args: ReproduceArgs) -> Result<()> {
         for kind in RewardKind::ALL {
             for seed in 0..args.seeds {
                 let name = run_name(*env, kind, seed);
-                match RunData::load(*env, kind, seed, &out.join("runs").join(&name), cfg.train.episodes) {
+                match RunData::load(*env, kind, seed, &out.join("runs").join(&name), cfg.train.env_steps) {
                     Ok(r) => runs.push(r),
                     Err(e) => missing.push(format!("{name}: {e:#}")),
                 }

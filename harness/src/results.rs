@@ -137,11 +137,15 @@ pub struct RunData {
 }
 
 impl RunData {
-    /// Load a finished run directory; it must hold `episodes` episodes.
-    pub fn load(env: EnvKind, kind: RewardKind, seed: u64, dir: &Path, episodes: u64) -> Result<RunData> {
+    /// Load a finished run directory; it must have been trained to the step budget `env_steps`.
+    pub fn load(env: EnvKind, kind: RewardKind, seed: u64, dir: &Path, env_steps: u64) -> Result<RunData> {
         let summary = rundir::read_summary(dir)?;
-        if summary.episodes != episodes {
-            bail!("{} has {} episodes, not {episodes}", dir.display(), summary.episodes);
+        if summary.env_steps_budget != env_steps {
+            bail!(
+                "{} was trained to a budget of {} environment steps, not {env_steps}",
+                dir.display(),
+                summary.env_steps_budget
+            );
         }
         let best_path = dir.join("trajectory_best.csv");
         Ok(RunData {

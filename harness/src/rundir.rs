@@ -76,13 +76,14 @@ impl RunSpec {
     }
 }
 
-/// SHA-256 over the canonical config text, the reward variant and the seed. The episode budget
-/// is left out (so `--resume` may extend a run) unless a learning-rate or noise schedule is on:
-/// the schedules are laid over the budget, so a run with another budget is another run.
+/// SHA-256 over the canonical config text, the reward variant and the seed. The step budget
+/// (`train.env_steps`) is left out (so `--resume --env-steps N` may extend a run) unless a
+/// learning-rate or noise schedule is on: the schedules are laid over the budget, so a run with
+/// another budget is another run.
 pub fn config_hash(cfg: &Config, kind: RewardKind, seed: u64) -> [u8; 32] {
     let mut c = cfg.clone();
     if c.ddpg.lr_final_fraction == 1.0 && c.ddpg.noise_final_fraction == 1.0 {
-        c.train.episodes = 0;
+        c.train.env_steps = 0;
     }
     let mut h = Sha256::new();
     h.update(crate::config::to_text(&c).as_bytes());
@@ -107,7 +108,11 @@ pub struct Summary {
     pub reward: String,
     pub learner: String,
     pub seed: u64,
+    /// Training episodes finished (counted, not budgeted).
     pub episodes: u64,
+    /// The step budget asked for (`train.env_steps`) and the steps taken: whole rounds, so
+    /// `env_steps` may exceed the budget by less than one round.
+    pub env_steps_budget: u64,
     pub env_steps: u64,
     pub updates: u64,
     pub rounds: u64,
@@ -218,12 +223,13 @@ pub fn exit_code_for(signal: i32) -> u8 {
 /// The error a run returns when a signal stopped it; `main` exits with [`exit_code_for`].
 #[derive(Debug, thiserror::Error)]
 #[error(
-    "interrupted after round {round} ({episodes} episodes) by {}; checkpoint written to {checkpoint}; continue with --resume",
+    "interrupted after round {round} ({env_steps} environment steps, {episodes} episodes) by {}; checkpoint written to {checkpoint}; continue with --resume",
     signal_name(*.signal)
 )]
 pub struct Interrupted {
     pub signal: i32,
     pub round: u64,
+    pub env_steps: u64,
     pub episodes: u64,
     pub checkpoint: String,
 }
@@ -264,6 +270,7 @@ mod tests {
             learner: "ddpg".into(),
             seed: 1,
             episodes: 2,
+            env_steps_budget: 3,
             env_steps: 3,
             updates: 4,
             rounds: 5,
@@ -279,6 +286,9 @@ mod tests {
         let v: serde_json::Value = serde_json::to_value(&s).unwrap();
         for (name, x) in Metrics::NAMES.iter().zip(s.metrics.values()) {
             assert_eq!(v[name].as_f64(), Some(x), "{name} at the top level");
+        }
+        for key in ["episodes", "env_steps_budget", "env_steps"] {
+            assert!(v[key].is_u64(), "{key} is a count in summary.json");
         }
         assert_eq!(serde_json::from_value::<Summary>(v).unwrap(), s);
     }

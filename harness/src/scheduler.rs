@@ -42,11 +42,13 @@ impl Action {
 }
 
 /// Decide what to do with `spec`'s run directory, refusing one that holds another run: a
-/// `summary.json` or `config.toml` with another config hash, or more episodes than asked for.
+/// `summary.json` or `config.toml` with another config hash, or a larger step budget than asked
+/// for. A finished run of the same budget is skipped; one of a smaller budget (possible only when
+/// the budget is outside the config hash: no schedule on) is resumed to the new budget.
 pub fn decide(spec: &RunSpec) -> Result<Action> {
     let dir = spec.dir();
     let want = spec.config_hash_hex();
-    let episodes = spec.cfg().train.episodes;
+    let budget = spec.cfg().train.env_steps;
     let foreign = |what: &str, got: &str| {
         anyhow!(
             "{} holds a run of another configuration ({what} config hash {got}, this one's is {want}); remove it or choose another --out",
@@ -58,14 +60,14 @@ pub fn decide(spec: &RunSpec) -> Result<Action> {
         if s.config_hash != want {
             return Err(foreign("summary.json has", &s.config_hash));
         }
-        if s.episodes == episodes {
+        if s.env_steps_budget == budget {
             return Ok(Action::Skip);
         }
-        if s.episodes > episodes {
+        if s.env_steps_budget > budget {
             bail!(
-                "{} holds a run of {} episodes but {episodes} are asked for; remove it or choose another --out",
+                "{} holds a run of {} environment steps but {budget} are asked for; remove it or choose another --out",
                 dir.display(),
-                s.episodes
+                s.env_steps_budget
             );
         }
     }
@@ -90,7 +92,8 @@ pub struct TrainCommand {
     pub config: Option<PathBuf>,
     /// `--set KEY=VALUE`, in order.
     pub sets: Vec<String>,
-    pub episodes: Option<u64>,
+    /// `--env-steps N`.
+    pub env_steps: Option<u64>,
     pub workers: Option<usize>,
 }
 
@@ -110,8 +113,8 @@ impl TrainCommand {
             a.push("--set".into());
             a.push(s.into());
         }
-        if let Some(e) = self.episodes {
-            a.push("--episodes".into());
+        if let Some(e) = self.env_steps {
+            a.push("--env-steps".into());
             a.push(e.to_string().into());
         }
         if let Some(w) = self.workers {
@@ -133,8 +136,8 @@ pub struct Job {
     /// The run directory the child writes.
     pub dir: PathBuf,
     pub action: Action,
-    /// The episode budget, for the progress display.
-    pub episodes: u64,
+    /// The step budget, for the progress display.
+    pub env_steps: u64,
     /// The arguments after the executable.
     pub args: Vec<OsString>,
     /// Where the child's stdout and stderr go.
@@ -149,7 +152,7 @@ impl Job {
             name,
             dir: spec.dir().to_path_buf(),
             action,
-            episodes: spec.cfg().train.episodes,
+            env_steps: spec.cfg().train.env_steps,
             args: cmd.args(action),
             log,
         })
@@ -290,9 +293,10 @@ struct Running {
     reader: JoinHandle<()>,
 }
 
-/// Pull "episode P/N" and what follows out of a train child's plain progress line.
+/// Pull "step P/N" (environment steps) and what follows out of a train child's plain progress
+/// line (`train_cmd::run` writes them).
 pub fn parse_progress(line: &str) -> Option<(u64, String)> {
-    let rest = &line[line.find("episode ")? + "episode ".len()..];
+    let rest = &line[line.find(": step ")? + ": step ".len()..];
     let (num, tail) = rest.split_once('/')?;
     let p = num.trim().parse().ok()?;
     let tail = tail.split_once(' ').map_or("", |(_, t)| t);
@@ -331,7 +335,7 @@ impl Display {
             .expect("valid template")
             .progress_chars("=> "),
         );
-        let run_style = ProgressStyle::with_template("  {prefix:<22} [{bar:20}] {pos}/{len} episodes {elapsed} {msg}")
+        let run_style = ProgressStyle::with_template("  {prefix:<22} [{bar:20}] {pos}/{len} steps {elapsed} {msg}")
             .expect("valid template")
             .progress_chars("=> ");
         Display { multi, main, tty, run_style }
@@ -347,7 +351,7 @@ impl Display {
     }
 
     fn run_bar(&self, job: &Job) -> ProgressBar {
-        let bar = self.multi.insert_before(&self.main, ProgressBar::new(job.episodes));
+        let bar = self.multi.insert_before(&self.main, ProgressBar::new(job.env_steps));
         bar.set_style(self.run_style.clone());
         bar.set_prefix(job.name.clone());
         if job.action == Action::Resume {
@@ -517,10 +521,10 @@ mod tests {
 
     #[test]
     fn progress_lines_parse() {
-        let l = "acc qua seed 0: episode 10/200 reward -12.3456 steady-state error 1.234e-1";
+        let l = "acc qua seed 0: step 2000/80000 episode 7 reward -12.3456 steady-state error 1.234e-1";
         let (p, msg) = parse_progress(l).unwrap();
-        assert_eq!(p, 10);
-        assert_eq!(msg, "reward -12.3456 steady-state error 1.234e-1");
+        assert_eq!(p, 2000);
+        assert_eq!(msg, "episode 7 reward -12.3456 steady-state error 1.234e-1");
         assert!(parse_progress("error: something").is_none());
     }
 
@@ -533,14 +537,14 @@ mod tests {
             dir: PathBuf::from("out/runs/a b"),
             config: None,
             sets: vec!["ddpg.hidden=[64, 64]".into()],
-            episodes: Some(5),
+            env_steps: Some(5),
             workers: None,
         };
         let job = Job {
             name: "x".into(),
             dir: cmd.dir.clone(),
             action: Action::Resume,
-            episodes: 5,
+            env_steps: 5,
             args: cmd.args(Action::Resume),
             log: "out/logs/x.log".into(),
         };
@@ -548,7 +552,7 @@ mod tests {
         assert_eq!(
             plan.to_tsv(),
             "dir\taction\tcommand\nout/runs/a b\tresume\t/bin/pireward train --env acc --reward pi1 --seed 2 \
-             --out 'out/runs/a b' --set 'ddpg.hidden=[64, 64]' --episodes 5 --resume\n"
+             --out 'out/runs/a b' --set 'ddpg.hidden=[64, 64]' --env-steps 5 --resume\n"
         );
     }
 }

@@ -110,7 +110,7 @@ pub fn run(a: &SweepArgs) -> Result<()> {
     for combo in &combos {
         let sets: Vec<String> = combo.iter().map(|(k, v)| format!("{k}={v}")).collect();
         // Resolve here, so a bad key or value is refused before anything runs.
-        let cfg = cli::resolve(sw.env, &source, &sets, Budget { episodes: a.episodes, envs: None })
+        let cfg = cli::resolve(sw.env, &source, &sets, Budget { env_steps: a.env_steps, envs: None })
             .map_err(|e| anyhow!("--set {}: {e:#}", sets.join(" --set ")))?;
         for seed in 0..sw.seeds {
             let name = format!("{}-seed{seed}", dir_name(combo));
@@ -123,7 +123,7 @@ pub fn run(a: &SweepArgs) -> Result<()> {
                 dir: dir.clone(),
                 config: a.config.clone(),
                 sets: sets.clone(),
-                episodes: a.episodes,
+                env_steps: a.env_steps,
                 workers: None,
             };
             plan.jobs.push(Job::train(name.clone(), &spec, &cmd, sw.out.join("logs").join(format!("{name}.log")))?);
@@ -164,7 +164,7 @@ pub fn run(a: &SweepArgs) -> Result<()> {
 }
 
 /// The columns of `sweep.csv` after the grid's keys.
-const SWEEP_COLUMNS: [&str; 8] = [
+const SWEEP_COLUMNS: [&str; 10] = [
     "seed",
     "final_episodic_reward",
     "best_episodic_reward",
@@ -173,6 +173,9 @@ const SWEEP_COLUMNS: [&str; 8] = [
     "final_rate_peak",
     "best_episode",
     "wall_seconds",
+    // Every run has the same step budget; these are the steps taken and the episodes they made.
+    "env_steps",
+    "episodes",
 ];
 
 fn write_outputs(a: &Sweep, combos: &[Combo], rows: &[Row]) -> Result<()> {
@@ -193,6 +196,8 @@ fn write_outputs(a: &Sweep, combos: &[Combo], rows: &[Row]) -> Result<()> {
                 s.metrics.rate_peak,
                 s.best_episode,
                 s.wall_seconds,
+                s.env_steps,
+                s.episodes,
             ))?;
         }
         w.flush()?;

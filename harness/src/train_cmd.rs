@@ -1,5 +1,5 @@
 //! `pireward train` and `pireward eval`: one training run into its run directory (fresh, or
-//! resumed from its checkpoint), checkpoints every `checkpoint_every` episodes and when SIGINT or
+//! resumed from its checkpoint), checkpoints every `checkpoint_every_steps` environment steps and when SIGINT or
 //! SIGTERM asks to stop, then the outputs (`config.toml`, `summary.json`, `curve.csv`,
 //! `trajectory.csv`, `checkpoint.bin`); and the re-evaluation of a finished run's checkpoint.
 
@@ -63,10 +63,11 @@ pub fn command(args: &TrainArgs) -> Result<()> {
     let s = run(&spec, args.resume, Progress::Auto, &mut make_stepper)?;
     let m = &s.metrics;
     println!(
-        "{} {} seed {}: {} episodes, {} updates in {:.1} s; final reward {:.4}, steady-state error {:.3e}, rate peak {:.3}; best {}",
+        "{} {} seed {}: {} environment steps ({} episodes), {} updates in {:.1} s; final reward {:.4}, steady-state error {:.3e}, rate peak {:.3}; best {}",
         s.env,
         s.reward,
         s.seed,
+        s.env_steps,
         s.episodes,
         s.updates,
         s.wall_seconds,
@@ -79,7 +80,7 @@ pub fn command(args: &TrainArgs) -> Result<()> {
     Ok(())
 }
 
-/// Train `spec` to its episode budget. `resume` continues from the directory's checkpoint;
+/// Train `spec` to its step budget (`train.env_steps`). `resume` continues from the directory's checkpoint;
 /// without it a directory that already holds a run is refused.
 pub fn run(spec: &RunSpec, resume: bool, progress: Progress, make_stepper: StepperFactory) -> Result<Summary> {
     let started = Instant::now();
@@ -115,16 +116,16 @@ pub fn run(spec: &RunSpec, resume: bool, progress: Progress, make_stepper: Stepp
     let label = format!("{} {} seed {}", cfg.env().name(), spec.kind().name(), spec.seed());
 
     let bar = (progress == Progress::Auto && std::io::stderr().is_terminal()).then(|| {
-        let b = indicatif::ProgressBar::new(cfg.train.episodes);
+        let b = indicatif::ProgressBar::new(cfg.train.env_steps);
         b.set_style(
             indicatif::ProgressStyle::with_template(
-                "{prefix} [{bar:30}] {pos}/{len} episodes {elapsed_precise} eta {eta} {msg}",
+                "{prefix} [{bar:30}] {pos}/{len} steps {elapsed_precise} eta {eta} {msg}",
             )
             .expect("valid template")
             .progress_chars("=> "),
         );
         b.set_prefix(label.clone());
-        b.set_position(trainer.episodes_done);
+        b.set_position(trainer.env_steps.min(cfg.train.env_steps));
         b
     });
     let plain_lines = progress == Progress::Auto && bar.is_none();
@@ -142,11 +143,11 @@ pub fn run(spec: &RunSpec, resume: bool, progress: Progress, make_stepper: Stepp
                     b.abandon();
                 }
                 bail!(
-                    "training {}: {e}; checkpoint of the last complete round ({} rounds, {} episodes) written to {}; \
+                    "training {}: {e}; checkpoint of the last complete round ({} rounds, {} environment steps) written to {}; \
                      continue with --resume",
                     dir.display(),
                     trainer.round,
-                    trainer.episodes_done,
+                    trainer.env_steps,
                     spec.checkpoint_path().display()
                 );
             }
@@ -162,13 +163,17 @@ pub fn run(spec: &RunSpec, resume: bool, progress: Progress, make_stepper: Stepp
             // The scheduler reads these lines from a child's stderr (`scheduler::parse_progress`).
             if plain_lines {
                 eprintln!(
-                    "{label}: episode {}/{} reward {:.4} steady-state error {:.3e}",
-                    p.episode, cfg.train.episodes, p.metrics.episodic_reward, p.metrics.steady_state_error
+                    "{label}: step {}/{} episode {} reward {:.4} steady-state error {:.3e}",
+                    p.env_steps,
+                    cfg.train.env_steps,
+                    p.episode,
+                    p.metrics.episodic_reward,
+                    p.metrics.steady_state_error
                 );
             }
         }
         if let Some(b) = &bar {
-            b.set_position(trainer.episodes_done.min(cfg.train.episodes));
+            b.set_position(trainer.env_steps.min(cfg.train.env_steps));
         }
         if events.checkpoint_due {
             spec.save_checkpoint(&trainer)?;
@@ -181,6 +186,7 @@ pub fn run(spec: &RunSpec, resume: bool, progress: Progress, make_stepper: Stepp
             return Err(Interrupted {
                 signal,
                 round: trainer.round,
+                env_steps: trainer.env_steps,
                 episodes: trainer.episodes_done,
                 checkpoint: spec.checkpoint_path().display().to_string(),
             }
@@ -212,6 +218,7 @@ fn finish(spec: &RunSpec, env: &Env, trainer: &Trainer, wall_seconds: f64, updat
         learner: format!("{:?}", cfg.ddpg.learner).to_lowercase(),
         seed: spec.seed(),
         episodes: trainer.episodes_done,
+        env_steps_budget: cfg.train.env_steps,
         env_steps: trainer.env_steps,
         updates: trainer.learner.updates,
         rounds: trainer.round,
@@ -247,14 +254,14 @@ pub fn eval_command(a: &EvalArgs) -> Result<()> {
     if a.json {
         let mut v = serde_json::json!({
             "env": env_name, "reward": reward, "seed": spec.seed(), "policy": which,
-            "episodes": trainer.episodes_done,
+            "episodes": trainer.episodes_done, "env_steps": trainer.env_steps,
         });
         crate::output::add_metrics(&mut v, &m);
         println!("{v}");
     } else {
         println!(
-            "{env_name} {reward} seed {} ({which} policy, {} episodes): episodic reward {:.6}, steady-state error {:.3e} (tail {:.3e}), training return {:.6}, rate peak {:.4}, rate rms {:.4}",
-            spec.seed(), trainer.episodes_done, m.episodic_reward,
+            "{env_name} {reward} seed {} ({which} policy, {} environment steps): episodic reward {:.6}, steady-state error {:.3e} (tail {:.3e}), training return {:.6}, rate peak {:.4}, rate rms {:.4}",
+            spec.seed(), trainer.env_steps, m.episodic_reward,
             m.steady_state_error, m.steady_state_error_tail, m.training_return, m.rate_peak, m.rate_rms
         );
     }

@@ -2,7 +2,9 @@
 //! reward variants) is trained three ways — in-process, with 2 worker processes, and stopped
 //! halfway then resumed — and every way's digests are compared with each other and with the
 //! committed snapshots (`snapshots/smoke-<env>-<reward>.snap`, embedded at build time). One table,
-//! exit code 1 on any mismatch.
+//! exit code 1 on any mismatch. `--defaults` checks seed 0 of every case at the default configs
+//! (`configs/*.toml`) in-process against `snapshots/default-<env>-<reward>.snap`, so that a changed
+//! default shows up in review, not only a change of numerics (each case is a full training run).
 
 use std::fmt::Write as _;
 use std::path::Path;
@@ -16,22 +18,40 @@ use crate::rundir::{self, RunSpec, Summary};
 use crate::scheduler::{self, Job, Outcome, Plan, TrainCommand};
 use crate::train_cmd::{self, Progress};
 
+/// Which configurations a verification trains.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Suite {
+    /// `configs/smoke/*.toml`, snapshots `smoke-*.snap`.
+    Smoke,
+    /// `configs/*.toml` (the built-in defaults), snapshots `default-*.snap`.
+    Defaults,
+}
+
 /// The committed snapshot of a case, if any.
-fn snapshot_text(env: EnvKind, reward: RewardKind) -> Option<&'static str> {
+fn snapshot_text(suite: Suite, env: EnvKind, reward: RewardKind) -> Option<&'static str> {
     macro_rules! snap {
-        ($e:literal, $r:literal) => {
-            include_str!(concat!("../../snapshots/smoke-", $e, "-", $r, ".snap"))
+        ($s:literal, $e:literal, $r:literal) => {
+            include_str!(concat!("../../snapshots/", $s, "-", $e, "-", $r, ".snap"))
         };
     }
-    Some(match (env, reward) {
-        (EnvKind::Acc, RewardKind::Qua) => snap!("acc", "qua"),
-        (EnvKind::Acc, RewardKind::Abs) => snap!("acc", "abs"),
-        (EnvKind::Acc, RewardKind::Pi1) => snap!("acc", "pi1"),
-        (EnvKind::Acc, RewardKind::Pi2) => snap!("acc", "pi2"),
-        (EnvKind::Lane, RewardKind::Qua) => snap!("lane", "qua"),
-        (EnvKind::Lane, RewardKind::Abs) => snap!("lane", "abs"),
-        (EnvKind::Lane, RewardKind::Pi1) => snap!("lane", "pi1"),
-        (EnvKind::Lane, RewardKind::Pi2) => snap!("lane", "pi2"),
+    macro_rules! suite {
+        ($s:literal) => {
+            match (env, reward) {
+                (EnvKind::Acc, RewardKind::Qua) => snap!($s, "acc", "qua"),
+                (EnvKind::Acc, RewardKind::Abs) => snap!($s, "acc", "abs"),
+                (EnvKind::Acc, RewardKind::Pi1) => snap!($s, "acc", "pi1"),
+                (EnvKind::Acc, RewardKind::Pi2) => snap!($s, "acc", "pi2"),
+                (EnvKind::Lane, RewardKind::Qua) => snap!($s, "lane", "qua"),
+                (EnvKind::Lane, RewardKind::Abs) => snap!($s, "lane", "abs"),
+                (EnvKind::Lane, RewardKind::Pi1) => snap!($s, "lane", "pi1"),
+                (EnvKind::Lane, RewardKind::Pi2) => snap!($s, "lane", "pi2"),
+            }
+        };
+    }
+    Some(match suite {
+        Suite::Smoke => suite!("smoke"),
+        // Minted in the next commit (snapshots/default-*.snap).
+        Suite::Defaults => return None,
     })
 }
 
@@ -43,9 +63,13 @@ fn snapshot_digests(text: &str) -> Option<(String, String)> {
     Some((field("params_digest")?, field("curve_digest")?))
 }
 
-/// The smoke configuration of a model, with the `--set` perturbations.
-fn smoke_config(env: EnvKind, sets: &[String]) -> Result<pireward::Config> {
-    cli::resolve(env, &Source::Smoke(env), sets, Budget::default())
+/// The suite's configuration of a model, with the `--set` perturbations.
+fn suite_config(suite: Suite, env: EnvKind, sets: &[String]) -> Result<pireward::Config> {
+    let source = match suite {
+        Suite::Smoke => Source::Smoke(env),
+        Suite::Defaults => Source::Default(env),
+    };
+    cli::resolve(env, &source, sets, Budget::default())
 }
 
 /// Train `spec` as a `pireward train --workers 2` child through the scheduler.
@@ -61,7 +85,7 @@ fn with_workers(spec: &RunSpec, dir: &Path) -> Result<Summary> {
         dir: spec.dir().to_path_buf(),
         config: Some(cfg_file),
         sets: Vec::new(),
-        episodes: None,
+        env_steps: None,
         workers: Some(2),
     };
     let name = format!("{}-{}", env.name(), reward.name());
@@ -86,7 +110,7 @@ fn one_way(way: Way, env: EnvKind, reward: RewardKind, cfg: &pireward::Config, d
         Way::InProcess => train_cmd::run(&spec, false, Progress::Silent, &mut train_cmd::local_stepper),
         Way::Resume => {
             let mut first = cfg.clone();
-            first.train.episodes = (cfg.train.episodes / 2).max(1);
+            first.train.env_steps = (cfg.train.env_steps / 2).max(1);
             let half = RunSpec::new(first, reward, 0, spec.dir().to_path_buf());
             train_cmd::run(&half, false, Progress::Silent, &mut train_cmd::local_stepper)?;
             train_cmd::run(&spec, true, Progress::Silent, &mut train_cmd::local_stepper)
@@ -100,7 +124,16 @@ fn short(d: &str) -> String {
 }
 
 pub fn run(a: &VerifyArgs) -> Result<()> {
-    let ways = a.ways();
+    let suite = if a.defaults { Suite::Defaults } else { Suite::Smoke };
+    let ways = match suite {
+        Suite::Smoke => a.ways(),
+        // Each default case is a full training run: once, in-process (the smoke cases already
+        // check that workers and resume give the same bits).
+        Suite::Defaults if a.ways.iter().all(|w| *w == Way::InProcess) => vec![Way::InProcess],
+        Suite::Defaults => bail!(
+            "--defaults: the default configs are checked in-process only (each case is a full training run); drop --way or pass --way in-process"
+        ),
+    };
     let dir = match &a.work_dir {
         Some(d) => d.clone(),
         None => std::env::temp_dir().join(format!("pireward-verify-{}", std::process::id())),
@@ -127,8 +160,8 @@ pub fn run(a: &VerifyArgs) -> Result<()> {
     let mut failures = 0;
     let mut details = String::new();
     for (name, env, reward) in &cases {
-        let cfg = smoke_config(*env, &a.set)?;
-        let expected = snapshot_text(*env, *reward).and_then(snapshot_digests);
+        let cfg = suite_config(suite, *env, &a.set)?;
+        let expected = snapshot_text(suite, *env, *reward).and_then(snapshot_digests);
         let cell = |p: &str, c: &str| format!("{}/{}", short(p), short(c));
         write!(
             table,

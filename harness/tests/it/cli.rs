@@ -228,3 +228,16 @@ fn bad_action_files_name_the_file_and_the_line() {
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Budgets are environment steps: `--env-steps` replaced `--episodes` on train, sweep and
+/// reproduce, `--help` says so, and the old flag is refused rather than silently reinterpreted.
+#[test]
+fn budgets_are_environment_steps_and_episodes_is_gone() {
+    for cmd in ["train", "sweep", "reproduce"] {
+        let help = stdout(&run(&[cmd, "--help"]));
+        assert!(help.contains("--env-steps <N>") && help.contains("former --episodes"), "{cmd} --help:\n{help}");
+    }
+    refused(&["train", "--env", "acc", "--reward", "qua", "--episodes", "3", "--out", "/nonexistent"], &["--episodes"]);
+    // `verify --defaults` trains full runs, so it is in-process only.
+    refused(&["verify", "--defaults", "--way", "workers"], &["--defaults", "in-process only"]);
+}

@@ -21,9 +21,9 @@ const SMALL: &[&str] = &[
     "--set",
     "ddpg.hidden=[16,16]",
     "--set",
-    "train.eval_every=2",
+    "train.eval_every_steps=600",
     "--set",
-    "train.checkpoint_every=2",
+    "train.checkpoint_every_steps=600",
 ];
 
 fn scratch(name: &str) -> PathBuf {
@@ -33,14 +33,14 @@ fn scratch(name: &str) -> PathBuf {
     dir
 }
 
-fn train_args(env: &str, reward: &str, seed: u64, episodes: u64, workers: usize, out: &Path) -> Vec<String> {
+fn train_args(env: &str, reward: &str, seed: u64, env_steps: u64, workers: usize, out: &Path) -> Vec<String> {
     let mut a: Vec<String> = ["train", "--env", env, "--reward", reward, "--envs", "4"].map(String::from).to_vec();
     a.extend(SMALL.iter().map(|s| s.to_string()));
     a.extend([
         "--seed".into(),
         seed.to_string(),
-        "--episodes".into(),
-        episodes.to_string(),
+        "--env-steps".into(),
+        env_steps.to_string(),
         "--workers".into(),
         workers.to_string(),
         "--out".into(),
@@ -109,7 +109,7 @@ fn every_worker_count_gives_the_in_process_files() {
         for workers in [0, 1, 2, 4] {
             let out = dir.join(format!("{env}-w{workers}"));
             let spr_set = format!("train.steps_per_round={spr}");
-            let o = run(&train_args(env, reward, 3, 10, workers, &out), &["--set", &spr_set], None);
+            let o = run(&train_args(env, reward, 3, 3000, workers, &out), &["--set", &spr_set], None);
             let d = digests(&ok(&o));
             match &reference {
                 None => {
@@ -188,11 +188,11 @@ fn worker_pids(stderr_text: &str) -> Vec<u32> {
 fn fault_then_resume(name: &str, fault: &str, worker: usize, round: u64, needle: &str) {
     let dir = scratch(name);
     let reference = dir.join("reference");
-    let ref_d = digests(&ok(&run(&train_args("acc", "pi1", 5, 12, 0, &reference), &[], None)));
+    let ref_d = digests(&ok(&run(&train_args("acc", "pi1", 5, 3600, 0, &reference), &[], None)));
 
     let out = dir.join("faulty");
     let env = format!("{worker}:{fault} {round}");
-    let (mut child, mut err) = spawn(&train_args("acc", "pi1", 5, 12, 2, &out), Some(&env));
+    let (mut child, mut err) = spawn(&train_args("acc", "pi1", 5, 3600, 2, &out), Some(&env));
     let head = read_until(&mut err, "test fault:");
     let t_fault = Instant::now();
     let pids = worker_pids(&head);
@@ -217,7 +217,7 @@ fn fault_then_resume(name: &str, fault: &str, worker: usize, round: u64, needle:
     }
 
     // Resume with another worker count: the result cannot tell.
-    let resumed = run(&train_args("acc", "pi1", 5, 12, 1, &out), &["--resume"], None);
+    let resumed = run(&train_args("acc", "pi1", 5, 3600, 1, &out), &["--resume"], None);
     assert_eq!(digests(&ok(&resumed)), ref_d);
     assert_same_run(&reference, &out);
     let _ = std::fs::remove_dir_all(&dir);
@@ -237,12 +237,12 @@ fn hung_worker_is_named_checkpointed_and_resumed_bit_identical() {
 fn workers_leave_when_the_learner_is_killed_and_its_leftovers_are_cleaned() {
     let dir = scratch("learner-dies");
     let out = dir.join("run");
-    let (mut child, mut err) = spawn(&train_args("acc", "pi1", 1, 100_000, 2, &out), None);
+    let (mut child, mut err) = spawn(&train_args("acc", "pi1", 1, 10_000_000, 2, &out), None);
     let head = read_until(&mut err, "worker 1 (pid");
     let pids = worker_pids(&head);
     let run_id = head.lines().last().unwrap().rsplit(' ').next().unwrap().to_owned();
     // Let it train for a moment, then kill -9 the learner.
-    read_until(&mut err, "episode ");
+    read_until(&mut err, ": step ");
     child.kill().unwrap();
     child.wait().unwrap();
     let t = Instant::now();
@@ -252,7 +252,7 @@ fn workers_leave_when_the_learner_is_killed_and_its_leftovers_are_cleaned() {
     }
     // The next multi-process run cleans the dead run's shared-memory files up at start.
     let next = dir.join("next");
-    ok(&run(&train_args("acc", "qua", 1, 2, 1, &next), &[], None));
+    ok(&run(&train_args("acc", "qua", 1, 600, 1, &next), &[], None));
     let prefix = format!("pw_{run_id}_");
     let left: Vec<String> = std::fs::read_dir("/dev/shm")
         .unwrap()
@@ -270,7 +270,7 @@ fn two_concurrent_runs_keep_their_own_results() {
     let mut expected = Vec::new();
     for seed in [11u64, 12] {
         expected.push(digests(&ok(&run(
-            &train_args("acc", "pi2", seed, 10, 0, &dir.join(format!("ref{seed}"))),
+            &train_args("acc", "pi2", seed, 3000, 0, &dir.join(format!("ref{seed}"))),
             &[],
             None,
         ))));
@@ -279,7 +279,7 @@ fn two_concurrent_runs_keep_their_own_results() {
         .iter()
         .map(|&seed| {
             Command::new(BIN)
-                .args(train_args("acc", "pi2", seed, 10, 2, &dir.join(format!("mp{seed}"))))
+                .args(train_args("acc", "pi2", seed, 3000, 2, &dir.join(format!("mp{seed}"))))
                 .stdout(Stdio::piped())
                 .stderr(Stdio::piped())
                 .spawn()
@@ -308,7 +308,7 @@ fn handshake_refuses_a_foreign_config_hash_or_binary_version() {
     ] {
         let out = dir.join(hook.split(' ').next().unwrap().replace(':', "-"));
         let t = Instant::now();
-        let o = run(&train_args("acc", "qua", 0, 4, 2, &out), &[], Some(hook));
+        let o = run(&train_args("acc", "qua", 0, 1200, 2, &out), &[], Some(hook));
         let err = String::from_utf8_lossy(&o.stderr);
         assert!(!o.status.success(), "{err}");
         assert!(err.contains("handshake refused"), "{err}");
@@ -324,7 +324,7 @@ fn handshake_refuses_a_foreign_config_hash_or_binary_version() {
 fn more_workers_than_environments_is_refused_before_anything_is_written() {
     let dir = scratch("too-many");
     let out = dir.join("run");
-    let o = run(&train_args("acc", "qua", 0, 4, 5, &out), &[], None);
+    let o = run(&train_args("acc", "qua", 0, 1200, 5, &out), &[], None);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success());
     assert!(err.contains("--workers 5 exceeds the 4 environment"), "{err}");

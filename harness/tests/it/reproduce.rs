@@ -1,4 +1,4 @@
-//! `pireward reproduce` end to end on a reduced sweep (1 seed, 3 episodes, both models): the
+//! `pireward reproduce` end to end on a reduced sweep (1 seed, 450 environment steps, both models): the
 //! report, the CSV and every figure are written; the CSV's numbers are the runs' `summary.json`
 //! values bit for bit; a sweep's run equals the same run trained alone; a second invocation skips
 //! every finished run, and a run with a checkpoint but no summary is resumed.
@@ -9,10 +9,10 @@ use crate::common::{ok, run, scratch};
 
 /// The tiny learner both the sweep and the standalone run use.
 const SMALL: [&str; 6] =
-    ["--set", "train.eval_every=1", "--set", "ddpg.warmup_steps=20", "--set", "ddpg.batch_size=16"];
+    ["--set", "train.eval_every_steps=150", "--set", "ddpg.warmup_steps=20", "--set", "ddpg.batch_size=16"];
 
 fn reproduce(out: &Path) -> String {
-    let args = ["reproduce", "--seeds", "1", "--episodes", "3", "--env", "all", "--jobs", "2"];
+    let args = ["reproduce", "--seeds", "1", "--env-steps", "450", "--env", "all", "--jobs", "2"];
     ok(&run(&[&args[..], &SMALL, &["--out", out.to_str().unwrap()]].concat()))
 }
 
@@ -84,14 +84,20 @@ fn reduced_sweep_writes_everything_and_skips_on_rerun() {
             assert_eq!(cell(&row, &header, &format!("best_{k}")), bits(&s["best"][k]), "{env} {method} best {k}");
         }
         assert_eq!(cell(&row, &header, "wall_seconds"), bits(&s["wall_seconds"]));
-        assert_eq!(row[header.iter().position(|h| *h == "config_hash").unwrap()], s["config_hash"].as_str().unwrap());
+        let text =
+            |name: &str| row[header.iter().position(|h| *h == name).unwrap_or_else(|| panic!("no column {name}"))];
+        assert_eq!(text("config_hash"), s["config_hash"].as_str().unwrap());
+        assert_eq!(text("params_digest"), s["params_digest"].as_str().unwrap());
+        assert_eq!(text("episodes"), s["episodes"].to_string());
+        assert_eq!(text("env_steps"), s["env_steps"].to_string());
+        assert_eq!((text("env_steps_budget"), s["env_steps_budget"].as_u64()), ("450", Some(450)));
     }
     assert_eq!((n_runs, n_optimal), (8, 4));
 
     // A sweep's run is the run trained alone.
     let alone = out.join("alone");
     ok(&run(&[
-        &["train", "--env", "acc", "--reward", "pi1", "--seed", "0", "--episodes", "3"][..],
+        &["train", "--env", "acc", "--reward", "pi1", "--seed", "0", "--env-steps", "450"][..],
         &SMALL,
         &["--out", alone.to_str().unwrap()],
     ]
@@ -119,18 +125,18 @@ fn reduced_sweep_writes_everything_and_skips_on_rerun() {
 fn a_foreign_run_directory_is_refused_before_anything_starts() {
     let out = scratch("foreign");
     let dir = out.join("runs/lane-qua-seed0");
-    ok(&run(&["train", "--env", "lane", "--reward", "qua", "--episodes", "1", "--out", dir.to_str().unwrap()]));
-    // The sweep asks for another configuration (eval_every differs) in the same directory.
+    ok(&run(&["train", "--env", "lane", "--reward", "qua", "--env-steps", "150", "--out", dir.to_str().unwrap()]));
+    // The sweep asks for another configuration (eval_every_steps differs) in the same directory.
     let o = run(&[
         "reproduce",
         "--env",
         "lane",
         "--seeds",
         "1",
-        "--episodes",
-        "1",
+        "--env-steps",
+        "150",
         "--set",
-        "train.eval_every=1",
+        "train.eval_every_steps=150",
         "--out",
         out.to_str().unwrap(),
     ]);

@@ -8,9 +8,9 @@ use crate::common::{scratch, BIN};
 
 fn sweep(out: &PathBuf, extra: &[&str]) -> (bool, String) {
     let o = Command::new(BIN)
-        .args(["sweep", "--env", "acc", "--reward", "qua", "--seeds", "2", "--jobs", "2", "--episodes", "3"])
+        .args(["sweep", "--env", "acc", "--reward", "qua", "--seeds", "2", "--jobs", "2", "--env-steps", "900"])
         .args(["--set", "ddpg.batch_size=16", "--set", "ddpg.warmup_steps=60"])
-        .args(["--set", "train.eval_every=1"])
+        .args(["--set", "train.eval_every_steps=300"])
         .args(extra)
         .arg("--out")
         .arg(out)
@@ -51,6 +51,8 @@ fn grid_rows_equal_the_runs_summaries_and_a_second_call_skips() {
         assert_eq!(num("final_rate_peak"), s["rate_peak"].as_f64().unwrap());
         assert_eq!(num("best_episodic_reward"), s["best"]["episodic_reward"].as_f64().unwrap());
         assert_eq!(num("best_steady_state_error"), s["best"]["steady_state_error"].as_f64().unwrap());
+        assert_eq!((row[col("env_steps")].as_str(), s["env_steps_budget"].as_u64()), ("900", Some(900)));
+        assert_eq!(row[col("episodes")], s["episodes"].to_string());
     }
     assert!(std::fs::read_to_string(out.join("sweep.md")).unwrap().contains("ddpg.actor_lr=1e-3"));
     let (ok, text) = sweep(&out, &["--set", "ddpg.actor_lr=1e-4,1e-3"]);

@@ -10,7 +10,8 @@ use std::time::{Duration, Instant};
 use crate::common::{refused, run, scratch, stderr, BIN};
 
 /// The flags of a small, fast training run into `out`.
-fn train_args(out: &Path, episodes: u64, extra: &[&str]) -> Vec<String> {
+/// `env_steps` is the budget in environment steps; one evaluation and checkpoint every 300.
+fn train_args(out: &Path, env_steps: u64, extra: &[&str]) -> Vec<String> {
     let mut a: Vec<String> = [
         "train",
         "--env",
@@ -26,9 +27,9 @@ fn train_args(out: &Path, episodes: u64, extra: &[&str]) -> Vec<String> {
         "--set",
         "ddpg.warmup_steps=100",
         "--set",
-        "train.eval_every=1",
+        "train.eval_every_steps=300",
         "--set",
-        "train.checkpoint_every=1",
+        "train.checkpoint_every_steps=300",
         // Constant rates: only then may --resume extend the budget (schedules span it).
         "--set",
         "ddpg.lr_final_fraction=1.0",
@@ -38,14 +39,14 @@ fn train_args(out: &Path, episodes: u64, extra: &[&str]) -> Vec<String> {
     .iter()
     .map(|s| s.to_string())
     .collect();
-    a.extend(["--episodes".to_string(), episodes.to_string(), "--out".to_string(), out.display().to_string()]);
+    a.extend(["--env-steps".to_string(), env_steps.to_string(), "--out".to_string(), out.display().to_string()]);
     a.extend(extra.iter().map(|s| s.to_string()));
     a
 }
 
-fn train_ok(out: &Path, episodes: u64, extra: &[&str]) {
-    let o = run(&train_args(out, episodes, extra));
-    assert!(o.status.success(), "train {episodes} {extra:?} failed: {}", stderr(&o));
+fn train_ok(out: &Path, env_steps: u64, extra: &[&str]) {
+    let o = run(&train_args(out, env_steps, extra));
+    assert!(o.status.success(), "train {env_steps} {extra:?} failed: {}", stderr(&o));
 }
 
 fn summary(dir: &Path) -> serde_json::Value {
@@ -74,15 +75,17 @@ fn assert_same_run(a: &Path, b: &Path) {
 fn resumed_run_equals_the_uninterrupted_run() {
     let root = scratch("resume");
     let (whole, split) = (root.join("whole"), root.join("split"));
-    train_ok(&whole, 6, &[]);
-    train_ok(&split, 3, &[]);
+    train_ok(&whole, 1800, &[]);
+    train_ok(&split, 900, &[]);
     let half = summary(&split);
-    assert_eq!(half["episodes"], 3);
+    assert_eq!((half["env_steps_budget"].as_u64(), half["env_steps"].as_u64()), (Some(900), Some(900)));
+    assert!(half["episodes"].as_u64().unwrap() >= 1, "episodes are counted: {half}");
     assert_ne!(half["params_digest"], summary(&whole)["params_digest"]);
-    train_ok(&split, 6, &["--resume"]);
+    train_ok(&split, 1800, &["--resume"]);
     assert_same_run(&whole, &split);
+    assert_eq!(summary(&whole)["env_steps_budget"], 1800);
     let curve = std::fs::read_to_string(whole.join("curve.csv")).unwrap();
-    assert_eq!(curve.lines().count(), 1 + 6, "a header and one row per episode:\n{curve}");
+    assert_eq!(curve.lines().count(), 1 + 6, "a header and one row per 300 steps:\n{curve}");
 }
 
 /// How a test stops a run.
@@ -110,7 +113,7 @@ fn stopped_by_signal_checkpoints_and_resumes_bit_identically(stop: Stop) {
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    // Wait for the first checkpoint (end of episode 1): the handler is installed and training runs.
+    // Wait for the first checkpoint (after 300 steps): the handler is installed and training runs.
     let started = Instant::now();
     while !interrupted.join("checkpoint.bin").exists() {
         assert!(started.elapsed() < Duration::from_secs(60), "no checkpoint after a minute");
@@ -132,18 +135,19 @@ fn stopped_by_signal_checkpoints_and_resumes_bit_identically(stop: Stop) {
     assert_eq!(o.status.code(), Some(code), "stderr: {err}");
     assert!(err.contains("interrupted after round") && err.contains("continue with --resume"), "{err}");
     assert!(err.contains(&format!("by {name}")), "the message names the signal: {err}");
-    // "interrupted after round R (E episodes)": resume to E + 3 and compare with a run of E + 3.
-    let episodes: u64 = err
+    // "interrupted after round R (S environment steps, E episodes)": resume to S + 900 and
+    // compare with a run of S + 900.
+    let steps: u64 = err
         .split("interrupted after round ")
         .nth(1)
-        .and_then(|s| s.split(" episodes)").next())
+        .and_then(|s| s.split(" environment steps").next())
         .and_then(|s| s.split('(').nth(1))
         .and_then(|s| s.parse().ok())
-        .unwrap_or_else(|| panic!("no episode count in: {err}"));
-    assert!((1..1_000_000).contains(&episodes));
+        .unwrap_or_else(|| panic!("no step count in: {err}"));
+    assert!((300..1_000_000).contains(&steps));
     assert!(interrupted.join("checkpoint.bin").exists());
     assert!(!interrupted.join("summary.json").exists(), "an interrupted run writes no summary");
-    let total = episodes + 3;
+    let total = steps + 900;
     train_ok(&interrupted, total, &[extra, &["--resume"]].concat());
     train_ok(&whole, total, extra);
     assert_same_run(&whole, &interrupted);
@@ -194,7 +198,7 @@ fn damaged_copy(src: &Path, dst: &Path, damage: impl FnOnce(&mut Vec<u8>)) {
 fn damaged_checkpoints_are_refused() {
     let root = scratch("damaged");
     let good = root.join("good");
-    train_ok(&good, 2, &[]);
+    train_ok(&good, 600, &[]);
     let len = std::fs::read(good.join("checkpoint.bin")).unwrap().len();
     assert!(len > 84 + 100);
     let cases: Vec<(&str, Damage, Vec<String>)> = vec![
@@ -221,38 +225,38 @@ fn damaged_checkpoints_are_refused() {
         let dir = root.join(name);
         damaged_copy(&good, &dir, damage);
         let needles: Vec<&str> = needles.iter().map(String::as_str).chain(["checkpoint", "checkpoint.bin"]).collect();
-        refused(&train_args(&dir, 3, &["--resume"]), &needles);
+        refused(&train_args(&dir, 900, &["--resume"]), &needles);
         // The refused checkpoint is left as it was.
         assert!(dir.join("checkpoint.bin").exists());
     }
     // The undamaged original still resumes.
-    train_ok(&good, 3, &["--resume"]);
+    train_ok(&good, 900, &["--resume"]);
 }
 
 #[test]
 fn changed_config_reused_directory_and_missing_checkpoint_are_refused() {
     let root = scratch("refusals");
     let run_dir = root.join("run");
-    train_ok(&run_dir, 1, &[]);
+    train_ok(&run_dir, 300, &[]);
     let before = std::fs::read(run_dir.join("checkpoint.bin")).unwrap();
     refused(
-        &train_args(&run_dir, 2, &["--resume", "--set", "ddpg.actor_lr=5e-4"]),
-        &["written with a different configuration", "only train.episodes may change on --resume"],
+        &train_args(&run_dir, 600, &["--resume", "--set", "ddpg.actor_lr=5e-4"]),
+        &["written with a different configuration", "only train.env_steps (--env-steps) may change on --resume"],
     );
-    let mut other_seed = train_args(&run_dir, 2, &["--resume"]);
+    let mut other_seed = train_args(&run_dir, 600, &["--resume"]);
     let i = other_seed.iter().position(|a| a == "--seed").unwrap();
     other_seed[i + 1] = "8".into();
     refused(&other_seed, &["written with a different configuration"]);
-    refused(&train_args(&run_dir, 2, &[]), &["already holds a run; pass --resume"]);
+    refused(&train_args(&run_dir, 600, &[]), &["already holds a run; pass --resume"]);
     // With a schedule on, the budget is part of the run: extending it is refused.
     let sched = root.join("scheduled");
-    train_ok(&sched, 2, &["--set", "ddpg.lr_final_fraction=0.5"]);
+    train_ok(&sched, 600, &["--set", "ddpg.lr_final_fraction=0.5"]);
     refused(
-        &train_args(&sched, 4, &["--resume", "--set", "ddpg.lr_final_fraction=0.5"]),
+        &train_args(&sched, 1200, &["--resume", "--set", "ddpg.lr_final_fraction=0.5"]),
         &["written with a different configuration", "no learning-rate or noise schedule"],
     );
     assert_eq!(std::fs::read(run_dir.join("checkpoint.bin")).unwrap(), before, "refusals leave the run alone");
     let empty = root.join("empty");
     std::fs::create_dir_all(&empty).unwrap();
-    refused(&train_args(&empty, 2, &["--resume"]), &["holds no checkpoint.bin to resume from"]);
+    refused(&train_args(&empty, 600, &["--resume"]), &["holds no checkpoint.bin to resume from"]);
 }
