@@ -50,8 +50,7 @@ fn snapshot_text(suite: Suite, env: EnvKind, reward: RewardKind) -> Option<&'sta
     }
     Some(match suite {
         Suite::Smoke => suite!("smoke"),
-        // Minted in the next commit (snapshots/default-*.snap).
-        Suite::Defaults => return None,
+        Suite::Defaults => suite!("default"),
     })
 }
 
