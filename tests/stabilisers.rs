@@ -20,23 +20,23 @@ use crate::common::config;
 #[test]
 fn schedules_decay_linearly_over_the_budget() {
     let mut cfg = config(EnvKind::Acc);
-    cfg.train.episodes = 100;
+    cfg.train.env_steps = 100;
     cfg.ddpg.noise_sigma = 0.2;
     cfg.ddpg.noise_final_fraction = 0.1;
     cfg.ddpg.lr_final_fraction = 0.5;
     let env = Env::from_config(&cfg).unwrap();
     let mut t = Trainer::new(&cfg, &env, RewardKind::Qua, 0);
-    for (episodes, noise_factor, lr_factor) in [(0, 1.0, 1.0), (50, 0.55, 0.75), (100, 0.1, 0.5), (150, 0.1, 0.5)] {
-        t.episodes_done = episodes;
+    for (steps, noise_factor, lr_factor) in [(0, 1.0, 1.0), (50, 0.55, 0.75), (100, 0.1, 0.5), (150, 0.1, 0.5)] {
+        t.env_steps = steps;
         let got = t.schedule_factor(&cfg, cfg.ddpg.noise_final_fraction);
-        assert!((got - noise_factor).abs() < 1e-15, "noise factor at {episodes}: {got}");
+        assert!((got - noise_factor).abs() < 1e-15, "noise factor at {steps}: {got}");
         let sigma = t.next_command(&cfg).noise_sigma;
-        assert!((sigma - 0.2 * noise_factor).abs() < 1e-15, "sigma at {episodes}: {sigma}");
+        assert!((sigma - 0.2 * noise_factor).abs() < 1e-15, "sigma at {steps}: {sigma}");
         let lr = t.schedule_factor(&cfg, cfg.ddpg.lr_final_fraction);
-        assert!((lr - lr_factor).abs() < 1e-15, "lr factor at {episodes}: {lr}");
+        assert!((lr - lr_factor).abs() < 1e-15, "lr factor at {steps}: {lr}");
     }
     // Fraction 1 means off: constant.
-    t.episodes_done = 70;
+    t.env_steps = 70;
     assert_eq!(t.schedule_factor(&cfg, 1.0), 1.0);
 }
 
@@ -147,23 +147,23 @@ fn run_steps(cfg: &Config, kind: RewardKind, cmd: &RoundCommand, steps: usize) -
 #[test]
 fn omega4_ramp_rises_linearly_over_its_fraction_of_the_budget_then_stays() {
     let mut cfg = config(EnvKind::Acc);
-    cfg.train.episodes = 100;
+    cfg.train.env_steps = 100;
     let env = Env::from_config(&cfg).unwrap();
     let mut t = Trainer::new(&cfg, &env, RewardKind::Pi1, 0);
     // Off (the default): exactly 1 at every progress, so the configured ω4 is used bit for bit.
     assert_eq!(cfg.pi.omega4_ramp_fraction, 0.0);
-    for episodes in [0, 1, 50, 100, 200] {
-        t.episodes_done = episodes;
-        assert_eq!(t.next_command(&cfg).omega4_factor.to_bits(), 1f64.to_bits(), "off at {episodes}");
+    for steps in [0, 1, 50, 100, 200] {
+        t.env_steps = steps;
+        assert_eq!(t.next_command(&cfg).omega4_factor.to_bits(), 1f64.to_bits(), "off at {steps}");
     }
-    // On over 40 % of the budget: 0 at the start, linear to 1 at 40 episodes, 1 afterwards.
+    // On over 40 % of the budget: 0 at the start, linear to 1 at 40 steps, 1 afterwards.
     cfg.pi.omega4_ramp_fraction = 0.4;
     cfg.validate().unwrap();
-    for (episodes, want) in [(0, 0.0), (10, 0.25), (20, 0.5), (30, 0.75), (40, 1.0), (41, 1.0), (100, 1.0), (150, 1.0)]
+    for (steps, want) in [(0, 0.0), (10, 0.25), (20, 0.5), (30, 0.75), (40, 1.0), (41, 1.0), (100, 1.0), (150, 1.0)]
     {
-        t.episodes_done = episodes;
+        t.env_steps = steps;
         let got = t.next_command(&cfg).omega4_factor;
-        assert!((got - want).abs() < 1e-15, "factor at episode {episodes}: {got}, want {want}");
+        assert!((got - want).abs() < 1e-15, "factor at step {steps}: {got}, want {want}");
         assert_eq!(got, t.omega4_factor(&cfg));
         // It follows the schedules' progress: 1 − schedule_factor(0) is that progress.
         let progress = 1.0 - t.schedule_factor(&cfg, 0.0);
@@ -171,7 +171,7 @@ fn omega4_ramp_rises_linearly_over_its_fraction_of_the_budget_then_stays() {
     }
     // A ramp over the whole budget.
     cfg.pi.omega4_ramp_fraction = 1.0;
-    t.episodes_done = 25;
+    t.env_steps = 25;
     assert!((t.next_command(&cfg).omega4_factor - 0.25).abs() < 1e-15);
     // Out of range is refused by name.
     for bad in [-0.1, 1.5, f64::NAN] {

@@ -78,17 +78,24 @@ fn label(env: EnvKind, what: &str, policy: Policy, metric: &str, stat: &str) -> 
     format!("{}/{what}/{}/{metric}/{stat}", env.name(), policy.name())
 }
 
+/// The step budget of a model's default configuration (configs/*.toml `train.env_steps`).
+fn default_env_steps(env: EnvKind) -> u64 {
+    crate::config::parse(crate::config::default_text(env), "the built-in default").map_or(0, |c| c.train.env_steps)
+}
+
 // ---------------------------------------------------------------------------------------------
 // table.csv
 
 /// The columns of `table.csv`: the run, the final policy's metrics, the best policy's, the wall
-/// time and the paper's two numbers.
+/// time, the paper's two numbers, then the run's step budget, the steps it took and its
+/// `params_digest` (so anyone can recompute the statistics and check a run against a rerun).
 fn table_header() -> Vec<String> {
     let mut h: Vec<String> = ["env", "method", "seed", "episodes", "config_hash"].map(String::from).to_vec();
     h.extend(Metrics::NAMES.iter().map(|n| format!("final_{n}")));
     h.push("best_episode".into());
     h.extend(Metrics::NAMES.iter().map(|n| format!("best_{n}")));
     h.extend(["wall_seconds", "paper_steady_state_error", "paper_episodic_reward"].map(String::from));
+    h.extend(["env_steps_budget", "env_steps", "params_digest"].map(String::from));
     h
 }
 
@@ -106,6 +113,9 @@ type TableRow<'a> = (
     Option<f64>,
     Option<f64>,
     Option<f64>,
+    Option<u64>,
+    Option<u64>,
+    Option<&'a str>,
 );
 
 /// The cells of an optional metrics block.
@@ -134,6 +144,9 @@ pub fn write_table_csv(sweep: &SweepData, path: &Path) -> Result<()> {
                     None,
                     paper.map(|p| p.0),
                     paper.map(|p| p.1),
+                    None,
+                    None,
+                    None,
                 );
                 w.serialize(row)?;
             }
@@ -153,6 +166,9 @@ pub fn write_table_csv(sweep: &SweepData, path: &Path) -> Result<()> {
                         Some(sm.wall_seconds),
                         Some(paper.0),
                         Some(paper.1),
+                        Some(sm.env_steps_budget),
+                        Some(sm.env_steps),
+                        Some(&sm.params_digest),
                     );
                     w.serialize(row)?;
                 }
@@ -628,10 +644,11 @@ pub fn report_text(sweep: &SweepData, figures: &[Figure]) -> String {
         let c = sweep.config(*env);
         let _ = writeln!(
             o,
-            "- {}: {} episodes per run, evaluation every {} episodes, actor lr {:e}, critic lr {:e}, γ {} (every value: each run's config.toml)",
+            "- {}: {} environment steps per run (default: {}), evaluation every {} steps, actor lr {:e}, critic lr {:e}, γ {} (every value: each run's config.toml)",
             model_title(*env),
-            c.train.episodes,
-            c.train.eval_every,
+            c.train.env_steps,
+            default_env_steps(*env),
+            c.train.eval_every_steps,
             c.ddpg.actor_lr,
             c.ddpg.critic_lr,
             c.ddpg.gamma
@@ -813,7 +830,7 @@ pub fn report_text(sweep: &SweepData, figures: &[Figure]) -> String {
     let is_default = envs.len() == 2
         && sweep.seeds == crate::cli::DEFAULT_SEEDS
         && sweep.overrides.is_empty()
-        && envs.iter().all(|e| sweep.config(*e).train.episodes == if *e == EnvKind::Acc { 200 } else { 400 });
+        && envs.iter().all(|e| sweep.config(*e).train.env_steps == default_env_steps(*e));
     if t.skipped > 0 || t.resumed > 0 {
         let _ = writeln!(
             o,
@@ -871,6 +888,7 @@ mod tests {
             learner: "ddpg".into(),
             seed,
             episodes: 3,
+            env_steps_budget: 1800,
             env_steps: 1800,
             updates: 100,
             rounds: 3,

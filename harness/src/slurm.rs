@@ -426,10 +426,10 @@ struct Slurm {
     text: String,
 }
 
-/// Whether `job`'s run is complete: its `summary.json` reached the episode budget (its config
-/// hash was checked when the plan was made, and `train` refuses another configuration).
+/// Whether `job`'s run is complete: its `summary.json` reached the step budget (its config hash
+/// was checked when the plan was made, and `train` refuses another configuration).
 fn complete(job: &Job) -> bool {
-    rundir::read_summary(&job.dir).is_ok_and(|s| s.episodes >= job.episodes)
+    rundir::read_summary(&job.dir).is_ok_and(|s| s.env_steps_budget >= job.env_steps && s.env_steps >= job.env_steps)
 }
 
 impl Backend for Slurm {

@@ -31,19 +31,19 @@ fn scratch(name: &str) -> PathBuf {
     common::scratch(&format!("slurm-{name}"))
 }
 
-/// The reduced reproduction of `tests/reproduce.rs`: 1 seed, 3 episodes, both models.
+/// The reduced reproduction of `tests/reproduce.rs`: 1 seed, 450 environment steps, both models.
 const REDUCED: [&str; 15] = [
     "reproduce",
     "--seeds",
     "1",
-    "--episodes",
-    "3",
+    "--env-steps",
+    "450",
     "--env",
     "all",
     "--jobs",
     "2",
     "--set",
-    "train.eval_every=1",
+    "train.eval_every_steps=150",
     "--set",
     "ddpg.warmup_steps=20",
     "--set",
@@ -57,10 +57,16 @@ fn reduced(out: &Path, extra: &[&str]) -> Output {
     run(&a)
 }
 
-/// A one-seed `reproduce` of one model, `episodes` each, with a small learner, into `out`, then
-/// `extra`.
-fn one_seed(env: &str, episodes: &str, out: &Path, extra: &[&str]) -> Vec<String> {
-    let mut a: Vec<String> = ["reproduce", "--env", env, "--seeds", "1", "--jobs", "2", "--episodes", episodes]
+/// The environment steps of `episodes` full episodes of `env` (ACC 600 steps, lane 150).
+fn steps_of(env: &str, episodes: u64) -> String {
+    (episodes * if env == "acc" { 600 } else { 150 }).to_string()
+}
+
+/// A one-seed `reproduce` of one model, `episodes` full episodes' worth of environment steps
+/// each, with a small learner, into `out`, then `extra`.
+fn one_seed(env: &str, episodes: u64, out: &Path, extra: &[&str]) -> Vec<String> {
+    let steps = steps_of(env, episodes);
+    let mut a: Vec<String> = ["reproduce", "--env", env, "--seeds", "1", "--jobs", "2", "--env-steps", &steps]
         .into_iter()
         .chain(SMALL)
         .chain(["--out", out.to_str().unwrap()])
@@ -209,8 +215,8 @@ fn a_sweep_through_slurm_equals_the_local_one() {
             "pi1",
             "--seeds",
             "2",
-            "--episodes",
-            "2",
+            "--env-steps",
+            "300",
             "--set",
             "ddpg.batch_size=16,32",
             "--jobs",
@@ -258,8 +264,8 @@ fn a_task_stopped_by_sigterm_resumes_bit_identical() {
     }
     let root = scratch("requeue");
     let out = root.join("sweep");
-    let every = ["--set", "train.checkpoint_every=2"];
-    let args = one_seed("acc", "60", &out, &[&every[..], &["--workers", "1", "--backend", "slurm"]].concat());
+    let every = ["--set", "train.checkpoint_every_steps=1200"];
+    let args = one_seed("acc", 60, &out, &[&every[..], &["--workers", "1", "--backend", "slurm"]].concat());
     let child = Command::new(BIN)
         .args(&args)
         .stdin(Stdio::null())
@@ -295,7 +301,7 @@ fn a_task_stopped_by_sigterm_resumes_bit_identical() {
 
     // The same run trained alone, in-process and uninterrupted.
     let alone = root.join("alone");
-    let train = ["train", "--env", "acc", "--reward", "qua", "--episodes", "60", "--out", alone.to_str().unwrap()];
+    let train = ["train", "--env", "acc", "--reward", "qua", "--env-steps", "36000", "--out", alone.to_str().unwrap()];
     ok(&run(&[&train[..], &every, &SMALL].concat()));
     same_run(&run_dir, &alone);
     let _ = std::fs::remove_dir_all(&root);
@@ -307,7 +313,7 @@ fn ctrl_c_while_waiting_cancels_the_job_and_the_same_command_resumes() {
         return;
     }
     let out = scratch("cancel");
-    let args = one_seed("acc", "30", &out, &["--set", "train.checkpoint_every=2", "--backend", "slurm"]);
+    let args = one_seed("acc", 30, &out, &["--set", "train.checkpoint_every_steps=1200", "--backend", "slurm"]);
     let child = Command::new(BIN).args(&args).stdin(Stdio::null()).stderr(Stdio::piped()).spawn().unwrap();
     let run_dir = out.join("runs/acc-qua-seed0");
     wait_for(120, "the first checkpoint of acc-qua-seed0", || run_dir.join("checkpoint.bin").exists());
@@ -344,7 +350,7 @@ fn a_failing_task_fails_the_command_with_its_log() {
     std::fs::create_dir_all(&bad).unwrap();
     std::fs::write(bad.join("checkpoint.bin"), b"not a checkpoint").unwrap();
     let needles = ["acc-pi1-seed0 failed as task", "/slurm/", ".log", "last lines"];
-    let err = fails(&one_seed("acc", "2", &out, &["--backend", "slurm"]), &needles);
+    let err = fails(&one_seed("acc", 2, &out, &["--backend", "slurm"]), &needles);
     assert!(err.contains("checkpoint"), "the log's last lines should say why:\n{err}");
     // The other runs completed and are in the results.
     assert!(out.join("runs/acc-qua-seed0/summary.json").exists() && out.join("table.csv").exists());
@@ -358,7 +364,7 @@ fn a_job_sbatch_refuses_is_reported_with_its_message() {
     }
     let out = scratch("refused");
     // `--slurm-arg` reaches sbatch as it is, and overrides the script's lines.
-    let args = one_seed("lane", "1", &out, &["--backend", "slurm", "--slurm-arg", "--partition=no-such-partition"]);
+    let args = one_seed("lane", 1, &out, &["--backend", "slurm", "--slurm-arg", "--partition=no-such-partition"]);
     fails(&args, &["sbatch refused the job array", "invalid partition"]);
     assert!(!out.join("claim.json").exists(), "a refused job claims nothing");
     let _ = std::fs::remove_dir_all(&out);
@@ -368,7 +374,7 @@ fn a_job_sbatch_refuses_is_reported_with_its_message() {
 fn without_sbatch_the_command_says_what_to_do() {
     let out = scratch("nosbatch");
     let o = Command::new(BIN)
-        .args(one_seed("lane", "1", &out, &["--backend", "slurm"]))
+        .args(one_seed("lane", 1, &out, &["--backend", "slurm"]))
         .env("PATH", "/nonexistent")
         .output()
         .unwrap();
@@ -387,7 +393,7 @@ fn a_sweep_directory_claimed_by_a_live_local_run_is_refused() {
     std::fs::write(out.join("claim.json"), claim.to_string()).unwrap();
     for backend in ["slurm", "local"] {
         let pid = format!("pid {}", std::process::id());
-        fails(&one_seed("lane", "1", &out, &["--backend", backend]), &[&pid, "claim.json"]);
+        fails(&one_seed("lane", 1, &out, &["--backend", backend]), &[&pid, "claim.json"]);
         assert!(!out.join("runs/lane-qua-seed0").exists(), "{backend}: nothing may start");
     }
     let _ = std::fs::remove_dir_all(&out);
@@ -398,10 +404,10 @@ fn the_plan_runs_on_another_engine_and_the_results_follow() {
     let out = scratch("plan");
     let d = out.to_str().unwrap();
     // A Slurm flag with another backend is refused before anything starts.
-    fails(&one_seed("lane", "2", &out, &["--detach"]), &["--detach applies to --backend slurm only"]);
+    fails(&one_seed("lane", 2, &out, &["--detach"]), &["--detach applies to --backend slurm only"]);
     assert!(!out.join("runs").exists());
     // Write the plan only: nothing trains.
-    let said = ok(&run(&one_seed("lane", "2", &out, &["--backend", "plan"])));
+    let said = ok(&run(&one_seed("lane", 2, &out, &["--backend", "plan"])));
     assert!(said.contains("jobs.tsv") && said.contains("4 of 4"), "{said}");
     assert!(!out.join("runs/lane-qua-seed0/summary.json").exists());
     // `sh` stands in for GNU parallel: one command a line.
@@ -417,7 +423,7 @@ fn the_plan_runs_on_another_engine_and_the_results_follow() {
     let foreign = out.join("foreign");
     std::fs::create_dir_all(&foreign).unwrap();
     std::fs::write(foreign.join("notes.txt"), "mine").unwrap();
-    let train = ["train", "--env", "lane", "--reward", "qua", "--episodes", "1", "--if-needed", "--out"];
+    let train = ["train", "--env", "lane", "--reward", "qua", "--env-steps", "150", "--if-needed", "--out"];
     fails(&[&train[..], &[foreign.to_str().unwrap()]].concat(), &["no pireward run"]);
     assert!(foreign.join("notes.txt").exists());
     // A result that is not what its line makes is caught by a rerun.
@@ -427,12 +433,12 @@ fn the_plan_runs_on_another_engine_and_the_results_follow() {
     std::fs::write(&summary, s.to_string()).unwrap();
     fails(&["jobs", "--plan", d, "--check", "3"], &["the rerun differs", "lane-abs-seed0"]);
     // The same reproduce command now only writes the results.
-    let report = ok(&run(&one_seed("lane", "2", &out, &[])));
+    let report = ok(&run(&one_seed("lane", 2, &out, &[])));
     assert!(report.contains("skipping 4 complete run(s)"), "{report}");
     assert!(out.join("report.md").exists());
     // And a run made by the plan is the run trained alone.
     let alone = out.join("alone");
-    let train = ["train", "--env", "lane", "--reward", "pi2", "--episodes", "2", "--out", alone.to_str().unwrap()];
+    let train = ["train", "--env", "lane", "--reward", "pi2", "--env-steps", "300", "--out", alone.to_str().unwrap()];
     ok(&run(&[&train[..], &SMALL].concat()));
     same_run(&out.join("runs/lane-pi2-seed0"), &alone);
     let _ = std::fs::remove_dir_all(&out);

@@ -37,7 +37,7 @@ fn a_warm_start_begins_with_the_source_networks_and_is_reproducible() {
     let (untouched, _) = train(
         "pi1",
         &root.join("untouched"),
-        &["--init-from", src, "--set", "ddpg.warmup_steps=1000000", "--episodes", "1"],
+        &["--init-from", src, "--set", "ddpg.warmup_steps=1000000", "--env-steps", "150"],
     );
     assert_eq!(untouched, source_params, "the warm start loads exactly the source's parameters");
     let provenance = std::fs::read_to_string(root.join("untouched/init_from.json")).unwrap();
