@@ -1,14 +1,15 @@
 #!/usr/bin/env bash
 # Wall-time benchmark of `pireward train --workers N` (docs/multiprocess.md).
-# Usage: docs/multiprocess-bench.sh [REPS] [EPISODES] [EPISODES_EXPENSIVE]
-#   (PIREWARD=path/to/pireward to choose a binary; EPISODES=200 is the default ACC config)
+# Usage: docs/multiprocess-bench.sh [REPS] [ENV_STEPS] [ENV_STEPS_EXPENSIVE]
+#   (PIREWARD=path/to/pireward to choose a binary; ENV_STEPS=80000 is the default ACC config;
+#   before step budgets the figures in docs/multiprocess.md were taken with 200 and 40 episodes)
 # Runs are interleaved (N=0, N=1, N=0, ...) so that load from other processes hits both alike;
 # the figure is the median of summary.json's wall_seconds (the whole run: worker start-up,
 # handshake, training, final evaluation and output files).
 set -euo pipefail
 REPS=${1:-7}
-EPISODES=${2:-200}
-EPISODES_X=${3:-40}
+ENV_STEPS=${2:-80000}
+ENV_STEPS_X=${3:-24000}
 BIN=${PIREWARD:-target/release/pireward}
 TMP=$(mktemp -d)
 trap 'rm -rf "$TMP"' EXIT
@@ -16,12 +17,12 @@ trap 'rm -rf "$TMP"' EXIT
 median() { python3 -c 'import sys,statistics; print("%.3f" % statistics.median(float(x) for x in sys.argv[1:]))' "$@"; }
 
 bench() { # label, workers list, train args...
-  local label=$1 workers=$2 episodes=$3; shift 3
+  local label=$1 workers=$2 env_steps=$3; shift 3
   declare -A t
   for r in $(seq 1 "$REPS"); do
     for w in $workers; do
       local out="$TMP/$label-$w-$r"
-      "$BIN" train --env acc --reward qua --episodes "$episodes" --workers "$w" --out "$out" "$@" >/dev/null 2>&1
+      "$BIN" train --env acc --reward qua --env-steps "$env_steps" --workers "$w" --out "$out" "$@" >/dev/null 2>&1
       t[$w]="${t[$w]:-} $(python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["wall_seconds"])' "$out/summary.json")"
       rm -rf "$out"
     done
@@ -35,6 +36,6 @@ bench() { # label, workers list, train args...
   done
 }
 
-bench "acc default, steps_per_round=1" "0 1" "$EPISODES"
-bench "acc default, steps_per_round=16" "0 1" "$EPISODES" --set train.steps_per_round=16
-bench "extra_step_work=200, envs=4, spr=16" "0 1 2" "$EPISODES_X" --envs 4 --set train.steps_per_round=16 --set train.extra_step_work=200 --set train.updates_per_round=4
+bench "acc default, steps_per_round=1" "0 1" "$ENV_STEPS"
+bench "acc default, steps_per_round=16" "0 1" "$ENV_STEPS" --set train.steps_per_round=16
+bench "extra_step_work=200, envs=4, spr=16" "0 1 2" "$ENV_STEPS_X" --envs 4 --set train.steps_per_round=16 --set train.extra_step_work=200 --set train.updates_per_round=4
