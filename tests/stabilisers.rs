@@ -159,8 +159,7 @@ fn omega4_ramp_rises_linearly_over_its_fraction_of_the_budget_then_stays() {
     // On over 40 % of the budget: 0 at the start, linear to 1 at 40 steps, 1 afterwards.
     cfg.pi.omega4_ramp_fraction = 0.4;
     cfg.validate().unwrap();
-    for (steps, want) in [(0, 0.0), (10, 0.25), (20, 0.5), (30, 0.75), (40, 1.0), (41, 1.0), (100, 1.0), (150, 1.0)]
-    {
+    for (steps, want) in [(0, 0.0), (10, 0.25), (20, 0.5), (30, 0.75), (40, 1.0), (41, 1.0), (100, 1.0), (150, 1.0)] {
         t.env_steps = steps;
         let got = t.next_command(&cfg).omega4_factor;
         assert!((got - want).abs() < 1e-15, "factor at step {steps}: {got}, want {want}");
