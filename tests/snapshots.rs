@@ -237,7 +237,7 @@ struct OptimalRow {
     rate_peak: f64,
 }
 
-/// The optimal baseline's SPEC §6 rows, IPO-pi1 and IPO-pi2 after them (rounded: the solver's last digits are not the contract;
+/// The optimal baseline's docs/spec.md §6 rows, IPO-pi1 and IPO-pi2 after them (rounded: the solver's last digits are not the contract;
 /// `tests/optimal.rs` checks the tolerances).
 #[test]
 fn optimal_baseline_rows() {

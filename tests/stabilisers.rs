@@ -104,12 +104,12 @@ fn envelope_penalty_variant_charges_the_growing_integral() {
     let env = Env::from_config(&cfg).unwrap();
     let (t, err, steps) = (200usize, 31.0, 399usize);
     let cost = env.stage_cost(err, 0.0, 0.0);
-    // qua and abs: the variant's own cost of staying is SPEC's base penalty.
+    // qua and abs: the variant's own cost of staying is the specification's base penalty.
     for kind in [RewardKind::Qua, RewardKind::Abs] {
         let r = Reward::new(kind, &cfg);
         let got = r.cost_of_staying(t, err, cost, steps);
         let want = steps as f64 * kind.base_cost(cost);
-        assert_eq!(got.to_bits(), want.to_bits(), "{kind:?}: the variant penalty is SPEC's, bit for bit");
+        assert_eq!(got.to_bits(), want.to_bits(), "{kind:?}: the variant penalty is the specification's, bit for bit");
     }
     // pi1: the integral keeps growing while the error stays: Σ_k [C_qua + ω4·((c0 + (k+1)·|e|)/c_nmax)²].
     let mut r = Reward::new(RewardKind::Pi1, &cfg);

@@ -55,7 +55,7 @@ pub enum Command {
         #[arg(long, value_enum)]
         env: EnvArg,
     },
-    /// Solve the optimal-control baseline (SPEC section 6) and print its metrics.
+    /// Solve the optimal-control baseline (docs/spec.md §6) and print its metrics.
     Optimal(OptimalArgs),
     /// Replay an action sequence from a file and print its metrics.
     Simulate(SimulateArgs),

@@ -1,5 +1,5 @@
-//! The commands that score one fixed trajectory: `optimal` (the optimal-control baseline of SPEC
-//! section 6) and `simulate` (replay an action sequence from a file).
+//! The commands that score one fixed trajectory: `optimal` (the optimal-control baseline of
+//! docs/spec.md §6) and `simulate` (replay an action sequence from a file).
 
 use std::path::Path;
 use std::time::Instant;

@@ -13,7 +13,7 @@ use pireward::{Config, Env, EnvKind, Metrics, RewardKind, Trajectory};
 
 use crate::rundir::{self, Summary};
 
-/// The paper's DDPG rows (Tables III and IV; SPEC section 7): steady-state error [m], episodic reward.
+/// The paper's DDPG rows (Tables III and IV; docs/spec.md §7): steady-state error [m], episodic reward.
 pub fn paper_ddpg(env: EnvKind, kind: RewardKind) -> (f64, f64) {
     match (env, kind) {
         (EnvKind::Acc, RewardKind::Qua) => (2.7e-1, -9.24),
@@ -27,7 +27,7 @@ pub fn paper_ddpg(env: EnvKind, kind: RewardKind) -> (f64, f64) {
     }
 }
 
-/// The paper's IPO (optimal baseline) rows, for `qua` and `abs` (SPEC section 6).
+/// The paper's IPO (optimal baseline) rows, for `qua` and `abs` (docs/spec.md §6).
 pub fn paper_ipo(env: EnvKind, kind: RewardKind) -> Option<(f64, f64)> {
     match (env, kind) {
         (EnvKind::Acc, RewardKind::Qua) => Some((4.5e-7, -9.12)),
@@ -55,7 +55,7 @@ pub fn model_title(env: EnvKind) -> &'static str {
     }
 }
 
-/// Unit of the rate term (SPEC section 5).
+/// Unit of the rate term (docs/spec.md §5).
 pub fn rate_unit(env: EnvKind) -> &'static str {
     match env {
         EnvKind::Acc => "m/s³",
@@ -108,7 +108,7 @@ impl Series {
     }
 }
 
-/// Which policy of a run a number belongs to (SPEC section 8, "Which policy is reported").
+/// Which policy of a run a number belongs to (docs/spec.md §8, "Which policy is reported").
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Policy {
     /// The actor at the end of training (the headline tables).

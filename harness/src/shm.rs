@@ -1,6 +1,6 @@
 //! Shared-memory transport for multi-process training (iceoryx2 `=0.10.0`).
 //!
-//! One learner process and `n` worker processes run lockstep rounds (SPEC §9): the learner
+//! One learner process and `n` worker processes run lockstep rounds (docs/spec.md §9): the learner
 //! publishes the round's command and the actor parameters of version `k`
 //! ([`LearnerLink::publish_round`]), every worker receives them ([`WorkerLink::recv_round`]),
 //! steps its environments and answers with exactly one batch of records

@@ -218,7 +218,7 @@ pub fn run(a: &VerifyArgs) -> Result<()> {
     }
     if failures > 0 {
         bail!(
-            "{failures} of {} case(s) do not match; a digest that changed without an intended change of numerics is a broken determinism contract (SPEC §9), not a snapshot to re-accept",
+            "{failures} of {} case(s) do not match; a digest that changed without an intended change of numerics is a broken determinism contract (docs/spec.md §9), not a snapshot to re-accept",
             cases.len()
         );
     }

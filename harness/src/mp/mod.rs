@@ -4,7 +4,7 @@
 //!
 //! [`ShmStepper`] implements the core's [`Stepper`] seam, so `Trainer::run_round` cannot tell it
 //! from the in-process [`LocalStepper`](pireward::train::LocalStepper): same commands, same transitions in environment order,
-//! same snapshots, bit for bit (SPEC §9). Every worker builds a `LocalStepper` for its share from
+//! same snapshots, bit for bit (docs/spec.md §9). Every worker builds a `LocalStepper` for its share from
 //! snapshots the learner sends it, and steps it with the actor the learner publishes each round.
 //!
 //! # Shares
