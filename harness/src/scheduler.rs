@@ -579,7 +579,7 @@ mod tests {
             plan.to_tsv().unwrap(),
             format!(
                 "{cwd}\t/bin/pireward train --env acc --reward pi1 --seed 2 --out '{cwd}' \
-                 --set 'ddpg.hidden=[64, 64]' --episodes 5 --if-needed\n"
+                 --set 'ddpg.hidden=[64, 64]' --env-steps 5 --if-needed\n"
             )
         );
         let mut odd = plan.clone();
