@@ -1,25 +1,30 @@
 //! Adam (Kingma & Ba 2015) with bias correction from an explicit step counter, in PyTorch's
-//! arithmetic order, plus global gradient-norm clipping.
+//! arithmetic order, plus global gradient-norm clipping; in the learner's precision `F` (the
+//! hyper-parameters and the bias corrections are f64 scalars, rounded to `F` once per step, as
+//! PyTorch computes them in Python floats).
 
 use nalgebra::DVector;
 use serde::{Deserialize, Serialize};
 
+use crate::nn::Float;
+
 /// Moments and step counter of one parameter vector.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct Adam {
+#[serde(bound = "F: Float")]
+pub struct Adam<F: Float = f64> {
     pub beta1: f64,
     pub beta2: f64,
     pub eps: f64,
     /// Updates taken so far (the `t` of bias correction).
     pub step: u64,
-    pub m: Vec<f64>,
-    pub v: Vec<f64>,
+    pub m: Vec<F>,
+    pub v: Vec<F>,
 }
 
-impl Adam {
+impl<F: Float> Adam<F> {
     /// The well-known defaults: β1 = 0.9, β2 = 0.999, ε = 1e-8.
-    pub fn new(n_params: usize) -> Adam {
-        Adam { beta1: 0.9, beta2: 0.999, eps: 1e-8, step: 0, m: vec![0.0; n_params], v: vec![0.0; n_params] }
+    pub fn new(n_params: usize) -> Adam<F> {
+        Adam { beta1: 0.9, beta2: 0.999, eps: 1e-8, step: 0, m: vec![F::ZERO; n_params], v: vec![F::ZERO; n_params] }
     }
 
     /// One update of `params` with gradient `grad` at learning rate `lr`:
@@ -33,15 +38,20 @@ impl Adam {
     /// `f64::sqrt` is IEEE 754's exactly rounded square root, the same bits on every CPU (and
     /// the same as `libm::sqrt`, which the reference test checks); unlike a `libm` call it
     /// vectorises, as do the divisions, so the loop runs at the vector units' rate.
-    pub fn step(&mut self, params: &mut DVector<f64>, grad: &[f64], lr: f64) {
+    ///
+    /// In f32 the scalars `lr/(1 − β1ᵗ)`, `√(1 − β2ᵗ)`, `β1`, `1 − β1`, `β2`, `1 − β2` and `ε`
+    /// are computed in f64 as above and rounded to f32; the element-wise loop is the same
+    /// sequence of operations in f32 (for f64 nothing is rounded: the same bits as before).
+    pub fn step(&mut self, params: &mut DVector<F>, grad: &[F], lr: f64) {
         self.step += 1;
         let t = self.step as f64;
         let bias1 = 1.0 - libm::pow(self.beta1, t);
         let bias2 = 1.0 - libm::pow(self.beta2, t);
-        let step_size = lr / bias1;
-        let bias2_sqrt = bias2.sqrt();
+        let step_size = F::from_f64(lr / bias1);
+        let bias2_sqrt = F::from_f64(bias2.sqrt());
         let (b1, b2, eps) = (self.beta1, self.beta2, self.eps);
-        let (c1, c2) = (1.0 - b1, 1.0 - b2);
+        let (c1, c2) = (F::from_f64(1.0 - b1), F::from_f64(1.0 - b2));
+        let (b1, b2, eps) = (F::from_f64(b1), F::from_f64(b2), F::from_f64(eps));
         let n = params.len();
         assert!(grad.len() == n && self.m.len() == n && self.v.len() == n, "Adam: lengths differ");
         // Plain slices: nalgebra's element iterator is strided and does not vectorise.
@@ -61,8 +71,8 @@ impl Adam {
 pub const NORM_LANES: usize = 32;
 
 /// `Σ g²` in the order [`NORM_LANES`] documents.
-pub fn sum_of_squares(grad: &[f64]) -> f64 {
-    let mut lanes = [0.0f64; NORM_LANES];
+pub fn sum_of_squares<F: Float>(grad: &[F]) -> F {
+    let mut lanes = [F::ZERO; NORM_LANES];
     let mut chunks = grad.chunks_exact(NORM_LANES);
     for c in &mut chunks {
         for (l, &g) in lanes.iter_mut().zip(c) {
@@ -72,15 +82,17 @@ pub fn sum_of_squares(grad: &[f64]) -> f64 {
     for (l, &g) in lanes.iter_mut().zip(chunks.remainder()) {
         *l = g.mul_add(g, *l);
     }
-    lanes.iter().fold(0.0, |s, &l| s + l)
+    lanes.iter().fold(F::ZERO, |s, &l| s + l)
 }
 
 /// Scale `grad` so that its Euclidean norm is at most `max_norm` (0 = off); returns the norm
-/// before clipping, `√(sum_of_squares(grad))`.
-pub fn clip_grad_norm(grad: &mut [f64], max_norm: f64) -> f64 {
+/// before clipping, `√(sum_of_squares(grad))`. In `F` throughout (`max_norm` and the 1e-12 guard
+/// rounded to `F`).
+pub fn clip_grad_norm<F: Float>(grad: &mut [F], max_norm: f64) -> F {
     let norm = sum_of_squares(grad).sqrt();
-    if max_norm > 0.0 && norm > max_norm {
-        let scale = max_norm / (norm + 1e-12);
+    let max = F::from_f64(max_norm);
+    if max_norm > 0.0 && norm > max {
+        let scale = max / (norm + F::from_f64(1e-12));
         for g in grad.iter_mut() {
             *g *= scale;
         }

@@ -398,6 +398,76 @@ pub struct DdpgConfig {
     /// TD3: actor and targets update every this many critic updates; 1 to
     /// [`limits::TD3_POLICY_DELAY`].
     pub td3_policy_delay: u64,
+    /// The learner's floating-point precision, "f64" (the default) or "f32" (docs/spec.md §9.1):
+    /// networks, targets, Adam moments, the TD-target arithmetic and the replay's transitions;
+    /// environments, rewards, metrics, evaluation and the optimal baseline stay f64. Left out of
+    /// the canonical text (and so of the config hash) at "f64", so that every configuration
+    /// written before the key existed keeps its hash; and never in a checkpoint's binary
+    /// encoding (see [`Precision`]).
+    #[serde(default, skip_serializing_if = "Precision::is_f64")]
+    pub precision: Precision,
+}
+
+/// The learner's floating-point precision (`ddpg.precision`).
+///
+/// In text (TOML, JSON: human-readable formats) it is the string "f64" or "f32". In a binary
+/// format (a checkpoint's postcard payload, inside the learner's `DdpgConfig`) it takes no bytes
+/// at all: a learner's precision is its type (`Learner<f64>` or `Learner<f32>`), which sets the
+/// field when it is decoded, and the f64 learner's encoding stays what it was before the key
+/// existed, so every checkpoint written before still loads (checkpoint format 2 unchanged).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash)]
+pub enum Precision {
+    /// IEEE binary64 (the default).
+    #[default]
+    F64,
+    /// IEEE binary32.
+    F32,
+}
+
+impl Precision {
+    /// Both, in the order `verify` and `bench` report them.
+    pub const ALL: [Precision; 2] = [Precision::F64, Precision::F32];
+
+    /// The name the key spells: "f64" or "f32".
+    pub fn name(self) -> &'static str {
+        match self {
+            Precision::F64 => "f64",
+            Precision::F32 => "f32",
+        }
+    }
+
+    /// Whether this is the default (the key is then left out of the canonical text).
+    pub fn is_f64(&self) -> bool {
+        *self == Precision::F64
+    }
+}
+
+impl Serialize for Precision {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
+        if s.is_human_readable() {
+            s.serialize_str(self.name())
+        } else {
+            s.serialize_unit()
+        }
+    }
+}
+
+impl<'de> Deserialize<'de> for Precision {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Precision, D::Error> {
+        use serde::de::Error as _;
+        if d.is_human_readable() {
+            let s = String::deserialize(d)?;
+            match s.as_str() {
+                "f64" => Ok(Precision::F64),
+                "f32" => Ok(Precision::F32),
+                other => Err(D::Error::unknown_variant(other, &["f64", "f32"])),
+            }
+        } else {
+            // No bytes: the learner that holds this configuration sets it from its own type.
+            <()>::deserialize(d)?;
+            Ok(Precision::F64)
+        }
+    }
 }
 
 /// The critic's regression loss.

@@ -1,13 +1,18 @@
 //! The learner: DDPG (Lillicrap et al. 2016) with optional TD3 additions (Fujimoto et al. 2018).
 //! It owns the networks, their targets, the optimisers and the replay buffer, and turns one
 //! sampled minibatch into one gradient update. It knows nothing of environments or processes.
+//!
+//! The learner is generic over its precision `F` (`ddpg.precision`, docs/spec.md §9.1): networks,
+//! targets, Adam moments, the replay's transitions and every step of the update (TD target, losses,
+//! gradients, clipping, Polyak averaging) are in `F`, the configuration's f64 constants rounded to
+//! `F` where they enter. Losses are reported in f64.
 
-use serde::{Deserialize, Serialize};
+use serde::{Deserialize, Deserializer, Serialize};
 
 use crate::adam::{clip_grad_norm, Adam};
 use crate::config::{CriticConfig, CriticLoss, DdpgConfig, LearnerKind, ValueNorm};
 use crate::error::{Error, Result};
-use crate::nn::{BackwardScratch, Mlp, OutputActivation, Tape};
+use crate::nn::{BackwardScratch, Float, Mlp, OutputActivation, Tape};
 use crate::popart::PopArt;
 use crate::replay::{Batch, Replay};
 use crate::rng::{
@@ -16,24 +21,29 @@ use crate::rng::{
 
 /// A critic with its target copy and optimiser.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct Critic {
-    pub net: Mlp,
-    pub target: Mlp,
-    pub opt: Adam,
+#[serde(bound = "F: Float")]
+pub struct Critic<F: Float = f64> {
+    pub net: Mlp<F>,
+    pub target: Mlp<F>,
+    pub opt: Adam<F>,
 }
 
 /// Everything the learner is: networks, targets, moments, replay and its stream.
 #[derive(Clone, Debug, Serialize, Deserialize)]
-pub struct Learner {
+#[serde(bound = "F: Float")]
+pub struct Learner<F: Float = f64> {
+    /// The learner's hyper-parameters; `cfg.precision` is always `F`'s (a checkpoint's encoding
+    /// leaves it out, [`crate::config::Precision`], and decoding sets it from `F`).
+    #[serde(deserialize_with = "cfg_of::<F, _>")]
     pub cfg: DdpgConfig,
     pub obs_dim: usize,
-    pub actor: Mlp,
-    pub actor_target: Mlp,
-    pub actor_opt: Adam,
-    pub critic: Critic,
+    pub actor: Mlp<F>,
+    pub actor_target: Mlp<F>,
+    pub actor_opt: Adam<F>,
+    pub critic: Critic<F>,
     /// TD3's second critic.
-    pub critic2: Option<Critic>,
-    pub replay: Replay,
+    pub critic2: Option<Critic<F>>,
+    pub replay: Replay<F>,
     pub replay_rng: Stream,
     pub td3_rng: Stream,
     /// Gradient updates taken.
@@ -43,25 +53,49 @@ pub struct Learner {
     /// PopArt's running target statistics, with `critic.value_norm = "popart"`.
     pub popart: Option<PopArt>,
     #[serde(skip)]
-    batch: Batch,
+    batch: Batch<F>,
     /// Buffers reused from update to update (no numbers survive an update in them).
     #[serde(skip)]
-    scratch: Scratch,
+    scratch: Scratch<F>,
+}
+
+/// A learner's `DdpgConfig` from a checkpoint, its precision set from the learner's type.
+fn cfg_of<'de, F: Float, D: Deserializer<'de>>(d: D) -> std::result::Result<DdpgConfig, D::Error> {
+    let mut cfg = DdpgConfig::deserialize(d)?;
+    cfg.precision = F::PRECISION;
+    Ok(cfg)
 }
 
 /// The working buffers of one update, kept so that an update allocates nothing.
-#[derive(Clone, Debug, Default)]
-struct Scratch {
-    tape_a: Tape,
-    tape_q: Tape,
-    x: Vec<f64>,
-    a_next: Vec<f64>,
-    q_next: Vec<f64>,
-    y: Vec<f64>,
-    dq: Vec<f64>,
-    da: Vec<f64>,
-    grad: Vec<f64>,
-    backward: BackwardScratch,
+#[derive(Clone, Debug)]
+struct Scratch<F: Float> {
+    tape_a: Tape<F>,
+    tape_q: Tape<F>,
+    x: Vec<F>,
+    a_next: Vec<F>,
+    q_next: Vec<F>,
+    y: Vec<F>,
+    dq: Vec<F>,
+    da: Vec<F>,
+    grad: Vec<F>,
+    backward: BackwardScratch<F>,
+}
+
+impl<F: Float> Default for Scratch<F> {
+    fn default() -> Scratch<F> {
+        Scratch {
+            tape_a: Tape::default(),
+            tape_q: Tape::default(),
+            x: Vec::new(),
+            a_next: Vec::new(),
+            q_next: Vec::new(),
+            y: Vec::new(),
+            dq: Vec::new(),
+            da: Vec::new(),
+            grad: Vec::new(),
+            backward: BackwardScratch::default(),
+        }
+    }
 }
 
 /// Losses of one update, for progress reports.
@@ -82,15 +116,15 @@ pub fn target_policy_noise(rng: &mut Stream, sigma: f64, clip: f64) -> f64 {
 /// `delta` the Huber loss scaled by 2 so that it equals the squared error for `|diff| ≤ δ`:
 /// `diff²` there, `δ·(2|diff| − δ)` beyond (docs/spec.md §8.1 c). Its derivative is
 /// `2·clamp(diff, −δ, δ)`.
-pub fn critic_loss_term(diff: f64, huber_delta: Option<f64>) -> f64 {
+pub fn critic_loss_term<F: Float>(diff: F, huber_delta: Option<F>) -> F {
     match huber_delta {
-        Some(delta) if diff.abs() > delta => delta * (2.0 * diff.abs() - delta),
+        Some(delta) if diff.abs() > delta => delta * (F::from_f64(2.0) * diff.abs() - delta),
         _ => diff * diff,
     }
 }
 
 /// `[obs; a]` per sample into `x`: `(d + 1) × batch` column-major.
-fn concat_obs_action(obs: &[f64], action: &[f64], d: usize, x: &mut Vec<f64>) {
+fn concat_obs_action<F: Float>(obs: &[F], action: &[F], d: usize, x: &mut Vec<F>) {
     x.clear();
     for (o, &a) in obs.chunks_exact(d).zip(action) {
         x.extend_from_slice(o);
@@ -100,11 +134,11 @@ fn concat_obs_action(obs: &[f64], action: &[f64], d: usize, x: &mut Vec<f64>) {
 
 /// Whether every element is finite, without an early exit so that the loop vectorises (the
 /// answer is almost always yes, and the whole slice is read either way).
-fn all_finite(v: &[f64]) -> bool {
+fn all_finite<F: Float>(v: &[F]) -> bool {
     !v.iter().fold(false, |bad, x| bad | !x.is_finite())
 }
 
-fn check_finite(what: &str, v: &[f64], round: u64) -> Result<()> {
+fn check_finite<F: Float>(what: &str, v: &[F], round: u64) -> Result<()> {
     if all_finite(v) {
         Ok(())
     } else {
@@ -112,8 +146,8 @@ fn check_finite(what: &str, v: &[f64], round: u64) -> Result<()> {
     }
 }
 
-impl Critic {
-    fn new(sizes: Vec<usize>, rng: &mut Stream) -> Critic {
+impl<F: Float> Critic<F> {
+    fn new(sizes: Vec<usize>, rng: &mut Stream) -> Critic<F> {
         let net = Mlp::new(sizes, OutputActivation::Identity, rng);
         Critic { target: net.clone(), opt: Adam::new(net.params.len()), net }
     }
@@ -123,55 +157,57 @@ impl Critic {
     #[allow(clippy::too_many_arguments)]
     fn regress(
         &mut self,
-        x: &[f64],
-        y: &[f64],
+        x: &[F],
+        y: &[F],
         lr: f64,
         clip: f64,
         huber_delta: Option<f64>,
         round: u64,
         name: &str,
-        sc: &mut Scratch,
+        sc: &mut Scratch<F>,
     ) -> Result<f64> {
         let batch = y.len();
         self.net.forward_into(x, batch, &mut sc.tape_q);
         let q = sc.tape_q.output();
-        let mut loss = 0.0;
+        let mut loss = F::ZERO;
+        let (two, n) = (F::from_f64(2.0), F::from_f64(batch as f64));
         sc.dq.clear();
-        match huber_delta {
+        match huber_delta.map(F::from_f64) {
             None => {
                 for s in 0..batch {
                     let diff = q[s] - y[s];
                     loss += diff * diff;
-                    sc.dq.push(2.0 * diff / batch as f64);
+                    sc.dq.push(two * diff / n);
                 }
             }
             Some(delta) => {
                 for s in 0..batch {
                     let diff = q[s] - y[s];
                     loss += critic_loss_term(diff, Some(delta));
-                    sc.dq.push(2.0 * diff.clamp(-delta, delta) / batch as f64);
+                    sc.dq.push(two * diff.clamp(-delta, delta) / n);
                 }
             }
         }
-        loss /= batch as f64;
+        let loss = loss / n;
         if !loss.is_finite() {
             return Err(Error::NonFinite { round, what: format!("{name} loss") });
         }
         // Written, not added to: no zeroing pass.
-        sc.grad.resize(self.net.params.len(), 0.0);
+        sc.grad.resize(self.net.params.len(), F::ZERO);
         self.net.backward_params_into(&sc.tape_q, &sc.dq, &mut sc.grad, &mut sc.backward);
         clip_grad_norm(&mut sc.grad, clip);
         self.opt.step(&mut self.net.params, &sc.grad, lr);
         if !all_finite(self.net.params.as_slice()) {
             return Err(Error::NonFinite { round, what: format!("{name} parameters") });
         }
-        Ok(loss)
+        Ok(loss.to_f64())
     }
 }
 
-impl Learner {
-    /// Fresh networks from the run seed's init streams.
-    pub fn new(cfg: &DdpgConfig, obs_dim: usize, seed: u64) -> Learner {
+impl<F: Float> Learner<F> {
+    /// Fresh networks from the run seed's init streams. The precision is `F`'s whatever
+    /// `cfg.precision` says (the caller dispatches on it once, [`crate::train`]).
+    pub fn new(cfg: &DdpgConfig, obs_dim: usize, seed: u64) -> Learner<F> {
         let mut actor_sizes = vec![obs_dim];
         actor_sizes.extend(&cfg.hidden);
         actor_sizes.push(1);
@@ -185,7 +221,7 @@ impl Learner {
             LearnerKind::Td3 => Some(Critic::new(critic_sizes, &mut Stream::new(seed, STREAM_CRITIC2_INIT))),
         };
         Learner {
-            cfg: cfg.clone(),
+            cfg: DdpgConfig { precision: F::PRECISION, ..cfg.clone() },
             obs_dim,
             actor_target: actor.clone(),
             actor_opt: Adam::new(actor.params.len()),
@@ -205,7 +241,7 @@ impl Learner {
 
     /// The same learner with the critic's loss and value normalisation of `critic` (`[critic]`;
     /// [`Learner::new`] leaves them at their defaults, off).
-    pub fn with_critic_config(mut self, critic: &CriticConfig) -> Learner {
+    pub fn with_critic_config(mut self, critic: &CriticConfig) -> Learner<F> {
         self.critic_cfg = critic.clone();
         self.popart = match critic.value_norm {
             ValueNorm::Off => None,
@@ -234,8 +270,8 @@ impl Learner {
         actor_lr: f64,
         critic_lr: f64,
         round: u64,
-        batch: &mut Batch,
-        sc: &mut Scratch,
+        batch: &mut Batch<F>,
+        sc: &mut Scratch<F>,
     ) -> Result<UpdateStats> {
         let d = self.obs_dim;
         let cfg = &self.cfg;
@@ -250,7 +286,7 @@ impl Learner {
         if cfg.learner == LearnerKind::Td3 {
             for a in &mut sc.a_next {
                 let eps = target_policy_noise(&mut self.td3_rng, cfg.td3_target_noise, cfg.td3_noise_clip);
-                *a = (*a + eps).clamp(-1.0, 1.0);
+                *a = (*a + F::from_f64(eps)).clamp(-F::ONE, F::ONE);
             }
         }
         concat_obs_action(&batch.next_obs, &sc.a_next, d, &mut sc.x);
@@ -268,9 +304,8 @@ impl Learner {
             p.denormalise(&mut sc.q_next);
         }
         sc.y.clear();
-        sc.y.extend(
-            (0..n).map(|s| cfg.reward_scale * batch.reward[s] + cfg.gamma * (1.0 - batch.terminal[s]) * sc.q_next[s]),
-        );
+        let (scale, gamma) = (F::from_f64(cfg.reward_scale), F::from_f64(cfg.gamma));
+        sc.y.extend((0..n).map(|s| scale * batch.reward[s] + gamma * (F::ONE - batch.terminal[s]) * sc.q_next[s]));
         if let Some(p) = &mut self.popart {
             // ART: fold the targets into the statistics; POP: rescale every critic's output layer
             // (targets included) so its unnormalised outputs stay; then regress on normalised targets.
@@ -309,22 +344,23 @@ impl Learner {
             self.actor.forward_into(&batch.obs, n, &mut sc.tape_a);
             concat_obs_action(&batch.obs, sc.tape_a.output(), d, &mut sc.x);
             self.critic.net.forward_into(&sc.x, n, &mut sc.tape_q);
-            let loss = -sc.tape_q.output().iter().sum::<f64>() / n as f64;
+            let n_f = F::from_f64(n as f64);
+            let loss = -sc.tape_q.output().iter().copied().sum::<F>() / n_f;
             if !loss.is_finite() {
                 return Err(Error::NonFinite { round, what: "actor loss".into() });
             }
             sc.dq.clear();
-            sc.dq.resize(n, -1.0 / n as f64);
+            sc.dq.resize(n, -F::ONE / n_f);
             // Only the action's row of the critic's input gradient (row `d` of `[obs; a]`).
             let da = self.critic.net.backward_input_row_into(&sc.tape_q, &sc.dq, d, &mut sc.backward);
             sc.da.clear();
             sc.da.extend_from_slice(da);
-            sc.grad.resize(self.actor.params.len(), 0.0);
+            sc.grad.resize(self.actor.params.len(), F::ZERO);
             self.actor.backward_params_into(&sc.tape_a, &sc.da, &mut sc.grad, &mut sc.backward);
             clip_grad_norm(&mut sc.grad, cfg.grad_clip_norm);
             self.actor_opt.step(&mut self.actor.params, &sc.grad, actor_lr);
             check_finite("actor parameters", self.actor.params.as_slice(), round)?;
-            actor_loss = Some(loss);
+            actor_loss = Some(loss.to_f64());
 
             self.actor_target.polyak_from(&self.actor, tau);
             self.critic.target.polyak_from(&self.critic.net, tau);
@@ -337,7 +373,7 @@ impl Learner {
 
     /// The parameter vectors in digest order: actor, critic, actor target, critic target, then
     /// (TD3 only) second critic and its target.
-    pub fn param_vectors(&self) -> Vec<&[f64]> {
+    pub fn param_vectors(&self) -> Vec<&[F]> {
         let mut v = vec![
             self.actor.params.as_slice(),
             self.critic.net.params.as_slice(),

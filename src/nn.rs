@@ -1,6 +1,6 @@
 //! A dense multi-layer perceptron on nalgebra storage with owned numeric kernels.
 //!
-//! All parameters of a network live in one `DVector<f64>` (layer by layer: the weight matrix
+//! All parameters of a network live in one `DVector<F>` (layer by layer: the weight matrix
 //! `out × in` in column-major order, then the bias), so that the optimiser, Polyak averaging,
 //! digests, checkpoints and shared-memory transfer all see one flat slice. Activations are
 //! `features × batch` column-major: one sample is one contiguous column.
@@ -11,13 +11,17 @@
 //! rounded, so the same bits with a hardware FMA or the software routine of a CPU without one).
 //! The inner loops run over independent output elements (outputs, samples or input rows of one
 //! tile), which the compiler may vectorise at any width without changing a bit. No implicit
-//! contraction, no runtime CPU-feature dispatch (docs/spec.md §9). The kernels are generic over [`Float`]
-//! (`f64`, which the network uses, and `f32`); `tests/nn.rs` checks every kernel bit for bit
-//! against naive `mul_add` loops in this order, in both precisions.
+//! contraction, no runtime CPU-feature dispatch (docs/spec.md §9). The kernels and the network are
+//! generic over [`Float`] (`f64`, the default, and `f32`: `ddpg.precision`, docs/spec.md §9.1);
+//! `tests/nn.rs` checks every kernel bit for bit against naive `mul_add` loops in this order, in
+//! both precisions. Observations come in and actions go out as f64 ([`Mlp::forward_one`]): the
+//! environments are f64 whatever the learner's precision.
 
 use nalgebra::DVector;
+use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
+use crate::config::Precision;
 use crate::rng::Stream;
 
 /// The output layer's activation.
@@ -29,26 +33,33 @@ pub enum OutputActivation {
     Identity,
 }
 
-/// Layer sizes, activation and the flat parameter vector.
+/// Layer sizes, activation and the flat parameter vector, in precision `F`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct Mlp {
+#[serde(bound = "F: Float")]
+pub struct Mlp<F: Float = f64> {
     /// `[n_in, hidden..., n_out]`.
     pub sizes: Vec<usize>,
     pub output: OutputActivation,
-    pub params: DVector<f64>,
+    pub params: DVector<F>,
 }
 
 /// The forward pass's record: the input and every layer's post-activation output.
-#[derive(Clone, Debug, Default)]
-pub struct Tape {
+#[derive(Clone, Debug)]
+pub struct Tape<F = f64> {
     pub batch: usize,
     /// `acts[0]` is the input, `acts[l + 1]` the output of layer `l`; each `features × batch`.
-    pub acts: Vec<Vec<f64>>,
+    pub acts: Vec<Vec<F>>,
 }
 
-impl Tape {
+impl<F> Default for Tape<F> {
+    fn default() -> Tape<F> {
+        Tape { batch: 0, acts: Vec::new() }
+    }
+}
+
+impl<F: Float> Tape<F> {
     /// The network output, `n_out × batch` column-major.
-    pub fn output(&self) -> &[f64] {
+    pub fn output(&self) -> &[F] {
         self.acts.last().expect("a tape has at least the input")
     }
 }
@@ -63,53 +74,133 @@ enum InputGrad {
 }
 
 /// Buffers of one backward pass, kept between calls so that repeated passes allocate nothing.
-#[derive(Clone, Debug, Default)]
-pub struct BackwardScratch {
-    dy: Vec<f64>,
-    dx: Vec<f64>,
-    wt: Vec<f64>,
+#[derive(Clone, Debug)]
+pub struct BackwardScratch<F = f64> {
+    dy: Vec<F>,
+    dx: Vec<F>,
+    wt: Vec<F>,
 }
 
-/// The element types the kernels run in: `f64` (the learner) and `f32`. Only what the kernels
-/// need: IEEE arithmetic with an exactly rounded fused multiply-add (`mul_add`, which is
-/// `f64::mul_add` / `f32::mul_add`) and the ReLU's `max`.
+impl<F> Default for BackwardScratch<F> {
+    fn default() -> BackwardScratch<F> {
+        BackwardScratch { dy: Vec::new(), dx: Vec::new(), wt: Vec::new() }
+    }
+}
+
+/// The element types the kernels and the learner run in: `f64` and `f32` (`ddpg.precision`).
+/// IEEE arithmetic (`+ − × ÷`, each exactly rounded), an exactly rounded fused multiply-add
+/// (`f64::mul_add` / `f32::mul_add`), the exactly rounded square root, `tanh` from `libm`
+/// (`tanh` / `tanhf`, never the platform's), and conversions to and from f64 (`as`: exact
+/// widening, round-to-nearest-even narrowing): every operation has one result on every CPU.
 pub trait Float:
-    Copy + PartialOrd + std::fmt::Debug + std::ops::Add<Output = Self> + std::ops::AddAssign + Send + Sync + 'static
+    Copy
+    + Default
+    + PartialOrd
+    + PartialEq
+    + std::fmt::Debug
+    + std::fmt::Display
+    + std::ops::Add<Output = Self>
+    + std::ops::Sub<Output = Self>
+    + std::ops::Mul<Output = Self>
+    + std::ops::Div<Output = Self>
+    + std::ops::Neg<Output = Self>
+    + std::ops::AddAssign
+    + std::ops::SubAssign
+    + std::ops::MulAssign
+    + std::iter::Sum
+    + Serialize
+    + DeserializeOwned
+    + Send
+    + Sync
+    + 'static
 {
     const ZERO: Self;
+    const ONE: Self;
     /// Whether tiles are twice as many elements wide (f32: twice the lanes per register).
     const WIDE: bool;
+    /// The `ddpg.precision` value this type implements.
+    const PRECISION: Precision;
+    /// Little-endian bytes (8 for f64, 4 for f32), for digests.
+    type Bytes: AsRef<[u8]>;
     /// `self·a + b`, exactly rounded (IEEE 754 fusedMultiplyAdd).
     fn mul_add(self, a: Self, b: Self) -> Self;
     /// `max` as `f64::max` computes it (`max(NaN, 0) = 0`).
     fn max(self, other: Self) -> Self;
+    /// `min` as `f64::min` computes it.
+    fn min(self, other: Self) -> Self;
+    /// `clamp` as `f64::clamp` computes it.
+    fn clamp(self, lo: Self, hi: Self) -> Self;
+    fn abs(self) -> Self;
+    /// The exactly rounded square root (IEEE 754 squareRoot).
+    fn sqrt(self) -> Self;
+    /// `libm`'s `tanh` (f64) or `tanhf` (f32).
+    fn tanh(self) -> Self;
+    fn is_finite(self) -> bool;
+    /// `v as Self`: exact for f64, rounded to nearest (ties to even) for f32.
+    fn from_f64(v: f64) -> Self;
+    /// `self as f64`: always exact.
+    fn to_f64(self) -> f64;
+    fn to_le_bytes(self) -> Self::Bytes;
 }
 
-impl Float for f64 {
-    const ZERO: f64 = 0.0;
-    const WIDE: bool = false;
-    #[inline(always)]
-    fn mul_add(self, a: f64, b: f64) -> f64 {
-        f64::mul_add(self, a, b)
-    }
-    #[inline(always)]
-    fn max(self, other: f64) -> f64 {
-        f64::max(self, other)
-    }
+macro_rules! float_impl {
+    ($t:ty, $wide:expr, $precision:expr, $tanh:path, $n:expr) => {
+        impl Float for $t {
+            const ZERO: $t = 0.0;
+            const ONE: $t = 1.0;
+            const WIDE: bool = $wide;
+            const PRECISION: Precision = $precision;
+            type Bytes = [u8; $n];
+            #[inline(always)]
+            fn mul_add(self, a: $t, b: $t) -> $t {
+                <$t>::mul_add(self, a, b)
+            }
+            #[inline(always)]
+            fn max(self, other: $t) -> $t {
+                <$t>::max(self, other)
+            }
+            #[inline(always)]
+            fn min(self, other: $t) -> $t {
+                <$t>::min(self, other)
+            }
+            #[inline(always)]
+            fn clamp(self, lo: $t, hi: $t) -> $t {
+                <$t>::clamp(self, lo, hi)
+            }
+            #[inline(always)]
+            fn abs(self) -> $t {
+                <$t>::abs(self)
+            }
+            #[inline(always)]
+            fn sqrt(self) -> $t {
+                <$t>::sqrt(self)
+            }
+            #[inline(always)]
+            fn tanh(self) -> $t {
+                $tanh(self)
+            }
+            #[inline(always)]
+            fn is_finite(self) -> bool {
+                <$t>::is_finite(self)
+            }
+            #[inline(always)]
+            fn from_f64(v: f64) -> $t {
+                v as $t
+            }
+            #[inline(always)]
+            fn to_f64(self) -> f64 {
+                self as f64
+            }
+            #[inline(always)]
+            fn to_le_bytes(self) -> [u8; $n] {
+                <$t>::to_le_bytes(self)
+            }
+        }
+    };
 }
 
-impl Float for f32 {
-    const ZERO: f32 = 0.0;
-    const WIDE: bool = true;
-    #[inline(always)]
-    fn mul_add(self, a: f32, b: f32) -> f32 {
-        f32::mul_add(self, a, b)
-    }
-    #[inline(always)]
-    fn max(self, other: f32) -> f32 {
-        f32::max(self, other)
-    }
-}
+float_impl!(f64, false, Precision::F64, libm::tanh, 8);
+float_impl!(f32, true, Precision::F32, libm::tanhf, 4);
 
 /// Output elements per tile of the product kernel (four AVX-512 registers of f64; for f32 the
 /// tiles are twice as wide, the same four registers).
@@ -510,23 +601,31 @@ pub fn dense_backward_input_row<F: Float>(w_col: &[F], dy: &[F], dx_row: &mut [F
     product_kernel::<F, POST_NONE>(w_col, None, &[], dy, dx_row, n_out, 1, batch);
 }
 
-impl Mlp {
-    /// Number of parameters of a network with these sizes.
-    pub fn param_count(sizes: &[usize]) -> usize {
-        sizes.windows(2).map(|p| p[0] * p[1] + p[1]).sum()
-    }
+/// Number of parameters of a network with these sizes (whatever its precision).
+pub fn param_count(sizes: &[usize]) -> usize {
+    sizes.windows(2).map(|p| p[0] * p[1] + p[1]).sum()
+}
 
+impl Mlp {
+    /// Number of parameters of a network with these sizes ([`param_count`]).
+    pub fn param_count(sizes: &[usize]) -> usize {
+        param_count(sizes)
+    }
+}
+
+impl<F: Float> Mlp<F> {
     /// A network initialised from its own stream: hidden layers `U(±1/√fan_in)` (weights and
-    /// biases), the output layer `U(±3e-3)` as in Lillicrap et al. (2016).
-    pub fn new(sizes: Vec<usize>, output: OutputActivation, rng: &mut Stream) -> Mlp {
+    /// biases), the output layer `U(±3e-3)` as in Lillicrap et al. (2016); each draw is an f64,
+    /// rounded to `F`.
+    pub fn new(sizes: Vec<usize>, output: OutputActivation, rng: &mut Stream) -> Mlp<F> {
         assert!(sizes.len() >= 2, "an MLP needs an input and an output size");
-        let mut params = Vec::with_capacity(Mlp::param_count(&sizes));
+        let mut params = Vec::with_capacity(param_count(&sizes));
         let n_layers = sizes.len() - 1;
         for l in 0..n_layers {
             let (n_in, n_out) = (sizes[l], sizes[l + 1]);
             let bound = if l + 1 == n_layers { 3e-3 } else { 1.0 / libm::sqrt(n_in as f64) };
             for _ in 0..(n_in * n_out + n_out) {
-                params.push(rng.uniform_in(-bound, bound));
+                params.push(F::from_f64(rng.uniform_in(-bound, bound)));
             }
         }
         Mlp { sizes, output, params: DVector::from_vec(params) }
@@ -546,14 +645,14 @@ impl Mlp {
     }
 
     /// Forward a batch (`n_in × batch` column-major) and keep the tape for backward.
-    pub fn forward(&self, x: &[f64], batch: usize) -> Tape {
+    pub fn forward(&self, x: &[F], batch: usize) -> Tape<F> {
         let mut tape = Tape::default();
         self.forward_into(x, batch, &mut tape);
         tape
     }
 
     /// [`Mlp::forward`] into an existing tape, reusing its buffers (the same numbers).
-    pub fn forward_into(&self, x: &[f64], batch: usize, tape: &mut Tape) {
+    pub fn forward_into(&self, x: &[F], batch: usize, tape: &mut Tape<F>) {
         let p = self.params.as_slice();
         let n_layers = self.sizes.len() - 1;
         tape.batch = batch;
@@ -569,7 +668,7 @@ impl Mlp {
             let (done, rest) = tape.acts.split_at_mut(l + 1);
             let y = &mut rest[0];
             // Every element is overwritten by the kernel.
-            y.resize(n_out * batch, 0.0);
+            y.resize(n_out * batch, F::ZERO);
             if l + 1 < n_layers {
                 dense_forward_relu(w, b, &done[l], y, n_in, n_out, batch);
             } else {
@@ -577,15 +676,18 @@ impl Mlp {
             }
             if l + 1 == n_layers && self.output == OutputActivation::Tanh {
                 for v in y.iter_mut() {
-                    *v = libm::tanh(*v);
+                    *v = v.tanh();
                 }
             }
         }
     }
 
-    /// Forward one observation and return the first output.
+    /// Forward one observation and return the first output. The environments' side of the
+    /// network: the observation is f64 and rounded to `F` (nothing changes for f64), the output
+    /// widened back to f64 (exact).
     pub fn forward_one(&self, x: &[f64]) -> f64 {
-        self.forward(x, 1).output()[0]
+        let x: Vec<F> = x.iter().map(|&v| F::from_f64(v)).collect();
+        self.forward(&x, 1).output()[0].to_f64()
     }
 
     /// Backpropagate `d_out` (gradient of the loss w.r.t. the network output, `n_out × batch`)
@@ -593,31 +695,31 @@ impl Mlp {
     /// the input gradient (`n_in × batch`).
     pub fn backward(
         &self,
-        tape: &Tape,
-        d_out: &[f64],
-        grad: Option<&mut [f64]>,
+        tape: &Tape<F>,
+        d_out: &[F],
+        grad: Option<&mut [F]>,
         want_input_grad: bool,
-    ) -> Option<Vec<f64>> {
+    ) -> Option<Vec<F>> {
         let mut scratch = BackwardScratch::default();
-        self.backward_into(tape, d_out, grad, want_input_grad, &mut scratch).map(<[f64]>::to_vec)
+        self.backward_into(tape, d_out, grad, want_input_grad, &mut scratch).map(<[F]>::to_vec)
     }
 
     /// [`Mlp::backward`] with reused buffers; the input gradient, if asked, lives in `scratch`.
     pub fn backward_into<'s>(
         &self,
-        tape: &Tape,
-        d_out: &[f64],
-        grad: Option<&mut [f64]>,
+        tape: &Tape<F>,
+        d_out: &[F],
+        grad: Option<&mut [F]>,
         want_input_grad: bool,
-        scratch: &'s mut BackwardScratch,
-    ) -> Option<&'s [f64]> {
+        scratch: &'s mut BackwardScratch<F>,
+    ) -> Option<&'s [F]> {
         let input = if want_input_grad { InputGrad::All } else { InputGrad::None };
         self.backward_impl(tape, d_out, grad, true, input, scratch)
     }
 
     /// The parameter gradient alone, written into `grad` (`params.len()` long; what it held is
     /// ignored): the same bits as [`Mlp::backward_into`] into a zeroed buffer, without zeroing.
-    pub fn backward_params_into(&self, tape: &Tape, d_out: &[f64], grad: &mut [f64], scratch: &mut BackwardScratch) {
+    pub fn backward_params_into(&self, tape: &Tape<F>, d_out: &[F], grad: &mut [F], scratch: &mut BackwardScratch<F>) {
         assert_eq!(grad.len(), self.params.len(), "a gradient buffer of the network's length");
         self.backward_impl(tape, d_out, Some(grad), false, InputGrad::None, scratch);
     }
@@ -627,24 +729,24 @@ impl Mlp {
     /// critic (the action's row), at a fraction of the first layer's cost.
     pub fn backward_input_row_into<'s>(
         &self,
-        tape: &Tape,
-        d_out: &[f64],
+        tape: &Tape<F>,
+        d_out: &[F],
         k: usize,
-        scratch: &'s mut BackwardScratch,
-    ) -> &'s [f64] {
+        scratch: &'s mut BackwardScratch<F>,
+    ) -> &'s [F] {
         assert!(k < self.n_in(), "input row {k} of a network with {} inputs", self.n_in());
         self.backward_impl(tape, d_out, None, true, InputGrad::Row(k), scratch).expect("an input row was asked for")
     }
 
     fn backward_impl<'s>(
         &self,
-        tape: &Tape,
-        d_out: &[f64],
-        mut grad: Option<&mut [f64]>,
+        tape: &Tape<F>,
+        d_out: &[F],
+        mut grad: Option<&mut [F]>,
         add: bool,
         input: InputGrad,
-        scratch: &'s mut BackwardScratch,
-    ) -> Option<&'s [f64]> {
+        scratch: &'s mut BackwardScratch<F>,
+    ) -> Option<&'s [F]> {
         let p = self.params.as_slice();
         let n_layers = self.sizes.len() - 1;
         let batch = tape.batch;
@@ -653,7 +755,7 @@ impl Mlp {
         dy.extend_from_slice(d_out);
         if self.output == OutputActivation::Tanh {
             for (d, &y) in dy.iter_mut().zip(tape.output()) {
-                *d *= 1.0 - y * y;
+                *d *= F::ONE - y * y;
             }
         }
         for l in (0..n_layers).rev() {
@@ -669,14 +771,14 @@ impl Mlp {
                 match input {
                     InputGrad::None => return None,
                     InputGrad::Row(k) => {
-                        dx.resize(batch, 0.0);
+                        dx.resize(batch, F::ZERO);
                         dense_backward_input_row(&w[k * n_out..(k + 1) * n_out], dy, dx, n_out, batch);
                         return Some(&scratch.dx);
                     }
                     InputGrad::All => {}
                 }
             }
-            wt.resize(n_in * n_out, 0.0);
+            wt.resize(n_in * n_out, F::ZERO);
             // Contiguous writes, strided reads (faster here than the other way round).
             for (j, row) in wt.chunks_exact_mut(n_in).enumerate() {
                 for (k, v) in row.iter_mut().enumerate() {
@@ -684,7 +786,7 @@ impl Mlp {
                 }
             }
             // Every element is overwritten by the kernel.
-            dx.resize(n_in * batch, 0.0);
+            dx.resize(n_in * batch, F::ZERO);
             if l > 0 {
                 // Through the ReLU of the layer below: its output is this layer's input.
                 dense_backward_input_relu(wt, dy, &tape.acts[l], dx, n_in, n_out, batch);
@@ -696,10 +798,23 @@ impl Mlp {
         Some(&scratch.dy)
     }
 
-    /// `self ← (1 − τ)·self + τ·source`, element by element.
-    pub fn polyak_from(&mut self, source: &Mlp, tau: f64) {
+    /// `self ← (1 − τ)·self + τ·source`, element by element, in `F` (`τ` rounded to `F` first,
+    /// then `1 − τ` in `F`).
+    pub fn polyak_from(&mut self, source: &Mlp<F>, tau: f64) {
+        let tau = F::from_f64(tau);
+        let keep = F::ONE - tau;
         for (t, &s) in self.params.as_mut_slice().iter_mut().zip(source.params.as_slice()) {
-            *t = (1.0 - tau) * *t + tau * s;
+            *t = keep * *t + tau * s;
+        }
+    }
+
+    /// The same network in precision `G`, every parameter converted through f64 (exact when
+    /// widening, rounded to nearest when narrowing).
+    pub fn to_precision<G: Float>(&self) -> Mlp<G> {
+        Mlp {
+            sizes: self.sizes.clone(),
+            output: self.output,
+            params: DVector::from_iterator(self.params.len(), self.params.iter().map(|&v| G::from_f64(v.to_f64()))),
         }
     }
 }

@@ -6,10 +6,14 @@
 //! preserving outputs precisely). Chosen over a plain running return scale because the scale of
 //! the PI variants' targets moves by orders of magnitude while learning, and without POP every
 //! move of the scale would silently change what the critic already learnt.
+//!
+//! The statistics are f64 in either learner precision; the operations on the learner's values
+//! (targets, critic outputs, output-layer parameters) are in its precision `F`, with `μ` and `σ`
+//! rounded to `F` (nothing is rounded for f64).
 
 use serde::{Deserialize, Serialize};
 
-use crate::nn::Mlp;
+use crate::nn::{Float, Mlp};
 
 /// The smallest `σ`, so that a batch of equal targets never divides by zero.
 pub const SIGMA_MIN: f64 = 1e-6;
@@ -42,8 +46,8 @@ impl PopArt {
 
     /// Unnormalised values from normalised critic outputs, in place: `σ·ñ + μ`, one fused
     /// multiply-add each.
-    pub fn denormalise(&self, values: &mut [f64]) {
-        let (mean, sigma) = (self.mean, self.sigma());
+    pub fn denormalise<F: Float>(&self, values: &mut [F]) {
+        let (mean, sigma) = (F::from_f64(self.mean), F::from_f64(self.sigma()));
         for v in values {
             *v = sigma.mul_add(*v, mean);
         }
@@ -51,12 +55,13 @@ impl PopArt {
 
     /// Fold one batch of unnormalised targets into the moments: `μ ← (1 − β)·μ + β·mean(y)`,
     /// `ν ← (1 − β)·ν + β·mean(y²)`, the batch sums taken in sample order. Returns the previous
-    /// `(μ, σ)` for [`PopArt::preserve`].
-    pub fn update(&mut self, targets: &[f64]) -> (f64, f64) {
+    /// `(μ, σ)` for [`PopArt::preserve`]. The sums are f64 (each target widened exactly).
+    pub fn update<F: Float>(&mut self, targets: &[F]) -> (f64, f64) {
         let old = (self.mean, self.sigma());
         let n = targets.len() as f64;
-        let (mut sum, mut sum_sq) = (0.0, 0.0);
-        for &y in targets {
+        let (mut sum, mut sum_sq) = (0.0f64, 0.0f64);
+        for y in targets {
+            let y = y.to_f64();
             sum += y;
             sum_sq = y.mul_add(y, sum_sq);
         }
@@ -74,11 +79,12 @@ impl PopArt {
 
     /// Rescale the output layer of `critic` (one output) from the statistics `old = (μ, σ)` to
     /// the current ones, so that `σ'·ñ'(x) + μ' = σ·ñ(x) + μ` for every input: weights
-    /// `w ← w·(σ/σ')`, bias `b ← (σ·b + μ − μ')/σ'`.
-    pub fn preserve(&self, critic: &mut Mlp, old: (f64, f64)) {
+    /// `w ← w·(σ/σ')`, bias `b ← (σ·b + μ − μ')/σ'` (the ratio and the new bias computed in f64,
+    /// then rounded to `F`).
+    pub fn preserve<F: Float>(&self, critic: &mut Mlp<F>, old: (f64, f64)) {
         let (old_mean, old_sigma) = old;
         let sigma = self.sigma();
-        let ratio = old_sigma / sigma;
+        let ratio = F::from_f64(old_sigma / sigma);
         let hidden = critic.sizes[critic.sizes.len() - 2];
         debug_assert_eq!(critic.n_out(), 1, "PopArt rescales a one-output critic");
         let p = critic.params.as_mut_slice();
@@ -87,12 +93,12 @@ impl PopArt {
         for w in w {
             *w *= ratio;
         }
-        b[0] = old_sigma.mul_add(b[0], old_mean - self.mean) / sigma;
+        b[0] = F::from_f64(old_sigma.mul_add(b[0].to_f64(), old_mean - self.mean) / sigma);
     }
 
     /// Targets in the critic's normalised units, in place: `(y − μ)/σ`.
-    pub fn normalise(&self, targets: &mut [f64]) {
-        let (mean, sigma) = (self.mean, self.sigma());
+    pub fn normalise<F: Float>(&self, targets: &mut [F]) {
+        let (mean, sigma) = (F::from_f64(self.mean), F::from_f64(self.sigma()));
         for y in targets {
             *y = (*y - mean) / sigma;
         }

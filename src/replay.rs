@@ -1,37 +1,54 @@
-//! A fixed-capacity ring replay buffer with uniform sampling from its own stream.
+//! A fixed-capacity ring replay buffer with uniform sampling from its own stream, storing its
+//! transitions in the learner's precision `F` (the environments hand them over in f64; each
+//! value is rounded to `F` once, when it is stored).
 
 use serde::{Deserialize, Serialize};
 
+use crate::nn::Float;
 use crate::rng::Stream;
 
 /// Transitions stored column by column; `obs_dim` floats per observation.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct Replay {
+#[serde(bound = "F: Float")]
+pub struct Replay<F: Float = f64> {
     pub capacity: usize,
     pub obs_dim: usize,
     /// Next slot to write once the buffer is full.
     pub cursor: usize,
-    pub obs: Vec<f64>,
-    pub next_obs: Vec<f64>,
-    pub action: Vec<f64>,
-    pub reward: Vec<f64>,
+    pub obs: Vec<F>,
+    pub next_obs: Vec<F>,
+    pub action: Vec<F>,
+    pub reward: Vec<F>,
     /// 1 where the target must not bootstrap (the envelope ended the episode), else 0.
-    pub terminal: Vec<f64>,
+    pub terminal: Vec<F>,
 }
 
 /// A sampled minibatch, laid out for the networks (`obs_dim × batch` column-major).
-#[derive(Clone, Debug, Default)]
-pub struct Batch {
+#[derive(Clone, Debug)]
+pub struct Batch<F = f64> {
     pub size: usize,
-    pub obs: Vec<f64>,
-    pub next_obs: Vec<f64>,
-    pub action: Vec<f64>,
-    pub reward: Vec<f64>,
-    pub terminal: Vec<f64>,
+    pub obs: Vec<F>,
+    pub next_obs: Vec<F>,
+    pub action: Vec<F>,
+    pub reward: Vec<F>,
+    pub terminal: Vec<F>,
 }
 
-impl Replay {
-    pub fn new(capacity: usize, obs_dim: usize) -> Replay {
+impl<F> Default for Batch<F> {
+    fn default() -> Batch<F> {
+        Batch {
+            size: 0,
+            obs: Vec::new(),
+            next_obs: Vec::new(),
+            action: Vec::new(),
+            reward: Vec::new(),
+            terminal: Vec::new(),
+        }
+    }
+}
+
+impl<F: Float> Replay<F> {
+    pub fn new(capacity: usize, obs_dim: usize) -> Replay<F> {
         Replay {
             capacity,
             obs_dim,
@@ -52,20 +69,27 @@ impl Replay {
         self.action.is_empty()
     }
 
-    /// Store one transition, overwriting the oldest once full.
+    /// Store one transition (given in f64, stored rounded to `F`), overwriting the oldest once
+    /// full.
     pub fn push(&mut self, obs: &[f64], action: f64, reward: f64, next_obs: &[f64], terminal: bool) {
         let d = self.obs_dim;
-        let term = if terminal { 1.0 } else { 0.0 };
+        let term = if terminal { F::ONE } else { F::ZERO };
+        let (action, reward) = (F::from_f64(action), F::from_f64(reward));
+        let to_f = |v: &f64| F::from_f64(*v);
         if self.len() < self.capacity {
-            self.obs.extend_from_slice(&obs[..d]);
-            self.next_obs.extend_from_slice(&next_obs[..d]);
+            self.obs.extend(obs[..d].iter().map(to_f));
+            self.next_obs.extend(next_obs[..d].iter().map(to_f));
             self.action.push(action);
             self.reward.push(reward);
             self.terminal.push(term);
         } else {
             let i = self.cursor;
-            self.obs[i * d..(i + 1) * d].copy_from_slice(&obs[..d]);
-            self.next_obs[i * d..(i + 1) * d].copy_from_slice(&next_obs[..d]);
+            for (dst, v) in self.obs[i * d..(i + 1) * d].iter_mut().zip(&obs[..d]) {
+                *dst = to_f(v);
+            }
+            for (dst, v) in self.next_obs[i * d..(i + 1) * d].iter_mut().zip(&next_obs[..d]) {
+                *dst = to_f(v);
+            }
             self.action[i] = action;
             self.reward[i] = reward;
             self.terminal[i] = term;
@@ -74,7 +98,7 @@ impl Replay {
     }
 
     /// Draw `size` indices uniformly (with replacement) and gather them into `out`.
-    pub fn sample(&self, size: usize, rng: &mut Stream, out: &mut Batch) {
+    pub fn sample(&self, size: usize, rng: &mut Stream, out: &mut Batch<F>) {
         let d = self.obs_dim;
         out.size = size;
         out.obs.clear();

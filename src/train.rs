@@ -3,6 +3,11 @@
 //! in environment-index order, runs its updates, and version `k + 1` exists. Stepping sits behind
 //! the [`Stepper`] seam, so in-process stepping ([`LocalStepper`]) and worker processes (the
 //! harness) produce the same transitions bit for bit.
+//!
+//! [`Trainer`] is generic over the learner's precision `F` (`ddpg.precision`, docs/spec.md
+//! §9.1); whoever runs training dispatches on the key once, at the top of its training loop
+//! (`Trainer::<f64>` or `Trainer::<f32>`). Environments, rewards, transitions, metrics and
+//! evaluation are f64 in both.
 
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
@@ -12,7 +17,7 @@ use crate::ddpg::Learner;
 use crate::env::{Env, State, MAX_OBS, MAX_STATE};
 use crate::error::{Error, Result};
 use crate::metrics::{rollout, Metrics, Trajectory};
-use crate::nn::Mlp;
+use crate::nn::{Float, Mlp};
 use crate::reward::{Reward, RewardKind};
 use crate::rng::{Stream, STREAM_ENV_BASE};
 
@@ -138,7 +143,7 @@ impl EnvRunner {
     }
 
     /// One step with the actor (or a random warm-up action); resets itself after an episode end.
-    pub fn step(&mut self, cmd: &RoundCommand, actor: &Mlp, obs: &mut [f64; MAX_OBS]) -> Transition {
+    pub fn step<F: Float>(&mut self, cmd: &RoundCommand, actor: &Mlp<F>, obs: &mut [f64; MAX_OBS]) -> Transition {
         let env = &self.env;
         let d = env.obs_dim();
         self.reward.set_omega4_factor(cmd.omega4_factor);
@@ -224,10 +229,11 @@ pub struct RoundOutput {
     pub snapshots: Vec<EnvSnapshot>,
 }
 
-/// The seam between the learner and whoever steps the environments.
-pub trait Stepper {
+/// The seam between the learner and whoever steps the environments, for a learner of
+/// precision `F`.
+pub trait Stepper<F: Float = f64> {
     /// Step every environment `steps_per_round` times with the actor of this round.
-    fn step_round(&mut self, cmd: &RoundCommand, actor: &Mlp, out: &mut RoundOutput) -> Result<()>;
+    fn step_round(&mut self, cmd: &RoundCommand, actor: &Mlp<F>, out: &mut RoundOutput) -> Result<()>;
 
     /// No more rounds will follow: a stepper may start releasing its resources (worker processes)
     /// while the caller writes its outputs. Nothing to do by default.
@@ -257,8 +263,8 @@ impl LocalStepper {
     }
 }
 
-impl Stepper for LocalStepper {
-    fn step_round(&mut self, cmd: &RoundCommand, actor: &Mlp, out: &mut RoundOutput) -> Result<()> {
+impl<F: Float> Stepper<F> for LocalStepper {
+    fn step_round(&mut self, cmd: &RoundCommand, actor: &Mlp<F>, out: &mut RoundOutput) -> Result<()> {
         out.transitions.clear();
         out.snapshots.clear();
         let mut obs = [0.0; MAX_OBS];
@@ -281,12 +287,14 @@ pub struct CurvePoint {
     pub metrics: Metrics,
 }
 
-/// The best evaluated actor so far (by base episodic reward only).
+/// The best evaluated actor so far (by base episodic reward only), its parameters in the
+/// learner's precision.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct BestPolicy {
+#[serde(bound = "F: Float")]
+pub struct BestPolicy<F: Float = f64> {
     pub episode: u64,
     pub metrics: Metrics,
-    pub actor_params: Vec<f64>,
+    pub actor_params: Vec<F>,
 }
 
 /// What happened in one round, for the harness.
@@ -303,24 +311,26 @@ pub struct RoundEvents {
 /// A whole training run's state: the learner plus counters, curve and environment snapshots.
 /// Serialisable as a unit: this is what a checkpoint holds.
 #[derive(Clone, Debug, Serialize, Deserialize)]
-pub struct Trainer {
+#[serde(bound = "F: Float")]
+pub struct Trainer<F: Float = f64> {
     pub kind: RewardKind,
     pub seed: u64,
-    pub learner: Learner,
+    pub learner: Learner<F>,
     /// Rounds completed (= the actor's parameter version).
     pub round: u64,
     pub env_steps: u64,
     pub episodes_done: u64,
     pub curve: Vec<CurvePoint>,
-    pub best: Option<BestPolicy>,
+    pub best: Option<BestPolicy<F>>,
     pub env_snapshots: Vec<EnvSnapshot>,
     #[serde(skip)]
     scratch: RoundOutput,
 }
 
-impl Trainer {
-    /// A fresh run of `kind` with `seed`.
-    pub fn new(cfg: &Config, env: &Env, kind: RewardKind, seed: u64) -> Trainer {
+impl<F: Float> Trainer<F> {
+    /// A fresh run of `kind` with `seed`, its learner in precision `F` (the caller has
+    /// dispatched on `cfg.ddpg.precision`).
+    pub fn new(cfg: &Config, env: &Env, kind: RewardKind, seed: u64) -> Trainer<F> {
         let env_snapshots = (0..cfg.train.n_envs).map(|i| EnvRunner::new(cfg, env, kind, seed, i).snapshot()).collect();
         Trainer {
             kind,
@@ -341,8 +351,10 @@ impl Trainer {
     /// both use it (the critic's outputs are in their units) — and keep everything else fresh:
     /// empty replay, zero Adam moments and step counters, this run's own streams, counters,
     /// curve and best policy. The shapes (observation size, hidden layers, learner kind) and the
-    /// value normalisation must agree; the error names what differs.
-    pub fn warm_start_from(&mut self, source: &Learner) -> Result<()> {
+    /// value normalisation must agree; the error names what differs. The source may be of the
+    /// other precision: its parameters are converted (exactly from f32 to f64, rounded to nearest
+    /// from f64 to f32).
+    pub fn warm_start_from<G: Float>(&mut self, source: &Learner<G>) -> Result<()> {
         let l = &mut self.learner;
         let shape = |what: &str, a: &[usize], b: &[usize]| -> Result<()> {
             if a == b {
@@ -367,13 +379,13 @@ impl Trainer {
                 got: format!("a learner with critic.value_norm = {:?}", source.critic_cfg.value_norm),
             });
         }
-        l.actor.params.clone_from(&source.actor.params);
-        l.actor_target.params.clone_from(&source.actor_target.params);
-        l.critic.net.params.clone_from(&source.critic.net.params);
-        l.critic.target.params.clone_from(&source.critic.target.params);
+        l.actor = source.actor.to_precision();
+        l.actor_target = source.actor_target.to_precision();
+        l.critic.net = source.critic.net.to_precision();
+        l.critic.target = source.critic.target.to_precision();
         if let (Some(c2), Some(s2)) = (&mut l.critic2, &source.critic2) {
-            c2.net.params.clone_from(&s2.net.params);
-            c2.target.params.clone_from(&s2.target.params);
+            c2.net = s2.net.to_precision();
+            c2.target = s2.target.to_precision();
         }
         if let (Some(p), Some(sp)) = (&mut l.popart, &source.popart) {
             // This run's step size, the source's statistics.
@@ -424,7 +436,7 @@ impl Trainer {
 
     /// Run one round: step through `stepper`, store the transitions in environment order,
     /// update, and evaluate when an evaluation is due.
-    pub fn run_round(&mut self, cfg: &Config, env: &Env, stepper: &mut dyn Stepper) -> Result<RoundEvents> {
+    pub fn run_round(&mut self, cfg: &Config, env: &Env, stepper: &mut dyn Stepper<F>) -> Result<RoundEvents> {
         let cmd = self.next_command(cfg);
         let mut out = std::mem::take(&mut self.scratch);
         stepper.step_round(&cmd, &self.learner.actor, &mut out)?;
@@ -492,7 +504,7 @@ impl Trainer {
     }
 
     /// The best actor seen by evaluation (or the current one before any evaluation).
-    pub fn best_actor(&self) -> Mlp {
+    pub fn best_actor(&self) -> Mlp<F> {
         let mut a = self.learner.actor.clone();
         if let Some(b) = &self.best {
             a.params.as_mut_slice().copy_from_slice(&b.actor_params);
@@ -501,8 +513,8 @@ impl Trainer {
     }
 
     /// Lower-case hex SHA-256 of the learner's parameter vectors (order: actor, critic, actor
-    /// target, critic target, then TD3's second critic and its target), each f64 as 8
-    /// little-endian bytes.
+    /// target, critic target, then TD3's second critic and its target), each value as its
+    /// little-endian bytes (8 for f64, 4 for f32).
     pub fn params_digest(&self) -> String {
         let mut h = Sha256::new();
         for v in self.learner.param_vectors() {
@@ -539,8 +551,9 @@ pub fn hex(bytes: &[u8]) -> String {
     bytes.iter().map(|b| format!("{b:02x}")).collect()
 }
 
-/// One deterministic evaluation episode of `actor` (no noise, full horizon).
-pub fn evaluate(cfg: &Config, env: &Env, kind: RewardKind, actor: &Mlp) -> (Trajectory, Metrics) {
+/// One deterministic evaluation episode of `actor` (no noise, full horizon), in f64 whatever the
+/// actor's precision (observations rounded to it, actions widened back).
+pub fn evaluate<F: Float>(cfg: &Config, env: &Env, kind: RewardKind, actor: &Mlp<F>) -> (Trajectory, Metrics) {
     let mut reward = Reward::new(kind, cfg);
     let traj = rollout(env, kind, &mut reward, |obs| env.action_from_policy(actor.forward_one(obs)));
     let m = traj.metrics(env);

@@ -60,7 +60,7 @@ fn grad(n: usize, t: usize) -> Vec<f64> {
 const P0: [f64; 6] = [0.5, -1.25, 2.0, 0.0, 3.75, -0.125];
 
 fn run(lr: f64, beta1: f64, beta2: f64, eps: f64, steps: usize) -> (Vec<f64>, Adam) {
-    let mut opt = Adam::new(P0.len());
+    let mut opt = Adam::<f64>::new(P0.len());
     opt.beta1 = beta1;
     opt.beta2 = beta2;
     opt.eps = eps;
@@ -88,7 +88,7 @@ fn gradient_formula_matches_the_script() {
 #[test]
 fn adam_defaults_match_pytorch_reference() {
     let (p, opt) = run(1e-3, 0.9, 0.999, 1e-8, 5);
-    let fresh = Adam::new(1);
+    let fresh = Adam::<f64>::new(1);
     assert_eq!((fresh.beta1, fresh.beta2, fresh.eps), (0.9, 0.999, 1e-8), "PyTorch's defaults");
     assert_rel(
         "p",

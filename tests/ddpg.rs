@@ -29,7 +29,7 @@ fn small_ddpg() -> DdpgConfig {
 /// that the gradients would test little) and whose buffer holds random transitions, every
 /// third one terminal.
 fn learner(cfg: &DdpgConfig, seed: u64) -> Learner {
-    let mut l = Learner::new(cfg, OBS_DIM, seed);
+    let mut l = Learner::<f64>::new(cfg, OBS_DIM, seed);
     let mut rng = Stream::new(seed, 3000);
     for net in [&mut l.actor, &mut l.actor_target, &mut l.critic.net, &mut l.critic.target] {
         for p in net.params.iter_mut() {
@@ -178,7 +178,7 @@ fn small_config(env: EnvKind) -> Config {
 
 fn train(cfg: &Config, kind: RewardKind, seed: u64) -> Trainer {
     let env = Env::from_config(cfg).unwrap();
-    let mut t = Trainer::new(cfg, &env, kind, seed);
+    let mut t = Trainer::<f64>::new(cfg, &env, kind, seed);
     let mut stepper = t.local_stepper(cfg, &env);
     while !t.is_done(cfg) {
         t.run_round(cfg, &env, &mut stepper).unwrap();
@@ -286,7 +286,7 @@ fn an_update_allocates_nothing_once_warm() {
         cfg.batch_size = 128;
         cfg.grad_clip_norm = 1.0;
         cfg.learner = kind;
-        let mut l = Learner::new(&cfg, OBS_DIM, 5);
+        let mut l = Learner::<f64>::new(&cfg, OBS_DIM, 5);
         let mut rng = Stream::new(5, 3001);
         for _ in 0..500 {
             let o: Vec<f64> = (0..OBS_DIM).map(|_| rng.uniform_in(-1.0, 1.0)).collect();
@@ -322,7 +322,7 @@ fn budget_and_cadences_count_environment_steps_in_whole_rounds() {
     cfg.train.checkpoint_every_steps = 25;
     cfg.validate().unwrap();
     let env = Env::from_config(&cfg).unwrap();
-    let mut t = Trainer::new(&cfg, &env, RewardKind::Qua, 0);
+    let mut t = Trainer::<f64>::new(&cfg, &env, RewardKind::Qua, 0);
     let mut stepper = t.local_stepper(&cfg, &env);
     let mut checkpoints = Vec::new();
     while !t.is_done(&cfg) {

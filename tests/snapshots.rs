@@ -9,6 +9,9 @@
 //! one you cannot explain. `pireward verify` checks the same digests in-process, across worker
 //! processes and across resume.
 //!
+//! The `smoke-*-f32` snapshots are the same cases with the f32 learner (`ddpg.precision =
+//! "f32"`, docs/spec.md §9.1).
+//!
 //! The `default-*` snapshots pin seed 0 of every case at the default configurations
 //! (`configs/*.toml`), so that a changed default shows up in review, not only a change of
 //! numerics. Each is a full training run (tens of seconds), so `cargo test` does not check them:
@@ -16,6 +19,8 @@
 //! `INSTA_UPDATE=always cargo test --test tests snapshots::default -- --ignored --test-threads=1`
 //! re-mints them.
 
+use pireward::config::Precision;
+use pireward::nn::Float;
 use pireward::train::{evaluate, Trainer};
 use pireward::{Config, Env, EnvKind, RewardKind};
 use serde::Serialize;
@@ -86,10 +91,11 @@ impl Suite {
     }
 }
 
-fn train(suite: Suite, env_kind: EnvKind, kind: RewardKind, seed: u64) -> (Trainer, Config, Env) {
-    let cfg = suite.config(env_kind);
+fn train<F: Float>(suite: Suite, env_kind: EnvKind, kind: RewardKind, seed: u64) -> (Trainer<F>, Config, Env) {
+    let mut cfg = suite.config(env_kind);
+    cfg.ddpg.precision = F::PRECISION;
     let env = Env::from_config(&cfg).expect("valid env");
-    let mut trainer = Trainer::new(&cfg, &env, kind, seed);
+    let mut trainer = Trainer::<F>::new(&cfg, &env, kind, seed);
     let mut stepper = trainer.local_stepper(&cfg, &env);
     while !trainer.is_done(&cfg) {
         trainer.run_round(&cfg, &env, &mut stepper).expect("a round runs");
@@ -111,9 +117,19 @@ fn check(env_kind: EnvKind, kind: RewardKind) {
 }
 
 #[track_caller]
+fn check_f32(env_kind: EnvKind, kind: RewardKind) {
+    check_as::<f32>(Suite::Smoke, env_kind, kind);
+}
+
+#[track_caller]
 fn check_suite(suite: Suite, env_kind: EnvKind, kind: RewardKind) {
+    check_as::<f64>(suite, env_kind, kind);
+}
+
+#[track_caller]
+fn check_as<F: Float>(suite: Suite, env_kind: EnvKind, kind: RewardKind) {
     let seed = 0;
-    let (trainer, cfg, env) = train(suite, env_kind, kind, seed);
+    let (trainer, cfg, env) = train::<F>(suite, env_kind, kind, seed);
     let (_, m) = evaluate(&cfg, &env, kind, &trainer.learner.actor);
     let snap = RunSnap {
         env: env_kind.name(),
@@ -145,7 +161,12 @@ fn check_suite(suite: Suite, env_kind: EnvKind, kind: RewardKind) {
     assert!(snap.updates > 0, "the run must reach the learning phase");
     assert!(snap.env_steps >= cfg.train.env_steps, "the run must use its step budget");
     settings().bind(|| {
-        insta::assert_yaml_snapshot!(format!("{}-{}-{}", suite.prefix(), env_kind.name(), kind.name()), snap, {
+        let precision = match F::PRECISION {
+            Precision::F64 => "",
+            Precision::F32 => "-f32",
+        };
+        let name = format!("{}-{}-{}{precision}", suite.prefix(), env_kind.name(), kind.name());
+        insta::assert_yaml_snapshot!(name, snap, {
             ".*" => insta::rounded_redaction(DECIMALS),
             ".curve[].*" => insta::rounded_redaction(DECIMALS),
         })
@@ -183,6 +204,40 @@ fn smoke_lane_pi1() {
 #[test]
 fn smoke_lane_pi2() {
     check(EnvKind::Lane, RewardKind::Pi2);
+}
+
+// The same cases with the f32 learner.
+#[test]
+fn smoke_acc_qua_f32() {
+    check_f32(EnvKind::Acc, RewardKind::Qua);
+}
+#[test]
+fn smoke_acc_abs_f32() {
+    check_f32(EnvKind::Acc, RewardKind::Abs);
+}
+#[test]
+fn smoke_acc_pi1_f32() {
+    check_f32(EnvKind::Acc, RewardKind::Pi1);
+}
+#[test]
+fn smoke_acc_pi2_f32() {
+    check_f32(EnvKind::Acc, RewardKind::Pi2);
+}
+#[test]
+fn smoke_lane_qua_f32() {
+    check_f32(EnvKind::Lane, RewardKind::Qua);
+}
+#[test]
+fn smoke_lane_abs_f32() {
+    check_f32(EnvKind::Lane, RewardKind::Abs);
+}
+#[test]
+fn smoke_lane_pi1_f32() {
+    check_f32(EnvKind::Lane, RewardKind::Pi1);
+}
+#[test]
+fn smoke_lane_pi2_f32() {
+    check_f32(EnvKind::Lane, RewardKind::Pi2);
 }
 
 // Seed 0 at the default configurations: full training runs, not checked by `cargo test` (see the

@@ -25,7 +25,7 @@ fn schedules_decay_linearly_over_the_budget() {
     cfg.ddpg.noise_final_fraction = 0.1;
     cfg.ddpg.lr_final_fraction = 0.5;
     let env = Env::from_config(&cfg).unwrap();
-    let mut t = Trainer::new(&cfg, &env, RewardKind::Qua, 0);
+    let mut t = Trainer::<f64>::new(&cfg, &env, RewardKind::Qua, 0);
     for (steps, noise_factor, lr_factor) in [(0, 1.0, 1.0), (50, 0.55, 0.75), (100, 0.1, 0.5), (150, 0.1, 0.5)] {
         t.env_steps = steps;
         let got = t.schedule_factor(&cfg, cfg.ddpg.noise_final_fraction);
@@ -58,7 +58,7 @@ fn td3_target_noise_is_clipped_and_seeded_from_its_own_stream() {
 }
 
 fn filled_learner(cfg: &pireward::config::DdpgConfig) -> Learner {
-    let mut l = Learner::new(cfg, 3, 1);
+    let mut l = Learner::<f64>::new(cfg, 3, 1);
     let mut rng = Stream::new(1, 77);
     for _ in 0..200 {
         let o = [rng.uniform_in(-1.0, 1.0), rng.uniform_in(-1.0, 1.0), rng.uniform_in(-1.0, 1.0)];
@@ -149,7 +149,7 @@ fn omega4_ramp_rises_linearly_over_its_fraction_of_the_budget_then_stays() {
     let mut cfg = config(EnvKind::Acc);
     cfg.train.env_steps = 100;
     let env = Env::from_config(&cfg).unwrap();
-    let mut t = Trainer::new(&cfg, &env, RewardKind::Pi1, 0);
+    let mut t = Trainer::<f64>::new(&cfg, &env, RewardKind::Pi1, 0);
     // Off (the default): exactly 1 at every progress, so the configured ω4 is used bit for bit.
     assert_eq!(cfg.pi.omega4_ramp_fraction, 0.0);
     for steps in [0, 1, 50, 100, 200] {
@@ -324,7 +324,7 @@ fn observing_time_and_integral_appends_t_over_horizon_and_the_scaled_accumulator
         // qua has no accumulator: its component stays 0; the networks take d + 2 inputs.
         let qua = run_steps(&cfg, RewardKind::Qua, &warmup_command(1.0), horizon);
         assert!(qua.iter().all(|tr| tr.obs[d + 1] == 0.0 && tr.next_obs[d + 1] == 0.0));
-        let trainer = Trainer::new(&cfg, &env, RewardKind::Pi1, 0);
+        let trainer = Trainer::<f64>::new(&cfg, &env, RewardKind::Pi1, 0);
         assert_eq!(trainer.learner.actor.sizes[0], d + 2);
         assert_eq!(trainer.learner.critic.net.sizes[0], d + 3);
         // Evaluation observes the same components (it would misread the actor's inputs otherwise).
@@ -365,7 +365,7 @@ fn a_stabiliser_key_that_is_on_appears_in_the_canonical_text_and_round_trips() {
 /// output layer is too small to test a gradient with) and whose buffer holds random transitions
 /// with rewards in [−20, 0], every third one terminal.
 fn wide_learner(cfg: &DdpgConfig, critic: &CriticConfig, seed: u64) -> Learner {
-    let mut l = Learner::new(cfg, 3, seed).with_critic_config(critic);
+    let mut l = Learner::<f64>::new(cfg, 3, seed).with_critic_config(critic);
     let mut rng = Stream::new(seed, 3000);
     for net in [&mut l.actor, &mut l.actor_target, &mut l.critic.net, &mut l.critic.target] {
         for p in net.params.iter_mut() {
@@ -619,8 +619,8 @@ fn warm_start_takes_exactly_the_source_networks_and_nothing_else() {
     for _ in 0..4 {
         source.update(1e-3, 1e-3, 0).unwrap();
     }
-    let mut t = Trainer::new(&cfg, &env, RewardKind::Pi1, 3);
-    let fresh = Trainer::new(&cfg, &env, RewardKind::Pi1, 3);
+    let mut t = Trainer::<f64>::new(&cfg, &env, RewardKind::Pi1, 3);
+    let fresh = Trainer::<f64>::new(&cfg, &env, RewardKind::Pi1, 3);
     t.warm_start_from(&source).unwrap();
     assert_eq!(t.learner.param_vectors(), source.param_vectors(), "actor, critic and targets, bit for bit");
     // Everything else is this run's own fresh state.
@@ -632,11 +632,11 @@ fn warm_start_takes_exactly_the_source_networks_and_nothing_else() {
     // Another shape or value normalisation is refused by what differs.
     let mut other = cfg.clone();
     other.ddpg.hidden = vec![4, 4];
-    let mut t2 = Trainer::new(&other, &env, RewardKind::Pi1, 3);
+    let mut t2 = Trainer::<f64>::new(&other, &env, RewardKind::Pi1, 3);
     assert!(t2.warm_start_from(&source).unwrap_err().to_string().contains("actor sizes"));
     let mut pop = cfg.clone();
     pop.critic.value_norm = ValueNorm::Popart;
-    let mut t3 = Trainer::new(&pop, &env, RewardKind::Pi1, 3);
+    let mut t3 = Trainer::<f64>::new(&pop, &env, RewardKind::Pi1, 3);
     assert!(t3.warm_start_from(&source).unwrap_err().to_string().contains("critic.value_norm"));
     // With PopArt on both sides the statistics come along (the critic's outputs are in their units).
     let mut pop_source = wide_learner(&cfg.ddpg, &pop.critic, 12);

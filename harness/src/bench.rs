@@ -1,12 +1,15 @@
-//! `pireward bench`: the learner's gradient updates per second (batch 128, hidden [64, 64], ACC),
-//! its FLOP count, GFLOP/s and fraction of the CPU's assumed f64 peak, the kernels' GFLOP/s alone in
-//! f64 and f32, environment steps per second for both models, and the policy's
-//! single-observation forward pass. Each figure is the median of several repetitions after a
-//! warm-up, so a noisy shared machine moves it less.
+//! `pireward bench`: the learner's gradient updates per second (batch 128, hidden [64, 64], ACC) in
+//! both precisions (`ddpg.precision` f64 and f32), its FLOP count, GFLOP/s and fraction of the
+//! CPU's assumed peak in that precision, the kernels' GFLOP/s alone in f64 and f32, environment
+//! steps per second for both models, the policy's single-observation forward pass, and the peak
+//! resident memory of a short training run at the default ACC configuration (a child process).
+//! Each rate is the median of several repetitions after a warm-up, so a noisy shared machine
+//! moves it less.
 
 use std::time::Instant;
 
-use anyhow::Result;
+use anyhow::{bail, Context, Result};
+use pireward::config::{DdpgConfig, Precision};
 use pireward::ddpg::Learner;
 use pireward::nn::{
     dense_backward_input_relu, dense_backward_params, dense_forward_relu, Float, GradInit, Mlp, OutputActivation,
@@ -54,6 +57,24 @@ pub fn flops_per_update(ddpg: &pireward::config::DdpgConfig, obs_dim: usize, bat
 /// vCPU (docs/performance.md), so the nominal peak is not reachable in practice.
 pub const PEAK_GFLOPS_F64: f64 = 2.6 * 2.0 * 8.0 * 2.0;
 
+/// The f32 peak: the same, with 16 f32 lanes per 512-bit register.
+pub const PEAK_GFLOPS_F32: f64 = 2.6 * 2.0 * 16.0 * 2.0;
+
+/// How the peaks are derived (reported with them).
+pub const PEAK_DERIVATION: &str = "nominal: 2.6 GHz (/proc/cpuinfo of the AVX-512 Xeon VM this was measured on) x 2 FMA units x 8 f64 (16 f32) lanes per 512-bit register x 2 FLOP per fused multiply-add; a loop of independent vfmadd231pd zmm measured about 71 GFLOP/s f64 on it (docs/performance.md)";
+
+/// The assumed peak of a precision.
+pub fn peak_gflops(precision: Precision) -> f64 {
+    match precision {
+        Precision::F64 => PEAK_GFLOPS_F64,
+        Precision::F32 => PEAK_GFLOPS_F32,
+    }
+}
+
+/// Environment steps of the memory probe's training run (`--env-steps`): past the default
+/// warm-up (1,000 steps), so that updates, evaluations and a checkpoint happen, and short.
+const MEMORY_RUN_STEPS: u64 = 4000;
+
 /// This thread's CPU time [s]: unlike wall time it does not count time other processes took
 /// the core away, so it moves less on a loaded shared machine.
 fn thread_cpu_seconds() -> f64 {
@@ -81,12 +102,11 @@ fn time_reps(reps: usize, mut f: impl FnMut() -> u64) -> (f64, f64) {
 
 /// GFLOP/s of the kernels alone in precision `F` on the learner's widest layer (64 → 64, batch
 /// 128): its forward pass with ReLU, its input gradient through the ReLU below, and its weight
-/// gradient, each 2·64·64·128 FLOP. The f32 figure is what an f32 learner's kernels would run at
-/// (the learner itself is f64 only).
-fn kernel_gflops<F: Float>(from: fn(f64) -> F, reps: usize) -> f64 {
+/// gradient, each 2·64·64·128 FLOP.
+fn kernel_gflops<F: Float>(reps: usize) -> f64 {
     let (n, batch) = (64usize, 128usize);
     let mut rng = Stream::new(0, 98);
-    let mut v = |len: usize| -> Vec<F> { (0..len).map(|_| from(rng.uniform_in(-1.0, 1.0))).collect() };
+    let mut v = |len: usize| -> Vec<F> { (0..len).map(|_| F::from_f64(rng.uniform_in(-1.0, 1.0))).collect() };
     let (w, b, x, dy) = (v(n * n), v(n), v(n * batch), v(n * batch));
     let (mut y, mut dx, mut dw, mut db) = (v(n * batch), v(n * batch), v(n * n), v(n));
     let rounds = 200u64;
@@ -102,13 +122,30 @@ fn kernel_gflops<F: Float>(from: fn(f64) -> F, reps: usize) -> f64 {
     per_second * 3.0 * 2.0 * (n * n * batch) as f64 / 1e9
 }
 
-pub fn run(json: bool, reps: usize) -> Result<()> {
-    let reps = reps.max(1);
-    let cfg = crate::config::load(EnvKind::Acc, &crate::config::Source::Default(EnvKind::Acc), &[])?;
-    let mut ddpg = cfg.ddpg.clone();
-    ddpg.batch_size = 128;
-    ddpg.hidden = vec![64, 64];
-    let mut learner = Learner::new(&ddpg, 3, 0);
+/// One precision's learner figures.
+struct LearnerRate {
+    precision: Precision,
+    updates_per_second: f64,
+    updates_per_cpu_second: f64,
+    gflops: f64,
+}
+
+impl LearnerRate {
+    fn json(&self) -> serde_json::Value {
+        let peak = peak_gflops(self.precision);
+        serde_json::json!({
+            "updates_per_second": self.updates_per_second,
+            "updates_per_cpu_second": self.updates_per_cpu_second,
+            "gflops": self.gflops,
+            "peak_gflops": peak,
+            "fraction_of_peak": self.gflops / peak,
+        })
+    }
+}
+
+/// Updates per second of a learner of precision `F` on a buffer of 10,000 random transitions.
+fn learner_rate<F: Float>(ddpg: &DdpgConfig, reps: usize) -> LearnerRate {
+    let mut learner = Learner::<F>::new(ddpg, 3, 0);
     let mut rng = Stream::new(0, 99);
     for _ in 0..10_000 {
         let o: Vec<f64> = (0..3).map(|_| rng.uniform_in(-1.0, 1.0)).collect();
@@ -122,8 +159,54 @@ pub fn run(json: bool, reps: usize) -> Result<()> {
         }
         n_updates
     });
+    let gflops = updates_per_second * flops_per_update(ddpg, 3, 128) / 1e9;
+    LearnerRate { precision: F::PRECISION, updates_per_second, updates_per_cpu_second, gflops }
+}
+
+/// Peak resident set size [KiB] of `pireward train` at the default ACC configuration in
+/// `precision`, [`MEMORY_RUN_STEPS`] environment steps, as a child process: its `ru_maxrss`
+/// from `wait4`, so that only that child counts.
+fn train_peak_rss_kib(precision: Precision) -> Result<u64> {
+    let exe = std::env::current_exe().context("cannot find the pireward executable")?;
+    let dir = std::env::temp_dir().join(format!("pireward-bench-rss-{}-{}", std::process::id(), precision.name()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let child = std::process::Command::new(exe)
+        .args(["train", "--env", "acc", "--reward", "qua", "--seed", "0"])
+        .args(["--env-steps", &MEMORY_RUN_STEPS.to_string()])
+        .args(["--set", &format!("ddpg.precision=\"{}\"", precision.name())])
+        .arg("--out")
+        .arg(&dir)
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .context("cannot start the memory probe's `pireward train`")?;
+    let mut status = 0;
+    // SAFETY: an all-zero rusage is a valid value; wait4 fills it for our own child.
+    let mut usage: libc::rusage = unsafe { std::mem::zeroed() };
+    // SAFETY: waits for the child we just spawned (not reaped elsewhere), writing into locals.
+    let r = unsafe { libc::wait4(child.id() as libc::pid_t, &mut status, 0, &mut usage) };
+    let _ = std::fs::remove_dir_all(&dir);
+    if r < 0 {
+        bail!("wait4 on the memory probe: {}", std::io::Error::last_os_error());
+    }
+    if !libc::WIFEXITED(status) || libc::WEXITSTATUS(status) != 0 {
+        bail!("the memory probe's `pireward train` ({}) failed (wait status {status})", precision.name());
+    }
+    Ok(usage.ru_maxrss as u64)
+}
+
+pub fn run(json: bool, reps: usize) -> Result<()> {
+    let reps = reps.max(1);
+    let cfg = crate::config::load(EnvKind::Acc, &crate::config::Source::Default(EnvKind::Acc), &[])?;
+    let mut ddpg = cfg.ddpg.clone();
+    ddpg.batch_size = 128;
+    ddpg.hidden = vec![64, 64];
+    let rates = [learner_rate::<f64>(&ddpg, reps), learner_rate::<f32>(&ddpg, reps)];
+    let f64_rate = &rates[0];
+    let (updates_per_second, updates_per_cpu_second, gflops) =
+        (f64_rate.updates_per_second, f64_rate.updates_per_cpu_second, f64_rate.gflops);
     let flops = flops_per_update(&ddpg, 3, 128);
-    let gflops = updates_per_second * flops / 1e9;
 
     let env_rate = |kind: EnvKind| -> Result<f64> {
         let cfg = crate::config::load(kind, &crate::config::Source::Default(kind), &[])?;
@@ -146,10 +229,10 @@ pub fn run(json: bool, reps: usize) -> Result<()> {
     let acc_steps = env_rate(EnvKind::Acc)?;
     let lane_steps = env_rate(EnvKind::Lane)?;
 
-    let kernel_f64 = kernel_gflops::<f64>(|v| v, reps);
-    let kernel_f32 = kernel_gflops::<f32>(|v| v as f32, reps);
+    let kernel_f64 = kernel_gflops::<f64>(reps);
+    let kernel_f32 = kernel_gflops::<f32>(reps);
 
-    let actor = Mlp::new(vec![3, 64, 64, 1], OutputActivation::Tanh, &mut Stream::new(0, 1));
+    let actor = Mlp::<f64>::new(vec![3, 64, 64, 1], OutputActivation::Tanh, &mut Stream::new(0, 1));
     let calls = 20_000u64;
     let (forward_per_second, _) = time_reps(reps, || {
         let mut acc = 0.0;
@@ -159,15 +242,37 @@ pub fn run(json: bool, reps: usize) -> Result<()> {
         std::hint::black_box(acc);
         calls
     });
+    let rss: Vec<u64> = Precision::ALL.iter().map(|&p| train_peak_rss_kib(p)).collect::<Result<_>>()?;
+    let replay_bytes = |p: Precision| {
+        let size = match p {
+            Precision::F64 => 8,
+            Precision::F32 => 4,
+        };
+        // obs, next obs, action, reward, terminal per transition; at most one per budget step.
+        cfg.train.env_steps.min(cfg.ddpg.replay_capacity as u64) * (2 * 3 + 3) * size
+    };
 
     if json {
         let v = serde_json::json!({
+            // The f64 learner's figures under their earlier names, then both precisions.
             "updates_per_second": updates_per_second,
             "updates_per_cpu_second": updates_per_cpu_second,
             "flops_per_update": flops,
             "gflops": gflops,
             "peak_gflops_f64": PEAK_GFLOPS_F64,
+            "peak_gflops_f32": PEAK_GFLOPS_F32,
+            "peak_derivation": PEAK_DERIVATION,
             "fraction_of_peak": gflops / PEAK_GFLOPS_F64,
+            "f64": rates[0].json(),
+            "f32": rates[1].json(),
+            "f32_over_f64": rates[1].updates_per_second / rates[0].updates_per_second,
+            "default_train_peak_rss_kib": {
+                "f64": rss[0],
+                "f32": rss[1],
+                "env_steps": MEMORY_RUN_STEPS,
+                "note": "pireward train --env acc at the default config for env_steps steps (ru_maxrss of the child); a full default run's replay adds at most replay_bytes_full_budget minus what this run stored",
+                "replay_bytes_full_budget": { "f64": replay_bytes(Precision::F64), "f32": replay_bytes(Precision::F32) },
+            },
             "kernel_gflops_f64": kernel_f64,
             "kernel_gflops_f32": kernel_f32,
             "env_steps_per_second_acc": acc_steps,
@@ -181,18 +286,32 @@ pub fn run(json: bool, reps: usize) -> Result<()> {
         println!("{v}");
     } else {
         println!("pireward bench (median of {reps} repetitions, one thread)");
-        println!(
-            "  learner updates/s (ACC, batch 128, hidden [64, 64]): {updates_per_second:.0} per wall second, {updates_per_cpu_second:.0} per CPU second"
-        );
-        println!(
-            "  FLOP per update: {flops:.3e}  ->  {gflops:.2} GFLOP/s, {:.0} % of the assumed f64 peak ({PEAK_GFLOPS_F64:.1} GFLOP/s)",
-            100.0 * gflops / PEAK_GFLOPS_F64
-        );
+        println!("  learner (ACC, batch 128, hidden [64, 64]), FLOP per update {flops:.3e}:");
+        for r in &rates {
+            let peak = peak_gflops(r.precision);
+            println!(
+                "    {}: {:.0} updates per wall second, {:.0} per CPU second; {:.2} GFLOP/s, {:.0} % of the assumed {} peak ({peak:.1} GFLOP/s)",
+                r.precision.name(),
+                r.updates_per_second,
+                r.updates_per_cpu_second,
+                r.gflops,
+                100.0 * r.gflops / peak,
+                r.precision.name()
+            );
+        }
+        println!("    (peak: {PEAK_DERIVATION})");
         println!(
             "  kernels alone (64 -> 64, batch 128: forward, input and weight gradients): {kernel_f64:.1} GFLOP/s f64, {kernel_f32:.1} GFLOP/s f32"
         );
         println!("  env steps/s: ACC {acc_steps:.3e}, lane change {lane_steps:.3e}");
         println!("  policy forward (1 observation): {:.2} us", 1e6 / forward_per_second);
+        println!(
+            "  peak resident memory of `pireward train --env acc` (default config, {MEMORY_RUN_STEPS} steps): f64 {:.1} MiB, f32 {:.1} MiB (a full budget's replay: {:.1} / {:.1} MiB)",
+            rss[0] as f64 / 1024.0,
+            rss[1] as f64 / 1024.0,
+            replay_bytes(Precision::F64) as f64 / (1 << 20) as f64,
+            replay_bytes(Precision::F32) as f64 / (1 << 20) as f64
+        );
     }
     Ok(())
 }

@@ -1,13 +1,21 @@
 //! Binary checkpoints: a fixed header (magic, format version, config hash, payload length,
 //! payload SHA-256) followed by the postcard encoding of the core's `Trainer`. Written atomically
 //! (temporary file, fsync, rename); a damaged, foreign or other-version file is refused whole.
+//!
+//! The payload is a `Trainer<F>` in the learner's precision (`ddpg.precision`): parameters, Adam
+//! moments, replay and best policy as f64 or f32 values. The header does not say which: the
+//! config hash does (an f32 configuration's canonical text names `precision = "f32"`, an f64
+//! one's leaves the key out), and every reader decodes with the precision of the configuration
+//! whose hash it checks. An f64 checkpoint is byte for byte what it was before the key existed.
 
 use std::fs::{self, File};
 use std::io::Write;
 use std::path::Path;
 
 use anyhow::{anyhow, bail, Context, Result};
+use pireward::nn::Float;
 use pireward::train::{hex, Trainer};
+use pireward::RewardKind;
 use sha2::{Digest, Sha256};
 
 /// The first eight bytes of every pireward checkpoint.
@@ -19,7 +27,7 @@ pub const FORMAT_VERSION: u32 = 2;
 const HEADER_LEN: usize = 8 + 4 + 32 + 8 + 32;
 
 /// Encode `trainer` behind the header.
-pub fn encode(trainer: &Trainer, config_hash: &[u8; 32]) -> Result<Vec<u8>> {
+pub fn encode<F: Float>(trainer: &Trainer<F>, config_hash: &[u8; 32]) -> Result<Vec<u8>> {
     let payload = postcard::to_stdvec(trainer).context("cannot encode the checkpoint")?;
     let mut out = Vec::with_capacity(HEADER_LEN + payload.len());
     out.extend_from_slice(MAGIC);
@@ -31,17 +39,26 @@ pub fn encode(trainer: &Trainer, config_hash: &[u8; 32]) -> Result<Vec<u8>> {
     Ok(out)
 }
 
-/// Decode a checkpoint, checking every header field; `expected_hash` is the resolved config's.
-pub fn decode(bytes: &[u8], expected_hash: &[u8; 32], origin: &Path) -> Result<Trainer> {
-    decode_inner(bytes, Some(expected_hash), origin)
+/// Decode a checkpoint, checking every header field; `expected_hash` is the resolved config's,
+/// whose `ddpg.precision` is `F`.
+pub fn decode<F: Float>(bytes: &[u8], expected_hash: &[u8; 32], origin: &Path) -> Result<Trainer<F>> {
+    let payload = checked_payload(bytes, Some(expected_hash), origin)?;
+    postcard::from_bytes(payload)
+        .map_err(|e| anyhow!("checkpoint {}: cannot decode the payload: {e}", origin.display()))
 }
 
-/// Decode checking magic, version, length and checksum, but not the config hash.
-pub fn decode_unchecked(bytes: &[u8], origin: &Path) -> Result<Trainer> {
-    decode_inner(bytes, None, origin)
+/// The reward variant and seed of a checkpoint (the first fields of its payload, whatever its
+/// precision), checking magic, version, length and checksum but not the config hash: what a
+/// reader needs to compute the hash it then decodes with.
+pub fn probe(bytes: &[u8], origin: &Path) -> Result<(RewardKind, u64)> {
+    let payload = checked_payload(bytes, None, origin)?;
+    postcard::take_from_bytes::<(RewardKind, u64)>(payload)
+        .map(|(v, _)| v)
+        .map_err(|e| anyhow!("checkpoint {}: cannot decode the payload: {e}", origin.display()))
 }
 
-fn decode_inner(bytes: &[u8], expected_hash: Option<&[u8; 32]>, origin: &Path) -> Result<Trainer> {
+/// The payload after every header check (the config hash only if `expected_hash` is given).
+fn checked_payload<'b>(bytes: &'b [u8], expected_hash: Option<&[u8; 32]>, origin: &Path) -> Result<&'b [u8]> {
     let o = origin.display();
     if bytes.len() < HEADER_LEN {
         bail!("checkpoint {o}: truncated ({} bytes, the header alone is {HEADER_LEN})", bytes.len());
@@ -71,7 +88,7 @@ fn decode_inner(bytes: &[u8], expected_hash: Option<&[u8; 32]>, origin: &Path) -
             hex(expected_hash)
         );
     }
-    postcard::from_bytes(payload).map_err(|e| anyhow!("checkpoint {o}: cannot decode the payload: {e}"))
+    Ok(payload)
 }
 
 /// Write `bytes` to `path` atomically: a temporary file beside it, fsync, rename, fsync the dir.
@@ -110,7 +127,7 @@ mod tests {
         BYTES.get_or_init(|| {
             let cfg = crate::config::load(EnvKind::Acc, &Source::Smoke(EnvKind::Acc), &[]).unwrap();
             let env = Env::from_config(&cfg).unwrap();
-            let mut t = Trainer::new(&cfg, &env, RewardKind::Pi1, 3);
+            let mut t = Trainer::<f64>::new(&cfg, &env, RewardKind::Pi1, 3);
             let mut stepper = t.local_stepper(&cfg, &env);
             t.run_round(&cfg, &env, &mut stepper).unwrap();
             encode(&t, &HASH).unwrap()
@@ -123,7 +140,7 @@ mod tests {
 
     #[test]
     fn the_real_checkpoint_decodes() {
-        let t = decode(real_checkpoint(), &HASH, &origin()).unwrap();
+        let t = decode::<f64>(real_checkpoint(), &HASH, &origin()).unwrap();
         assert_eq!((t.kind, t.seed, t.round), (RewardKind::Pi1, 3, 1));
         assert_eq!(encode(&t, &HASH).unwrap(), real_checkpoint(), "decode ∘ encode is the identity");
     }
@@ -142,7 +159,7 @@ mod tests {
                 changed |= bytes[i] != real_checkpoint()[i];
             }
             prop_assume!(changed);
-            let err = decode(&bytes, &HASH, &origin()).expect_err("a damaged checkpoint must be refused");
+            let err = decode::<f64>(&bytes, &HASH, &origin()).expect_err("a damaged checkpoint must be refused");
             prop_assert!(format!("{err:#}").contains("/runs/x/checkpoint.bin"), "{err:#}");
         }
 
@@ -151,7 +168,7 @@ mod tests {
         fn truncations_are_refused_by_name(keep in any::<prop::sample::Index>()) {
             let full = real_checkpoint();
             let bytes = &full[..keep.index(full.len())];
-            let err = decode(bytes, &HASH, &origin()).expect_err("a truncated checkpoint must be refused");
+            let err = decode::<f64>(bytes, &HASH, &origin()).expect_err("a truncated checkpoint must be refused");
             prop_assert!(format!("{err:#}").contains("/runs/x/checkpoint.bin"), "{err:#}");
         }
 
@@ -173,7 +190,7 @@ mod tests {
             bytes[44..52].copy_from_slice(&(payload.len() as u64).to_le_bytes());
             bytes[52..84].copy_from_slice(&Sha256::digest(&payload));
             bytes.extend_from_slice(&payload);
-            if let Err(e) = decode(&bytes, &HASH, &origin()) {
+            if let Err(e) = decode::<f64>(&bytes, &HASH, &origin()) {
                 prop_assert!(format!("{e:#}").contains("/runs/x/checkpoint.bin"), "{e:#}");
             }
         }

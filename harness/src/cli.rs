@@ -306,7 +306,8 @@ pub struct VerifyArgs {
     /// configs, in-process only, against snapshots/default-*.snap (a full training run each).
     #[arg(long)]
     pub defaults: bool,
-    /// Only these cases (`acc-qua`, …, `lane-pi2`; repeatable). Default: all eight.
+    /// Only these cases (`acc-qua`, …, `lane-pi2`, and the f32 learner's `acc-qua-f32`, …,
+    /// `lane-pi2-f32`; repeatable). Default: all sixteen (with --defaults: the eight f64 ones).
     #[arg(long = "case")]
     pub cases: Vec<String>,
     /// Which ways to run (repeatable). Default: all three.

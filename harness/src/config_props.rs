@@ -195,8 +195,20 @@ fn run_case(value: Value, path: &[Seg], p: &Perturbation, kind: RewardKind) -> s
         Ok(cfg) => cfg,
     };
     let env = Env::from_config(&cfg).map_err(|e| format!("validated but Env::from_config failed: {e}"))?;
-    let mut trainer = Trainer::new(&cfg, &env, kind, 7);
-    let mut stepper = trainer.local_stepper(&cfg, &env);
+    match cfg.ddpg.precision {
+        pireward::config::Precision::F64 => train_briefly::<f64>(&cfg, &env, kind),
+        pireward::config::Precision::F32 => train_briefly::<f32>(&cfg, &env, kind),
+    }
+}
+
+/// Train a loaded configuration to its budget with a learner of precision `F`.
+fn train_briefly<F: pireward::nn::Float>(
+    cfg: &pireward::Config,
+    env: &Env,
+    kind: RewardKind,
+) -> std::result::Result<Outcome, String> {
+    let mut trainer = Trainer::<F>::new(cfg, env, kind, 7);
+    let mut stepper = trainer.local_stepper(cfg, env);
     while !trainer.is_done(&cfg) {
         match trainer.run_round(&cfg, &env, &mut stepper) {
             Ok(_) => {}

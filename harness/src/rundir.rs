@@ -63,15 +63,16 @@ impl RunSpec {
         checkpoint_path(&self.dir)
     }
 
-    /// Load the directory's checkpoint; its header must carry this run's hash.
-    pub fn load_checkpoint(&self) -> Result<Trainer> {
+    /// Load the directory's checkpoint; its header must carry this run's hash (whose
+    /// `ddpg.precision` is `F`).
+    pub fn load_checkpoint<F: pireward::nn::Float>(&self) -> Result<Trainer<F>> {
         let path = self.checkpoint_path();
         let bytes = fs::read(&path).with_context(|| format!("cannot read checkpoint {}", path.display()))?;
         checkpoint::decode(&bytes, &self.hash, &path)
     }
 
     /// Write `trainer` as the directory's checkpoint (atomically).
-    pub fn save_checkpoint(&self, trainer: &Trainer) -> Result<()> {
+    pub fn save_checkpoint<F: pireward::nn::Float>(&self, trainer: &Trainer<F>) -> Result<()> {
         checkpoint::write_atomic(&self.checkpoint_path(), &checkpoint::encode(trainer, &self.hash)?)
     }
 }

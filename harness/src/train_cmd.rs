@@ -2,12 +2,17 @@
 //! resumed from its checkpoint), checkpoints every `checkpoint_every_steps` environment steps and when SIGINT or
 //! SIGTERM asks to stop, then the outputs (`config.toml`, `summary.json`, `curve.csv`,
 //! `trajectory.csv`, `checkpoint.bin`); and the re-evaluation of a finished run's checkpoint.
+//!
+//! The learner's precision (`ddpg.precision`) is dispatched here, once per command: the training
+//! loop and everything below it are generic over `F` (`pireward::nn::Float`).
 
 use std::fs;
 use std::io::IsTerminal;
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
+use pireward::config::Precision;
+use pireward::nn::Float;
 use pireward::train::{evaluate, Stepper, Trainer};
 use pireward::Env;
 
@@ -26,30 +31,22 @@ pub enum Progress {
 }
 
 /// Records whether the stepper itself failed (as opposed to the learner's own checks).
-struct Watched<'a> {
-    inner: &'a mut dyn Stepper,
+struct Watched<'a, F: Float> {
+    inner: &'a mut dyn Stepper<F>,
     failed: bool,
 }
 
-impl Stepper for Watched<'_> {
+impl<F: Float> Stepper<F> for Watched<'_, F> {
     fn step_round(
         &mut self,
         cmd: &pireward::train::RoundCommand,
-        actor: &pireward::nn::Mlp,
+        actor: &pireward::nn::Mlp<F>,
         out: &mut pireward::train::RoundOutput,
     ) -> pireward::Result<()> {
         let r = self.inner.step_round(cmd, actor, out);
         self.failed = r.is_err();
         r
     }
-}
-
-/// Something that makes the stepper of a run (in-process, or worker processes).
-pub type StepperFactory<'a> = &'a mut dyn FnMut(&RunSpec, &Env, &Trainer) -> Result<Box<dyn Stepper>>;
-
-/// The in-process stepper factory.
-pub fn local_stepper(spec: &RunSpec, env: &Env, trainer: &Trainer) -> Result<Box<dyn Stepper>> {
-    Ok(Box::new(trainer.local_stepper(spec.cfg(), env)))
 }
 
 /// `pireward train`.
@@ -66,9 +63,6 @@ pub fn command(args: &TrainArgs) -> Result<()> {
     };
     rundir::install_stop_handlers()?;
     let workers = args.workers;
-    let mut make_stepper = |spec: &RunSpec, env: &Env, trainer: &Trainer| {
-        crate::mp::stepper(workers, spec.cfg(), spec.dir(), env, trainer)
-    };
     let resume = match &args.init_from {
         Some(source) => {
             if args.resume || args.if_needed {
@@ -80,7 +74,7 @@ pub fn command(args: &TrainArgs) -> Result<()> {
         }
         None => resume,
     };
-    let s = run(&spec, resume, Progress::Auto, &mut make_stepper)?;
+    let s = run(&spec, resume, Progress::Auto, workers)?;
     let m = &s.metrics;
     println!(
         "{} {} seed {}: {} environment steps ({} episodes), {} updates in {:.1} s; final reward {:.4}, steady-state error {:.3e}, rate peak {:.3}; best {}",
@@ -140,9 +134,21 @@ fn warm_start(spec: &RunSpec, source: &std::path::Path) -> Result<()> {
     let src_cfg = crate::config::read_run_config(source).context("--init-from")?;
     let path = rundir::checkpoint_path(source);
     let bytes = fs::read(&path).with_context(|| format!("--init-from: cannot read checkpoint {}", path.display()))?;
-    let probe = checkpoint::decode_unchecked(&bytes, &path)?;
-    let src_spec = RunSpec::new(src_cfg, probe.kind, probe.seed, source.to_path_buf());
-    let src = checkpoint::decode(&bytes, &src_spec.config_hash(), &path)?;
+    let (kind, seed) = checkpoint::probe(&bytes, &path)?;
+    let src_spec = RunSpec::new(src_cfg, kind, seed, source.to_path_buf());
+    // Source and run may differ in precision: four monomorphic cases.
+    match (spec.cfg().ddpg.precision, src_spec.cfg().ddpg.precision) {
+        (Precision::F64, Precision::F64) => warm_start_as::<f64, f64>(spec, &src_spec, &bytes),
+        (Precision::F64, Precision::F32) => warm_start_as::<f64, f32>(spec, &src_spec, &bytes),
+        (Precision::F32, Precision::F64) => warm_start_as::<f32, f64>(spec, &src_spec, &bytes),
+        (Precision::F32, Precision::F32) => warm_start_as::<f32, f32>(spec, &src_spec, &bytes),
+    }
+}
+
+/// [`warm_start`] for a run of precision `F` from a source of precision `G`.
+fn warm_start_as<F: Float, G: Float>(spec: &RunSpec, src_spec: &RunSpec, bytes: &[u8]) -> Result<()> {
+    let (dir, source, path) = (spec.dir(), src_spec.dir(), src_spec.checkpoint_path());
+    let src = checkpoint::decode::<G>(bytes, &src_spec.config_hash(), &path)?;
     let src_cfg = src_spec.cfg();
     if src_cfg.env() != spec.cfg().env() {
         bail!(
@@ -161,7 +167,7 @@ fn warm_start(spec: &RunSpec, source: &std::path::Path) -> Result<()> {
         );
     }
     let env = Env::from_config(spec.cfg())?;
-    let mut trainer = Trainer::new(spec.cfg(), &env, spec.kind(), spec.seed());
+    let mut trainer = Trainer::<F>::new(spec.cfg(), &env, spec.kind(), spec.seed());
     trainer.warm_start_from(&src.learner).with_context(|| format!("--init-from {}", source.display()))?;
     fs::create_dir_all(dir).with_context(|| format!("cannot create run directory {}", dir.display()))?;
     let provenance = serde_json::json!({
@@ -182,8 +188,17 @@ fn warm_start(spec: &RunSpec, source: &std::path::Path) -> Result<()> {
 }
 
 /// Train `spec` to its step budget (`train.env_steps`). `resume` continues from the directory's checkpoint;
-/// without it a directory that already holds a run is refused.
-pub fn run(spec: &RunSpec, resume: bool, progress: Progress, make_stepper: StepperFactory) -> Result<Summary> {
+/// without it a directory that already holds a run is refused. `workers` worker processes step the
+/// environments (0: in this process, `mp::stepper`). The learner's precision is `ddpg.precision`'s.
+pub fn run(spec: &RunSpec, resume: bool, progress: Progress, workers: usize) -> Result<Summary> {
+    match spec.cfg().ddpg.precision {
+        Precision::F64 => run_as::<f64>(spec, resume, progress, workers),
+        Precision::F32 => run_as::<f32>(spec, resume, progress, workers),
+    }
+}
+
+/// [`run`] with a learner of precision `F`.
+fn run_as<F: Float>(spec: &RunSpec, resume: bool, progress: Progress, workers: usize) -> Result<Summary> {
     let started = Instant::now();
     let cfg = spec.cfg();
     let env = Env::from_config(cfg)?;
@@ -192,13 +207,13 @@ pub fn run(spec: &RunSpec, resume: bool, progress: Progress, make_stepper: Stepp
         if !spec.checkpoint_path().exists() {
             bail!("--resume: {} holds no checkpoint.bin to resume from", dir.display());
         }
-        spec.load_checkpoint()?
+        spec.load_checkpoint::<F>()?
     } else {
         if spec.checkpoint_path().exists() || dir.join("config.toml").exists() {
             bail!("{} already holds a run; pass --resume to continue it, or choose another --out", dir.display());
         }
         fs::create_dir_all(dir).with_context(|| format!("cannot create run directory {}", dir.display()))?;
-        Trainer::new(cfg, &env, spec.kind(), spec.seed())
+        Trainer::<F>::new(cfg, &env, spec.kind(), spec.seed())
     };
     if trainer.kind != spec.kind() || trainer.seed != spec.seed() {
         bail!(
@@ -212,7 +227,7 @@ pub fn run(spec: &RunSpec, resume: bool, progress: Progress, make_stepper: Stepp
     }
     // Atomic, like summary.json: a planner reading the directory meanwhile sees all or nothing.
     checkpoint::write_atomic(&dir.join("config.toml"), crate::config::to_text(cfg).as_bytes())?;
-    let mut stepper = make_stepper(spec, &env, &trainer)?;
+    let mut stepper = crate::mp::stepper(workers, cfg, dir, &env, &trainer)?;
     let updates_before = trainer.learner.updates;
     let label = format!("{} {} seed {}", cfg.env().name(), spec.kind().name(), spec.seed());
 
@@ -303,7 +318,13 @@ pub fn run(spec: &RunSpec, resume: bool, progress: Progress, make_stepper: Stepp
 }
 
 /// Evaluate the final (and best) policy and write the run's output files.
-fn finish(spec: &RunSpec, env: &Env, trainer: &Trainer, wall_seconds: f64, updates_now: u64) -> Result<Summary> {
+fn finish<F: Float>(
+    spec: &RunSpec,
+    env: &Env,
+    trainer: &Trainer<F>,
+    wall_seconds: f64,
+    updates_now: u64,
+) -> Result<Summary> {
     let cfg = spec.cfg();
     let dir = spec.dir();
     let (traj, metrics) = evaluate(cfg, env, spec.kind(), &trainer.learner.actor);
@@ -342,11 +363,20 @@ pub fn eval_command(a: &EvalArgs) -> Result<()> {
     let cfg = crate::config::read_run_config(dir)?;
     let path = rundir::checkpoint_path(dir);
     let bytes = fs::read(&path).with_context(|| format!("cannot read checkpoint {}", path.display()))?;
-    // The hash needs the reward and seed, which the checkpoint holds: decode without the
-    // config check first, then verify against the hash they imply.
-    let probe = checkpoint::decode_unchecked(&bytes, &path)?;
-    let spec = RunSpec::new(cfg, probe.kind, probe.seed, dir.to_path_buf());
-    let trainer = checkpoint::decode(&bytes, &spec.config_hash(), &path)?;
+    // The hash needs the reward and seed, which the checkpoint holds: read them without the
+    // config check first, then decode against the hash they imply.
+    let (kind, seed) = checkpoint::probe(&bytes, &path)?;
+    let spec = RunSpec::new(cfg, kind, seed, dir.to_path_buf());
+    match spec.cfg().ddpg.precision {
+        Precision::F64 => eval_as::<f64>(a, &spec, &bytes),
+        Precision::F32 => eval_as::<f32>(a, &spec, &bytes),
+    }
+}
+
+/// [`eval_command`] for a checkpoint of precision `F`.
+fn eval_as<F: Float>(a: &EvalArgs, spec: &RunSpec, bytes: &[u8]) -> Result<()> {
+    let path = spec.checkpoint_path();
+    let trainer = checkpoint::decode::<F>(bytes, &spec.config_hash(), &path)?;
     let env = Env::from_config(spec.cfg())?;
     let actor = if a.best { trainer.best_actor() } else { trainer.learner.actor.clone() };
     let (_, m) = evaluate(spec.cfg(), &env, spec.kind(), &actor);

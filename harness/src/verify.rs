@@ -1,8 +1,9 @@
 //! `pireward verify`: the reproducibility gate. Every smoke case (`configs/smoke/*.toml` × the four
-//! reward variants) is trained three ways — in-process, with 2 worker processes, and stopped
-//! halfway then resumed — and every way's digests are compared with each other and with the
-//! committed snapshots (`snapshots/smoke-<env>-<reward>.snap`, embedded at build time). One table,
-//! exit code 1 on any mismatch. `--defaults` checks seed 0 of every case at the default configs
+//! reward variants × the learner's two precisions, `ddpg.precision`) is trained three ways —
+//! in-process, with 2 worker processes, and stopped halfway then resumed — and every way's digests
+//! are compared with each other and with the committed snapshots
+//! (`snapshots/smoke-<env>-<reward>.snap` for f64, `smoke-<env>-<reward>-f32.snap` for f32,
+//! embedded at build time). One table, exit code 1 on any mismatch. `--defaults` checks seed 0 of every case at the default configs
 //! (`configs/*.toml`) in-process against `snapshots/default-<env>-<reward>.snap`, so that a changed
 //! default shows up in review, not only a change of numerics (each case is a full training run).
 
@@ -10,6 +11,7 @@ use std::fmt::Write as _;
 use std::path::Path;
 
 use anyhow::{bail, Context, Result};
+use pireward::config::Precision;
 use pireward::{EnvKind, RewardKind};
 
 use crate::cli::{self, Budget, VerifyArgs, Way};
@@ -27,31 +29,41 @@ enum Suite {
     Defaults,
 }
 
-/// The committed snapshot of a case, if any.
-fn snapshot_text(suite: Suite, env: EnvKind, reward: RewardKind) -> Option<&'static str> {
+/// The committed snapshot of a case, if any (the default configs have none in f32).
+fn snapshot_text(suite: Suite, env: EnvKind, reward: RewardKind, precision: Precision) -> Option<&'static str> {
     macro_rules! snap {
-        ($s:literal, $e:literal, $r:literal) => {
-            include_str!(concat!("../../snapshots/", $s, "-", $e, "-", $r, ".snap"))
+        ($s:literal, $e:literal, $r:literal, $p:literal) => {
+            include_str!(concat!("../../snapshots/", $s, "-", $e, "-", $r, $p, ".snap"))
         };
     }
     macro_rules! suite {
-        ($s:literal) => {
+        ($s:literal, $p:literal) => {
             match (env, reward) {
-                (EnvKind::Acc, RewardKind::Qua) => snap!($s, "acc", "qua"),
-                (EnvKind::Acc, RewardKind::Abs) => snap!($s, "acc", "abs"),
-                (EnvKind::Acc, RewardKind::Pi1) => snap!($s, "acc", "pi1"),
-                (EnvKind::Acc, RewardKind::Pi2) => snap!($s, "acc", "pi2"),
-                (EnvKind::Lane, RewardKind::Qua) => snap!($s, "lane", "qua"),
-                (EnvKind::Lane, RewardKind::Abs) => snap!($s, "lane", "abs"),
-                (EnvKind::Lane, RewardKind::Pi1) => snap!($s, "lane", "pi1"),
-                (EnvKind::Lane, RewardKind::Pi2) => snap!($s, "lane", "pi2"),
+                (EnvKind::Acc, RewardKind::Qua) => snap!($s, "acc", "qua", $p),
+                (EnvKind::Acc, RewardKind::Abs) => snap!($s, "acc", "abs", $p),
+                (EnvKind::Acc, RewardKind::Pi1) => snap!($s, "acc", "pi1", $p),
+                (EnvKind::Acc, RewardKind::Pi2) => snap!($s, "acc", "pi2", $p),
+                (EnvKind::Lane, RewardKind::Qua) => snap!($s, "lane", "qua", $p),
+                (EnvKind::Lane, RewardKind::Abs) => snap!($s, "lane", "abs", $p),
+                (EnvKind::Lane, RewardKind::Pi1) => snap!($s, "lane", "pi1", $p),
+                (EnvKind::Lane, RewardKind::Pi2) => snap!($s, "lane", "pi2", $p),
             }
         };
     }
-    Some(match suite {
-        Suite::Smoke => suite!("smoke"),
-        Suite::Defaults => suite!("default"),
-    })
+    match (suite, precision) {
+        (Suite::Smoke, Precision::F64) => Some(suite!("smoke", "")),
+        (Suite::Smoke, Precision::F32) => Some(suite!("smoke", "-f32")),
+        (Suite::Defaults, Precision::F64) => Some(suite!("default", "")),
+        (Suite::Defaults, Precision::F32) => None,
+    }
+}
+
+/// A case's name: `<env>-<reward>`, with `-f32` for the f32 learner.
+fn case_name(env: EnvKind, reward: RewardKind, precision: Precision) -> String {
+    match precision {
+        Precision::F64 => format!("{}-{}", env.name(), reward.name()),
+        Precision::F32 => format!("{}-{}-f32", env.name(), reward.name()),
+    }
 }
 
 /// `(params_digest, curve_digest)` from a snapshot's YAML body.
@@ -62,19 +74,23 @@ fn snapshot_digests(text: &str) -> Option<(String, String)> {
     Some((field("params_digest")?, field("curve_digest")?))
 }
 
-/// The suite's configuration of a model, with the `--set` perturbations.
-fn suite_config(suite: Suite, env: EnvKind, sets: &[String]) -> Result<pireward::Config> {
+/// The suite's configuration of a model in `precision`, with the `--set` perturbations.
+fn suite_config(suite: Suite, env: EnvKind, precision: Precision, sets: &[String]) -> Result<pireward::Config> {
     let source = match suite {
         Suite::Smoke => Source::Smoke(env),
         Suite::Defaults => Source::Default(env),
     };
-    cli::resolve(env, &source, sets, Budget::default())
+    let mut sets = sets.to_vec();
+    if precision != Precision::F64 {
+        sets.insert(0, format!("ddpg.precision=\"{}\"", precision.name()));
+    }
+    cli::resolve(env, &source, &sets, Budget::default())
 }
 
 /// Train `spec` as a `pireward train --workers 2` child through the scheduler.
-fn with_workers(spec: &RunSpec, dir: &Path) -> Result<Summary> {
+fn with_workers(spec: &RunSpec, name: &str, dir: &Path) -> Result<Summary> {
     let (env, reward) = (spec.cfg().env(), spec.kind());
-    let cfg_file = dir.join(format!("{}-{}.toml", env.name(), reward.name()));
+    let cfg_file = dir.join(format!("{name}.toml"));
     std::fs::write(&cfg_file, crate::config::to_text(spec.cfg()))
         .with_context(|| format!("cannot write {}", cfg_file.display()))?;
     let cmd = TrainCommand {
@@ -87,10 +103,9 @@ fn with_workers(spec: &RunSpec, dir: &Path) -> Result<Summary> {
         env_steps: None,
         workers: Some(2),
     };
-    let name = format!("{}-{}", env.name(), reward.name());
     let log = dir.join(format!("{name}-workers.log"));
     let mut plan = Plan::new()?;
-    plan.jobs.push(Job::train(name, spec, &cmd, log)?);
+    plan.jobs.push(Job::train(name.to_string(), spec, &cmd, log)?);
     let report = scheduler::execute(&plan, &mut scheduler::Local { jobs: 1, title: "verify".into() })?;
     match &report.outcomes[0] {
         Outcome::Done | Outcome::Skipped => rundir::read_summary(spec.dir()),
@@ -99,22 +114,22 @@ fn with_workers(spec: &RunSpec, dir: &Path) -> Result<Summary> {
     }
 }
 
-fn one_way(way: Way, env: EnvKind, reward: RewardKind, cfg: &pireward::Config, dir: &Path) -> Result<Summary> {
-    let out = dir.join(format!("{}-{}-{:?}", env.name(), reward.name(), way).to_lowercase());
+fn one_way(way: Way, name: &str, reward: RewardKind, cfg: &pireward::Config, dir: &Path) -> Result<Summary> {
+    let out = dir.join(format!("{name}-{way:?}").to_lowercase());
     if out.exists() {
         std::fs::remove_dir_all(&out).with_context(|| format!("cannot clear {}", out.display()))?;
     }
     let spec = RunSpec::new(cfg.clone(), reward, 0, out);
     match way {
-        Way::InProcess => train_cmd::run(&spec, false, Progress::Silent, &mut train_cmd::local_stepper),
+        Way::InProcess => train_cmd::run(&spec, false, Progress::Silent, 0),
         Way::Resume => {
             let mut first = cfg.clone();
             first.train.env_steps = (cfg.train.env_steps / 2).max(1);
             let half = RunSpec::new(first, reward, 0, spec.dir().to_path_buf());
-            train_cmd::run(&half, false, Progress::Silent, &mut train_cmd::local_stepper)?;
-            train_cmd::run(&spec, true, Progress::Silent, &mut train_cmd::local_stepper)
+            train_cmd::run(&half, false, Progress::Silent, 0)?;
+            train_cmd::run(&spec, true, Progress::Silent, 0)
         }
-        Way::Workers => with_workers(&spec, dir),
+        Way::Workers => with_workers(&spec, name, dir),
     }
 }
 
@@ -139,32 +154,43 @@ pub fn run(a: &VerifyArgs) -> Result<()> {
     };
     std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
     let mut cases = Vec::new();
-    for env in [EnvKind::Acc, EnvKind::Lane] {
-        for reward in RewardKind::ALL {
-            let name = format!("{}-{}", env.name(), reward.name());
-            if a.cases.is_empty() || a.cases.contains(&name) {
-                cases.push((name, env, reward));
+    let mut known = Vec::new();
+    for precision in Precision::ALL {
+        for env in [EnvKind::Acc, EnvKind::Lane] {
+            for reward in RewardKind::ALL {
+                if snapshot_text(suite, env, reward, precision).is_none() {
+                    continue;
+                }
+                let name = case_name(env, reward, precision);
+                if a.cases.is_empty() || a.cases.contains(&name) {
+                    cases.push((name.clone(), env, reward, precision));
+                }
+                known.push(name);
             }
         }
     }
-    if cases.is_empty() {
-        bail!("--case: no such case (cases are acc-qua, acc-abs, acc-pi1, acc-pi2, lane-qua, lane-abs, lane-pi1, lane-pi2)");
+    if let Some(bad) = a.cases.iter().find(|c| !known.contains(c)) {
+        bail!(
+            "--case {bad}: no such case{} (cases are {})",
+            if a.defaults { " with --defaults" } else { "" },
+            known.join(", ")
+        );
     }
     let mut table = String::new();
-    write!(table, "{:<10} {:<27}", "case", "expected (snapshot)").ok();
+    write!(table, "{:<14} {:<27}", "case", "expected (snapshot)").ok();
     for w in &ways {
         write!(table, " {:<27}", w.label()).ok();
     }
     table.push_str(" verdict\n");
     let mut failures = 0;
     let mut details = String::new();
-    for (name, env, reward) in &cases {
-        let cfg = suite_config(suite, *env, &a.set)?;
-        let expected = snapshot_text(suite, *env, *reward).and_then(snapshot_digests);
+    for (name, env, reward, precision) in &cases {
+        let cfg = suite_config(suite, *env, *precision, &a.set)?;
+        let expected = snapshot_text(suite, *env, *reward, *precision).and_then(snapshot_digests);
         let cell = |p: &str, c: &str| format!("{}/{}", short(p), short(c));
         write!(
             table,
-            "{:<10} {:<27}",
+            "{:<14} {:<27}",
             name,
             expected.as_ref().map_or("(no snapshot)".to_string(), |(p, c)| cell(p, c))
         )
@@ -172,7 +198,7 @@ pub fn run(a: &VerifyArgs) -> Result<()> {
         let mut ok = expected.is_some();
         let mut seen: Vec<(String, String)> = Vec::new();
         for &w in &ways {
-            match one_way(w, *env, *reward, &cfg, &dir) {
+            match one_way(w, name, *reward, &cfg, &dir) {
                 Ok(s) => {
                     write!(table, " {:<27}", cell(&s.params_digest, &s.curve_digest)).ok();
                     seen.push((s.params_digest, s.curve_digest));

@@ -15,7 +15,9 @@
 //! One params sample per round, learner → workers (`crate::shm`): in its header the transport's
 //! fields (run id hash, round `k`, version `k` — the parameter version equals the number of
 //! rounds completed —, config hash) and the round's [`WireCommand`] (warm-up flag, noise σ); as
-//! payload the `P` actor parameters of version `k` and nothing else. With the first round this
+//! payload the `P` actor parameters of version `k` and nothing else (as f64 whatever the
+//! learner's precision: an f32 parameter widened to f64 and narrowed back is exact, so a worker
+//! steps with the learner's actor bit for bit). With the first round this
 //! stepper runs, the snapshots of all `M` environments (a fresh run's initial states or a
 //! checkpoint's after `--resume`) go out as state records just before the params sample; each
 //! worker takes its share. Later rounds carry no state.
@@ -57,7 +59,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, bail, Context, Result};
-use pireward::nn::Mlp;
+use pireward::nn::{Float, Mlp};
 use pireward::reward::RewardKind;
 use pireward::train::{RoundCommand, RoundOutput, Stepper, Trainer};
 use pireward::{Config, Env};
@@ -100,7 +102,13 @@ pub fn check_worker_count(workers: usize, cfg: &Config) -> Result<()> {
 
 /// The stepper of a run at the trainer's state: in-process for `workers == 0`, else `workers`
 /// processes (see [`ShmStepper::spawn`]).
-pub fn stepper(workers: usize, cfg: &Config, run_dir: &Path, env: &Env, trainer: &Trainer) -> Result<Box<dyn Stepper>> {
+pub fn stepper<F: Float>(
+    workers: usize,
+    cfg: &Config,
+    run_dir: &Path,
+    env: &Env,
+    trainer: &Trainer<F>,
+) -> Result<Box<dyn Stepper<F>>> {
     if workers == 0 {
         Ok(Box::new(trainer.local_stepper(cfg, env)))
     } else {
@@ -160,13 +168,21 @@ pub struct ShmStepper {
     rounds: u64,
     round_time: Duration,
     failed: bool,
+    /// The actor's parameters as the wire carries them (f64), reused from round to round.
+    wire_params: Vec<f64>,
 }
 
 impl ShmStepper {
     /// Starts `n_workers` worker processes for the run of `trainer` (its reward variant and
     /// seed) at its current state and waits for their handshake. `run_dir/config.toml` must
     /// already hold `cfg`: the workers read it.
-    pub fn spawn(cfg: &Config, run_dir: &Path, env: &Env, trainer: &Trainer, n_workers: usize) -> Result<ShmStepper> {
+    pub fn spawn<F: Float>(
+        cfg: &Config,
+        run_dir: &Path,
+        env: &Env,
+        trainer: &Trainer<F>,
+        n_workers: usize,
+    ) -> Result<ShmStepper> {
         let (kind, seed) = (trainer.kind, trainer.seed);
         check_worker_count(n_workers, cfg)?;
         if n_workers == 0 {
@@ -202,6 +218,7 @@ impl ShmStepper {
             rounds: 0,
             round_time: Duration::ZERO,
             failed: false,
+            wire_params: Vec::with_capacity(p),
         };
         let exe = std::env::current_exe().context("cannot find the pireward executable for the workers")?;
         let config_file = run_dir.join("config.toml");
@@ -255,12 +272,12 @@ impl ShmStepper {
         MIN_ROUND_TIMEOUT.max(self.typical * 8)
     }
 
-    fn round(&mut self, cmd: &RoundCommand, actor: &Mlp, out: &mut RoundOutput) -> Result<()> {
+    /// One round with the actor's parameters `p` (as f64).
+    fn round(&mut self, cmd: &RoundCommand, p: &[f64], out: &mut RoundOutput) -> Result<()> {
         let timeout = self.round_timeout();
         let spr = self.steps_per_round;
         let ranges = &self.ranges;
         let link = self.link.as_mut().ok_or_else(|| anyhow!("the workers were shut down"))?;
-        let p = actor.params.as_slice();
         let snaps = self.initial.take().unwrap_or_default();
         let t0 = Instant::now();
         link.publish_round(cmd.round, cmd.round, &WireCommand::from(cmd), &[p], &snaps)?;
@@ -363,16 +380,21 @@ fn take_batch(
     Ok(())
 }
 
-impl Stepper for ShmStepper {
-    fn step_round(&mut self, cmd: &RoundCommand, actor: &Mlp, out: &mut RoundOutput) -> pireward::Result<()> {
+impl<F: Float> Stepper<F> for ShmStepper {
+    fn step_round(&mut self, cmd: &RoundCommand, actor: &Mlp<F>, out: &mut RoundOutput) -> pireward::Result<()> {
         if self.failed {
             return Err(pireward::Error::Stepper("the worker processes failed in an earlier round".into()));
         }
+        let mut p = std::mem::take(&mut self.wire_params);
+        p.clear();
+        p.extend(actor.params.iter().map(|v| v.to_f64()));
         // The workers are stopped when the stepper is dropped, after the caller checkpointed.
-        self.round(cmd, actor, out).map_err(|e| {
+        let r = self.round(cmd, &p, out).map_err(|e| {
             self.failed = true;
             pireward::Error::Stepper(format!("{e:#}"))
-        })
+        });
+        self.wire_params = p;
+        r
     }
 
     fn finish(&mut self) {

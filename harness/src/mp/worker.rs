@@ -7,7 +7,8 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::{anyhow, bail, Context, Result};
-use pireward::nn::{Mlp, OutputActivation};
+use pireward::config::Precision;
+use pireward::nn::{Float, Mlp, OutputActivation};
 use pireward::reward::RewardKind;
 use pireward::rng::Stream;
 use pireward::train::{EnvSnapshot, LocalStepper, RoundOutput, Stepper};
@@ -100,7 +101,7 @@ pub fn run_worker(a: TrainWorkerArgs) -> Result<()> {
     let sizes = actor_sizes(cfg, &env);
     let n_params = Mlp::param_count(&sizes);
     // Parameters are overwritten every round; the init stream is irrelevant.
-    let mut actor = Mlp::new(sizes, OutputActivation::Tanh, &mut Stream::new(0, 0));
+    let mut actor = Actor::new(cfg.ddpg.precision, sizes);
     let spr = cfg.train.steps_per_round;
     let n_local = eb - ea;
     let mut stepper: Option<LocalStepper> = None;
@@ -132,7 +133,7 @@ pub fn run_worker(a: TrainWorkerArgs) -> Result<()> {
         if params.len() != n_params {
             bail!("worker {w}, round {round}: {} parameters for an actor of {n_params}", params.len());
         }
-        actor.params.as_mut_slice().copy_from_slice(&params);
+        actor.set_params(&params);
         if !state.is_empty() {
             let mut mine: Vec<EnvSnapshot> = Vec::with_capacity(n_local);
             for r in &state {
@@ -149,7 +150,10 @@ pub fn run_worker(a: TrainWorkerArgs) -> Result<()> {
         let st = stepper
             .as_mut()
             .ok_or_else(|| anyhow!("worker {w}, round {round}: the first params carried no environment snapshots"))?;
-        st.step_round(&cmd, &actor, &mut out)?;
+        match &actor {
+            Actor::F64(a) => st.step_round(&cmd, a, &mut out)?,
+            Actor::F32(a) => st.step_round(&cmd, a, &mut out)?,
+        }
         link.send_batch_with(round, ea as u32, eb as u32, n_local * (spr + 1), |i| {
             let (e, j) = (i / (spr + 1), i % (spr + 1));
             if j < spr {
@@ -161,4 +165,34 @@ pub fn run_worker(a: TrainWorkerArgs) -> Result<()> {
         expect = Some(round + 1);
     }
     Ok(())
+}
+
+/// The worker's copy of the learner's actor, in the learner's precision (`ddpg.precision`).
+enum Actor {
+    F64(Mlp<f64>),
+    F32(Mlp<f32>),
+}
+
+impl Actor {
+    fn new(precision: Precision, sizes: Vec<usize>) -> Actor {
+        let mut rng = Stream::new(0, 0);
+        match precision {
+            Precision::F64 => Actor::F64(Mlp::new(sizes, OutputActivation::Tanh, &mut rng)),
+            Precision::F32 => Actor::F32(Mlp::new(sizes, OutputActivation::Tanh, &mut rng)),
+        }
+    }
+
+    /// The parameters from the wire (f64; for an f32 learner each is an f32 widened, so the
+    /// narrowing here is exact).
+    fn set_params(&mut self, params: &[f64]) {
+        fn set<F: Float>(a: &mut Mlp<F>, params: &[f64]) {
+            for (d, &v) in a.params.iter_mut().zip(params) {
+                *d = F::from_f64(v);
+            }
+        }
+        match self {
+            Actor::F64(a) => set(a, params),
+            Actor::F32(a) => set(a, params),
+        }
+    }
 }
