@@ -55,11 +55,24 @@ impl<F: Float> Adam<F> {
         let n = params.len();
         assert!(grad.len() == n && self.m.len() == n && self.v.len() == n, "Adam: lengths differ");
         // Plain slices: nalgebra's element iterator is strided and does not vectorise.
-        for (((p, &g), m), v) in params.as_mut_slice().iter_mut().zip(grad).zip(&mut self.m).zip(&mut self.v) {
-            *m = b1 * *m + c1 * g;
-            *v = b2 * *v + c2 * (g * g);
-            let denom = v.sqrt() / bias2_sqrt + eps;
-            *p -= step_size * (*m / denom);
+        let elements = params.as_mut_slice().iter_mut().zip(grad).zip(&mut self.m).zip(&mut self.v);
+        if bias2_sqrt == F::ONE {
+            // Once `β2ᵗ` is below half an ulp of 1 (t ≳ 37,000 in f64, ≳ 16,600 in f32) the bias
+            // correction is exactly 1, and `x / 1 = x` exactly: the same bits without one of the
+            // two divisions that bound this loop.
+            for (((p, &g), m), v) in elements {
+                *m = b1 * *m + c1 * g;
+                *v = b2 * *v + c2 * (g * g);
+                let denom = v.sqrt() + eps;
+                *p -= step_size * (*m / denom);
+            }
+        } else {
+            for (((p, &g), m), v) in elements {
+                *m = b1 * *m + c1 * g;
+                *v = b2 * *v + c2 * (g * g);
+                let denom = v.sqrt() / bias2_sqrt + eps;
+                *p -= step_size * (*m / denom);
+            }
         }
     }
 }

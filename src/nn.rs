@@ -74,16 +74,22 @@ enum InputGrad {
 }
 
 /// Buffers of one backward pass, kept between calls so that repeated passes allocate nothing.
+/// One input-gradient buffer per layer, so that each keeps its length from pass to pass (two
+/// buffers swapped between layers of different widths were zero-filled on every growth).
 #[derive(Clone, Debug)]
 pub struct BackwardScratch<F = f64> {
+    /// The gradient at the output (after the output activation).
     dy: Vec<F>,
-    dx: Vec<F>,
+    /// `dx[l]`: the gradient at layer `l`'s input, `n_in(l) × batch`.
+    dx: Vec<Vec<F>>,
+    /// One input row of the first layer ([`Mlp::backward_input_row_into`]).
+    row: Vec<F>,
     wt: Vec<F>,
 }
 
 impl<F> Default for BackwardScratch<F> {
     fn default() -> BackwardScratch<F> {
-        BackwardScratch { dy: Vec::new(), dx: Vec::new(), wt: Vec::new() }
+        BackwardScratch { dy: Vec::new(), dx: Vec::new(), row: Vec::new(), wt: Vec::new() }
     }
 }
 
@@ -750,16 +756,21 @@ impl<F: Float> Mlp<F> {
         let p = self.params.as_slice();
         let n_layers = self.sizes.len() - 1;
         let batch = tape.batch;
-        let BackwardScratch { dy, dx, wt } = scratch;
-        dy.clear();
-        dy.extend_from_slice(d_out);
+        let BackwardScratch { dy: top, dx: grads, row, wt } = scratch;
+        top.clear();
+        top.extend_from_slice(d_out);
         if self.output == OutputActivation::Tanh {
-            for (d, &y) in dy.iter_mut().zip(tape.output()) {
+            for (d, &y) in top.iter_mut().zip(tape.output()) {
                 *d *= F::ONE - y * y;
             }
         }
+        grads.resize_with(n_layers, Vec::new);
         for l in (0..n_layers).rev() {
             let (n_in, n_out) = (self.sizes[l], self.sizes[l + 1]);
+            // `dx` is this layer's input gradient, `dy` the one above (the output's at the top).
+            let (below, above) = grads.split_at_mut(l + 1);
+            let dx = &mut below[l];
+            let dy: &[F] = if l + 1 == n_layers { top } else { &above[0] };
             let off = self.offset(l);
             if let Some(g) = grad.as_deref_mut() {
                 let (gw, gb) = g[off..off + n_in * n_out + n_out].split_at_mut(n_in * n_out);
@@ -771,9 +782,9 @@ impl<F: Float> Mlp<F> {
                 match input {
                     InputGrad::None => return None,
                     InputGrad::Row(k) => {
-                        dx.resize(batch, F::ZERO);
-                        dense_backward_input_row(&w[k * n_out..(k + 1) * n_out], dy, dx, n_out, batch);
-                        return Some(&scratch.dx);
+                        row.resize(batch, F::ZERO);
+                        dense_backward_input_row(&w[k * n_out..(k + 1) * n_out], dy, row, n_out, batch);
+                        return Some(&scratch.row);
                     }
                     InputGrad::All => {}
                 }
@@ -793,9 +804,8 @@ impl<F: Float> Mlp<F> {
             } else {
                 dense_backward_input(wt, dy, dx, n_in, n_out, batch);
             }
-            std::mem::swap(dy, dx);
         }
-        Some(&scratch.dy)
+        Some(&scratch.dx[0])
     }
 
     /// `self ← (1 − τ)·self + τ·source`, element by element, in `F` (`τ` rounded to `F` first,

@@ -3,6 +3,8 @@
 
 use nalgebra::DVector;
 use pireward::adam::{clip_grad_norm, sum_of_squares, Adam, NORM_LANES};
+use pireward::nn::Float;
+use pireward::rng::Stream;
 
 // The reference values below were produced by this numpy script (numpy 2.4.6, float64) with
 // `python3 adam_ref.py`; its output is pasted underneath.
@@ -224,4 +226,55 @@ fn clipping_leaves_small_gradients_alone_and_zero_means_off() {
     let mut big = vec![1e3; 4];
     clip_grad_norm(&mut big, 0.0);
     assert_eq!(big, vec![1e3; 4], "0 = clipping off");
+}
+
+/// One Adam step transcribed naively in precision `F`, as `Adam::step` documents it: the scalars
+/// in f64, rounded to `F`, the element-wise loop in `F` with the division by `√(1 − β2ᵗ)` always
+/// taken.
+fn naive_step<F: Float>(p: &mut [F], m: &mut [F], v: &mut [F], g: &[F], lr: f64, t: u64) {
+    let (beta1, beta2, eps) = (0.9f64, 0.999f64, 1e-8f64);
+    let bias1 = 1.0 - libm::pow(beta1, t as f64);
+    let bias2 = 1.0 - libm::pow(beta2, t as f64);
+    let step_size = F::from_f64(lr / bias1);
+    let bias2_sqrt = F::from_f64(bias2.sqrt());
+    let (c1, c2) = (F::from_f64(1.0 - beta1), F::from_f64(1.0 - beta2));
+    let (b1, b2, eps) = (F::from_f64(beta1), F::from_f64(beta2), F::from_f64(eps));
+    for i in 0..p.len() {
+        m[i] = b1 * m[i] + c1 * g[i];
+        v[i] = b2 * v[i] + c2 * (g[i] * g[i]);
+        let denom = v[i].sqrt() / bias2_sqrt + eps;
+        p[i] -= step_size * (m[i] / denom);
+    }
+}
+
+/// In both precisions and at step counts before and after the bias correction rounds to exactly
+/// 1 (where `Adam::step` leaves the division out), the same bits as the naive transcription.
+fn adam_matches_the_naive_transcription<F: Float>() {
+    let n = 77;
+    // The last step count is past the point where the correction is exactly 1 in both precisions.
+    assert_eq!(F::from_f64((1.0 - libm::pow(0.999, 40_001.0)).sqrt()), F::ONE);
+    assert!(F::from_f64((1.0 - libm::pow(0.999, 1.0)).sqrt()) != F::ONE);
+    for t0 in [0u64, 16_000, 17_000, 36_000, 40_000] {
+        let mut rng = Stream::new(t0, 5000);
+        let mut v = |scale: f64| -> Vec<F> { (0..n).map(|_| F::from_f64(rng.uniform_in(-scale, scale))).collect() };
+        let mut adam = Adam::<F>::new(n);
+        adam.step = t0;
+        let mut params = nalgebra::DVector::from_vec(v(1.0));
+        let (mut p, mut m, mut vv) = (params.as_slice().to_vec(), adam.m.clone(), adam.v.clone());
+        for k in 0..5 {
+            let g = v(0.1);
+            adam.step(&mut params, &g, 1e-3);
+            naive_step(&mut p, &mut m, &mut vv, &g, 1e-3, t0 + k + 1);
+            let bits = |x: &[F]| x.iter().map(|y| y.to_f64().to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(params.as_slice()), bits(&p), "{:?} step {}", F::PRECISION, t0 + k + 1);
+            assert_eq!(bits(&adam.m), bits(&m));
+            assert_eq!(bits(&adam.v), bits(&vv));
+        }
+    }
+}
+
+#[test]
+fn adam_matches_the_naive_transcription_in_f64_and_f32() {
+    adam_matches_the_naive_transcription::<f64>();
+    adam_matches_the_naive_transcription::<f32>();
 }

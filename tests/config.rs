@@ -129,3 +129,32 @@ fn an_oversized_size_is_refused_under_its_own_name() {
     let msg = validate_with(EnvKind::Lane, |c| c.ddpg.replay_capacity = 10).expect("refused");
     assert!(msg.contains("`ddpg.replay_capacity`") && msg.contains("ddpg.batch_size"), "{msg}");
 }
+
+/// `ddpg.precision` (session 4 rule): at "f64" it is left out of the canonical text, so a config
+/// with the key has the text (and config hash) of the same config without it; "f32" appears in
+/// the text and round-trips; another value is refused naming the key.
+#[test]
+fn precision_key_leaves_the_f64_text_unchanged() {
+    for (env, text) in
+        [(EnvKind::Acc, include_str!("../configs/acc.toml")), (EnvKind::Lane, include_str!("../configs/lane.toml"))]
+    {
+        assert!(text.contains("\nprecision = \"f64\""), "{}: the default file names the key", env.name());
+        let without: String =
+            text.lines().filter(|l| !l.starts_with("precision =")).map(|l| format!("{l}\n")).collect();
+        let with: Config = toml::from_str(text).unwrap();
+        let bare: Config = toml::from_str(&without).unwrap();
+        assert_eq!(with.ddpg.precision, pireward::config::Precision::F64);
+        assert_eq!(canonical(&with), canonical(&bare), "{}", env.name());
+        assert!(!canonical(&with).contains("precision"), "{}", env.name());
+
+        let f32_text = text.replace("precision = \"f64\"", "precision = \"f32\"");
+        let f32_cfg: Config = toml::from_str(&f32_text).unwrap();
+        assert_eq!(f32_cfg.ddpg.precision, pireward::config::Precision::F32);
+        let canon = canonical(&f32_cfg);
+        assert!(canon.contains("precision = \"f32\""), "{canon}");
+        assert_ne!(canon, canonical(&with));
+        assert_eq!(toml::from_str::<Config>(&canon).unwrap(), f32_cfg);
+
+        refused(&text.replace("precision = \"f64\"", "precision = \"f16\""), "f16");
+    }
+}

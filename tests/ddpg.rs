@@ -1,10 +1,11 @@
 //! The learner: the critic's regression gradient and the actor's deterministic policy gradient
 //! against finite differences of the loss functions written out here, Polyak averaging and
-//! gradient clipping inside an update, and whole training runs as a function of (config, seed).
+//! gradient clipping inside an update, and whole training runs as a function of (config, seed),
+//! in f64 and (determinism, no allocation) in f32.
 
-use pireward::config::{DdpgConfig, LearnerKind};
+use pireward::config::{DdpgConfig, LearnerKind, Precision};
 use pireward::ddpg::Learner;
-use pireward::nn::Mlp;
+use pireward::nn::{Float, Mlp};
 use pireward::replay::Batch;
 use pireward::rng::Stream;
 use pireward::train::Trainer;
@@ -233,6 +234,46 @@ fn same_config_and_seed_give_identical_runs_and_another_seed_does_not() {
     }
 }
 
+/// The f32 learner (`ddpg.precision = "f32"`): a run is as deterministic as in f64, its
+/// networks are f32 values initialised from the same draws (the f64 initial values rounded), and
+/// it learns other numbers than the f64 learner, with the same counters.
+#[test]
+fn f32_runs_are_deterministic_and_start_from_the_rounded_f64_draws() {
+    for (env, kind) in [(EnvKind::Acc, RewardKind::Qua), (EnvKind::Lane, RewardKind::Pi2)] {
+        let mut cfg = small_config(env);
+        cfg.ddpg.precision = Precision::F32;
+        let e = Env::from_config(&cfg).unwrap();
+        let fresh32 = Trainer::<f32>::new(&cfg, &e, kind, 3);
+        let fresh64 = Trainer::<f64>::new(&cfg, &e, kind, 3);
+        assert_eq!(fresh32.learner.cfg.precision, Precision::F32);
+        assert_eq!(fresh64.learner.cfg.precision, Precision::F64, "the type decides, not the key");
+        for (a, b) in fresh32.learner.param_vectors().iter().zip(fresh64.learner.param_vectors()) {
+            assert!(a.iter().zip(b).all(|(x, y)| *x == *y as f32), "{env:?}: f32 init = rounded f64 init");
+        }
+        let run = |seed| {
+            let mut t = Trainer::<f32>::new(&cfg, &e, kind, seed);
+            let mut stepper = t.local_stepper(&cfg, &e);
+            while !t.is_done(&cfg) {
+                t.run_round(&cfg, &e, &mut stepper).unwrap();
+            }
+            t
+        };
+        let (a, b) = (run(3), run(3));
+        assert!(a.learner.updates > 100, "{env:?}: only {} updates", a.learner.updates);
+        assert_eq!(a.params_digest(), b.params_digest(), "{env:?}");
+        assert_eq!(a.curve_digest(), b.curve_digest(), "{env:?}");
+        let f64_run = train(&small_config(env), kind, 3);
+        assert_eq!(
+            (a.round, a.env_steps, a.learner.updates),
+            (f64_run.round, f64_run.env_steps, f64_run.learner.updates)
+        );
+        assert_ne!(a.params_digest(), f64_run.params_digest(), "{env:?}: f32 and f64 learn other numbers");
+        // Four bytes a parameter in the digest: 4 networks of the same sizes as f64's 8-byte ones.
+        let count: usize = a.learner.param_vectors().iter().map(|v| v.len()).sum();
+        assert_eq!(count, f64_run.learner.param_vectors().iter().map(|v| v.len()).sum::<usize>());
+    }
+}
+
 #[test]
 fn td3_runs_are_deterministic_too() {
     let mut cfg = small_config(EnvKind::Acc);
@@ -277,16 +318,21 @@ pub(crate) fn allocations() -> u64 {
 }
 
 /// After the first update has sized every buffer, an update allocates nothing (DDPG and TD3 at
-/// the bench's sizes, with clipping on).
+/// the bench's sizes, with clipping on, in both precisions).
 #[test]
 fn an_update_allocates_nothing_once_warm() {
+    updates_allocate_nothing_once_warm::<f64>();
+    updates_allocate_nothing_once_warm::<f32>();
+}
+
+fn updates_allocate_nothing_once_warm<F: Float>() {
     for kind in [LearnerKind::Ddpg, LearnerKind::Td3] {
         let mut cfg = config(EnvKind::Acc).ddpg;
         cfg.hidden = vec![64, 64];
         cfg.batch_size = 128;
         cfg.grad_clip_norm = 1.0;
         cfg.learner = kind;
-        let mut l = Learner::<f64>::new(&cfg, OBS_DIM, 5);
+        let mut l = Learner::<F>::new(&cfg, OBS_DIM, 5);
         let mut rng = Stream::new(5, 3001);
         for _ in 0..500 {
             let o: Vec<f64> = (0..OBS_DIM).map(|_| rng.uniform_in(-1.0, 1.0)).collect();
