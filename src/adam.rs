@@ -42,6 +42,14 @@ impl<F: Float> Adam<F> {
     /// In f32 the scalars `lr/(1 − β1ᵗ)`, `√(1 − β2ᵗ)`, `β1`, `1 − β1`, `β2`, `1 − β2` and `ε`
     /// are computed in f64 as above and rounded to f32; the element-wise loop is the same
     /// sequence of operations in f32 (for f64 nothing is rounded: the same bits as before).
+    ///
+    /// In f32 (`Float::FLUSH_SUBNORMAL_MOMENTS`) a moment that ends a step subnormal is set to +0.
+    /// The first moment of a parameter whose gradient has become exactly zero (a dead ReLU unit)
+    /// decays by `β1` a step into the subnormal range within a few hundred steps, and then stays
+    /// at the smallest subnormal (`0.9 × 2⁻¹⁴⁹` rounds back to `2⁻¹⁴⁹`); every operation on a
+    /// subnormal costs a microcode assist, which made f32 Adam 20 times slower on such elements
+    /// (docs/performance.md). Such a moment changes a parameter by less than `lr·2⁻¹²⁶/ε`. XLA's
+    /// CPU backend (the JAX peer) flushes every subnormal; here only these two stores do.
     pub fn step(&mut self, params: &mut DVector<F>, grad: &[F], lr: f64) {
         self.step += 1;
         let t = self.step as f64;
@@ -63,6 +71,10 @@ impl<F: Float> Adam<F> {
             for (((p, &g), m), v) in elements {
                 *m = b1 * *m + c1 * g;
                 *v = b2 * *v + c2 * (g * g);
+                if F::FLUSH_SUBNORMAL_MOMENTS {
+                    *m = flush_subnormal(*m);
+                    *v = flush_subnormal(*v);
+                }
                 let denom = v.sqrt() + eps;
                 *p -= step_size * (*m / denom);
             }
@@ -70,10 +82,24 @@ impl<F: Float> Adam<F> {
             for (((p, &g), m), v) in elements {
                 *m = b1 * *m + c1 * g;
                 *v = b2 * *v + c2 * (g * g);
+                if F::FLUSH_SUBNORMAL_MOMENTS {
+                    *m = flush_subnormal(*m);
+                    *v = flush_subnormal(*v);
+                }
                 let denom = v.sqrt() / bias2_sqrt + eps;
                 *p -= step_size * (*m / denom);
             }
         }
+    }
+}
+
+/// `x`, or +0 if `x` is subnormal (or ±0).
+#[inline(always)]
+fn flush_subnormal<F: Float>(x: F) -> F {
+    if x.abs() < F::MIN_POSITIVE {
+        F::ZERO
+    } else {
+        x
     }
 }
 

@@ -145,6 +145,25 @@ mod tests {
         assert_eq!(encode(&t, &HASH).unwrap(), real_checkpoint(), "decode ∘ encode is the identity");
     }
 
+    /// The f32 learner's checkpoint: the same header, a payload of f32 values, decode ∘ encode
+    /// the identity; its parameters and replay take half the bytes of the f64 one's.
+    #[test]
+    fn an_f32_checkpoint_round_trips_and_is_smaller() {
+        let mut cfg = crate::config::load(EnvKind::Acc, &Source::Smoke(EnvKind::Acc), &[]).unwrap();
+        cfg.ddpg.precision = pireward::config::Precision::F32;
+        let env = Env::from_config(&cfg).unwrap();
+        let mut t = Trainer::<f32>::new(&cfg, &env, RewardKind::Pi1, 3);
+        let mut stepper = t.local_stepper(&cfg, &env);
+        t.run_round(&cfg, &env, &mut stepper).unwrap();
+        let bytes = encode(&t, &HASH).unwrap();
+        let back = decode::<f32>(&bytes, &HASH, &origin()).unwrap();
+        assert_eq!(back.learner.cfg.precision, pireward::config::Precision::F32, "set from the type");
+        assert_eq!(back.params_digest(), t.params_digest());
+        assert_eq!(encode(&back, &HASH).unwrap(), bytes, "decode ∘ encode is the identity");
+        assert_eq!(probe(&bytes, &origin()).unwrap(), (RewardKind::Pi1, 3));
+        assert!(bytes.len() < real_checkpoint().len(), "{} vs {} bytes", bytes.len(), real_checkpoint().len());
+    }
+
     proptest! {
         #![proptest_config(ProptestConfig { cases: 256, ..ProptestConfig::default() })]
 
