@@ -1,7 +1,8 @@
 //! The worker process of multi-process training, `pireward train-worker` (hidden): joins the
 //! learner's run, builds a `LocalStepper` for its share of the environments from the snapshots
-//! of the first round, and answers every round's command and parameters with its batch. The
-//! fault flags exist for the tests (harness/tests/mp.rs).
+//! of the first round, and answers every round's command and parameters with its batch, stepping
+//! with its copy of the actor in the learner's precision (`ddpg.precision`, from the run's
+//! config). The fault flags exist for the tests (harness/tests/mp.rs).
 
 use std::path::PathBuf;
 use std::time::Duration;
