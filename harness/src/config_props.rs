@@ -209,8 +209,8 @@ fn train_briefly<F: pireward::nn::Float>(
 ) -> std::result::Result<Outcome, String> {
     let mut trainer = Trainer::<F>::new(cfg, env, kind, 7);
     let mut stepper = trainer.local_stepper(cfg, env);
-    while !trainer.is_done(&cfg) {
-        match trainer.run_round(&cfg, &env, &mut stepper) {
+    while !trainer.is_done(cfg) {
+        match trainer.run_round(cfg, env, &mut stepper) {
             Ok(_) => {}
             // Runaway numbers from extreme physical values are reported, not crashed on.
             Err(pireward::Error::NonFinite { .. }) => return Ok(Outcome::TrainingError),
