@@ -610,6 +610,123 @@ fn ablation_section(out: &mut String, sweep: &SweepData, envs: &[EnvKind]) {
     out.push('\n');
 }
 
+/// One option's cells for the selection rule: per variant, its runs' (seed, metrics).
+type Cells = Vec<(RewardKind, Vec<(u64, Metrics)>)>;
+
+/// The selection rule's score of one option (docs/recipe.md): per variant the median over seeds
+/// of the normalised gap `(J_opt − J)/|J_opt|` of the base episodic reward against the variant's
+/// base optimum, then the median over the variants. `None` when a variant has no runs or no
+/// optimum (the rule needs all of them).
+pub fn selection_score(sweep: &SweepData, env: EnvKind, cells: &Cells) -> Option<(Vec<f64>, f64)> {
+    let mut gaps = Vec::new();
+    for (kind, runs) in cells {
+        let opt = sweep.base_optimum(env, *kind)?.metrics.episodic_reward;
+        if runs.is_empty() {
+            return None;
+        }
+        let g: Vec<f64> = runs.iter().map(|(_, m)| (opt - m.episodic_reward) / opt.abs()).collect();
+        gaps.push(stats::median(&g)?);
+    }
+    let score = stats::median(&gaps)?;
+    Some((gaps, score))
+}
+
+/// The recipe selection of docs/recipe.md, computed: for the main runs (restricted to the seeds
+/// the options were run on, so every row compares the same seeds) and each option, the
+/// normalised final gap per variant, its median over the variants (the score, lower is
+/// better) and the same on the best policies (the tie-break: scores within 1 % of the
+/// winner's). The winner is marked; the chosen values then apply to all variants of that model.
+fn selection_section(out: &mut String, sweep: &SweepData, envs: &[EnvKind]) {
+    if sweep.ablations.is_empty() {
+        return;
+    }
+    let _ = writeln!(
+        out,
+        "## Recipe selection (the rule of docs/recipe.md, computed)
+"
+    );
+    let _ = writeln!(
+        out,
+        "Per option: each variant's median over seeds of the normalised final gap (J_opt − J)/|J_opt| of the base episodic reward (qua, pi1, pi2 against IPO-qua; abs against IPO-abs), then the **score**, the median over the variants (lower is better); scores within 1 % of the lowest are tied and broken by the same score on the best policies. `main runs` are restricted to the options' seeds.\n"
+    );
+    let kinds: Vec<RewardKind> = RewardKind::ALL.into_iter().collect();
+    let head: Vec<String> = kinds.iter().map(|k| format!("gap {}", k.name())).collect();
+    let _ = writeln!(out, "| Model | Option | seeds | {} | score (final) | score (best) | chosen |", head.join(" | "));
+    let _ = writeln!(out, "| --- | --- | --- |{} --- | --- | --- |", " --- |".repeat(kinds.len()));
+    for env in envs {
+        let seeds: Vec<u64> = {
+            let mut s: Vec<u64> = sweep.ablations.iter().flat_map(|a| a.runs.iter().map(|r| r.2)).collect();
+            s.sort_unstable();
+            s.dedup();
+            s
+        };
+        let cells_of = |policy: Policy| -> Vec<(String, Cells)> {
+            let mut v: Vec<(String, Cells)> = vec![(
+                "main runs".into(),
+                kinds
+                    .iter()
+                    .map(|&k| {
+                        let r = sweep
+                            .runs_of(*env, k)
+                            .iter()
+                            .filter(|r| seeds.contains(&r.seed))
+                            .filter_map(|r| Some((r.seed, r.metrics(policy)?)))
+                            .collect();
+                        (k, r)
+                    })
+                    .collect(),
+            )];
+            for a in &sweep.ablations {
+                v.push((a.option.clone(), kinds.iter().map(|&k| (k, a.metrics(*env, k, policy))).collect()));
+            }
+            v
+        };
+        let finals = cells_of(Policy::Final);
+        let bests = cells_of(Policy::Best);
+        let rows: Vec<(String, usize, Option<(Vec<f64>, f64)>, Option<f64>)> = finals
+            .iter()
+            .zip(&bests)
+            .map(|((name, f), (_, b))| {
+                let n = f.iter().map(|(_, r)| r.len()).min().unwrap_or(0);
+                (name.clone(), n, selection_score(sweep, *env, f), selection_score(sweep, *env, b).map(|x| x.1))
+            })
+            .collect();
+        let chosen = choose(&rows.iter().map(|r| (r.2.as_ref().map(|x| x.1), r.3)).collect::<Vec<_>>());
+        for (i, (name, n, fin, best)) in rows.iter().enumerate() {
+            let gaps = match fin {
+                Some((g, _)) => g.iter().map(|x| format!("{x:.3}")).collect::<Vec<_>>().join(" | "),
+                None => vec!["—"; kinds.len()].join(" | "),
+            };
+            let _ = writeln!(
+                out,
+                "| {} | {name} | {n} | {gaps} | {} | {} | {} |",
+                model_title(*env),
+                fin.as_ref().map_or("—".into(), |x| format!("{:.3}", x.1)),
+                best.map_or("—".into(), |x| format!("{x:.3}")),
+                if chosen == Some(i) { "**yes**" } else { "" }
+            );
+        }
+    }
+    out.push('\n');
+}
+
+/// The rule's winner among `(final score, best score)` rows: the lowest final score; scores
+/// within 1 % of it (relative) are tied and the lowest best score among them wins. Rows
+/// without a score take no part; `None` when no row has one.
+pub fn choose(rows: &[(Option<f64>, Option<f64>)]) -> Option<usize> {
+    let low = rows.iter().filter_map(|r| r.0).filter(|x| x.is_finite()).fold(f64::INFINITY, f64::min);
+    if !low.is_finite() {
+        return None;
+    }
+    let tied: Vec<usize> =
+        (0..rows.len()).filter(|&i| rows[i].0.is_some_and(|x| x.is_finite() && x <= low + 0.01 * low.abs())).collect();
+    tied.iter().copied().min_by(|&a, &b| {
+        let ka = rows[a].1.unwrap_or(f64::INFINITY);
+        let kb = rows[b].1.unwrap_or(f64::INFINITY);
+        ka.total_cmp(&kb).then(a.cmp(&b))
+    })
+}
+
 fn seeds_text(seeds: u64) -> String {
     if seeds == 1 {
         "0".into()
@@ -715,6 +832,7 @@ pub fn report_text(sweep: &SweepData, figures: &[Figure]) -> String {
 
     o.push_str(&verdicts);
     ablation_section(&mut o, sweep, &envs);
+    selection_section(&mut o, sweep, &envs);
 
     let _ = writeln!(o, "## Rate fluctuations\n");
     let _ = writeln!(
@@ -1077,8 +1195,41 @@ mod tests {
         let text = report_text(&s, &[]);
         assert!(text.contains("| ACC | huber_loss | DDPG-qua-pi1 | 3 (not the main seeds) |"), "{text}");
         assert!(text.contains("| ACC | main runs | DDPG-qua | 10 |"), "{text}");
+        // Two of four variants: the selection rule has no score for the option.
+        assert!(text.contains("| ACC | huber_loss | 0 | — | — | — | — | — | — |  |"), "{text}");
         assert!(crate::results::load_ablations(&dir.join("absent")).unwrap().is_empty());
         let _ = fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn the_selection_rule_takes_the_lowest_score_and_breaks_ties_on_best_policies() {
+        // Lowest final score wins outright.
+        assert_eq!(choose(&[(Some(0.30), Some(0.1)), (Some(0.20), Some(0.5)), (None, Some(0.0))]), Some(1));
+        // 0.200 and 0.2015 are within 1 %: the better best-policy score (row 0) wins the tie.
+        assert_eq!(choose(&[(Some(0.2015), Some(0.05)), (Some(0.200), Some(0.07)), (Some(0.3), Some(0.0))]), Some(0));
+        // 0.203 is outside 1 % of 0.200: no tie.
+        assert_eq!(choose(&[(Some(0.203), Some(0.05)), (Some(0.200), Some(0.07))]), Some(1));
+        assert_eq!(choose(&[(None, None), (Some(f64::NAN), Some(0.1))]), None);
+    }
+
+    #[test]
+    fn the_selection_score_is_the_median_over_variants_of_median_gaps() {
+        // qua rewards -9.30 - 0.01 s against IPO-qua -9.110979; abs -21.0 - 0.1 s against -19.785839.
+        let s = sweep(|kind, seed| if kind == RewardKind::Abs { abs(seed) } else { qua(seed) });
+        let cells: Cells = RewardKind::ALL
+            .into_iter()
+            .map(|k| (k, s.runs_of(EnvKind::Acc, k).iter().map(|r| (r.seed, r.summary.metrics)).collect()))
+            .collect();
+        let (gaps, score) = selection_score(&s, EnvKind::Acc, &cells).unwrap();
+        let q = (-9.110979 - (-9.30 - 0.01 * 4.5)) / 9.110979;
+        let a = (-19.785839 - (-21.0 - 0.1 * 4.5)) / 19.785839;
+        assert!((gaps[0] - q).abs() < 1e-12 && (gaps[3] - a).abs() < 1e-12, "{gaps:?}");
+        // Three variants at q and one at a: the median over four is q.
+        assert!((score - q).abs() < 1e-12);
+        // A variant without runs leaves no score.
+        let mut partial = cells.clone();
+        partial[2].1.clear();
+        assert!(selection_score(&s, EnvKind::Acc, &partial).is_none());
     }
 
     #[test]

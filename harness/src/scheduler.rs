@@ -327,8 +327,12 @@ pub fn parse_progress(line: &str) -> Option<(u64, String)> {
 pub fn done_line(job: &Job, done: u64, total: u64) -> String {
     match rundir::read_summary(&job.dir) {
         Ok(s) => format!(
-            "[{done}/{total}] {} done in {:.0} s: reward {:.4}, steady-state error {:.3e}, rate peak {:.3}",
-            job.name, s.wall_seconds, s.metrics.episodic_reward, s.metrics.steady_state_error, s.metrics.rate_peak
+            "[{done}/{total}] {} done in {:.0} s: reward {:.4}, steady-state error {:.3e}, rate peak after transient {:.3}",
+            job.name,
+            s.wall_seconds,
+            s.metrics.episodic_reward,
+            s.metrics.steady_state_error,
+            s.metrics.rate_peak_after_transient
         ),
         Err(e) => format!("{} finished but {e:#}", job.name),
     }

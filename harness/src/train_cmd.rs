@@ -83,7 +83,7 @@ pub fn command(args: &TrainArgs) -> Result<()> {
     let s = run(&spec, resume, Progress::Auto, &mut make_stepper)?;
     let m = &s.metrics;
     println!(
-        "{} {} seed {}: {} environment steps ({} episodes), {} updates in {:.1} s; final reward {:.4}, steady-state error {:.3e}, rate peak {:.3}; best {}",
+        "{} {} seed {}: {} environment steps ({} episodes), {} updates in {:.1} s; final reward {:.4}, steady-state error {:.3e}, rate peak after transient {:.3}; best {}",
         s.env,
         s.reward,
         s.seed,
@@ -93,7 +93,7 @@ pub fn command(args: &TrainArgs) -> Result<()> {
         s.wall_seconds,
         m.episodic_reward,
         m.steady_state_error,
-        m.rate_peak,
+        m.rate_peak_after_transient,
         s.best.map(|b| format!("reward {:.4} sse {:.3e}", b.episodic_reward, b.steady_state_error)).unwrap_or_else(|| "none".into())
     );
     println!("params_digest {}\ncurve_digest  {}", s.params_digest, s.curve_digest);
