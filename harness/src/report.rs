@@ -613,6 +613,9 @@ fn ablation_section(out: &mut String, sweep: &SweepData, envs: &[EnvKind]) {
 /// One option's cells for the selection rule: per variant, its runs' (seed, metrics).
 type Cells = Vec<(RewardKind, Vec<(u64, Metrics)>)>;
 
+/// One row of the selection table: option, seeds, (gaps per variant, final score), best score.
+type SelectionRow = (String, usize, Option<(Vec<f64>, f64)>, Option<f64>);
+
 /// The selection rule's score of one option (docs/recipe.md): per variant the median over seeds
 /// of the normalised gap `(J_opt − J)/|J_opt|` of the base episodic reward against the variant's
 /// base optimum, then the median over the variants. `None` when a variant has no runs or no
@@ -683,7 +686,7 @@ fn selection_section(out: &mut String, sweep: &SweepData, envs: &[EnvKind]) {
         };
         let finals = cells_of(Policy::Final);
         let bests = cells_of(Policy::Best);
-        let rows: Vec<(String, usize, Option<(Vec<f64>, f64)>, Option<f64>)> = finals
+        let rows: Vec<SelectionRow> = finals
             .iter()
             .zip(&bests)
             .map(|((name, f), (_, b))| {
