@@ -546,7 +546,7 @@ fn ablation_section(out: &mut String, sweep: &SweepData, envs: &[EnvKind]) {
         )];
         for a in &sweep.ablations {
             options.push((
-                a.option.clone(),
+                if a.beyond_paper { format!("{} (beyond the paper)", a.option) } else { a.option.clone() },
                 RewardKind::ALL.into_iter().map(|k| (k, a.metrics(*env, k, policy))).collect(),
             ));
         }
@@ -650,7 +650,7 @@ fn selection_section(out: &mut String, sweep: &SweepData, envs: &[EnvKind]) {
     );
     let _ = writeln!(
         out,
-        "Per option: each variant's median over seeds of the normalised final gap (J_opt − J)/|J_opt| of the base episodic reward (qua, pi1, pi2 against IPO-qua; abs against IPO-abs), then the **score**, the median over the variants (lower is better); scores within 1 % of the lowest are tied and broken by the same score on the best policies. `main runs` are restricted to the options' seeds.\n"
+        "Per option: each variant's median over seeds of the normalised final gap (J_opt − J)/|J_opt| of the base episodic reward (qua, pi1, pi2 against IPO-qua; abs against IPO-abs), then the **score**, the median over the variants (lower is better); scores within 1 % of the lowest are tied and broken by the same score on the best policies. `main runs` are restricted to the options' seeds. Options beyond the paper (warm start, observing t/T and c_I) are never candidates and are left out.\n"
     );
     let kinds: Vec<RewardKind> = RewardKind::ALL.into_iter().collect();
     let head: Vec<String> = kinds.iter().map(|k| format!("gap {}", k.name())).collect();
@@ -679,7 +679,7 @@ fn selection_section(out: &mut String, sweep: &SweepData, envs: &[EnvKind]) {
                     })
                     .collect(),
             )];
-            for a in &sweep.ablations {
+            for a in sweep.ablations.iter().filter(|a| !a.beyond_paper) {
                 v.push((a.option.clone(), kinds.iter().map(|&k| (k, a.metrics(*env, k, policy))).collect()));
             }
             v
@@ -1179,20 +1179,29 @@ mod tests {
     fn ablation_sweeps_are_read_and_tabled() {
         let dir = std::env::temp_dir().join(format!("pireward-ablation-{}", std::process::id()));
         let _ = fs::remove_dir_all(&dir);
+        let cfg = config::load(EnvKind::Acc, &Source::Default(EnvKind::Acc), &[]).unwrap();
         for kind in [RewardKind::Qua, RewardKind::Pi1] {
             for seed in 0..3 {
                 let run = dir.join("huber_loss").join("runs").join(format!("acc-{}-seed{seed}", kind.name()));
                 fs::create_dir_all(&run).unwrap();
                 let m = if kind == RewardKind::Qua { qua(seed) } else { metrics(1e-3, -9.4, 0.3, 7.5) };
                 crate::rundir::write_summary(&run, &summary(EnvKind::Acc, kind, seed, m)).unwrap();
+                fs::write(run.join("config.toml"), config::to_text(&cfg)).unwrap();
+                // The same runs, warm-started: an option beyond the paper.
+                let warm = dir.join("warm").join("runs").join(format!("acc-{}-seed{seed}", kind.name()));
+                fs::create_dir_all(&warm).unwrap();
+                crate::rundir::write_summary(&warm, &summary(EnvKind::Acc, kind, seed, m)).unwrap();
+                fs::write(warm.join("config.toml"), config::to_text(&cfg)).unwrap();
+                fs::write(warm.join("init_from.json"), "{}").unwrap();
             }
         }
         // An unfinished run (no summary) is left out.
         fs::create_dir_all(dir.join("huber_loss/runs/acc-pi2-seed0")).unwrap();
         let ablations = crate::results::load_ablations(&dir).unwrap();
-        assert_eq!(ablations.len(), 1);
+        assert_eq!(ablations.len(), 2);
         assert_eq!(ablations[0].option, "huber_loss");
         assert_eq!(ablations[0].runs.len(), 6);
+        assert!(!ablations[0].beyond_paper && ablations[1].beyond_paper);
         let mut s = sweep(|kind, seed| if kind == RewardKind::Abs { abs(seed) } else { qua(seed) });
         s.ablations = ablations;
         let text = report_text(&s, &[]);
@@ -1200,6 +1209,9 @@ mod tests {
         assert!(text.contains("| ACC | main runs | DDPG-qua | 10 |"), "{text}");
         // Two of four variants: the selection rule has no score for the option.
         assert!(text.contains("| ACC | huber_loss | 0 | — | — | — | — | — | — |  |"), "{text}");
+        assert!(text.contains("| ACC | warm (beyond the paper) | DDPG-qua-pi1 | 3 (not the main seeds) |"), "{text}");
+        // Never a candidate of the selection.
+        assert!(!text.contains("| ACC | warm | "), "{text}");
         assert!(crate::results::load_ablations(&dir.join("absent")).unwrap().is_empty());
         let _ = fs::remove_dir_all(&dir);
     }

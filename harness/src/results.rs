@@ -195,6 +195,10 @@ pub struct Ablation {
     /// The directory's name: the option it switches on.
     pub option: String,
     pub runs: Vec<(EnvKind, RewardKind, u64, Summary)>,
+    /// An option beyond the paper (docs/spec.md §8.1 e, f): a run warm-started with `--init-from`
+    /// (it holds `init_from.json`) or observing `t/T` and `c_I`. Shown labelled, never a
+    /// candidate of the recipe selection.
+    pub beyond_paper: bool,
 }
 
 impl Ablation {
@@ -251,14 +255,17 @@ pub fn load_ablations(dir: &Path) -> Result<Vec<Ablation>> {
             continue;
         }
         let mut runs = Vec::new();
+        let mut beyond_paper = false;
         for name in names(&runs_dir)? {
             let Some((env, kind, seed)) = parse_run_name(&name) else { continue };
             let run = runs_dir.join(&name);
             if rundir::summary_path(&run).exists() {
                 runs.push((env, kind, seed, rundir::read_summary(&run)?));
+                beyond_paper |= run.join("init_from.json").exists()
+                    || crate::config::read_run_config(&run)?.model.observe_time_and_integral;
             }
         }
-        out.push(Ablation { option, runs });
+        out.push(Ablation { option, runs, beyond_paper });
     }
     Ok(out)
 }
