@@ -84,6 +84,8 @@ pub struct Config {
     pub critic: CriticConfig,
     /// Training budget and plumbing (`[train]`).
     pub train: TrainConfig,
+    /// The rival method's parameters (`[iasa]`, docs/spec.md §12): read only by `--reward iasa`.
+    pub iasa: IasaConfig,
 }
 
 /// Which vehicle model a configuration describes, with that model's parameters.
@@ -128,6 +130,11 @@ struct ConfigText {
     #[serde(default, skip_serializing_if = "CriticConfig::is_off")]
     critic: CriticConfig,
     train: TrainConfig,
+    // The rival method's section (docs/spec.md §12), left out of the canonical text at its
+    // defaults; the config hash of a run of another method leaves it out whatever it holds
+    // (`harness/src/rundir.rs::config_hash`), so no existing hash changes.
+    #[serde(default, skip_serializing_if = "IasaConfig::is_default")]
+    iasa: IasaConfig,
 }
 
 impl TryFrom<ConfigText> for Config {
@@ -161,6 +168,7 @@ impl TryFrom<ConfigText> for Config {
             ddpg: t.ddpg,
             critic: t.critic,
             train: t.train,
+            iasa: t.iasa,
         })
     }
 }
@@ -185,6 +193,7 @@ impl From<Config> for ConfigText {
             ddpg: c.ddpg,
             critic: c.critic,
             train: c.train,
+            iasa: c.iasa,
         }
     }
 }
@@ -471,6 +480,109 @@ impl CriticConfig {
     }
 }
 
+/// Integral-action state augmentation (IASA), the rival method of docs/spec.md §12 (Weber,
+/// Schenke & Wallscheid, IEEE Access 11, 2023), run with `--reward iasa` on the quadratic task
+/// reward. Defaults from the authors' public implementation, repository
+/// `upb-lea/openmodelica-microgrid-gym`: the wrapper `experiments/P10/env/env_wrapper_P10.py`
+/// (`FeatureWrapper`, `FeatureWrapper_pastVals`: integrator and anti-windup gains default to the
+/// step `net.ts`, the penalties `−|a|^0.5·(1 − γ)/3`, the linear fade from `t_start_penalty` to the
+/// end of `number_learing_steps`) and the best trial's hyper-parameters in
+/// `experiments/P10/retrain_agent.py` (trial 956: `penalty_I_weight = 1.46321`,
+/// `penalty_P_weight = 0.662572`, `t_start_penalty_I = t_start_penalty_P = 100000` of 200,000
+/// learning steps, `number_past_vals = 18` for the "past" wrapper). Every key is read only by
+/// IASA runs; the section is left out of the canonical text while every key is at its default.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct IasaConfig {
+    /// `s_I ← s_I + g_I·a_I·Δt`: the integrator's gain on the step `Δt` (`model.dt_s`); the
+    /// authors' default `integrator_weight = net.ts` is `g_I = 1`.
+    #[serde(default = "IasaConfig::one")]
+    pub integrator_gain: f64,
+    /// Anti-windup `s_I ← s_I + g_A·(u_clip − u)·Δt` when the applied action is clipped; the
+    /// authors' default `antiwindup_weight = net.ts` is `g_A = 1`.
+    #[serde(default = "IasaConfig::one")]
+    pub antiwindup_gain: f64,
+    /// `w_I`, the weight of the integral action's penalty (trial 956: 1.46321).
+    #[serde(default = "IasaConfig::default_w_i")]
+    pub penalty_i_weight: f64,
+    /// `w_P`, the weight of the proportional action's penalty (trial 956: 0.662572).
+    #[serde(default = "IasaConfig::default_w_p")]
+    pub penalty_p_weight: f64,
+    /// The penalties `p = −|a|^e·(1 − γ)/d`: the exponent `e` (the authors' 0.5).
+    #[serde(default = "IasaConfig::default_exponent")]
+    pub penalty_exponent: f64,
+    /// The divisor `d` (the authors' 3: their action has three phases, summed and divided by 3).
+    #[serde(default = "IasaConfig::default_divisor")]
+    pub penalty_divisor: f64,
+    /// Where the penalties' weight factor `k` starts falling, as a fraction of the step budget
+    /// (`train.env_steps`): `k = 1` before, then linear to 0 at the end of the budget (trial 956:
+    /// 100,000 of 200,000 steps, 0.5). In `[0, 1]`; 1 keeps `k = 1` throughout.
+    #[serde(default = "IasaConfig::default_start")]
+    pub penalty_fade_start_fraction: f64,
+    /// The "past" variant: also observe the tracked error of the last `n` steps (0 = the plain
+    /// wrapper, the default; the authors' best "past" trial used 18). At most
+    /// [`limits::IASA_PAST`].
+    #[serde(default)]
+    pub past_errors: usize,
+}
+
+impl Default for IasaConfig {
+    fn default() -> IasaConfig {
+        IasaConfig {
+            integrator_gain: 1.0,
+            antiwindup_gain: 1.0,
+            penalty_i_weight: IasaConfig::default_w_i(),
+            penalty_p_weight: IasaConfig::default_w_p(),
+            penalty_exponent: IasaConfig::default_exponent(),
+            penalty_divisor: IasaConfig::default_divisor(),
+            penalty_fade_start_fraction: IasaConfig::default_start(),
+            past_errors: 0,
+        }
+    }
+}
+
+impl IasaConfig {
+    fn one() -> f64 {
+        1.0
+    }
+    fn default_w_i() -> f64 {
+        1.46321
+    }
+    fn default_w_p() -> f64 {
+        0.662572
+    }
+    fn default_exponent() -> f64 {
+        0.5
+    }
+    fn default_divisor() -> f64 {
+        3.0
+    }
+    fn default_start() -> f64 {
+        0.5
+    }
+
+    /// Every key at its default (the section is then left out of the canonical text).
+    pub fn is_default(&self) -> bool {
+        *self == IasaConfig::default()
+    }
+
+    /// The penalties' weight factor `k` at training progress `p ∈ [0, 1]` (docs/spec.md §12):
+    /// 1 up to the start fraction `s`, then `(1 − p)/(1 − s)`, 0 at the end of the budget.
+    pub fn fade(&self, progress: f64) -> f64 {
+        let s = self.penalty_fade_start_fraction;
+        if progress <= s {
+            1.0
+        } else {
+            ((1.0 - progress) / (1.0 - s)).clamp(0.0, 1.0)
+        }
+    }
+
+    /// Whether the fade is laid over the budget (a run with another budget is another run).
+    pub fn follows_budget(&self) -> bool {
+        self.penalty_fade_start_fraction < 1.0 && (self.penalty_i_weight > 0.0 || self.penalty_p_weight > 0.0)
+    }
+}
+
 /// Training budget and plumbing (docs/spec.md §8 and §9).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -598,6 +710,9 @@ pub mod limits {
     pub const UPDATES_PER_ROUND: usize = 1_000_000;
     /// `train.extra_step_work`: thousands of discarded `sin` calls per step (a benchmark aid).
     pub const EXTRA_STEP_WORK: u64 = 100_000;
+    /// `iasa.past_errors`: past errors observed by IASA's "past" variant (each an observation
+    /// component carried in every transition; the authors' best trial used 18).
+    pub const IASA_PAST: usize = 20;
 }
 
 fn at_most(key: &str, v: u64, max: u64, why: &str) -> Result<()> {
@@ -824,6 +939,15 @@ impl Config {
             "an update count",
         )?;
         at_most("train.extra_step_work", t.extra_step_work, limits::EXTRA_STEP_WORK, "a benchmark aid")?;
+        let ia = &self.iasa;
+        non_negative("iasa.integrator_gain", ia.integrator_gain)?;
+        non_negative("iasa.antiwindup_gain", ia.antiwindup_gain)?;
+        non_negative("iasa.penalty_i_weight", ia.penalty_i_weight)?;
+        non_negative("iasa.penalty_p_weight", ia.penalty_p_weight)?;
+        positive("iasa.penalty_exponent", ia.penalty_exponent)?;
+        positive("iasa.penalty_divisor", ia.penalty_divisor)?;
+        in_unit("iasa.penalty_fade_start_fraction", ia.penalty_fade_start_fraction, false)?;
+        at_most("iasa.past_errors", ia.past_errors as u64, limits::IASA_PAST as u64, "each is an observation component")?;
         Ok(())
     }
 }

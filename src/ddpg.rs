@@ -89,12 +89,12 @@ pub fn critic_loss_term(diff: f64, huber_delta: Option<f64>) -> f64 {
     }
 }
 
-/// `[obs; a]` per sample into `x`: `(d + 1) × batch` column-major.
-fn concat_obs_action(obs: &[f64], action: &[f64], d: usize, x: &mut Vec<f64>) {
+/// `[obs; a]` per sample into `x`: `(d + k) × batch` column-major, `k` floats per action.
+fn concat_obs_action(obs: &[f64], action: &[f64], d: usize, k: usize, x: &mut Vec<f64>) {
     x.clear();
-    for (o, &a) in obs.chunks_exact(d).zip(action) {
+    for (o, a) in obs.chunks_exact(d).zip(action.chunks_exact(k)) {
         x.extend_from_slice(o);
-        x.push(a);
+        x.extend_from_slice(a);
     }
 }
 
@@ -170,12 +170,18 @@ impl Critic {
 }
 
 impl Learner {
-    /// Fresh networks from the run seed's init streams.
+    /// Fresh networks from the run seed's init streams, with one action.
     pub fn new(cfg: &DdpgConfig, obs_dim: usize, seed: u64) -> Learner {
+        Learner::with_action_dim(cfg, obs_dim, 1, seed)
+    }
+
+    /// Fresh networks for `action_dim` actions (IASA's two, docs/spec.md §12): the actor has
+    /// `action_dim` tanh outputs, the critic `obs_dim + action_dim` inputs.
+    pub fn with_action_dim(cfg: &DdpgConfig, obs_dim: usize, action_dim: usize, seed: u64) -> Learner {
         let mut actor_sizes = vec![obs_dim];
         actor_sizes.extend(&cfg.hidden);
-        actor_sizes.push(1);
-        let mut critic_sizes = vec![obs_dim + 1];
+        actor_sizes.push(action_dim);
+        let mut critic_sizes = vec![obs_dim + action_dim];
         critic_sizes.extend(&cfg.hidden);
         critic_sizes.push(1);
         let actor = Mlp::new(actor_sizes, OutputActivation::Tanh, &mut Stream::new(seed, STREAM_ACTOR_INIT));
@@ -214,6 +220,11 @@ impl Learner {
         self
     }
 
+    /// The actor's outputs per observation (1, or IASA's 2).
+    pub fn action_dim(&self) -> usize {
+        self.actor.n_out()
+    }
+
     /// Whether the buffer holds enough transitions for one minibatch.
     pub fn can_update(&self) -> bool {
         self.replay.len() >= self.cfg.batch_size
@@ -238,6 +249,7 @@ impl Learner {
         sc: &mut Scratch,
     ) -> Result<UpdateStats> {
         let d = self.obs_dim;
+        let k = self.action_dim();
         let cfg = &self.cfg;
         self.replay.sample(cfg.batch_size, &mut self.replay_rng, batch);
         let n = batch.size;
@@ -253,7 +265,7 @@ impl Learner {
                 *a = (*a + eps).clamp(-1.0, 1.0);
             }
         }
-        concat_obs_action(&batch.next_obs, &sc.a_next, d, &mut sc.x);
+        concat_obs_action(&batch.next_obs, &sc.a_next, d, k, &mut sc.x);
         self.critic.target.forward_into(&sc.x, n, &mut sc.tape_q);
         sc.q_next.clear();
         sc.q_next.extend_from_slice(sc.tape_q.output());
@@ -284,7 +296,7 @@ impl Learner {
             p.normalise(&mut sc.y);
         }
 
-        concat_obs_action(&batch.obs, &batch.action, d, &mut sc.x);
+        concat_obs_action(&batch.obs, &batch.action, d, k, &mut sc.x);
         let (x, y) = (std::mem::take(&mut sc.x), std::mem::take(&mut sc.y));
         let (clip, tau) = (cfg.grad_clip_norm, cfg.tau_polyak);
         let huber = match self.critic_cfg.loss {
@@ -307,7 +319,7 @@ impl Learner {
             // Deterministic policy gradient: ∇θ −mean Q(s, μθ(s)); with PopArt the normalised
             // critic's (the same direction, scaled by 1/σ, so the actor's step is scale-free too).
             self.actor.forward_into(&batch.obs, n, &mut sc.tape_a);
-            concat_obs_action(&batch.obs, sc.tape_a.output(), d, &mut sc.x);
+            concat_obs_action(&batch.obs, sc.tape_a.output(), d, k, &mut sc.x);
             self.critic.net.forward_into(&sc.x, n, &mut sc.tape_q);
             let loss = -sc.tape_q.output().iter().sum::<f64>() / n as f64;
             if !loss.is_finite() {
@@ -315,10 +327,19 @@ impl Learner {
             }
             sc.dq.clear();
             sc.dq.resize(n, -1.0 / n as f64);
-            // Only the action's row of the critic's input gradient (row `d` of `[obs; a]`).
-            let da = self.critic.net.backward_input_row_into(&sc.tape_q, &sc.dq, d, &mut sc.backward);
             sc.da.clear();
-            sc.da.extend_from_slice(da);
+            if k == 1 {
+                // Only the action's row of the critic's input gradient (row `d` of `[obs; a]`).
+                let da = self.critic.net.backward_input_row_into(&sc.tape_q, &sc.dq, d, &mut sc.backward);
+                sc.da.extend_from_slice(da);
+            } else {
+                // The action rows `d..d + k` of the whole input gradient, per sample in order.
+                let g = self.critic.net.backward_into(&sc.tape_q, &sc.dq, None, true, &mut sc.backward);
+                let g = g.expect("the input gradient was asked for");
+                for col in g.chunks_exact(d + k) {
+                    sc.da.extend_from_slice(&col[d..]);
+                }
+            }
             sc.grad.resize(self.actor.params.len(), 0.0);
             self.actor.backward_params_into(&sc.tape_a, &sc.da, &mut sc.grad, &mut sc.backward);
             clip_grad_norm(&mut sc.grad, cfg.grad_clip_norm);

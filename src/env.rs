@@ -9,8 +9,9 @@ use crate::error::Result;
 pub const MAX_STATE: usize = 6;
 
 /// Largest observation dimension: the state plus `t/T` and `c_I/c_nmax`
-/// (`model.observe_time_and_integral`).
-pub const MAX_OBS: usize = MAX_STATE + 2;
+/// (`model.observe_time_and_integral`), plus IASA's error, previous `a_P`, `s_I` and past errors
+/// (docs/spec.md §12).
+pub const MAX_OBS: usize = MAX_STATE + 2 + crate::iasa::EXTRA_OBS + crate::iasa::MAX_PAST;
 
 /// A state vector; the first `Env::dim()` components are meaningful.
 pub type State = [f64; MAX_STATE];

@@ -9,6 +9,7 @@ pub mod config;
 pub mod ddpg;
 pub mod env;
 pub mod error;
+pub mod iasa;
 pub mod metrics;
 pub mod nn;
 pub mod optimal;

@@ -264,7 +264,7 @@ impl PiObjective {
     fn new(cfg: &Config, env: &Env, kind: RewardKind) -> Option<PiObjective> {
         let horizon = env.horizon;
         let (kappa, c_nmax, omega4): (Vec<f64>, f64, f64) = match kind {
-            RewardKind::Qua | RewardKind::Abs => return None,
+            RewardKind::Qua | RewardKind::Abs | RewardKind::Iasa => return None,
             RewardKind::Pi1 => (
                 (0..horizon).map(|k| if k >= cfg.pi1.t_threshold { 1.0 } else { 0.0 }).collect(),
                 cfg.pi1.c_nmax,

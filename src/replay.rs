@@ -4,7 +4,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::rng::Stream;
 
-/// Transitions stored column by column; `obs_dim` floats per observation.
+/// Transitions stored column by column; `obs_dim` floats per observation, one or more floats
+/// per action (IASA's `[a_P, a_I]`, docs/spec.md §12: the action width is fixed by the first push).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Replay {
     pub capacity: usize,
@@ -45,28 +46,44 @@ impl Replay {
     }
 
     pub fn len(&self) -> usize {
-        self.action.len()
+        self.reward.len()
     }
 
     pub fn is_empty(&self) -> bool {
-        self.action.is_empty()
+        self.reward.is_empty()
+    }
+
+    /// Floats per stored action (1 before anything is stored).
+    pub fn action_dim(&self) -> usize {
+        if self.reward.is_empty() {
+            1
+        } else {
+            self.action.len() / self.reward.len()
+        }
     }
 
     /// Store one transition, overwriting the oldest once full.
     pub fn push(&mut self, obs: &[f64], action: f64, reward: f64, next_obs: &[f64], terminal: bool) {
+        self.push_actions(obs, &[action], reward, next_obs, terminal);
+    }
+
+    /// [`Replay::push`] with an action of several floats (IASA's `[a_P, a_I]`); every push to a
+    /// buffer has the same width.
+    pub fn push_actions(&mut self, obs: &[f64], action: &[f64], reward: f64, next_obs: &[f64], terminal: bool) {
         let d = self.obs_dim;
+        let k = action.len();
         let term = if terminal { 1.0 } else { 0.0 };
         if self.len() < self.capacity {
             self.obs.extend_from_slice(&obs[..d]);
             self.next_obs.extend_from_slice(&next_obs[..d]);
-            self.action.push(action);
+            self.action.extend_from_slice(action);
             self.reward.push(reward);
             self.terminal.push(term);
         } else {
             let i = self.cursor;
             self.obs[i * d..(i + 1) * d].copy_from_slice(&obs[..d]);
             self.next_obs[i * d..(i + 1) * d].copy_from_slice(&next_obs[..d]);
-            self.action[i] = action;
+            self.action[i * k..(i + 1) * k].copy_from_slice(action);
             self.reward[i] = reward;
             self.terminal[i] = term;
             self.cursor = (i + 1) % self.capacity;
@@ -76,6 +93,7 @@ impl Replay {
     /// Draw `size` indices uniformly (with replacement) and gather them into `out`.
     pub fn sample(&self, size: usize, rng: &mut Stream, out: &mut Batch) {
         let d = self.obs_dim;
+        let k = self.action_dim();
         out.size = size;
         out.obs.clear();
         out.next_obs.clear();
@@ -86,7 +104,7 @@ impl Replay {
             let i = rng.below(self.len());
             out.obs.extend_from_slice(&self.obs[i * d..(i + 1) * d]);
             out.next_obs.extend_from_slice(&self.next_obs[i * d..(i + 1) * d]);
-            out.action.push(self.action[i]);
+            out.action.extend_from_slice(&self.action[i * k..(i + 1) * k]);
             out.reward.push(self.reward[i]);
             out.terminal.push(self.terminal[i]);
         }

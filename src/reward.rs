@@ -19,11 +19,19 @@ pub enum RewardKind {
     Pi1,
     /// `C_qua` plus the sigmoid-weighted integral term.
     Pi2,
+    /// Not a reward variant but the rival method (docs/spec.md §12): integral-action state
+    /// augmentation on the quadratic task reward. Its reward here is qua's; the IASA wrapper
+    /// ([`crate::iasa`]) adds its faded action penalties in training.
+    Iasa,
 }
 
 impl RewardKind {
     /// Every variant, in the paper's table order.
     pub const ALL: [RewardKind; 4] = [RewardKind::Qua, RewardKind::Pi1, RewardKind::Pi2, RewardKind::Abs];
+
+    /// Every method the reproduction runs: the four variants, then the rival IASA.
+    pub const METHODS: [RewardKind; 5] =
+        [RewardKind::Qua, RewardKind::Pi1, RewardKind::Pi2, RewardKind::Abs, RewardKind::Iasa];
 
     /// The name as `--reward` and the reports spell it.
     pub fn name(self) -> &'static str {
@@ -32,12 +40,18 @@ impl RewardKind {
             RewardKind::Abs => "abs",
             RewardKind::Pi1 => "pi1",
             RewardKind::Pi2 => "pi2",
+            RewardKind::Iasa => "iasa",
         }
     }
 
-    /// The variant a name spells, if any.
+    /// The method a name spells, if any (the four variants and `iasa`).
     pub fn parse(s: &str) -> Option<RewardKind> {
-        RewardKind::ALL.into_iter().find(|k| k.name() == s)
+        RewardKind::METHODS.into_iter().find(|k| k.name() == s)
+    }
+
+    /// Whether this is the rival method IASA (docs/spec.md §12) rather than a reward variant.
+    pub fn is_iasa(self) -> bool {
+        self == RewardKind::Iasa
     }
 
     /// The cost an episode of this variant is scored with: `C_abs` for `abs`, else `C_qua`.
@@ -120,7 +134,7 @@ impl Reward {
     pub fn cost_of_staying(&self, t: usize, err: f64, cost: StageCost, steps: usize) -> f64 {
         match self.kind {
             // The same expression as docs/spec.md's base penalty, so "variant" and "base" agree to the bit.
-            RewardKind::Qua | RewardKind::Abs => steps as f64 * self.kind.base_cost(cost),
+            RewardKind::Qua | RewardKind::Abs | RewardKind::Iasa => steps as f64 * self.kind.base_cost(cost),
             RewardKind::Pi1 | RewardKind::Pi2 => {
                 let mut r = self.clone();
                 (t..t + steps).map(|k| -r.step(k, err, cost).reward).sum()
@@ -160,7 +174,7 @@ impl Reward {
     pub fn step(&mut self, t: usize, err: f64, cost: StageCost) -> StepReward {
         let base_cost = self.kind.base_cost(cost);
         let total = match self.kind {
-            RewardKind::Qua | RewardKind::Abs => base_cost,
+            RewardKind::Qua | RewardKind::Abs | RewardKind::Iasa => base_cost,
             RewardKind::Pi1 => {
                 if t >= self.t_threshold {
                     self.c_integral += err.abs();

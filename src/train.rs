@@ -11,6 +11,7 @@ use crate::config::{Config, EnvelopePenalty};
 use crate::ddpg::Learner;
 use crate::env::{Env, State, MAX_OBS, MAX_STATE};
 use crate::error::{Error, Result};
+use crate::iasa::{self, Iasa, IasaState};
 use crate::metrics::{rollout, Metrics, Trajectory};
 use crate::nn::Mlp;
 use crate::reward::{Reward, RewardKind};
@@ -28,6 +29,9 @@ pub struct RoundCommand {
     /// when `pi.omega4_ramp_fraction` is off. Sent with the round so that worker processes
     /// charge the same weight as in-process stepping.
     pub omega4_factor: f64,
+    /// IASA's penalty fade factor `k` this round (docs/spec.md §12); 1 for the reward variants,
+    /// which do not read it.
+    pub iasa_fade: f64,
 }
 
 /// One environment step as the learner receives it.
@@ -36,8 +40,10 @@ pub struct Transition {
     /// The first `Env::obs_dim()` components are meaningful; the rest stay 0.
     pub obs: [f64; MAX_OBS],
     pub next_obs: [f64; MAX_OBS],
-    /// The executed actor-space action in [-1, 1] (noise included).
+    /// The executed actor-space action in [-1, 1] (noise included); IASA's `a_P`.
     pub action: f64,
+    /// IASA's second actor output `a_I` in [-1, 1] (noise included); 0 for the reward variants.
+    pub action_i: f64,
     /// The variant's reward, the envelope penalty included.
     pub reward: f64,
     pub base_cost: f64,
@@ -63,6 +69,12 @@ pub struct EnvSnapshot {
     /// ChaCha word position of the instance's stream.
     #[serde(with = "word_pos_halves")]
     pub rng_word_pos: u128,
+    /// IASA's integrator, previous `a_P` and past errors (zero for the reward variants). Not in
+    /// the serde form, so the checkpoint of a reward variant keeps its layout: an IASA
+    /// checkpoint appends these after the trainer (`Trainer::iasa_states`, the harness's
+    /// `checkpoint.rs`).
+    #[serde(skip)]
+    pub iasa: IasaState,
 }
 
 /// A checkpoint stores the word position as two `u64`s (low, high), as checkpoint format 1
@@ -94,6 +106,24 @@ pub struct EnvRunner {
     penalty: EnvelopePenalty,
     /// `envelope.penalty_cap` in force, if any.
     penalty_cap: Option<f64>,
+    /// The IASA wrapper, for `--reward iasa`, and its state.
+    iasa: Option<Iasa>,
+    iasa_state: IasaState,
+}
+
+/// The size of the policy's observation for `kind`: the environment's ([`Env::obs_dim`]), plus
+/// IASA's appended components for `iasa`.
+pub fn policy_obs_dim(cfg: &Config, env: &Env, kind: RewardKind) -> usize {
+    env.obs_dim() + if kind.is_iasa() { Iasa::new(cfg).extra_obs() } else { 0 }
+}
+
+/// The actor's outputs for `kind`: two (`[a_P, a_I]`) for IASA, else one.
+pub fn action_dim(kind: RewardKind) -> usize {
+    if kind.is_iasa() {
+        iasa::ACTIONS
+    } else {
+        1
+    }
 }
 
 impl EnvRunner {
@@ -110,6 +140,8 @@ impl EnvRunner {
             extra_step_work: cfg.train.extra_step_work,
             penalty: cfg.envelope.penalty,
             penalty_cap: cfg.envelope.cap(),
+            iasa: kind.is_iasa().then(|| Iasa::new(cfg)),
+            iasa_state: IasaState::default(),
         }
     }
 
@@ -120,6 +152,7 @@ impl EnvRunner {
         r.t = snap.t;
         r.reward.set_integral(snap.c_integral);
         r.episode_return = snap.episode_return;
+        r.iasa_state = snap.iasa;
         let mut st = r.rng.state();
         st.word_pos = snap.rng_word_pos;
         r.rng = Stream::restore(st);
@@ -134,11 +167,15 @@ impl EnvRunner {
             c_integral: self.reward.integral(),
             episode_return: self.episode_return,
             rng_word_pos: self.rng.word_pos(),
+            iasa: self.iasa_state,
         }
     }
 
     /// One step with the actor (or a random warm-up action); resets itself after an episode end.
     pub fn step(&mut self, cmd: &RoundCommand, actor: &Mlp, obs: &mut [f64; MAX_OBS]) -> Transition {
+        if self.iasa.is_some() {
+            return self.step_iasa(cmd, actor, obs);
+        }
         let env = &self.env;
         let d = env.obs_dim();
         self.reward.set_omega4_factor(cmd.omega4_factor);
@@ -160,15 +197,7 @@ impl EnvRunner {
         let truncated = self.t >= env.horizon;
         let mut reward = step_reward.reward;
         if terminal {
-            // The cost of staying at the exit state for the rest of the episode (docs/spec.md §8),
-            // so that leaving the envelope is never rewarded.
-            let remaining = env.horizon - self.t;
-            let stay = env.stage_cost(env.error(&next), 0.0, 0.0);
-            let penalty = match self.penalty {
-                EnvelopePenalty::Base => remaining as f64 * self.reward.kind.base_cost(stay),
-                EnvelopePenalty::Variant => self.reward.cost_of_staying(self.t, env.error(&next), stay, remaining),
-            };
-            reward -= capped_penalty(penalty, self.penalty_cap);
+            reward -= self.exit_penalty(&next);
         }
         self.episode_return += reward;
         let mut tr = Transition {
@@ -189,6 +218,85 @@ impl EnvRunner {
             self.t = 0;
             self.episode_return = 0.0;
             self.reward.reset();
+        } else {
+            self.state = next;
+        }
+        tr
+    }
+
+    /// The charge for leaving the envelope into `next`: the cost of staying at the exit state
+    /// for the rest of the episode (docs/spec.md §8), so that leaving the envelope is never
+    /// rewarded. Call after the step's `t` has advanced.
+    fn exit_penalty(&self, next: &State) -> f64 {
+        let env = &self.env;
+        let remaining = env.horizon - self.t;
+        let stay = env.stage_cost(env.error(next), 0.0, 0.0);
+        let penalty = match self.penalty {
+            EnvelopePenalty::Base => remaining as f64 * self.reward.kind.base_cost(stay),
+            EnvelopePenalty::Variant => self.reward.cost_of_staying(self.t, env.error(next), stay, remaining),
+        };
+        capped_penalty(penalty, self.penalty_cap)
+    }
+
+    /// [`EnvRunner::step`] under IASA (docs/spec.md §12): two actor outputs `[a_P, a_I]` (warm-up
+    /// draws and noise for `a_P` first, then `a_I`, from the instance's one stream), the wrapper's
+    /// integrator and anti-windup before the action map, the observation extended by the
+    /// wrapper's components, and the training reward with the faded action penalties (factor
+    /// `cmd.iasa_fade`) laid over the quadratic task reward, exit penalty included.
+    fn step_iasa(&mut self, cmd: &RoundCommand, actor: &Mlp, obs: &mut [f64; MAX_OBS]) -> Transition {
+        let iasa = self.iasa.clone().expect("an IASA runner");
+        let env = &self.env;
+        let base = env.obs_dim();
+        let d = base + iasa.extra_obs();
+        let err = env.error(&self.state);
+        env.observe(&self.state, self.t, self.reward.integral_observation(), &mut obs[..base]);
+        iasa.observe(&self.iasa_state, err, &mut obs[base..d]);
+        let (a_p, a_i) = if cmd.warmup {
+            let a_p = self.rng.uniform_in(-1.0, 1.0);
+            (a_p, self.rng.uniform_in(-1.0, 1.0))
+        } else {
+            let out = actor.forward(&obs[..d], 1);
+            let mean = out.output();
+            let a_p = (mean[0] + cmd.noise_sigma * self.rng.normal()).clamp(-1.0, 1.0);
+            (a_p, (mean[1] + cmd.noise_sigma * self.rng.normal()).clamp(-1.0, 1.0))
+        };
+        let u = env.action_from_policy(iasa.apply(&mut self.iasa_state, a_p, a_i));
+        let rate = env.rate(&self.state, u);
+        let step_reward = self.reward.step(self.t, err, env.stage_cost(err, u, rate));
+        iasa.advance(&mut self.iasa_state, a_p, err);
+        let next = env.step(&self.state, u);
+        burn(self.extra_step_work);
+        self.t += 1;
+        let terminal = env.outside_envelope(&next);
+        let truncated = self.t >= env.horizon;
+        let mut task = step_reward.reward;
+        if terminal {
+            task -= self.exit_penalty(&next);
+        }
+        let reward = iasa.shaped_reward(task, a_p, a_i, cmd.iasa_fade);
+        self.episode_return += reward;
+        let mut tr = Transition {
+            obs: *obs,
+            action: a_p,
+            action_i: a_i,
+            reward,
+            base_cost: step_reward.base_cost,
+            terminal,
+            episode_end: terminal || truncated,
+            env_index: self.index,
+            ..Transition::default()
+        };
+        let env = &self.env;
+        env.observe(&next, self.t, self.reward.integral_observation(), &mut tr.next_obs[..base]);
+        iasa.observe(&self.iasa_state, env.error(&next), &mut tr.next_obs[base..d]);
+        if terminal || truncated {
+            tr.episode_return = self.episode_return;
+            tr.episode_len = self.t;
+            self.state = env.initial_state;
+            self.t = 0;
+            self.episode_return = 0.0;
+            self.reward.reset();
+            self.iasa_state = IasaState::default();
         } else {
             self.state = next;
         }
@@ -322,10 +430,11 @@ impl Trainer {
     /// A fresh run of `kind` with `seed`.
     pub fn new(cfg: &Config, env: &Env, kind: RewardKind, seed: u64) -> Trainer {
         let env_snapshots = (0..cfg.train.n_envs).map(|i| EnvRunner::new(cfg, env, kind, seed, i).snapshot()).collect();
+        let obs_dim = policy_obs_dim(cfg, env, kind);
         Trainer {
             kind,
             seed,
-            learner: Learner::new(&cfg.ddpg, env.obs_dim(), seed).with_critic_config(&cfg.critic),
+            learner: Learner::with_action_dim(&cfg.ddpg, obs_dim, action_dim(kind), seed).with_critic_config(&cfg.critic),
             round: 0,
             env_steps: 0,
             episodes_done: 0,
@@ -413,7 +522,38 @@ impl Trainer {
             warmup: self.env_steps < cfg.ddpg.warmup_steps,
             noise_sigma: cfg.ddpg.noise_sigma * self.schedule_factor(cfg, cfg.ddpg.noise_final_fraction),
             omega4_factor: self.omega4_factor(cfg),
+            iasa_fade: self.iasa_fade(cfg),
         }
+    }
+
+    /// IASA's penalty fade factor this round (docs/spec.md §12): `iasa.fade` over the schedules'
+    /// progress; exactly 1 for the reward variants (which ignore it).
+    pub fn iasa_fade(&self, cfg: &Config) -> f64 {
+        if self.kind.is_iasa() {
+            cfg.iasa.fade(self.progress(cfg))
+        } else {
+            1.0
+        }
+    }
+
+    /// Every instance's IASA state, in index order (what an IASA checkpoint appends).
+    pub fn iasa_states(&self) -> Vec<IasaState> {
+        self.env_snapshots.iter().map(|s| s.iasa).collect()
+    }
+
+    /// Restore the instances' IASA states (from a checkpoint); the count must match.
+    pub fn set_iasa_states(&mut self, states: &[IasaState]) -> Result<()> {
+        if states.len() != self.env_snapshots.len() {
+            return Err(Error::Shape {
+                op: "IASA states",
+                expected: format!("{} (one per environment)", self.env_snapshots.len()),
+                got: states.len().to_string(),
+            });
+        }
+        for (s, st) in self.env_snapshots.iter_mut().zip(states) {
+            s.iasa = *st;
+        }
+        Ok(())
     }
 
     /// The PI-weight curriculum's factor this round (docs/spec.md §8.1 a): `min(1, p/f)` over the
@@ -439,18 +579,22 @@ impl Trainer {
         }
         let mut events = RoundEvents::default();
         let steps_before = self.env_steps;
-        let d = env.obs_dim();
+        let d = self.learner.obs_dim;
+        let two = self.learner.action_dim() == 2;
         for tr in &out.transitions {
             let finite = tr.obs.iter().chain(&tr.next_obs).all(|v| v.is_finite())
                 && tr.reward.is_finite()
-                && tr.action.is_finite();
+                && tr.action.is_finite()
+                && tr.action_i.is_finite();
             if !finite {
                 return Err(Error::NonFinite {
                     round: self.round,
                     what: format!("the observation or reward of environment {}", tr.env_index),
                 });
             }
-            self.learner.replay.push(&tr.obs[..d], tr.action, tr.reward, &tr.next_obs[..d], tr.terminal);
+            let actions = [tr.action, tr.action_i];
+            let actions = if two { &actions[..] } else { &actions[..1] };
+            self.learner.replay.push_actions(&tr.obs[..d], actions, tr.reward, &tr.next_obs[..d], tr.terminal);
             self.env_steps += 1;
             if tr.episode_end {
                 self.episodes_done += 1;
@@ -542,6 +686,12 @@ pub fn hex(bytes: &[u8]) -> String {
 /// One deterministic evaluation episode of `actor` (no noise, full horizon).
 pub fn evaluate(cfg: &Config, env: &Env, kind: RewardKind, actor: &Mlp) -> (Trajectory, Metrics) {
     let mut reward = Reward::new(kind, cfg);
+    if kind.is_iasa() {
+        // The wrapper applied as in training, scored on the plain quadratic cost (§12).
+        let traj = iasa::rollout(env, &Iasa::new(cfg), &mut reward, actor);
+        let m = traj.metrics(env);
+        return (traj, m);
+    }
     let traj = rollout(env, kind, &mut reward, |obs| env.action_from_policy(actor.forward_one(obs)));
     let m = traj.metrics(env);
     (traj, m)

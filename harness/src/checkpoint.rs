@@ -1,6 +1,8 @@
 //! Binary checkpoints: a fixed header (magic, format version, config hash, payload length,
-//! payload SHA-256) followed by the postcard encoding of the core's `Trainer`. Written atomically
-//! (temporary file, fsync, rename); a damaged, foreign or other-version file is refused whole.
+//! payload SHA-256) followed by the postcard encoding of the core's `Trainer` (for an IASA run,
+//! then the postcard encoding of its instances' IASA states, docs/spec.md §12: appended, so the
+//! payload of every other run keeps its layout and version). Written atomically (temporary file,
+//! fsync, rename); a damaged, foreign or other-version file is refused whole.
 
 use std::fs::{self, File};
 use std::io::Write;
@@ -20,7 +22,11 @@ const HEADER_LEN: usize = 8 + 4 + 32 + 8 + 32;
 
 /// Encode `trainer` behind the header.
 pub fn encode(trainer: &Trainer, config_hash: &[u8; 32]) -> Result<Vec<u8>> {
-    let payload = postcard::to_stdvec(trainer).context("cannot encode the checkpoint")?;
+    let mut payload = postcard::to_stdvec(trainer).context("cannot encode the checkpoint")?;
+    if trainer.kind.is_iasa() {
+        let states = postcard::to_stdvec(&trainer.iasa_states()).context("cannot encode the IASA states")?;
+        payload.extend_from_slice(&states);
+    }
     let mut out = Vec::with_capacity(HEADER_LEN + payload.len());
     out.extend_from_slice(MAGIC);
     out.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
@@ -71,7 +77,16 @@ fn decode_inner(bytes: &[u8], expected_hash: Option<&[u8; 32]>, origin: &Path) -
             hex(expected_hash)
         );
     }
-    postcard::from_bytes(payload).map_err(|e| anyhow!("checkpoint {o}: cannot decode the payload: {e}"))
+    let (mut trainer, rest) = postcard::take_from_bytes::<Trainer>(payload)
+        .map_err(|e| anyhow!("checkpoint {o}: cannot decode the payload: {e}"))?;
+    if trainer.kind.is_iasa() {
+        let states: Vec<pireward::iasa::IasaState> =
+            postcard::from_bytes(rest).map_err(|e| anyhow!("checkpoint {o}: cannot decode the IASA states: {e}"))?;
+        trainer.set_iasa_states(&states).map_err(|e| anyhow!("checkpoint {o}: {e}"))?;
+    } else if !rest.is_empty() {
+        bail!("checkpoint {o}: {} bytes after the trainer", rest.len());
+    }
+    Ok(trainer)
 }
 
 /// Write `bytes` to `path` atomically: a temporary file beside it, fsync, rename, fsync the dir.

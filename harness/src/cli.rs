@@ -103,6 +103,10 @@ pub enum RewardArg {
     Pi1,
     /// C_qua plus the sigmoid-weighted integral term.
     Pi2,
+    /// Not a reward variant: the rival method IASA (integral-action state augmentation, Weber
+    /// et al. 2023; docs/spec.md §12) on C_qua, with its `[iasa]` parameters. Run directories
+    /// are named `<env>-iasa-seed<S>`.
+    Iasa,
 }
 
 impl From<RewardArg> for RewardKind {
@@ -112,6 +116,7 @@ impl From<RewardArg> for RewardKind {
             RewardArg::Abs => RewardKind::Abs,
             RewardArg::Pi1 => RewardKind::Pi1,
             RewardArg::Pi2 => RewardKind::Pi2,
+            RewardArg::Iasa => RewardKind::Iasa,
         }
     }
 }

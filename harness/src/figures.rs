@@ -31,6 +31,7 @@ fn variant_color(kind: RewardKind) -> RGBColor {
         RewardKind::Pi1 => RGBColor(44, 160, 44),
         RewardKind::Pi2 => RGBColor(255, 127, 14),
         RewardKind::Abs => RGBColor(214, 39, 40),
+        RewardKind::Iasa => RGBColor(148, 103, 189),
     }
 }
 const OPTIMAL_QUA: RGBColor = RGBColor(0, 0, 0);

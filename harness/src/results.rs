@@ -13,9 +13,11 @@ use pireward::{Config, Env, EnvKind, Metrics, RewardKind, Trajectory};
 
 use crate::rundir::{self, Summary};
 
-/// The paper's DDPG rows (Tables III and IV; docs/spec.md §7): steady-state error [m], episodic reward.
+/// The paper's DDPG rows (Tables III and IV; docs/spec.md §7): steady-state error [m], episodic
+/// reward. The paper has no IASA row (the rival method, docs/spec.md §12): NaN for both.
 pub fn paper_ddpg(env: EnvKind, kind: RewardKind) -> (f64, f64) {
     match (env, kind) {
+        (_, RewardKind::Iasa) => (f64::NAN, f64::NAN),
         (EnvKind::Acc, RewardKind::Qua) => (2.7e-1, -9.24),
         (EnvKind::Acc, RewardKind::Pi1) => (7.3e-3, -9.30),
         (EnvKind::Acc, RewardKind::Pi2) => (9.2e-3, -9.44),
@@ -45,6 +47,7 @@ pub fn method_label(kind: RewardKind) -> &'static str {
         RewardKind::Pi1 => "DDPG-qua-pi1",
         RewardKind::Pi2 => "DDPG-qua-pi2",
         RewardKind::Abs => "DDPG-abs",
+        RewardKind::Iasa => "DDPG-IASA",
     }
 }
 

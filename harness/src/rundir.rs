@@ -79,10 +79,15 @@ impl RunSpec {
 /// SHA-256 over the canonical config text, the reward variant and the seed. The step budget
 /// (`train.env_steps`) is left out (so `--resume --env-steps N` may extend a run) unless a
 /// learning-rate or noise schedule or the PI-weight curriculum is on: they are laid over the
-/// budget, so a run with another budget is another run.
+/// budget, so a run with another budget is another run. The `[iasa]` section enters only the
+/// hash of an IASA run (docs/spec.md §12): the other methods never read it, and their hashes
+/// stay what they were before it existed; IASA's penalty fade is laid over the budget too.
 pub fn config_hash(cfg: &Config, kind: RewardKind, seed: u64) -> [u8; 32] {
     let mut c = cfg.clone();
-    if !c.schedules_follow_budget() {
+    if !kind.is_iasa() {
+        c.iasa = Default::default();
+    }
+    if !c.schedules_follow_budget() && !(kind.is_iasa() && c.iasa.follows_budget()) {
         c.train.env_steps = 0;
     }
     let mut h = Sha256::new();

@@ -45,12 +45,16 @@ fn snapshot_text(suite: Suite, env: EnvKind, reward: RewardKind) -> Option<&'sta
                 (EnvKind::Lane, RewardKind::Abs) => snap!($s, "lane", "abs"),
                 (EnvKind::Lane, RewardKind::Pi1) => snap!($s, "lane", "pi1"),
                 (EnvKind::Lane, RewardKind::Pi2) => snap!($s, "lane", "pi2"),
+                // The rival method has a smoke case; the default suite pins the paper's four.
+                (_, RewardKind::Iasa) => return None,
             }
         };
     }
-    Some(match suite {
-        Suite::Smoke => suite!("smoke"),
-        Suite::Defaults => suite!("default"),
+    Some(match (suite, env, reward) {
+        (Suite::Smoke, EnvKind::Acc, RewardKind::Iasa) => snap!("smoke", "acc", "iasa"),
+        (Suite::Smoke, EnvKind::Lane, RewardKind::Iasa) => snap!("smoke", "lane", "iasa"),
+        (Suite::Smoke, ..) => suite!("smoke"),
+        (Suite::Defaults, ..) => suite!("default"),
     })
 }
 
@@ -139,8 +143,13 @@ pub fn run(a: &VerifyArgs) -> Result<()> {
     };
     std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
     let mut cases = Vec::new();
+    // The smoke suite covers the rival IASA too; the defaults, the paper's four variants.
+    let methods: &[RewardKind] = match suite {
+        Suite::Smoke => &RewardKind::METHODS,
+        Suite::Defaults => &RewardKind::ALL,
+    };
     for env in [EnvKind::Acc, EnvKind::Lane] {
-        for reward in RewardKind::ALL {
+        for &reward in methods {
             let name = format!("{}-{}", env.name(), reward.name());
             if a.cases.is_empty() || a.cases.contains(&name) {
                 cases.push((name, env, reward));
@@ -148,7 +157,7 @@ pub fn run(a: &VerifyArgs) -> Result<()> {
         }
     }
     if cases.is_empty() {
-        bail!("--case: no such case (cases are acc-qua, acc-abs, acc-pi1, acc-pi2, lane-qua, lane-abs, lane-pi1, lane-pi2)");
+        bail!("--case: no such case (cases are acc-qua, acc-abs, acc-pi1, acc-pi2, acc-iasa, lane-qua, lane-abs, lane-pi1, lane-pi2, lane-iasa; iasa has no --defaults case)");
     }
     let mut table = String::new();
     write!(table, "{:<10} {:<27}", "case", "expected (snapshot)").ok();

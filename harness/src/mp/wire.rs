@@ -6,14 +6,16 @@
 
 use anyhow::{bail, Result};
 use pireward::env::{MAX_OBS, MAX_STATE};
+use pireward::iasa::{IasaState, MAX_PAST};
 use pireward::train::{EnvSnapshot, RoundCommand, Transition};
 
 use crate::shm::Plain;
 
 /// 64-bit words of an encoded [`Transition`].
-pub const TRANSITION_WORDS: usize = 2 * MAX_OBS + 8;
-/// 64-bit words of an encoded [`EnvSnapshot`].
-pub const SNAPSHOT_WORDS: usize = MAX_STATE + 6;
+pub const TRANSITION_WORDS: usize = 2 * MAX_OBS + 9;
+/// 64-bit words of an encoded [`EnvSnapshot`] (IASA's state included: `s_I`, previous `a_P`,
+/// the past errors).
+pub const SNAPSHOT_WORDS: usize = MAX_STATE + 6 + 2 + MAX_PAST;
 const RECORD_WORDS: usize = if TRANSITION_WORDS > SNAPSHOT_WORDS { TRANSITION_WORDS } else { SNAPSHOT_WORDS };
 
 pub const KIND_TRANSITION: u64 = 1;
@@ -29,9 +31,11 @@ pub struct WireCommand {
     pub noise_sigma: f64,
     /// The PI-weight curriculum's factor on `ω4` (1 when off).
     pub omega4_factor: f64,
+    /// IASA's penalty fade factor `k` (1 for the reward variants).
+    pub iasa_fade: f64,
 }
 
-// SAFETY: `repr(C)` of four 8-byte fields (no padding); integers and floats, so every bit
+// SAFETY: `repr(C)` of five 8-byte fields (no padding); integers and floats, so every bit
 // pattern is a valid value and nothing points outside the record.
 unsafe impl Plain for WireCommand {
     const TYPE_NAME: &'static str = "pireward::mp::WireCommand";
@@ -39,8 +43,8 @@ unsafe impl Plain for WireCommand {
 
 impl From<&RoundCommand> for WireCommand {
     fn from(c: &RoundCommand) -> WireCommand {
-        let RoundCommand { round, warmup, noise_sigma, omega4_factor } = *c;
-        WireCommand { round, warmup: warmup as u64, noise_sigma, omega4_factor }
+        let RoundCommand { round, warmup, noise_sigma, omega4_factor, iasa_fade } = *c;
+        WireCommand { round, warmup: warmup as u64, noise_sigma, omega4_factor, iasa_fade }
     }
 }
 
@@ -51,6 +55,7 @@ impl WireCommand {
             warmup: flag(self.warmup, "warmup")?,
             noise_sigma: self.noise_sigma,
             omega4_factor: self.omega4_factor,
+            iasa_fade: self.iasa_fade,
         })
     }
 }
@@ -134,6 +139,7 @@ impl Record {
             obs,
             next_obs,
             action,
+            action_i,
             reward,
             base_cost,
             terminal,
@@ -147,6 +153,7 @@ impl Record {
         o.fs(&obs);
         o.fs(&next_obs);
         o.f(action);
+        o.f(action_i);
         o.f(reward);
         o.f(base_cost);
         o.u(terminal as u64);
@@ -159,7 +166,8 @@ impl Record {
     }
 
     pub fn snapshot(s: &EnvSnapshot) -> Record {
-        let EnvSnapshot { env_index, state, t, c_integral, episode_return, rng_word_pos } = *s;
+        let EnvSnapshot { env_index, state, t, c_integral, episode_return, rng_word_pos, iasa } = *s;
+        let IasaState { s_i, prev_a_p, past } = iasa;
         let mut r = Record { kind: KIND_SNAPSHOT, ..Record::default() };
         let mut o = Writer { w: &mut r.words, i: 0 };
         o.u(env_index as u64);
@@ -169,6 +177,9 @@ impl Record {
         o.f(episode_return);
         o.u(rng_word_pos as u64);
         o.u((rng_word_pos >> 64) as u64);
+        o.f(s_i);
+        o.f(prev_a_p);
+        o.fs(&past);
         debug_assert_eq!(o.i, SNAPSHOT_WORDS);
         r
     }
@@ -183,6 +194,7 @@ impl Record {
             obs: r.fs::<MAX_OBS>(),
             next_obs: r.fs::<MAX_OBS>(),
             action: r.f(),
+            action_i: r.f(),
             reward: r.f(),
             base_cost: r.f(),
             terminal: flag(r.u(), "terminal")?,
@@ -206,6 +218,7 @@ impl Record {
             c_integral: r.f(),
             episode_return: r.f(),
             rng_word_pos: r.u() as u128 | (r.u() as u128) << 64,
+            iasa: IasaState { s_i: r.f(), prev_a_p: r.f(), past: r.fs::<MAX_PAST>() },
         })
     }
 }
@@ -216,9 +229,16 @@ mod tests {
 
     fn transition() -> Transition {
         Transition {
-            obs: [1.0, -0.0, f64::MIN_POSITIVE, 3.5, 1e300, -7.25, 0.5, 1.25],
-            next_obs: [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, f64::from_bits(0x7ff8_0000_0000_1234)],
+            obs: std::array::from_fn(|i| [1.0, -0.0, f64::MIN_POSITIVE, 3.5, 1e300, -7.25, 0.5, 1.25][i % 8] + i as f64),
+            next_obs: std::array::from_fn(|i| {
+                if i == 7 {
+                    f64::from_bits(0x7ff8_0000_0000_1234)
+                } else {
+                    0.1 * (i + 1) as f64
+                }
+            }),
             action: -0.999,
+            action_i: 0.375,
             reward: -12.5,
             base_cost: 0.25,
             terminal: true,
@@ -237,6 +257,7 @@ mod tests {
             c_integral: 0.125,
             episode_return: -3.0,
             rng_word_pos: u128::MAX - 5,
+            iasa: IasaState { s_i: -0.3, prev_a_p: 0.7, past: std::array::from_fn(|i| i as f64 * -0.5) },
         }
     }
 
@@ -252,8 +273,14 @@ mod tests {
         let s = snapshot();
         assert_eq!(Record::snapshot(&s).decode_snapshot().unwrap(), s);
         for c in [
-            RoundCommand { round: 7, warmup: true, noise_sigma: 0.0, omega4_factor: 1.0 },
-            RoundCommand { round: u64::MAX, warmup: false, noise_sigma: 0.1 + 0.2, omega4_factor: 1.0 / 3.0 },
+            RoundCommand { round: 7, warmup: true, noise_sigma: 0.0, omega4_factor: 1.0, iasa_fade: 1.0 },
+            RoundCommand {
+                round: u64::MAX,
+                warmup: false,
+                noise_sigma: 0.1 + 0.2,
+                omega4_factor: 1.0 / 3.0,
+                iasa_fade: 0.25,
+            },
         ] {
             assert_eq!(WireCommand::from(&c).decode().unwrap(), c);
         }
@@ -266,14 +293,15 @@ mod tests {
         assert!(t.decode_snapshot().unwrap_err().to_string().contains("kind 1"));
         assert!(s.decode_transition().unwrap_err().to_string().contains("kind 2"));
         let mut bad = t;
-        bad.words[2 * MAX_OBS + 3] = 2;
+        bad.words[2 * MAX_OBS + 4] = 2;
         assert!(bad.decode_transition().unwrap_err().to_string().contains("terminal is 2"));
-        let c = WireCommand { round: 0, warmup: 3, noise_sigma: 0.0, omega4_factor: 1.0 };
+        let c = WireCommand { round: 0, warmup: 3, noise_sigma: 0.0, omega4_factor: 1.0, iasa_fade: 1.0 };
         assert!(c.decode().unwrap_err().to_string().contains("warmup is 3"));
     }
 
     /// Checkpoints hold `EnvSnapshot`s; their bytes are those of the earlier layout with two
-    /// `u64` word-position halves, so checkpoints written before the change still load.
+    /// `u64` word-position halves, so checkpoints written before the change still load. IASA's
+    /// state is not in them (an IASA checkpoint appends it after the trainer).
     #[test]
     fn snapshot_checkpoint_bytes_are_unchanged() {
         #[derive(serde::Serialize)]
@@ -286,7 +314,7 @@ mod tests {
             rng_word_pos_lo: u64,
             rng_word_pos_hi: u64,
         }
-        let s = snapshot();
+        let s = EnvSnapshot { iasa: IasaState::default(), ..snapshot() };
         let before = Before {
             env_index: 2,
             state: s.state,
