@@ -184,6 +184,15 @@ fn smoke_lane_pi1() {
 fn smoke_lane_pi2() {
     check(EnvKind::Lane, RewardKind::Pi2);
 }
+// The rival method IASA (docs/spec.md §12) on the smoke configs, with its documented defaults.
+#[test]
+fn smoke_acc_iasa() {
+    check(EnvKind::Acc, RewardKind::Iasa);
+}
+#[test]
+fn smoke_lane_iasa() {
+    check(EnvKind::Lane, RewardKind::Iasa);
+}
 
 // Seed 0 at the default configurations: full training runs, not checked by `cargo test` (see the
 // module's doc); `pireward verify --defaults` checks the same digests.

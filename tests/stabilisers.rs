@@ -128,7 +128,7 @@ fn envelope_penalty_variant_charges_the_growing_integral() {
 
 /// A round command of the warm-up kind (uniform random actions) with the curriculum's factor.
 fn warmup_command(omega4_factor: f64) -> RoundCommand {
-    RoundCommand { round: 0, warmup: true, noise_sigma: 0.0, omega4_factor }
+    RoundCommand { round: 0, warmup: true, noise_sigma: 0.0, omega4_factor, iasa_fade: 1.0 }
 }
 
 fn actor_for(env: &Env) -> Mlp {

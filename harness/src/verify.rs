@@ -111,6 +111,26 @@ fn one_way(way: Way, env: EnvKind, reward: RewardKind, cfg: &pireward::Config, d
     let spec = RunSpec::new(cfg.clone(), reward, 0, out);
     match way {
         Way::InProcess => train_cmd::run(&spec, false, Progress::Silent, &mut train_cmd::local_stepper),
+        // IASA's penalty fade is laid over the budget, so its half-budget run would be another
+        // run: it is stopped at half the budget instead and resumed from its last periodic
+        // checkpoint with the same configuration.
+        Way::Resume if reward.is_iasa() && cfg.iasa.follows_budget() => {
+            let per_round = (cfg.train.n_envs * cfg.train.steps_per_round) as u64;
+            let stop_round = (cfg.train.env_steps / 2).div_ceil(per_round);
+            let mut stopping = |spec: &RunSpec, env: &pireward::Env, trainer: &pireward::train::Trainer| {
+                let inner = train_cmd::local_stepper(spec, env, trainer)?;
+                Ok(Box::new(StopAt { inner, stop_round }) as Box<dyn pireward::train::Stepper>)
+            };
+            match train_cmd::run(&spec, false, Progress::Silent, &mut stopping) {
+                Err(e) if format!("{e:#}").contains(STOP_AT) => {}
+                Err(e) => return Err(e),
+                Ok(_) => bail!("the IASA run was to stop at round {stop_round} but finished"),
+            }
+            if !spec.checkpoint_path().exists() {
+                bail!("the IASA run stopped at round {stop_round} without a checkpoint (train.checkpoint_every_steps)");
+            }
+            train_cmd::run(&spec, true, Progress::Silent, &mut train_cmd::local_stepper)
+        }
         Way::Resume => {
             let mut first = cfg.clone();
             first.train.env_steps = (cfg.train.env_steps / 2).max(1);
@@ -119,6 +139,29 @@ fn one_way(way: Way, env: EnvKind, reward: RewardKind, cfg: &pireward::Config, d
             train_cmd::run(&spec, true, Progress::Silent, &mut train_cmd::local_stepper)
         }
         Way::Workers => with_workers(&spec, dir),
+    }
+}
+
+const STOP_AT: &str = "verify: stopped on purpose";
+
+/// In-process stepping that fails at round `stop_round`: the run keeps its last periodic
+/// checkpoint, from which `verify` resumes it.
+struct StopAt {
+    inner: Box<dyn pireward::train::Stepper>,
+    stop_round: u64,
+}
+
+impl pireward::train::Stepper for StopAt {
+    fn step_round(
+        &mut self,
+        cmd: &pireward::train::RoundCommand,
+        actor: &pireward::nn::Mlp,
+        out: &mut pireward::train::RoundOutput,
+    ) -> pireward::Result<()> {
+        if cmd.round >= self.stop_round {
+            return Err(pireward::Error::Stepper(format!("{STOP_AT} at round {}", cmd.round)));
+        }
+        self.inner.step_round(cmd, actor, out)
     }
 }
 

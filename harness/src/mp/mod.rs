@@ -108,8 +108,11 @@ pub fn stepper(workers: usize, cfg: &Config, run_dir: &Path, env: &Env, trainer:
     }
 }
 
-fn actor_sizes(cfg: &Config, env: &Env) -> Vec<usize> {
-    cfg.ddpg.actor_sizes(env.obs_dim())
+/// The actor's layer widths for the run's method: IASA's observation and two outputs
+/// (docs/spec.md §12), else the environment's observation and one.
+fn actor_sizes(cfg: &Config, env: &Env, kind: RewardKind) -> Vec<usize> {
+    let obs_dim = pireward::train::policy_obs_dim(cfg, env, kind);
+    [&[obs_dim][..], &cfg.ddpg.hidden, &[pireward::train::action_dim(kind)]].concat()
 }
 
 /// Is process `pid` still running (or a zombie nobody reaped)?
@@ -179,10 +182,10 @@ impl ShmStepper {
         let spr = cfg.train.steps_per_round;
         let ranges: Vec<(usize, usize)> = (0..n_workers).map(|w| share(m, n_workers, w)).collect();
         let p = trainer.learner.actor.params.len();
-        if p != Mlp::param_count(&actor_sizes(cfg, env)) {
+        if p != Mlp::param_count(&actor_sizes(cfg, env, kind)) {
             bail!(
                 "the actor has {p} parameters, the configuration implies {}",
-                Mlp::param_count(&actor_sizes(cfg, env))
+                Mlp::param_count(&actor_sizes(cfg, env, kind))
             );
         }
         let max_share = ranges.iter().map(|(a, b)| b - a).max().unwrap_or(0);

@@ -97,7 +97,7 @@ pub fn run_worker(a: TrainWorkerArgs) -> Result<()> {
         Duration::from_millis(a.open_timeout_ms),
         &version,
     )?;
-    let sizes = actor_sizes(cfg, &env);
+    let sizes = actor_sizes(cfg, &env, kind);
     let n_params = Mlp::param_count(&sizes);
     // Parameters are overwritten every round; the init stream is irrelevant.
     let mut actor = Mlp::new(sizes, OutputActivation::Tanh, &mut Stream::new(0, 0));
