@@ -8,6 +8,8 @@ mod config;
 mod env;
 // The PI1/PI2 accumulators on hand-made error sequences.
 mod reward;
+// The rival method IASA: integrator and anti-windup by hand, the penalty fade, the observation.
+mod iasa;
 // The metrics on a hand-made trajectory; the fluctuation metrics on the optimal baselines.
 mod metrics;
 // The optimal-control baseline against docs/spec.md §6, and the lane Jacobians against finite differences.
