@@ -143,6 +143,40 @@ mod tests {
         assert_eq!(encode(&t, &HASH).unwrap(), real_checkpoint(), "decode ∘ encode is the identity");
     }
 
+    /// An IASA checkpoint carries the instances' integrator, previous `a_P` and past errors
+    /// after the trainer, and a run resumed from it mid-episode ends bit-identical to the
+    /// uninterrupted run; a reward variant's payload is the trainer alone, as before IASA.
+    #[test]
+    fn an_iasa_checkpoint_carries_the_wrapper_state_and_resumes_bit_identically() {
+        let cfg = crate::config::load(EnvKind::Lane, &Source::Smoke(EnvKind::Lane), &["iasa.past_errors=4".into()])
+            .unwrap();
+        let env = Env::from_config(&cfg).unwrap();
+        let mut whole = Trainer::new(&cfg, &env, RewardKind::Iasa, 5);
+        let mut stepper = whole.local_stepper(&cfg, &env);
+        let mut split = None;
+        while !whole.is_done(&cfg) {
+            whole.run_round(&cfg, &env, &mut stepper).unwrap();
+            if whole.round == 400 {
+                let bytes = encode(&whole, &HASH).unwrap();
+                let back = decode(&bytes, &HASH, &origin()).unwrap();
+                assert_eq!(back.iasa_states(), whole.iasa_states());
+                assert!(back.iasa_states().iter().all(|s| s.s_i != 0.0 && s.past[3] != 0.0), "mid-episode state");
+                assert_eq!(encode(&back, &HASH).unwrap(), bytes, "decode ∘ encode is the identity");
+                split = Some(back);
+            }
+        }
+        let mut resumed = split.expect("the run passes round 400");
+        let mut stepper = resumed.local_stepper(&cfg, &env);
+        while !resumed.is_done(&cfg) {
+            resumed.run_round(&cfg, &env, &mut stepper).unwrap();
+        }
+        assert_eq!(resumed.params_digest(), whole.params_digest());
+        assert_eq!(resumed.curve_digest(), whole.curve_digest());
+
+        let t = decode(real_checkpoint(), &HASH, &origin()).unwrap();
+        assert_eq!(&real_checkpoint()[HEADER_LEN..], postcard::to_stdvec(&t).unwrap().as_slice());
+    }
+
     proptest! {
         #![proptest_config(ProptestConfig { cases: 256, ..ProptestConfig::default() })]
 

@@ -1006,7 +1006,7 @@ mod tests {
                 let q = qua(seed);
                 metrics(q.steady_state_error - 0.005, q.episodic_reward, 0.3, 7.5)
             }
-            RewardKind::Pi2 | RewardKind::Qua => qua(seed),
+            RewardKind::Pi2 | RewardKind::Qua | RewardKind::Iasa => qua(seed),
             RewardKind::Abs => qua(seed),
         });
         let i = compare(&s, EnvKind::Acc, RewardKind::Pi1, Policy::Final, sse, Better::Lower, "steady_state_error")
@@ -1032,7 +1032,7 @@ mod tests {
                 RewardKind::Pi1 => metrics(q.steady_state_error * 10.0, q.episodic_reward, 0.3, 7.5),
                 // 100× lower errors, but every reward 20 % worse than every qua reward.
                 RewardKind::Pi2 => metrics(q.steady_state_error / 100.0, -11.5 - 0.01 * seed as f64, 0.3, 7.5),
-                RewardKind::Qua => q,
+                RewardKind::Qua | RewardKind::Iasa => q,
                 // abs fluctuates less than qua.
                 RewardKind::Abs => metrics(0.1, -21.0, 0.01, 1.0),
             }

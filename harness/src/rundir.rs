@@ -270,6 +270,43 @@ pub fn signal_name(signal: i32) -> &'static str {
 mod tests {
     use super::*;
 
+    /// The `[iasa]` section (docs/spec.md §12) is outside the hash of every other method, so
+    /// their hashes are those of a configuration without it; it is inside IASA's, with the budget
+    /// (the penalty fade is laid over it).
+    #[test]
+    fn the_iasa_section_enters_only_the_hash_of_an_iasa_run() {
+        use pireward::EnvKind;
+        for env in [EnvKind::Acc, EnvKind::Lane] {
+            let cfg = crate::config::load(env, &crate::config::Source::Default(env), &[]).unwrap();
+            assert!(!crate::config::to_text(&cfg).contains("[iasa]"), "left out of the text at its defaults");
+            // The hash as it was computed before the section existed: the text, variant, seed.
+            let without = |c: &Config, kind: RewardKind| -> [u8; 32] {
+                let mut h = Sha256::new();
+                h.update(crate::config::to_text(c).as_bytes());
+                h.update(kind.name().as_bytes());
+                h.update(3u64.to_le_bytes());
+                h.finalize().into()
+            };
+            let mut other = cfg.clone();
+            other.iasa.penalty_i_weight = 0.25;
+            other.iasa.past_errors = 18;
+            for kind in RewardKind::ALL {
+                assert!(cfg.schedules_follow_budget(), "the recipe's schedules keep the budget in the hash");
+                assert_eq!(config_hash(&cfg, kind, 3), without(&cfg, kind), "{kind:?}");
+                assert_eq!(config_hash(&other, kind, 3), config_hash(&cfg, kind, 3), "{kind:?}");
+            }
+            assert_ne!(config_hash(&other, RewardKind::Iasa, 3), config_hash(&cfg, RewardKind::Iasa, 3));
+            // The fade keeps the budget in IASA's hash even without any other schedule.
+            let mut flat = cfg.clone();
+            flat.ddpg.lr_final_fraction = 1.0;
+            flat.ddpg.noise_final_fraction = 1.0;
+            let mut longer = flat.clone();
+            longer.train.env_steps += 1000;
+            assert_eq!(config_hash(&flat, RewardKind::Qua, 0), config_hash(&longer, RewardKind::Qua, 0));
+            assert_ne!(config_hash(&flat, RewardKind::Iasa, 0), config_hash(&longer, RewardKind::Iasa, 0));
+        }
+    }
+
     #[test]
     fn curve_csv_round_trips_bit_for_bit() {
         let dir = std::env::temp_dir().join(format!("pireward-curve-{}", std::process::id()));
