@@ -432,11 +432,21 @@ pub struct ReproduceArgs {
     /// `acc:` or `lane:` to touch one model only (repeatable; passed to the train children).
     #[arg(long = "set", value_name = "[MODEL:]KEY=VALUE")]
     pub set: Vec<String>,
+    /// Leave out the rival method IASA (docs/spec.md §12), which by default runs as a fifth
+    /// method beside the four reward variants, with the same seeds and budgets.
+    #[arg(long)]
+    pub no_iasa: bool,
     #[command(flatten)]
     pub backend: BackendArgs,
 }
 
 impl ReproduceArgs {
+    /// The methods this reproduction trains: the four reward variants, then IASA unless
+    /// `--no-iasa`.
+    pub fn methods(&self) -> Vec<RewardKind> {
+        RewardKind::METHODS.into_iter().filter(|k| !(self.no_iasa && k.is_iasa())).collect()
+    }
+
     /// Refuse a `MODEL:` prefix that names no model.
     pub fn check_prefixes(&self) -> Result<()> {
         for s in &self.set {

@@ -79,7 +79,8 @@ fn trajectory_lines(sweep: &SweepData, env: EnvKind, policy: Policy, q: Quantity
             });
         }
     }
-    for kind in RewardKind::ALL {
+    // Every method with runs (IASA's line appears when the sweep holds it).
+    for kind in RewardKind::METHODS {
         let Some(median) = sweep.median_run(env, kind, policy) else { continue };
         let Some(median_traj) = median.traj(policy) else { continue };
         let runs = sweep.runs_of(env, kind);
@@ -100,7 +101,7 @@ fn trajectory_lines(sweep: &SweepData, env: EnvKind, policy: Policy, q: Quantity
 /// The learning-curve lines of one model: `f` picks the plotted value of an evaluation.
 fn curve_lines(sweep: &SweepData, env: EnvKind, f: fn(&CurvePoint) -> f64) -> Vec<Line> {
     let mut lines = Vec::new();
-    for kind in RewardKind::ALL {
+    for kind in RewardKind::METHODS {
         let Some(median) = sweep.median_run(env, kind, Policy::Final) else { continue };
         let runs = sweep.runs_of(env, kind);
         let values: Vec<Vec<f64>> = runs.iter().map(|r| r.curve.iter().map(f).collect()).collect();
@@ -341,7 +342,12 @@ pub fn seed_dots(path: &Path, sweep: &SweepData, env: EnvKind) -> Result<()> {
     root.fill(&WHITE).map_err(|e| err(&e))?;
     // (x, y, kind, policy) of every dot; the x spread within a column keeps equal values apart.
     let mut dots: Vec<(f64, f64, RewardKind, Policy)> = Vec::new();
-    for (col, kind) in RewardKind::ALL.into_iter().enumerate() {
+    // The paper's four columns, and IASA's fifth when the sweep holds runs of it.
+    let shown: Vec<RewardKind> = RewardKind::METHODS
+        .into_iter()
+        .filter(|k| !k.is_iasa() || !sweep.runs_of(env, *k).is_empty())
+        .collect();
+    for (col, &kind) in shown.iter().enumerate() {
         for (offset, policy) in [(-0.17, Policy::Final), (0.17, Policy::Best)] {
             let runs: Vec<f64> = sweep
                 .runs_of(env, kind)
@@ -356,12 +362,17 @@ pub fn seed_dots(path: &Path, sweep: &SweepData, env: EnvKind) -> Result<()> {
             }
         }
     }
-    let paper: Vec<(f64, f64, RewardKind)> =
-        RewardKind::ALL.into_iter().enumerate().map(|(c, k)| (c as f64, paper_ddpg(env, k).0, k)).collect();
+    // The paper has no IASA run: no cross in its column.
+    let paper: Vec<(f64, f64, RewardKind)> = shown
+        .iter()
+        .enumerate()
+        .map(|(c, &k)| (c as f64, paper_ddpg(env, k).0, k))
+        .filter(|p| !p.1.is_nan())
+        .collect();
     let all = dots.iter().map(|d| d.1).chain(paper.iter().map(|p| p.1));
     let (lo, hi) = all.fold((f64::INFINITY, 0.0f64), |(a, b), v| (a.min(v), b.max(v)));
     let (lo, hi) = if lo.is_finite() && hi > 0.0 { (lo / 3.0, hi * 3.0) } else { (1e-6, 1.0) };
-    let names: Vec<&str> = RewardKind::ALL.iter().map(|k| method_label(*k)).collect();
+    let names: Vec<&str> = shown.iter().map(|k| method_label(*k)).collect();
     let label = |x: &f64| {
         let i = x.round();
         if (x - i).abs() < 1e-6 && i >= 0.0 && (i as usize) < names.len() {
@@ -379,11 +390,11 @@ pub fn seed_dots(path: &Path, sweep: &SweepData, env: EnvKind) -> Result<()> {
         .margin(12)
         .x_label_area_size(40)
         .y_label_area_size(70)
-        .build_cartesian_2d(-0.5f64..3.5f64, (lo..hi).log_scale())
+        .build_cartesian_2d(-0.5f64..(shown.len() as f64 - 0.5), (lo..hi).log_scale())
         .map_err(|e| err(&e))?;
     chart
         .configure_mesh()
-        .x_labels(4)
+        .x_labels(shown.len())
         .x_label_formatter(&label)
         .y_label_formatter(&decade)
         .y_desc("steady-state error |err_T| [m] (log)")

@@ -4,7 +4,9 @@
 //! percentile intervals, the probability of improvement of each PI variant over qua (and of abs
 //! over qua on the fluctuation metrics) with intervals, per-seed success rates, the optimum under
 //! each objective (IPO-pi1, IPO-pi2), the ablation table, and a verdict computed from the
-//! intervals.
+//! intervals. When the sweep holds runs of the rival method IASA (docs/spec.md §12), it gets
+//! "DDPG-IASA" rows in every table with the same statistics, its probability of improvement over
+//! qua, pi1 and pi2, and its own verdict line; without them the report is what it was before.
 
 use std::fmt::Write as _;
 use std::fs;
@@ -76,6 +78,20 @@ fn fmt_interval(i: Option<Interval>, n: usize, f: fn(f64) -> String) -> String {
 /// adding or removing a cell moves no other (`stats::stream_for`).
 fn label(env: EnvKind, what: &str, policy: Policy, metric: &str, stat: &str) -> String {
     format!("{}/{what}/{}/{metric}/{stat}", env.name(), policy.name())
+}
+
+/// The methods a model's tables show: the paper's four variants, then IASA when the sweep has
+/// runs of it (a report of the four alone stays as it was).
+fn methods(sweep: &SweepData, env: EnvKind) -> Vec<RewardKind> {
+    RewardKind::METHODS
+        .into_iter()
+        .filter(|k| !k.is_iasa() || !sweep.runs_of(env, *k).is_empty())
+        .collect()
+}
+
+/// A paper number, or nothing where the paper has none (its NaN for IASA).
+fn paper_value(x: f64) -> Option<f64> {
+    Some(x).filter(|x| !x.is_nan())
 }
 
 /// The step budget of a model's default configuration (configs/*.toml `train.env_steps`).
@@ -150,7 +166,7 @@ pub fn write_table_csv(sweep: &SweepData, path: &Path) -> Result<()> {
                 );
                 w.serialize(row)?;
             }
-            for kind in RewardKind::ALL {
+            for kind in methods(sweep, env) {
                 let paper = paper_ddpg(env, kind);
                 for r in sweep.runs_of(env, kind) {
                     let sm = &r.summary;
@@ -164,8 +180,8 @@ pub fn write_table_csv(sweep: &SweepData, path: &Path) -> Result<()> {
                         sm.best_episode,
                         cells(r.metrics(Policy::Best)),
                         Some(sm.wall_seconds),
-                        Some(paper.0),
-                        Some(paper.1),
+                        paper_value(paper.0),
+                        paper_value(paper.1),
                         Some(sm.env_steps_budget),
                         Some(sm.env_steps),
                         Some(&sm.params_digest),
@@ -201,9 +217,25 @@ fn compare(
     better: Better,
     metric: &str,
 ) -> Comparison {
+    compare_with(sweep, env, kind, RewardKind::Qua, policy, f, better, metric)
+}
+
+/// [`compare`] against another method than qua (IASA against pi1 and pi2); the bootstrap stream
+/// is named after both.
+#[allow(clippy::too_many_arguments)]
+fn compare_with(
+    sweep: &SweepData,
+    env: EnvKind,
+    kind: RewardKind,
+    base: RewardKind,
+    policy: Policy,
+    f: fn(&Metrics) -> f64,
+    better: Better,
+    metric: &str,
+) -> Comparison {
     let c = sweep.sample(env, kind, policy, f);
-    let q = sweep.sample(env, RewardKind::Qua, policy, f);
-    let what = format!("{}-vs-qua", kind.name());
+    let q = sweep.sample(env, base, policy, f);
+    let what = format!("{}-vs-{}", kind.name(), base.name());
     Comparison {
         improvement: stats::improvement_interval(&c, &q, better, REPS, &label(env, &what, policy, metric, "poi")),
         n: (c.len(), q.len()),
@@ -337,10 +369,13 @@ fn paper_table(out: &mut String, sweep: &SweepData, env: EnvKind, policy: Policy
     };
     let ddpg_row = |out: &mut String, kind: RewardKind| {
         let (pe, pr) = paper_ddpg(env, kind);
+        let (pe, pr) = match (paper_value(pe), paper_value(pr)) {
+            (Some(e), Some(r)) => (fmt_e(e), format!("{r:.2}")),
+            _ => ("—".to_string(), "—".to_string()),
+        };
         let (em, ei, n) = cell_stats(sweep, env, kind, policy, "steady_state_error", sse, fmt_e);
         let (rm, ri, _) = cell_stats(sweep, env, kind, policy, "episodic_reward", reward, fmt_r);
-        let _ =
-            writeln!(out, "| {} | {em} | {ei} | {} | {rm} | {ri} | {:.2} | {n} |", method_label(kind), fmt_e(pe), pr);
+        let _ = writeln!(out, "| {} | {em} | {ei} | {pe} | {rm} | {ri} | {pr} | {n} |", method_label(kind));
     };
     for k in [RewardKind::Qua, RewardKind::Pi1, RewardKind::Pi2] {
         ipo_row(out, k);
@@ -350,11 +385,16 @@ fn paper_table(out: &mut String, sweep: &SweepData, env: EnvKind, policy: Policy
     }
     ipo_row(out, RewardKind::Abs);
     ddpg_row(out, RewardKind::Abs);
+    if methods(sweep, env).contains(&RewardKind::Iasa) {
+        // The rival method on the quadratic task reward (not in the paper).
+        ddpg_row(out, RewardKind::Iasa);
+    }
     out.push('\n');
 }
 
-/// One row of the improvement table: candidate, its wording, metric name, metric, direction.
-type ImprovementRow = (RewardKind, &'static str, &'static str, fn(&Metrics) -> f64, Better);
+/// One row of the improvement table: candidate, the method it is compared with, its wording,
+/// metric name, metric, direction.
+type ImprovementRow = (RewardKind, RewardKind, &'static str, &'static str, fn(&Metrics) -> f64, Better);
 
 /// One option's runs of one model: per variant, (seed, metrics) in seed order.
 type OptionRuns = (String, Vec<(RewardKind, Vec<(u64, Metrics)>)>);
@@ -363,21 +403,35 @@ type OptionRuns = (String, Vec<(RewardKind, Vec<(u64, Metrics)>)>);
 fn improvement_table(out: &mut String, sweep: &SweepData, env: EnvKind) {
     let _ = writeln!(out, "| Comparison | Metric | Policy | probability of improvement [95 % CI] | runs |");
     let _ = writeln!(out, "| --- | --- | --- | --- | --- |");
-    let rows: [ImprovementRow; 6] = [
-        (RewardKind::Pi1, "P(sse_pi1 < sse_qua)", "steady_state_error", sse, Better::Lower),
-        (RewardKind::Pi1, "P(reward_pi1 > reward_qua)", "episodic_reward", reward, Better::Higher),
-        (RewardKind::Pi2, "P(sse_pi2 < sse_qua)", "steady_state_error", sse, Better::Lower),
-        (RewardKind::Pi2, "P(reward_pi2 > reward_qua)", "episodic_reward", reward, Better::Higher),
-        (RewardKind::Abs, "P(peak_abs > peak_qua)", "rate_peak_after_transient", peak_after, Better::Higher),
-        (RewardKind::Abs, "P(TV_abs > TV_qua)", "rate_total_variation", total_variation, Better::Higher),
+    use RewardKind::{Abs, Iasa, Pi1, Pi2, Qua};
+    let mut rows: Vec<ImprovementRow> = vec![
+        (Pi1, Qua, "P(sse_pi1 < sse_qua)", "steady_state_error", sse, Better::Lower),
+        (Pi1, Qua, "P(reward_pi1 > reward_qua)", "episodic_reward", reward, Better::Higher),
+        (Pi2, Qua, "P(sse_pi2 < sse_qua)", "steady_state_error", sse, Better::Lower),
+        (Pi2, Qua, "P(reward_pi2 > reward_qua)", "episodic_reward", reward, Better::Higher),
+        (Abs, Qua, "P(peak_abs > peak_qua)", "rate_peak_after_transient", peak_after, Better::Higher),
+        (Abs, Qua, "P(TV_abs > TV_qua)", "rate_total_variation", total_variation, Better::Higher),
     ];
-    for (kind, what, metric, f, better) in rows {
+    if methods(sweep, env).contains(&Iasa) {
+        // The rival's question: an integrator in the policy against qua alone and against the
+        // integral term in the reward.
+        rows.extend([
+            (Iasa, Qua, "P(sse_iasa < sse_qua)", "steady_state_error", sse as fn(&Metrics) -> f64, Better::Lower),
+            (Iasa, Qua, "P(reward_iasa > reward_qua)", "episodic_reward", reward, Better::Higher),
+            (Iasa, Pi1, "P(sse_iasa < sse_pi1)", "steady_state_error", sse, Better::Lower),
+            (Iasa, Pi1, "P(reward_iasa > reward_pi1)", "episodic_reward", reward, Better::Higher),
+            (Iasa, Pi2, "P(sse_iasa < sse_pi2)", "steady_state_error", sse, Better::Lower),
+            (Iasa, Pi2, "P(reward_iasa > reward_pi2)", "episodic_reward", reward, Better::Higher),
+        ]);
+    }
+    for (kind, base, what, metric, f, better) in rows {
         for policy in [Policy::Final, Policy::Best] {
-            let c = compare(sweep, env, kind, policy, f, better, metric);
+            let c = compare_with(sweep, env, kind, base, policy, f, better, metric);
             let _ = writeln!(
                 out,
-                "| {} vs DDPG-qua | {what} (`{metric}`) | {} | {} | {} vs {} |",
+                "| {} vs {} | {what} (`{metric}`) | {} | {} | {} vs {} |",
                 method_label(kind),
+                method_label(base),
                 policy.name(),
                 fmt_interval(c.improvement, 2, fmt_p),
                 c.n.0,
@@ -395,7 +449,7 @@ fn success_table(out: &mut String, sweep: &SweepData, env: EnvKind) {
         "| Method | base optimum | final: successes (rate [95 % CI]) | best: successes (rate [95 % CI]) |"
     );
     let _ = writeln!(out, "| --- | --- | --- | --- |");
-    for kind in RewardKind::ALL {
+    for kind in methods(sweep, env) {
         let Some(opt) = sweep.base_optimum(env, kind) else { continue };
         let o = opt.metrics.episodic_reward;
         let cell = |policy: Policy| {
@@ -461,7 +515,9 @@ fn verdict(out: &mut String, sweep: &SweepData, env: EnvKind, policy: Policy) ->
             fmt_r(o.metrics.episodic_reward)
         );
     }
-    for kind in [RewardKind::Pi1, RewardKind::Pi2] {
+    let candidates: Vec<RewardKind> =
+        methods(sweep, env).into_iter().filter(|k| matches!(k, RewardKind::Pi1 | RewardKind::Pi2 | RewardKind::Iasa)).collect();
+    for kind in candidates {
         let e = compare(sweep, env, kind, policy, sse, Better::Lower, "steady_state_error");
         let r = compare(sweep, env, kind, policy, reward, Better::Higher, "episodic_reward");
         let cost = reward_cost_pct(sweep, env, kind, policy);
@@ -478,9 +534,25 @@ fn verdict(out: &mut String, sweep: &SweepData, env: EnvKind, policy: Policy) ->
             _ => String::new(),
         };
         let outcome = pi_outcome(sweep, env, kind, policy);
+        // IASA against the integral term in the reward, on both metrics.
+        let rival = if kind.is_iasa() {
+            let against = |base: RewardKind| {
+                let e = compare_with(sweep, env, kind, base, policy, sse, Better::Lower, "steady_state_error");
+                let r = compare_with(sweep, env, kind, base, policy, reward, Better::Higher, "episodic_reward");
+                format!(
+                    "P(sse < {b}'s) = {}, P(reward > {b}'s) = {}",
+                    fmt_interval(e.improvement, 2, fmt_p),
+                    fmt_interval(r.improvement, 2, fmt_p),
+                    b = base.name()
+                )
+            };
+            format!("; against the integral term in the reward: {}; {}", against(RewardKind::Pi1), against(RewardKind::Pi2))
+        } else {
+            String::new()
+        };
         let _ = writeln!(
             out,
-            "- {}: P(sse < qua's) = {}, P(reward > qua's) = {}, median reward cost against qua {} (positive: worse){ipo} — **{}**.",
+            "- {}: P(sse < qua's) = {}, P(reward > qua's) = {}, median reward cost against qua {} (positive: worse){ipo}{rival} — **{}**.",
             method_label(kind),
             fmt_interval(e.improvement, 2, fmt_p),
             fmt_interval(r.improvement, 2, fmt_p),
@@ -742,7 +814,7 @@ pub fn report_text(sweep: &SweepData, figures: &[Figure]) -> String {
                 );
             }
         }
-        for kind in RewardKind::ALL {
+        for kind in methods(sweep, *env) {
             let med = |p: Policy, f: fn(&Metrics) -> f64| stats::median(&sweep.sample(*env, kind, p, f));
             let _ = writeln!(
                 o,
@@ -783,7 +855,7 @@ pub fn report_text(sweep: &SweepData, figures: &[Figure]) -> String {
     );
     let _ = writeln!(o, "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |");
     for env in &envs {
-        for kind in RewardKind::ALL {
+        for kind in methods(sweep, *env) {
             for r in sweep.runs_of(*env, kind) {
                 let f = r.metrics(Policy::Final).expect("a final policy always exists");
                 let b = r.metrics(Policy::Best);

@@ -1,5 +1,6 @@
 //! `pireward reproduce`: the paper's whole experiment in one command. It solves the optimal
-//! baseline, trains every reward variant on every selected model for seeds `0..S-1` as child
+//! baseline, trains every reward variant (and the rival method IASA, docs/spec.md §12, unless
+//! `--no-iasa`) on every selected model for seeds `0..S-1` as child
 //! `pireward train` processes (`J` at a time, so a crash stays contained and every run is
 //! bit-identical to running it alone), then writes `report.md`, `table.csv` and the figures.
 //!
@@ -50,7 +51,7 @@ pub fn run(args: ReproduceArgs) -> Result<()> {
     let mut plan = Plan::new()?;
     let mut refusals = Vec::new();
     for (env, cfg) in &configs {
-        for kind in RewardKind::ALL {
+        for kind in args.methods() {
             for seed in 0..args.seeds {
                 let name = run_name(*env, kind, seed);
                 let dir = out.join("runs").join(&name);
@@ -123,7 +124,7 @@ pub fn run(args: ReproduceArgs) -> Result<()> {
     let mut runs = Vec::new();
     let mut missing = Vec::new();
     for (env, cfg) in &configs {
-        for kind in RewardKind::ALL {
+        for kind in args.methods() {
             for seed in 0..args.seeds {
                 let name = run_name(*env, kind, seed);
                 match RunData::load(*env, kind, seed, &out.join("runs").join(&name), cfg.train.env_steps) {

@@ -225,7 +225,7 @@ pub fn parse_run_name(name: &str) -> Option<(EnvKind, RewardKind, u64)> {
     let (head, seed) = name.rsplit_once("-seed")?;
     let (env, kind) = head.split_once('-')?;
     let env = [EnvKind::Acc, EnvKind::Lane].into_iter().find(|e| e.name() == env)?;
-    let kind = RewardKind::ALL.into_iter().find(|k| k.name() == kind)?;
+    let kind = RewardKind::parse(kind)?;
     Some((env, kind, seed.parse().ok()?))
 }
 

@@ -48,7 +48,7 @@ const METRICS: [&str; pireward::Metrics::COUNT] = pireward::Metrics::NAMES;
 fn reduced_sweep_writes_everything_and_skips_on_rerun() {
     let out = scratch("sweep");
     let first = reproduce(&out);
-    assert!(first.contains("8 trained"), "{first}");
+    assert!(first.contains("10 trained"), "{first}"); // four variants and IASA, two models
 
     let report = std::fs::read_to_string(out.join("report.md")).unwrap();
     for needle in [
@@ -58,6 +58,9 @@ fn reduced_sweep_writes_everything_and_skips_on_rerun() {
         "IPO-pi1",
         "DDPG-qua-pi1",
         "DDPG-abs",
+        "DDPG-IASA",
+        "P(sse_iasa < sse_pi1)",
+        "P(reward_iasa > reward_pi2)",
         "IQM",
         "probability of improvement",
         "success rates",
@@ -107,9 +110,12 @@ fn reduced_sweep_writes_everything_and_skips_on_rerun() {
         assert_eq!(text("episodes"), s["episodes"].to_string());
         assert_eq!(text("env_steps"), s["env_steps"].to_string());
         assert_eq!((text("env_steps_budget"), s["env_steps_budget"].as_u64()), ("450", Some(450)));
+        // The paper has no IASA row: its paper columns are empty.
+        let paper_empty = text("paper_steady_state_error").is_empty() && text("paper_episodic_reward").is_empty();
+        assert_eq!(paper_empty, method == "iasa", "{line}");
     }
     // The optimum of every variant's objective: IPO-qua, IPO-abs, IPO-pi1, IPO-pi2 per model.
-    assert_eq!((n_runs, n_optimal), (8, 8));
+    assert_eq!((n_runs, n_optimal), (10, 8));
 
     // A sweep's run is the run trained alone.
     let alone = out.join("alone");
@@ -130,10 +136,10 @@ fn reduced_sweep_writes_everything_and_skips_on_rerun() {
     let digest = |p: &str| json(&out.join("runs").join(p).join("summary.json"))["params_digest"].clone();
     let before = digest("lane-abs-seed0");
     let second = reproduce(&out);
-    assert!(second.contains("skipping 8 complete run(s)") && second.contains("0 trained"), "{second}");
+    assert!(second.contains("skipping 10 complete run(s)") && second.contains("0 trained"), "{second}");
     std::fs::remove_file(out.join("runs/lane-abs-seed0/summary.json")).unwrap();
     let third = reproduce(&out);
-    assert!(third.contains("1 resumed") && third.contains("7 skipped"), "{third}");
+    assert!(third.contains("1 resumed") && third.contains("9 skipped"), "{third}");
     assert_eq!(digest("lane-abs-seed0"), before);
     let _ = std::fs::remove_dir_all(&out);
 }
