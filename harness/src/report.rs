@@ -1026,6 +1026,62 @@ mod tests {
         metrics(0.05 * (s + 1.0), -21.0 - 0.1 * s, 3.0 + 0.1 * s, 27.0 + s)
     }
 
+    /// IASA's runs get their own rows, comparisons with qua, pi1 and pi2, and verdict line; a
+    /// sweep without them is reported without any IASA row.
+    #[test]
+    fn iasa_runs_get_rows_comparisons_and_a_verdict() {
+        let pi = |seed: u64| {
+            let q = qua(seed);
+            metrics(q.steady_state_error / 10.0, q.episodic_reward * 1.002, 0.3, 7.5)
+        };
+        let mut s = sweep(|kind, seed| match kind {
+            RewardKind::Qua => qua(seed),
+            RewardKind::Abs => abs(seed),
+            _ => pi(seed),
+        });
+        let plain = report_text(&s, &[]);
+        assert!(!plain.contains("IASA") && !plain.contains("iasa"), "no IASA runs, no IASA rows");
+        let mut table = std::env::temp_dir();
+        table.push(format!("pireward-report-iasa-{}.csv", std::process::id()));
+        // IASA: 10× lower errors than the PI variants, at qua's reward.
+        for seed in 0..10 {
+            let q = qua(seed);
+            let m = metrics(pi(seed).steady_state_error / 10.0, q.episodic_reward, 0.25, 7.2);
+            let env = EnvKind::Acc;
+            s.runs.push(RunData {
+                env,
+                kind: RewardKind::Iasa,
+                seed,
+                summary: summary(env, RewardKind::Iasa, seed, m),
+                curve: Vec::new(),
+                final_traj: Series::default(),
+                best_traj: None,
+            });
+        }
+        let text = report_text(&s, &[]);
+        for needle in [
+            "| DDPG-IASA | ",
+            "| DDPG-IASA vs DDPG-qua | P(sse_iasa < sse_qua) (`steady_state_error`) | final | 1.00 [1.00, 1.00] | 10 vs 10 |",
+            "| DDPG-IASA vs DDPG-qua-pi1 | P(sse_iasa < sse_pi1) (`steady_state_error`) | final | 0.99",
+            "| DDPG-IASA vs DDPG-qua-pi2 | P(reward_iasa > reward_pi2) (`episodic_reward`) | best | 0.64",
+            "DDPG-IASA cuts qua's steady-state error at little reward cost — **reproduced**",
+            "against the integral term in the reward: P(sse < pi1's) = 0.99",
+        ] {
+            assert!(text.contains(needle), "report lacks `{needle}`:\n{text}");
+        }
+        // The paper has no IASA row: its paper cells are dashes.
+        let row = text.lines().find(|l| l.starts_with("| DDPG-IASA | ")).unwrap();
+        assert_eq!(row.split(" | ").filter(|c| *c == "—").count(), 2, "{row}");
+        // Everything the four variants' report said is still said, in the same words.
+        for line in plain.lines().filter(|l| l.starts_with("| DDPG-qua-pi1 vs DDPG-qua |")) {
+            assert!(text.contains(line), "{line}");
+        }
+        write_table_csv(&s, &table).unwrap();
+        let csv = std::fs::read_to_string(&table).unwrap();
+        let _ = std::fs::remove_file(&table);
+        assert_eq!(csv.lines().filter(|l| l.starts_with("acc,iasa,")).count(), 10, "{csv}");
+    }
+
     #[test]
     fn pi_clearly_better_at_little_cost_is_reproduced() {
         let s = sweep(|kind, seed| match kind {
