@@ -241,7 +241,7 @@ fn every_key_of_both_default_configs_perturbed_loads_and_trains_or_is_refused_by
             cases.extend(perturbations(&node).into_iter().map(|p| (path.clone(), p)));
         }
         for (path, p) in cases {
-            let kind = RewardKind::ALL[tried % RewardKind::ALL.len()];
+            let kind = RewardKind::METHODS[tried % RewardKind::METHODS.len()];
             tried += 1;
             match case(env, &path, &p, kind) {
                 Ok(Outcome::Refused) => refused += 1,
@@ -283,7 +283,7 @@ proptest! {
         lane in any::<bool>(),
         pick in any::<prop::sample::Index>(),
         value in any_scalar(),
-        kind in prop::sample::select(RewardKind::ALL.to_vec()),
+        kind in prop::sample::select(RewardKind::METHODS.to_vec()),
     ) {
         let env = if lane { EnvKind::Lane } else { EnvKind::Acc };
         let paths = all_paths(env);
