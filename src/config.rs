@@ -947,7 +947,12 @@ impl Config {
         positive("iasa.penalty_exponent", ia.penalty_exponent)?;
         positive("iasa.penalty_divisor", ia.penalty_divisor)?;
         in_unit("iasa.penalty_fade_start_fraction", ia.penalty_fade_start_fraction, false)?;
-        at_most("iasa.past_errors", ia.past_errors as u64, limits::IASA_PAST as u64, "each is an observation component")?;
+        at_most(
+            "iasa.past_errors",
+            ia.past_errors as u64,
+            limits::IASA_PAST as u64,
+            "each is an observation component",
+        )?;
         Ok(())
     }
 }

@@ -434,7 +434,8 @@ impl Trainer {
         Trainer {
             kind,
             seed,
-            learner: Learner::with_action_dim(&cfg.ddpg, obs_dim, action_dim(kind), seed).with_critic_config(&cfg.critic),
+            learner: Learner::with_action_dim(&cfg.ddpg, obs_dim, action_dim(kind), seed)
+                .with_critic_config(&cfg.critic),
             round: 0,
             env_steps: 0,
             episodes_done: 0,

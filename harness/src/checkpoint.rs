@@ -148,8 +148,8 @@ mod tests {
     /// uninterrupted run; a reward variant's payload is the trainer alone, as before IASA.
     #[test]
     fn an_iasa_checkpoint_carries_the_wrapper_state_and_resumes_bit_identically() {
-        let cfg = crate::config::load(EnvKind::Lane, &Source::Smoke(EnvKind::Lane), &["iasa.past_errors=4".into()])
-            .unwrap();
+        let cfg =
+            crate::config::load(EnvKind::Lane, &Source::Smoke(EnvKind::Lane), &["iasa.past_errors=4".into()]).unwrap();
         let env = Env::from_config(&cfg).unwrap();
         let mut whole = Trainer::new(&cfg, &env, RewardKind::Iasa, 5);
         let mut stepper = whole.local_stepper(&cfg, &env);

@@ -343,10 +343,8 @@ pub fn seed_dots(path: &Path, sweep: &SweepData, env: EnvKind) -> Result<()> {
     // (x, y, kind, policy) of every dot; the x spread within a column keeps equal values apart.
     let mut dots: Vec<(f64, f64, RewardKind, Policy)> = Vec::new();
     // The paper's four columns, and IASA's fifth when the sweep holds runs of it.
-    let shown: Vec<RewardKind> = RewardKind::METHODS
-        .into_iter()
-        .filter(|k| !k.is_iasa() || !sweep.runs_of(env, *k).is_empty())
-        .collect();
+    let shown: Vec<RewardKind> =
+        RewardKind::METHODS.into_iter().filter(|k| !k.is_iasa() || !sweep.runs_of(env, *k).is_empty()).collect();
     for (col, &kind) in shown.iter().enumerate() {
         for (offset, policy) in [(-0.17, Policy::Final), (0.17, Policy::Best)] {
             let runs: Vec<f64> = sweep
@@ -363,12 +361,8 @@ pub fn seed_dots(path: &Path, sweep: &SweepData, env: EnvKind) -> Result<()> {
         }
     }
     // The paper has no IASA run: no cross in its column.
-    let paper: Vec<(f64, f64, RewardKind)> = shown
-        .iter()
-        .enumerate()
-        .map(|(c, &k)| (c as f64, paper_ddpg(env, k).0, k))
-        .filter(|p| !p.1.is_nan())
-        .collect();
+    let paper: Vec<(f64, f64, RewardKind)> =
+        shown.iter().enumerate().map(|(c, &k)| (c as f64, paper_ddpg(env, k).0, k)).filter(|p| !p.1.is_nan()).collect();
     let all = dots.iter().map(|d| d.1).chain(paper.iter().map(|p| p.1));
     let (lo, hi) = all.fold((f64::INFINITY, 0.0f64), |(a, b), v| (a.min(v), b.max(v)));
     let (lo, hi) = if lo.is_finite() && hi > 0.0 { (lo / 3.0, hi * 3.0) } else { (1e-6, 1.0) };

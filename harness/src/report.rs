@@ -83,10 +83,7 @@ fn label(env: EnvKind, what: &str, policy: Policy, metric: &str, stat: &str) -> 
 /// The methods a model's tables show: the paper's four variants, then IASA when the sweep has
 /// runs of it (a report of the four alone stays as it was).
 fn methods(sweep: &SweepData, env: EnvKind) -> Vec<RewardKind> {
-    RewardKind::METHODS
-        .into_iter()
-        .filter(|k| !k.is_iasa() || !sweep.runs_of(env, *k).is_empty())
-        .collect()
+    RewardKind::METHODS.into_iter().filter(|k| !k.is_iasa() || !sweep.runs_of(env, *k).is_empty()).collect()
 }
 
 /// A paper number, or nothing where the paper has none (its NaN for IASA).
@@ -515,8 +512,10 @@ fn verdict(out: &mut String, sweep: &SweepData, env: EnvKind, policy: Policy) ->
             fmt_r(o.metrics.episodic_reward)
         );
     }
-    let candidates: Vec<RewardKind> =
-        methods(sweep, env).into_iter().filter(|k| matches!(k, RewardKind::Pi1 | RewardKind::Pi2 | RewardKind::Iasa)).collect();
+    let candidates: Vec<RewardKind> = methods(sweep, env)
+        .into_iter()
+        .filter(|k| matches!(k, RewardKind::Pi1 | RewardKind::Pi2 | RewardKind::Iasa))
+        .collect();
     for kind in candidates {
         let e = compare(sweep, env, kind, policy, sse, Better::Lower, "steady_state_error");
         let r = compare(sweep, env, kind, policy, reward, Better::Higher, "episodic_reward");
@@ -546,7 +545,11 @@ fn verdict(out: &mut String, sweep: &SweepData, env: EnvKind, policy: Policy) ->
                     b = base.name()
                 )
             };
-            format!("; against the integral term in the reward: {}; {}", against(RewardKind::Pi1), against(RewardKind::Pi2))
+            format!(
+                "; against the integral term in the reward: {}; {}",
+                against(RewardKind::Pi1),
+                against(RewardKind::Pi2)
+            )
         } else {
             String::new()
         };

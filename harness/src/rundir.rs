@@ -87,7 +87,8 @@ pub fn config_hash(cfg: &Config, kind: RewardKind, seed: u64) -> [u8; 32] {
     if !kind.is_iasa() {
         c.iasa = Default::default();
     }
-    if !c.schedules_follow_budget() && !(kind.is_iasa() && c.iasa.follows_budget()) {
+    let follows_budget = c.schedules_follow_budget() || (kind.is_iasa() && c.iasa.follows_budget());
+    if !follows_budget {
         c.train.env_steps = 0;
     }
     let mut h = Sha256::new();

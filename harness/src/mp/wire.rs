@@ -229,7 +229,9 @@ mod tests {
 
     fn transition() -> Transition {
         Transition {
-            obs: std::array::from_fn(|i| [1.0, -0.0, f64::MIN_POSITIVE, 3.5, 1e300, -7.25, 0.5, 1.25][i % 8] + i as f64),
+            obs: std::array::from_fn(|i| {
+                [1.0, -0.0, f64::MIN_POSITIVE, 3.5, 1e300, -7.25, 0.5, 1.25][i % 8] + i as f64
+            }),
             next_obs: std::array::from_fn(|i| {
                 if i == 7 {
                     f64::from_bits(0x7ff8_0000_0000_1234)
