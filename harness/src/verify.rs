@@ -1,5 +1,5 @@
 //! `pireward verify`: the reproducibility gate. Every smoke case (`configs/smoke/*.toml` × the four
-//! reward variants) is trained three ways — in-process, with 2 worker processes, and stopped
+//! reward variants and the rival method IASA, docs/spec.md §12) is trained three ways — in-process, with 2 worker processes, and stopped
 //! halfway then resumed — and every way's digests are compared with each other and with the
 //! committed snapshots (`snapshots/smoke-<env>-<reward>.snap`, embedded at build time). One table,
 //! exit code 1 on any mismatch. `--defaults` checks seed 0 of every case at the default configs
