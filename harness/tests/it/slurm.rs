@@ -171,7 +171,7 @@ fn a_reproduction_through_slurm_equals_the_local_one() {
     assert!(c.contains("following Slurm job") && !c.contains("submitted Slurm job"), "{c}");
     assert!(cluster.join("slurm/array.sbatch").exists() && cluster.join("jobs.tsv").exists());
     assert_eq!(runs(&local), runs(&cluster));
-    assert_eq!(runs(&local).len(), 8);
+    assert_eq!(runs(&local).len(), 10); // four variants and IASA, two models
     for r in runs(&local) {
         same_run(&local.join("runs").join(&r), &cluster.join("runs").join(&r));
     }
@@ -192,11 +192,11 @@ fn a_reproduction_through_slurm_equals_the_local_one() {
         );
     }
     // Any single run of the cluster's result, rerun here, has the same digests.
-    let check = ok_stdout(run(&["jobs", "--plan", cluster.to_str().unwrap(), "--check", "5"]));
+    let check = ok_stdout(run(&["jobs", "--plan", cluster.to_str().unwrap(), "--check", "6"]));
     assert!(check.contains("lane-pi1-seed0") && check.contains("equal, bit for bit"), "{check}");
     // The same command again submits nothing: every run is complete.
     let again = ok(&reduced(&cluster, &["--backend", "slurm"]));
-    assert!(again.contains("skipping 8 complete run(s)") && !again.contains("submitted Slurm job"), "{again}");
+    assert!(again.contains("skipping 10 complete run(s)") && !again.contains("submitted Slurm job"), "{again}");
     let _ = std::fs::remove_dir_all(&root);
 }
 
@@ -408,11 +408,11 @@ fn the_plan_runs_on_another_engine_and_the_results_follow() {
     assert!(!out.join("runs").exists());
     // Write the plan only: nothing trains.
     let said = ok(&run(&one_seed("lane", 2, &out, &["--backend", "plan"])));
-    assert!(said.contains("jobs.tsv") && said.contains("4 of 4"), "{said}");
+    assert!(said.contains("jobs.tsv") && said.contains("5 of 5"), "{said}");
     assert!(!out.join("runs/lane-qua-seed0/summary.json").exists());
     // `sh` stands in for GNU parallel: one command a line.
     let cmds = ok_stdout(run(&["jobs", "--plan", d]));
-    assert_eq!(cmds.lines().count(), 4, "{cmds}");
+    assert_eq!(cmds.lines().count(), 5, "{cmds}"); // four variants and IASA
     assert!(cmds.lines().all(|l| l.contains(" train ") && l.ends_with(" --if-needed")), "{cmds}");
     let st = Command::new("sh").arg("-c").arg(&cmds).stdout(Stdio::null()).stderr(Stdio::null()).status().unwrap();
     assert!(st.success());
@@ -434,7 +434,7 @@ fn the_plan_runs_on_another_engine_and_the_results_follow() {
     fails(&["jobs", "--plan", d, "--check", "3"], &["the rerun differs", "lane-abs-seed0"]);
     // The same reproduce command now only writes the results.
     let report = ok(&run(&one_seed("lane", 2, &out, &[])));
-    assert!(report.contains("skipping 4 complete run(s)"), "{report}");
+    assert!(report.contains("skipping 5 complete run(s)"), "{report}");
     assert!(out.join("report.md").exists());
     // And a run made by the plan is the run trained alone.
     let alone = out.join("alone");
