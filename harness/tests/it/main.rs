@@ -5,6 +5,7 @@
 mod common;
 
 mod cli;
+mod iasa;
 mod mp;
 mod reproduce;
 mod shm;
