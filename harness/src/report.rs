@@ -611,7 +611,7 @@ fn ablation_section(out: &mut String, sweep: &SweepData, envs: &[EnvKind]) {
     for env in envs {
         let mut options: Vec<OptionRuns> = vec![(
             "main runs".into(),
-            RewardKind::ALL
+            RewardKind::METHODS
                 .into_iter()
                 .map(|k| {
                     let v = sweep.runs_of(*env, k).iter().filter_map(|r| Some((r.seed, r.metrics(policy)?))).collect();
@@ -622,7 +622,7 @@ fn ablation_section(out: &mut String, sweep: &SweepData, envs: &[EnvKind]) {
         for a in &sweep.ablations {
             options.push((
                 if a.beyond_paper { format!("{} (beyond the paper)", a.option) } else { a.option.clone() },
-                RewardKind::ALL.into_iter().map(|k| (k, a.metrics(*env, k, policy))).collect(),
+                RewardKind::METHODS.into_iter().map(|k| (k, a.metrics(*env, k, policy))).collect(),
             ));
         }
         for (option, cells) in &options {
@@ -725,9 +725,14 @@ fn selection_section(out: &mut String, sweep: &SweepData, envs: &[EnvKind]) {
     );
     let _ = writeln!(
         out,
-        "Per option: each variant's median over seeds of the normalised final gap (J_opt − J)/|J_opt| of the base episodic reward (qua, pi1, pi2 against IPO-qua; abs against IPO-abs), then the **score**, the median over the variants (lower is better); scores within 1 % of the lowest are tied and broken by the same score on the best policies. `main runs` are restricted to the options' seeds. Options beyond the paper (warm start, observing t/T and c_I) are never candidates and are left out.\n"
+        "Per option: each variant's median over seeds of the normalised final gap (J_opt − J)/|J_opt| of the base episodic reward (qua, pi1, pi2 against IPO-qua; abs against IPO-abs; the rival IASA, when the options were run with it, as a fifth variant against IPO-qua), then the **score**, the median over the variants (lower is better); scores within 1 % of the lowest are tied and broken by the same score on the best policies. `main runs` are restricted to the options' seeds. Options beyond the paper (warm start, observing t/T and c_I) are never candidates and are left out.\n"
     );
-    let kinds: Vec<RewardKind> = RewardKind::ALL.into_iter().collect();
+    // IASA counts as a fifth variant (docs/recipe.md) once the search ran it; a search of the
+    // four variants alone is scored over those four, as it was planned.
+    let with_iasa = envs
+        .iter()
+        .any(|env| sweep.ablations.iter().any(|a| !a.metrics(*env, RewardKind::Iasa, Policy::Final).is_empty()));
+    let kinds: Vec<RewardKind> = RewardKind::METHODS.into_iter().filter(|k| with_iasa || !k.is_iasa()).collect();
     let head: Vec<String> = kinds.iter().map(|k| format!("gap {}", k.name())).collect();
     let _ = writeln!(out, "| Model | Option | seeds | {} | score (final) | score (best) | chosen |", head.join(" | "));
     let _ = writeln!(out, "| --- | --- | --- |{} --- | --- | --- |", " --- |".repeat(kinds.len()));
@@ -1376,6 +1381,44 @@ mod tests {
         let mut partial = cells.clone();
         partial[2].1.clear();
         assert!(selection_score(&s, EnvKind::Acc, &partial).is_none());
+    }
+
+    /// IASA enters the selection rule as a fifth variant against IPO-qua once the search ran it;
+    /// a search of the four variants alone is scored over those four.
+    #[test]
+    fn the_selection_rule_takes_iasa_as_a_fifth_variant_against_ipo_qua() {
+        let dir = std::env::temp_dir().join(format!("pireward-selection-iasa-{}", std::process::id()));
+        let _ = fs::remove_dir_all(&dir);
+        let cfg = config::load(EnvKind::Acc, &Source::Default(EnvKind::Acc), &[]).unwrap();
+        let text_with = |methods: &[RewardKind]| {
+            let _ = fs::remove_dir_all(&dir);
+            for &kind in methods {
+                for seed in 0..3 {
+                    let run = dir.join("popart").join("runs").join(format!("acc-{}-seed{seed}", kind.name()));
+                    fs::create_dir_all(&run).unwrap();
+                    let m = if kind == RewardKind::Abs { abs(seed) } else { qua(seed) };
+                    crate::rundir::write_summary(&run, &summary(EnvKind::Acc, kind, seed, m)).unwrap();
+                    fs::write(run.join("config.toml"), config::to_text(&cfg)).unwrap();
+                }
+            }
+            let mut s = sweep(|kind, seed| if kind == RewardKind::Abs { abs(seed) } else { qua(seed) });
+            s.ablations = crate::results::load_ablations(&dir).unwrap();
+            (report_text(&s, &[]), s)
+        };
+        let (four, _) = text_with(&RewardKind::ALL);
+        assert!(four.contains("| gap abs | score (final)") && !four.contains("gap iasa"), "{four}");
+        let (five, s) = text_with(&RewardKind::METHODS);
+        assert!(five.contains("| gap abs | gap iasa | score (final)"), "{five}");
+        // The main runs have no IASA runs here, so only the option is scored.
+        let cells: Cells = RewardKind::METHODS
+            .into_iter()
+            .map(|k| (k, s.ablations[0].metrics(EnvKind::Acc, k, Policy::Final)))
+            .collect();
+        let (gaps, score) = selection_score(&s, EnvKind::Acc, &cells).unwrap();
+        let q = (-9.110979 - (-9.30 - 0.01)) / 9.110979;
+        assert_eq!(gaps.len(), 5);
+        assert!((gaps[4] - q).abs() < 1e-12 && (score - q).abs() < 1e-12, "{gaps:?}");
+        let _ = fs::remove_dir_all(&dir);
     }
 
     #[test]
