@@ -1209,6 +1209,15 @@ mod tests {
         let csv = std::fs::read_to_string(&table).unwrap();
         let _ = std::fs::remove_file(&table);
         assert_eq!(csv.lines().filter(|l| l.starts_with("acc,iasa,")).count(), 10, "{csv}");
+        // The dot plot gets a fifth column: 5 methods × 10 seeds × (final, best), no paper cross.
+        let dir = std::env::temp_dir().join(format!("pireward-dots-iasa-{}", std::process::id()));
+        fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("seeds_acc.svg");
+        crate::figures::seed_dots(&path, &s, EnvKind::Acc).unwrap();
+        let svg = fs::read_to_string(&path).unwrap();
+        let _ = fs::remove_dir_all(&dir);
+        assert!(!svg.contains("NaN") && svg.contains("DDPG-IASA"), "{svg}");
+        assert_eq!(svg.matches("<circle").count(), 100);
     }
 
     #[test]
