@@ -1,6 +1,8 @@
 //! Binary checkpoints: a fixed header (magic, format version, config hash, payload length,
-//! payload SHA-256) followed by the postcard encoding of the core's `Trainer`. Written atomically
-//! (temporary file, fsync, rename); a damaged, foreign or other-version file is refused whole.
+//! payload SHA-256) followed by the postcard encoding of the core's `Trainer` (for an IASA run,
+//! then the postcard encoding of its instances' IASA states, docs/spec.md §12: appended, so the
+//! payload of every other run keeps its layout and version). Written atomically (temporary file,
+//! fsync, rename); a damaged, foreign or other-version file is refused whole.
 
 use std::fs::{self, File};
 use std::io::Write;
@@ -20,7 +22,11 @@ const HEADER_LEN: usize = 8 + 4 + 32 + 8 + 32;
 
 /// Encode `trainer` behind the header.
 pub fn encode(trainer: &Trainer, config_hash: &[u8; 32]) -> Result<Vec<u8>> {
-    let payload = postcard::to_stdvec(trainer).context("cannot encode the checkpoint")?;
+    let mut payload = postcard::to_stdvec(trainer).context("cannot encode the checkpoint")?;
+    if trainer.kind.is_iasa() {
+        let states = postcard::to_stdvec(&trainer.iasa_states()).context("cannot encode the IASA states")?;
+        payload.extend_from_slice(&states);
+    }
     let mut out = Vec::with_capacity(HEADER_LEN + payload.len());
     out.extend_from_slice(MAGIC);
     out.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
@@ -71,7 +77,16 @@ fn decode_inner(bytes: &[u8], expected_hash: Option<&[u8; 32]>, origin: &Path) -
             hex(expected_hash)
         );
     }
-    postcard::from_bytes(payload).map_err(|e| anyhow!("checkpoint {o}: cannot decode the payload: {e}"))
+    let (mut trainer, rest) = postcard::take_from_bytes::<Trainer>(payload)
+        .map_err(|e| anyhow!("checkpoint {o}: cannot decode the payload: {e}"))?;
+    if trainer.kind.is_iasa() {
+        let states: Vec<pireward::iasa::IasaState> =
+            postcard::from_bytes(rest).map_err(|e| anyhow!("checkpoint {o}: cannot decode the IASA states: {e}"))?;
+        trainer.set_iasa_states(&states).map_err(|e| anyhow!("checkpoint {o}: {e}"))?;
+    } else if !rest.is_empty() {
+        bail!("checkpoint {o}: {} bytes after the trainer", rest.len());
+    }
+    Ok(trainer)
 }
 
 /// Write `bytes` to `path` atomically: a temporary file beside it, fsync, rename, fsync the dir.
@@ -126,6 +141,40 @@ mod tests {
         let t = decode(real_checkpoint(), &HASH, &origin()).unwrap();
         assert_eq!((t.kind, t.seed, t.round), (RewardKind::Pi1, 3, 1));
         assert_eq!(encode(&t, &HASH).unwrap(), real_checkpoint(), "decode ∘ encode is the identity");
+    }
+
+    /// An IASA checkpoint carries the instances' integrator, previous `a_P` and past errors
+    /// after the trainer, and a run resumed from it mid-episode ends bit-identical to the
+    /// uninterrupted run; a reward variant's payload is the trainer alone, as before IASA.
+    #[test]
+    fn an_iasa_checkpoint_carries_the_wrapper_state_and_resumes_bit_identically() {
+        let cfg =
+            crate::config::load(EnvKind::Lane, &Source::Smoke(EnvKind::Lane), &["iasa.past_errors=4".into()]).unwrap();
+        let env = Env::from_config(&cfg).unwrap();
+        let mut whole = Trainer::new(&cfg, &env, RewardKind::Iasa, 5);
+        let mut stepper = whole.local_stepper(&cfg, &env);
+        let mut split = None;
+        while !whole.is_done(&cfg) {
+            whole.run_round(&cfg, &env, &mut stepper).unwrap();
+            if whole.round == 400 {
+                let bytes = encode(&whole, &HASH).unwrap();
+                let back = decode(&bytes, &HASH, &origin()).unwrap();
+                assert_eq!(back.iasa_states(), whole.iasa_states());
+                assert!(back.iasa_states().iter().all(|s| s.s_i != 0.0 && s.past[3] != 0.0), "mid-episode state");
+                assert_eq!(encode(&back, &HASH).unwrap(), bytes, "decode ∘ encode is the identity");
+                split = Some(back);
+            }
+        }
+        let mut resumed = split.expect("the run passes round 400");
+        let mut stepper = resumed.local_stepper(&cfg, &env);
+        while !resumed.is_done(&cfg) {
+            resumed.run_round(&cfg, &env, &mut stepper).unwrap();
+        }
+        assert_eq!(resumed.params_digest(), whole.params_digest());
+        assert_eq!(resumed.curve_digest(), whole.curve_digest());
+
+        let t = decode(real_checkpoint(), &HASH, &origin()).unwrap();
+        assert_eq!(&real_checkpoint()[HEADER_LEN..], postcard::to_stdvec(&t).unwrap().as_slice());
     }
 
     proptest! {

@@ -103,6 +103,10 @@ pub enum RewardArg {
     Pi1,
     /// C_qua plus the sigmoid-weighted integral term.
     Pi2,
+    /// Not a reward variant: the rival method IASA (integral-action state augmentation, Weber
+    /// et al. 2023; docs/spec.md §12) on C_qua, with its `[iasa]` parameters. Run directories
+    /// are named `<env>-iasa-seed<S>`.
+    Iasa,
 }
 
 impl From<RewardArg> for RewardKind {
@@ -112,6 +116,7 @@ impl From<RewardArg> for RewardKind {
             RewardArg::Abs => RewardKind::Abs,
             RewardArg::Pi1 => RewardKind::Pi1,
             RewardArg::Pi2 => RewardKind::Pi2,
+            RewardArg::Iasa => RewardKind::Iasa,
         }
     }
 }
@@ -427,11 +432,21 @@ pub struct ReproduceArgs {
     /// `acc:` or `lane:` to touch one model only (repeatable; passed to the train children).
     #[arg(long = "set", value_name = "[MODEL:]KEY=VALUE")]
     pub set: Vec<String>,
+    /// Leave out the rival method IASA (docs/spec.md §12), which by default runs as a fifth
+    /// method beside the four reward variants, with the same seeds and budgets.
+    #[arg(long)]
+    pub no_iasa: bool,
     #[command(flatten)]
     pub backend: BackendArgs,
 }
 
 impl ReproduceArgs {
+    /// The methods this reproduction trains: the four reward variants, then IASA unless
+    /// `--no-iasa`.
+    pub fn methods(&self) -> Vec<RewardKind> {
+        RewardKind::METHODS.into_iter().filter(|k| !(self.no_iasa && k.is_iasa())).collect()
+    }
+
     /// Refuse a `MODEL:` prefix that names no model.
     pub fn check_prefixes(&self) -> Result<()> {
         for s in &self.set {

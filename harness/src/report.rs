@@ -4,7 +4,9 @@
 //! percentile intervals, the probability of improvement of each PI variant over qua (and of abs
 //! over qua on the fluctuation metrics) with intervals, per-seed success rates, the optimum under
 //! each objective (IPO-pi1, IPO-pi2), the ablation table, and a verdict computed from the
-//! intervals.
+//! intervals. When the sweep holds runs of the rival method IASA (docs/spec.md §12), it gets
+//! "DDPG-IASA" rows in every table with the same statistics, its probability of improvement over
+//! qua, pi1 and pi2, and its own verdict line; without them the report is what it was before.
 
 use std::fmt::Write as _;
 use std::fs;
@@ -76,6 +78,17 @@ fn fmt_interval(i: Option<Interval>, n: usize, f: fn(f64) -> String) -> String {
 /// adding or removing a cell moves no other (`stats::stream_for`).
 fn label(env: EnvKind, what: &str, policy: Policy, metric: &str, stat: &str) -> String {
     format!("{}/{what}/{}/{metric}/{stat}", env.name(), policy.name())
+}
+
+/// The methods a model's tables show: the paper's four variants, then IASA when the sweep has
+/// runs of it (a report of the four alone stays as it was).
+fn methods(sweep: &SweepData, env: EnvKind) -> Vec<RewardKind> {
+    RewardKind::METHODS.into_iter().filter(|k| !k.is_iasa() || !sweep.runs_of(env, *k).is_empty()).collect()
+}
+
+/// A paper number, or nothing where the paper has none (its NaN for IASA).
+fn paper_value(x: f64) -> Option<f64> {
+    Some(x).filter(|x| !x.is_nan())
 }
 
 /// The step budget of a model's default configuration (configs/*.toml `train.env_steps`).
@@ -150,7 +163,7 @@ pub fn write_table_csv(sweep: &SweepData, path: &Path) -> Result<()> {
                 );
                 w.serialize(row)?;
             }
-            for kind in RewardKind::ALL {
+            for kind in methods(sweep, env) {
                 let paper = paper_ddpg(env, kind);
                 for r in sweep.runs_of(env, kind) {
                     let sm = &r.summary;
@@ -164,8 +177,8 @@ pub fn write_table_csv(sweep: &SweepData, path: &Path) -> Result<()> {
                         sm.best_episode,
                         cells(r.metrics(Policy::Best)),
                         Some(sm.wall_seconds),
-                        Some(paper.0),
-                        Some(paper.1),
+                        paper_value(paper.0),
+                        paper_value(paper.1),
                         Some(sm.env_steps_budget),
                         Some(sm.env_steps),
                         Some(&sm.params_digest),
@@ -201,9 +214,25 @@ fn compare(
     better: Better,
     metric: &str,
 ) -> Comparison {
+    compare_with(sweep, env, kind, RewardKind::Qua, policy, f, better, metric)
+}
+
+/// [`compare`] against another method than qua (IASA against pi1 and pi2); the bootstrap stream
+/// is named after both.
+#[allow(clippy::too_many_arguments)]
+fn compare_with(
+    sweep: &SweepData,
+    env: EnvKind,
+    kind: RewardKind,
+    base: RewardKind,
+    policy: Policy,
+    f: fn(&Metrics) -> f64,
+    better: Better,
+    metric: &str,
+) -> Comparison {
     let c = sweep.sample(env, kind, policy, f);
-    let q = sweep.sample(env, RewardKind::Qua, policy, f);
-    let what = format!("{}-vs-qua", kind.name());
+    let q = sweep.sample(env, base, policy, f);
+    let what = format!("{}-vs-{}", kind.name(), base.name());
     Comparison {
         improvement: stats::improvement_interval(&c, &q, better, REPS, &label(env, &what, policy, metric, "poi")),
         n: (c.len(), q.len()),
@@ -337,10 +366,13 @@ fn paper_table(out: &mut String, sweep: &SweepData, env: EnvKind, policy: Policy
     };
     let ddpg_row = |out: &mut String, kind: RewardKind| {
         let (pe, pr) = paper_ddpg(env, kind);
+        let (pe, pr) = match (paper_value(pe), paper_value(pr)) {
+            (Some(e), Some(r)) => (fmt_e(e), format!("{r:.2}")),
+            _ => ("—".to_string(), "—".to_string()),
+        };
         let (em, ei, n) = cell_stats(sweep, env, kind, policy, "steady_state_error", sse, fmt_e);
         let (rm, ri, _) = cell_stats(sweep, env, kind, policy, "episodic_reward", reward, fmt_r);
-        let _ =
-            writeln!(out, "| {} | {em} | {ei} | {} | {rm} | {ri} | {:.2} | {n} |", method_label(kind), fmt_e(pe), pr);
+        let _ = writeln!(out, "| {} | {em} | {ei} | {pe} | {rm} | {ri} | {pr} | {n} |", method_label(kind));
     };
     for k in [RewardKind::Qua, RewardKind::Pi1, RewardKind::Pi2] {
         ipo_row(out, k);
@@ -350,11 +382,16 @@ fn paper_table(out: &mut String, sweep: &SweepData, env: EnvKind, policy: Policy
     }
     ipo_row(out, RewardKind::Abs);
     ddpg_row(out, RewardKind::Abs);
+    if methods(sweep, env).contains(&RewardKind::Iasa) {
+        // The rival method on the quadratic task reward (not in the paper).
+        ddpg_row(out, RewardKind::Iasa);
+    }
     out.push('\n');
 }
 
-/// One row of the improvement table: candidate, its wording, metric name, metric, direction.
-type ImprovementRow = (RewardKind, &'static str, &'static str, fn(&Metrics) -> f64, Better);
+/// One row of the improvement table: candidate, the method it is compared with, its wording,
+/// metric name, metric, direction.
+type ImprovementRow = (RewardKind, RewardKind, &'static str, &'static str, fn(&Metrics) -> f64, Better);
 
 /// One option's runs of one model: per variant, (seed, metrics) in seed order.
 type OptionRuns = (String, Vec<(RewardKind, Vec<(u64, Metrics)>)>);
@@ -363,21 +400,35 @@ type OptionRuns = (String, Vec<(RewardKind, Vec<(u64, Metrics)>)>);
 fn improvement_table(out: &mut String, sweep: &SweepData, env: EnvKind) {
     let _ = writeln!(out, "| Comparison | Metric | Policy | probability of improvement [95 % CI] | runs |");
     let _ = writeln!(out, "| --- | --- | --- | --- | --- |");
-    let rows: [ImprovementRow; 6] = [
-        (RewardKind::Pi1, "P(sse_pi1 < sse_qua)", "steady_state_error", sse, Better::Lower),
-        (RewardKind::Pi1, "P(reward_pi1 > reward_qua)", "episodic_reward", reward, Better::Higher),
-        (RewardKind::Pi2, "P(sse_pi2 < sse_qua)", "steady_state_error", sse, Better::Lower),
-        (RewardKind::Pi2, "P(reward_pi2 > reward_qua)", "episodic_reward", reward, Better::Higher),
-        (RewardKind::Abs, "P(peak_abs > peak_qua)", "rate_peak_after_transient", peak_after, Better::Higher),
-        (RewardKind::Abs, "P(TV_abs > TV_qua)", "rate_total_variation", total_variation, Better::Higher),
+    use RewardKind::{Abs, Iasa, Pi1, Pi2, Qua};
+    let mut rows: Vec<ImprovementRow> = vec![
+        (Pi1, Qua, "P(sse_pi1 < sse_qua)", "steady_state_error", sse, Better::Lower),
+        (Pi1, Qua, "P(reward_pi1 > reward_qua)", "episodic_reward", reward, Better::Higher),
+        (Pi2, Qua, "P(sse_pi2 < sse_qua)", "steady_state_error", sse, Better::Lower),
+        (Pi2, Qua, "P(reward_pi2 > reward_qua)", "episodic_reward", reward, Better::Higher),
+        (Abs, Qua, "P(peak_abs > peak_qua)", "rate_peak_after_transient", peak_after, Better::Higher),
+        (Abs, Qua, "P(TV_abs > TV_qua)", "rate_total_variation", total_variation, Better::Higher),
     ];
-    for (kind, what, metric, f, better) in rows {
+    if methods(sweep, env).contains(&Iasa) {
+        // The rival's question: an integrator in the policy against qua alone and against the
+        // integral term in the reward.
+        rows.extend([
+            (Iasa, Qua, "P(sse_iasa < sse_qua)", "steady_state_error", sse as fn(&Metrics) -> f64, Better::Lower),
+            (Iasa, Qua, "P(reward_iasa > reward_qua)", "episodic_reward", reward, Better::Higher),
+            (Iasa, Pi1, "P(sse_iasa < sse_pi1)", "steady_state_error", sse, Better::Lower),
+            (Iasa, Pi1, "P(reward_iasa > reward_pi1)", "episodic_reward", reward, Better::Higher),
+            (Iasa, Pi2, "P(sse_iasa < sse_pi2)", "steady_state_error", sse, Better::Lower),
+            (Iasa, Pi2, "P(reward_iasa > reward_pi2)", "episodic_reward", reward, Better::Higher),
+        ]);
+    }
+    for (kind, base, what, metric, f, better) in rows {
         for policy in [Policy::Final, Policy::Best] {
-            let c = compare(sweep, env, kind, policy, f, better, metric);
+            let c = compare_with(sweep, env, kind, base, policy, f, better, metric);
             let _ = writeln!(
                 out,
-                "| {} vs DDPG-qua | {what} (`{metric}`) | {} | {} | {} vs {} |",
+                "| {} vs {} | {what} (`{metric}`) | {} | {} | {} vs {} |",
                 method_label(kind),
+                method_label(base),
                 policy.name(),
                 fmt_interval(c.improvement, 2, fmt_p),
                 c.n.0,
@@ -395,7 +446,7 @@ fn success_table(out: &mut String, sweep: &SweepData, env: EnvKind) {
         "| Method | base optimum | final: successes (rate [95 % CI]) | best: successes (rate [95 % CI]) |"
     );
     let _ = writeln!(out, "| --- | --- | --- | --- |");
-    for kind in RewardKind::ALL {
+    for kind in methods(sweep, env) {
         let Some(opt) = sweep.base_optimum(env, kind) else { continue };
         let o = opt.metrics.episodic_reward;
         let cell = |policy: Policy| {
@@ -461,7 +512,11 @@ fn verdict(out: &mut String, sweep: &SweepData, env: EnvKind, policy: Policy) ->
             fmt_r(o.metrics.episodic_reward)
         );
     }
-    for kind in [RewardKind::Pi1, RewardKind::Pi2] {
+    let candidates: Vec<RewardKind> = methods(sweep, env)
+        .into_iter()
+        .filter(|k| matches!(k, RewardKind::Pi1 | RewardKind::Pi2 | RewardKind::Iasa))
+        .collect();
+    for kind in candidates {
         let e = compare(sweep, env, kind, policy, sse, Better::Lower, "steady_state_error");
         let r = compare(sweep, env, kind, policy, reward, Better::Higher, "episodic_reward");
         let cost = reward_cost_pct(sweep, env, kind, policy);
@@ -478,9 +533,29 @@ fn verdict(out: &mut String, sweep: &SweepData, env: EnvKind, policy: Policy) ->
             _ => String::new(),
         };
         let outcome = pi_outcome(sweep, env, kind, policy);
+        // IASA against the integral term in the reward, on both metrics.
+        let rival = if kind.is_iasa() {
+            let against = |base: RewardKind| {
+                let e = compare_with(sweep, env, kind, base, policy, sse, Better::Lower, "steady_state_error");
+                let r = compare_with(sweep, env, kind, base, policy, reward, Better::Higher, "episodic_reward");
+                format!(
+                    "P(sse < {b}'s) = {}, P(reward > {b}'s) = {}",
+                    fmt_interval(e.improvement, 2, fmt_p),
+                    fmt_interval(r.improvement, 2, fmt_p),
+                    b = base.name()
+                )
+            };
+            format!(
+                "; against the integral term in the reward: {}; {}",
+                against(RewardKind::Pi1),
+                against(RewardKind::Pi2)
+            )
+        } else {
+            String::new()
+        };
         let _ = writeln!(
             out,
-            "- {}: P(sse < qua's) = {}, P(reward > qua's) = {}, median reward cost against qua {} (positive: worse){ipo} — **{}**.",
+            "- {}: P(sse < qua's) = {}, P(reward > qua's) = {}, median reward cost against qua {} (positive: worse){ipo}{rival} — **{}**.",
             method_label(kind),
             fmt_interval(e.improvement, 2, fmt_p),
             fmt_interval(r.improvement, 2, fmt_p),
@@ -536,7 +611,7 @@ fn ablation_section(out: &mut String, sweep: &SweepData, envs: &[EnvKind]) {
     for env in envs {
         let mut options: Vec<OptionRuns> = vec![(
             "main runs".into(),
-            RewardKind::ALL
+            RewardKind::METHODS
                 .into_iter()
                 .map(|k| {
                     let v = sweep.runs_of(*env, k).iter().filter_map(|r| Some((r.seed, r.metrics(policy)?))).collect();
@@ -547,7 +622,7 @@ fn ablation_section(out: &mut String, sweep: &SweepData, envs: &[EnvKind]) {
         for a in &sweep.ablations {
             options.push((
                 if a.beyond_paper { format!("{} (beyond the paper)", a.option) } else { a.option.clone() },
-                RewardKind::ALL.into_iter().map(|k| (k, a.metrics(*env, k, policy))).collect(),
+                RewardKind::METHODS.into_iter().map(|k| (k, a.metrics(*env, k, policy))).collect(),
             ));
         }
         for (option, cells) in &options {
@@ -650,9 +725,14 @@ fn selection_section(out: &mut String, sweep: &SweepData, envs: &[EnvKind]) {
     );
     let _ = writeln!(
         out,
-        "Per option: each variant's median over seeds of the normalised final gap (J_opt − J)/|J_opt| of the base episodic reward (qua, pi1, pi2 against IPO-qua; abs against IPO-abs), then the **score**, the median over the variants (lower is better); scores within 1 % of the lowest are tied and broken by the same score on the best policies. `main runs` are restricted to the options' seeds. Options beyond the paper (warm start, observing t/T and c_I) are never candidates and are left out.\n"
+        "Per option: each variant's median over seeds of the normalised final gap (J_opt − J)/|J_opt| of the base episodic reward (qua, pi1, pi2 against IPO-qua; abs against IPO-abs; the rival IASA, when the options were run with it, as a fifth variant against IPO-qua), then the **score**, the median over the variants (lower is better); scores within 1 % of the lowest are tied and broken by the same score on the best policies. `main runs` are restricted to the options' seeds. Options beyond the paper (warm start, observing t/T and c_I) are never candidates and are left out.\n"
     );
-    let kinds: Vec<RewardKind> = RewardKind::ALL.into_iter().collect();
+    // IASA counts as a fifth variant (docs/recipe.md) once the search ran it; a search of the
+    // four variants alone is scored over those four, as it was planned.
+    let with_iasa = envs
+        .iter()
+        .any(|env| sweep.ablations.iter().any(|a| !a.metrics(*env, RewardKind::Iasa, Policy::Final).is_empty()));
+    let kinds: Vec<RewardKind> = RewardKind::METHODS.into_iter().filter(|k| with_iasa || !k.is_iasa()).collect();
     let head: Vec<String> = kinds.iter().map(|k| format!("gap {}", k.name())).collect();
     let _ = writeln!(out, "| Model | Option | seeds | {} | score (final) | score (best) | chosen |", head.join(" | "));
     let _ = writeln!(out, "| --- | --- | --- |{} --- | --- | --- |", " --- |".repeat(kinds.len()));
@@ -863,7 +943,7 @@ pub fn report_text(sweep: &SweepData, figures: &[Figure]) -> String {
                 );
             }
         }
-        for kind in RewardKind::ALL {
+        for kind in methods(sweep, *env) {
             let med = |p: Policy, f: fn(&Metrics) -> f64| stats::median(&sweep.sample(*env, kind, p, f));
             let _ = writeln!(
                 o,
@@ -904,7 +984,7 @@ pub fn report_text(sweep: &SweepData, figures: &[Figure]) -> String {
     );
     let _ = writeln!(o, "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |");
     for env in &envs {
-        for kind in RewardKind::ALL {
+        for kind in methods(sweep, *env) {
             for r in sweep.runs_of(*env, kind) {
                 let f = r.metrics(Policy::Final).expect("a final policy always exists");
                 let b = r.metrics(Policy::Best);
@@ -1075,6 +1155,71 @@ mod tests {
         metrics(0.05 * (s + 1.0), -21.0 - 0.1 * s, 3.0 + 0.1 * s, 27.0 + s)
     }
 
+    /// IASA's runs get their own rows, comparisons with qua, pi1 and pi2, and verdict line; a
+    /// sweep without them is reported without any IASA row.
+    #[test]
+    fn iasa_runs_get_rows_comparisons_and_a_verdict() {
+        let pi = |seed: u64| {
+            let q = qua(seed);
+            metrics(q.steady_state_error / 10.0, q.episodic_reward * 1.002, 0.3, 7.5)
+        };
+        let mut s = sweep(|kind, seed| match kind {
+            RewardKind::Qua => qua(seed),
+            RewardKind::Abs => abs(seed),
+            _ => pi(seed),
+        });
+        let plain = report_text(&s, &[]);
+        assert!(!plain.contains("IASA") && !plain.contains("iasa"), "no IASA runs, no IASA rows");
+        let mut table = std::env::temp_dir();
+        table.push(format!("pireward-report-iasa-{}.csv", std::process::id()));
+        // IASA: 10× lower errors than the PI variants, at qua's reward.
+        for seed in 0..10 {
+            let q = qua(seed);
+            let m = metrics(pi(seed).steady_state_error / 10.0, q.episodic_reward, 0.25, 7.2);
+            let env = EnvKind::Acc;
+            s.runs.push(RunData {
+                env,
+                kind: RewardKind::Iasa,
+                seed,
+                summary: summary(env, RewardKind::Iasa, seed, m),
+                curve: Vec::new(),
+                final_traj: Series::default(),
+                best_traj: None,
+            });
+        }
+        let text = report_text(&s, &[]);
+        for needle in [
+            "| DDPG-IASA | ",
+            "| DDPG-IASA vs DDPG-qua | P(sse_iasa < sse_qua) (`steady_state_error`) | final | 1.00 [1.00, 1.00] | 10 vs 10 |",
+            "| DDPG-IASA vs DDPG-qua-pi1 | P(sse_iasa < sse_pi1) (`steady_state_error`) | final | 0.99",
+            "| DDPG-IASA vs DDPG-qua-pi2 | P(reward_iasa > reward_pi2) (`episodic_reward`) | best | 0.64",
+            "DDPG-IASA cuts qua's steady-state error at little reward cost — **reproduced**",
+            "against the integral term in the reward: P(sse < pi1's) = 0.99",
+        ] {
+            assert!(text.contains(needle), "report lacks `{needle}`:\n{text}");
+        }
+        // The paper has no IASA row: its paper cells are dashes.
+        let row = text.lines().find(|l| l.starts_with("| DDPG-IASA | ")).unwrap();
+        assert_eq!(row.split(" | ").filter(|c| *c == "—").count(), 2, "{row}");
+        // Everything the four variants' report said is still said, in the same words.
+        for line in plain.lines().filter(|l| l.starts_with("| DDPG-qua-pi1 vs DDPG-qua |")) {
+            assert!(text.contains(line), "{line}");
+        }
+        write_table_csv(&s, &table).unwrap();
+        let csv = std::fs::read_to_string(&table).unwrap();
+        let _ = std::fs::remove_file(&table);
+        assert_eq!(csv.lines().filter(|l| l.starts_with("acc,iasa,")).count(), 10, "{csv}");
+        // The dot plot gets a fifth column: 5 methods × 10 seeds × (final, best), no paper cross.
+        let dir = std::env::temp_dir().join(format!("pireward-dots-iasa-{}", std::process::id()));
+        fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("seeds_acc.svg");
+        crate::figures::seed_dots(&path, &s, EnvKind::Acc).unwrap();
+        let svg = fs::read_to_string(&path).unwrap();
+        let _ = fs::remove_dir_all(&dir);
+        assert!(!svg.contains("NaN") && svg.contains("DDPG-IASA"), "{svg}");
+        assert_eq!(svg.matches("<circle").count(), 100);
+    }
+
     #[test]
     fn pi_clearly_better_at_little_cost_is_reproduced() {
         let s = sweep(|kind, seed| match kind {
@@ -1127,7 +1272,7 @@ mod tests {
                 let q = qua(seed);
                 metrics(q.steady_state_error - 0.005, q.episodic_reward, 0.3, 7.5)
             }
-            RewardKind::Pi2 | RewardKind::Qua => qua(seed),
+            RewardKind::Pi2 | RewardKind::Qua | RewardKind::Iasa => qua(seed),
             RewardKind::Abs => qua(seed),
         });
         let i = compare(&s, EnvKind::Acc, RewardKind::Pi1, Policy::Final, sse, Better::Lower, "steady_state_error")
@@ -1153,7 +1298,7 @@ mod tests {
                 RewardKind::Pi1 => metrics(q.steady_state_error * 10.0, q.episodic_reward, 0.3, 7.5),
                 // 100× lower errors, but every reward 20 % worse than every qua reward.
                 RewardKind::Pi2 => metrics(q.steady_state_error / 100.0, -11.5 - 0.01 * seed as f64, 0.3, 7.5),
-                RewardKind::Qua => q,
+                RewardKind::Qua | RewardKind::Iasa => q,
                 // abs fluctuates less than qua.
                 RewardKind::Abs => metrics(0.1, -21.0, 0.01, 1.0),
             }
@@ -1245,6 +1390,44 @@ mod tests {
         let mut partial = cells.clone();
         partial[2].1.clear();
         assert!(selection_score(&s, EnvKind::Acc, &partial).is_none());
+    }
+
+    /// IASA enters the selection rule as a fifth variant against IPO-qua once the search ran it;
+    /// a search of the four variants alone is scored over those four.
+    #[test]
+    fn the_selection_rule_takes_iasa_as_a_fifth_variant_against_ipo_qua() {
+        let dir = std::env::temp_dir().join(format!("pireward-selection-iasa-{}", std::process::id()));
+        let _ = fs::remove_dir_all(&dir);
+        let cfg = config::load(EnvKind::Acc, &Source::Default(EnvKind::Acc), &[]).unwrap();
+        let text_with = |methods: &[RewardKind]| {
+            let _ = fs::remove_dir_all(&dir);
+            for &kind in methods {
+                for seed in 0..3 {
+                    let run = dir.join("popart").join("runs").join(format!("acc-{}-seed{seed}", kind.name()));
+                    fs::create_dir_all(&run).unwrap();
+                    let m = if kind == RewardKind::Abs { abs(seed) } else { qua(seed) };
+                    crate::rundir::write_summary(&run, &summary(EnvKind::Acc, kind, seed, m)).unwrap();
+                    fs::write(run.join("config.toml"), config::to_text(&cfg)).unwrap();
+                }
+            }
+            let mut s = sweep(|kind, seed| if kind == RewardKind::Abs { abs(seed) } else { qua(seed) });
+            s.ablations = crate::results::load_ablations(&dir).unwrap();
+            (report_text(&s, &[]), s)
+        };
+        let (four, _) = text_with(&RewardKind::ALL);
+        assert!(four.contains("| gap abs | score (final)") && !four.contains("gap iasa"), "{four}");
+        let (five, s) = text_with(&RewardKind::METHODS);
+        assert!(five.contains("| gap abs | gap iasa | score (final)"), "{five}");
+        // The main runs have no IASA runs here, so only the option is scored.
+        let cells: Cells = RewardKind::METHODS
+            .into_iter()
+            .map(|k| (k, s.ablations[0].metrics(EnvKind::Acc, k, Policy::Final)))
+            .collect();
+        let (gaps, score) = selection_score(&s, EnvKind::Acc, &cells).unwrap();
+        let q = (-9.110979 - (-9.30 - 0.01)) / 9.110979;
+        assert_eq!(gaps.len(), 5);
+        assert!((gaps[4] - q).abs() < 1e-12 && (score - q).abs() < 1e-12, "{gaps:?}");
+        let _ = fs::remove_dir_all(&dir);
     }
 
     #[test]

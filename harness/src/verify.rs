@@ -1,5 +1,5 @@
 //! `pireward verify`: the reproducibility gate. Every smoke case (`configs/smoke/*.toml` × the four
-//! reward variants) is trained three ways — in-process, with 2 worker processes, and stopped
+//! reward variants and the rival method IASA, docs/spec.md §12) is trained three ways — in-process, with 2 worker processes, and stopped
 //! halfway then resumed — and every way's digests are compared with each other and with the
 //! committed snapshots (`snapshots/smoke-<env>-<reward>.snap`, embedded at build time). One table,
 //! exit code 1 on any mismatch. `--defaults` checks seed 0 of every case at the default configs
@@ -45,12 +45,16 @@ fn snapshot_text(suite: Suite, env: EnvKind, reward: RewardKind) -> Option<&'sta
                 (EnvKind::Lane, RewardKind::Abs) => snap!($s, "lane", "abs"),
                 (EnvKind::Lane, RewardKind::Pi1) => snap!($s, "lane", "pi1"),
                 (EnvKind::Lane, RewardKind::Pi2) => snap!($s, "lane", "pi2"),
+                // The rival method has a smoke case; the default suite pins the paper's four.
+                (_, RewardKind::Iasa) => return None,
             }
         };
     }
-    Some(match suite {
-        Suite::Smoke => suite!("smoke"),
-        Suite::Defaults => suite!("default"),
+    Some(match (suite, env, reward) {
+        (Suite::Smoke, EnvKind::Acc, RewardKind::Iasa) => snap!("smoke", "acc", "iasa"),
+        (Suite::Smoke, EnvKind::Lane, RewardKind::Iasa) => snap!("smoke", "lane", "iasa"),
+        (Suite::Smoke, ..) => suite!("smoke"),
+        (Suite::Defaults, ..) => suite!("default"),
     })
 }
 
@@ -107,6 +111,26 @@ fn one_way(way: Way, env: EnvKind, reward: RewardKind, cfg: &pireward::Config, d
     let spec = RunSpec::new(cfg.clone(), reward, 0, out);
     match way {
         Way::InProcess => train_cmd::run(&spec, false, Progress::Silent, &mut train_cmd::local_stepper),
+        // IASA's penalty fade is laid over the budget, so its half-budget run would be another
+        // run: it is stopped at half the budget instead and resumed from its last periodic
+        // checkpoint with the same configuration.
+        Way::Resume if reward.is_iasa() && cfg.iasa.follows_budget() => {
+            let per_round = (cfg.train.n_envs * cfg.train.steps_per_round) as u64;
+            let stop_round = (cfg.train.env_steps / 2).div_ceil(per_round);
+            let mut stopping = |spec: &RunSpec, env: &pireward::Env, trainer: &pireward::train::Trainer| {
+                let inner = train_cmd::local_stepper(spec, env, trainer)?;
+                Ok(Box::new(StopAt { inner, stop_round }) as Box<dyn pireward::train::Stepper>)
+            };
+            match train_cmd::run(&spec, false, Progress::Silent, &mut stopping) {
+                Err(e) if format!("{e:#}").contains(STOP_AT) => {}
+                Err(e) => return Err(e),
+                Ok(_) => bail!("the IASA run was to stop at round {stop_round} but finished"),
+            }
+            if !spec.checkpoint_path().exists() {
+                bail!("the IASA run stopped at round {stop_round} without a checkpoint (train.checkpoint_every_steps)");
+            }
+            train_cmd::run(&spec, true, Progress::Silent, &mut train_cmd::local_stepper)
+        }
         Way::Resume => {
             let mut first = cfg.clone();
             first.train.env_steps = (cfg.train.env_steps / 2).max(1);
@@ -115,6 +139,29 @@ fn one_way(way: Way, env: EnvKind, reward: RewardKind, cfg: &pireward::Config, d
             train_cmd::run(&spec, true, Progress::Silent, &mut train_cmd::local_stepper)
         }
         Way::Workers => with_workers(&spec, dir),
+    }
+}
+
+const STOP_AT: &str = "verify: stopped on purpose";
+
+/// In-process stepping that fails at round `stop_round`: the run keeps its last periodic
+/// checkpoint, from which `verify` resumes it.
+struct StopAt {
+    inner: Box<dyn pireward::train::Stepper>,
+    stop_round: u64,
+}
+
+impl pireward::train::Stepper for StopAt {
+    fn step_round(
+        &mut self,
+        cmd: &pireward::train::RoundCommand,
+        actor: &pireward::nn::Mlp,
+        out: &mut pireward::train::RoundOutput,
+    ) -> pireward::Result<()> {
+        if cmd.round >= self.stop_round {
+            return Err(pireward::Error::Stepper(format!("{STOP_AT} at round {}", cmd.round)));
+        }
+        self.inner.step_round(cmd, actor, out)
     }
 }
 
@@ -139,8 +186,13 @@ pub fn run(a: &VerifyArgs) -> Result<()> {
     };
     std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
     let mut cases = Vec::new();
+    // The smoke suite covers the rival IASA too; the defaults, the paper's four variants.
+    let methods: &[RewardKind] = match suite {
+        Suite::Smoke => &RewardKind::METHODS,
+        Suite::Defaults => &RewardKind::ALL,
+    };
     for env in [EnvKind::Acc, EnvKind::Lane] {
-        for reward in RewardKind::ALL {
+        for &reward in methods {
             let name = format!("{}-{}", env.name(), reward.name());
             if a.cases.is_empty() || a.cases.contains(&name) {
                 cases.push((name, env, reward));
@@ -148,7 +200,7 @@ pub fn run(a: &VerifyArgs) -> Result<()> {
         }
     }
     if cases.is_empty() {
-        bail!("--case: no such case (cases are acc-qua, acc-abs, acc-pi1, acc-pi2, lane-qua, lane-abs, lane-pi1, lane-pi2)");
+        bail!("--case: no such case (cases are acc-qua, acc-abs, acc-pi1, acc-pi2, acc-iasa, lane-qua, lane-abs, lane-pi1, lane-pi2, lane-iasa; iasa has no --defaults case)");
     }
     let mut table = String::new();
     write!(table, "{:<10} {:<27}", "case", "expected (snapshot)").ok();
