@@ -88,6 +88,15 @@ fn from_value(value: toml::Value, origin: &str) -> Result<Config> {
 pub fn load(env: EnvKind, source: &Source, overrides: &[String]) -> Result<Config> {
     let (text, origin) = source.text()?;
     let mut value = parse_toml(&text, &origin)?;
+    if !overrides.is_empty() && !matches!(source, Source::Default(_)) {
+        // A run directory's config.toml leaves out sections at their defaults ([pi], [critic],
+        // [iasa]); `--set` may still name their keys, known from the built-in config.
+        let (dtext, dorigin) = Source::Default(env).text()?;
+        let defaults = parse_toml(&dtext, &dorigin)?;
+        for ov in overrides {
+            add_known_tables(&mut value, &defaults, ov);
+        }
+    }
     for ov in overrides {
         apply_override(&mut value, ov).with_context(|| format!("{origin}: override `{ov}`"))?;
     }
@@ -108,6 +117,33 @@ pub fn read_run_config(dir: &Path) -> Result<Config> {
     let text = std::fs::read_to_string(&path)
         .with_context(|| format!("cannot read {} (is {} a run directory?)", path.display(), dir.display()))?;
     parse(&text, &path.display().to_string())
+}
+
+/// Before `--set a.b.c=v` on a file that omits the table `a.b` (a section at its defaults):
+/// insert the tables on the way as empty ones and the key with the built-in default's value,
+/// but only when `defaults` knows the whole key, so a typo is still refused by
+/// [`apply_override`]. Tables the file has are left untouched.
+fn add_known_tables(root: &mut toml::Value, defaults: &toml::Value, assignment: &str) {
+    let Some((key, _)) = assignment.split_once('=') else { return };
+    let parts: Vec<&str> = key.trim().split('.').collect();
+    let mut d = defaults;
+    for part in &parts {
+        match d.get(part) {
+            Some(next) => d = next,
+            None => return,
+        }
+    }
+    let mut node = root;
+    let mut d = defaults;
+    for (i, part) in parts.iter().enumerate() {
+        let Some(table) = node.as_table_mut() else { return };
+        d = &d[*part];
+        if !table.contains_key(*part) {
+            let fresh = if i + 1 == parts.len() { d.clone() } else { toml::Value::Table(toml::Table::new()) };
+            table.insert((*part).to_string(), fresh);
+        }
+        node = table.get_mut(*part).expect("just ensured");
+    }
 }
 
 /// Set `a.b.c = v` in a TOML tree; the key must already exist (no silent typos).
@@ -148,3 +184,28 @@ pub fn to_text(cfg: &Config) -> String {
 #[cfg(test)]
 #[path = "config_props.rs"]
 mod props;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A run directory's config.toml omits sections at their defaults; `--set` on it still
+    /// reaches their keys, and a key the built-in config does not know is still refused.
+    #[test]
+    fn set_reaches_sections_a_run_config_leaves_out() {
+        let dir = std::env::temp_dir().join(format!("pireward-cfg-known-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let cfg = load(EnvKind::Acc, &Source::Default(EnvKind::Acc), &[]).unwrap();
+        let text = to_text(&cfg);
+        assert!(!text.contains("[iasa]"), "the section is left out at its defaults:\n{text}");
+        let path = dir.join("config.toml");
+        std::fs::write(&path, &text).unwrap();
+        let file = Source::File(path.clone());
+        let got = load(EnvKind::Acc, &file, &["iasa.past_errors=3".into()]);
+        let got = got.unwrap();
+        assert_eq!(got.iasa.past_errors, 3);
+        let err = load(EnvKind::Acc, &file, &["iasa.no_such_key=3".into()]).unwrap_err();
+        assert!(format!("{err:#}").contains("`iasa.no_such_key` does not exist"), "{err:#}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}
