@@ -123,12 +123,12 @@ pub fn critic_loss_term<F: Float>(diff: F, huber_delta: Option<F>) -> F {
     }
 }
 
-/// `[obs; a]` per sample into `x`: `(d + 1) × batch` column-major.
-fn concat_obs_action<F: Float>(obs: &[F], action: &[F], d: usize, x: &mut Vec<F>) {
+/// `[obs; a]` per sample into `x`: `(d + k) × batch` column-major, `k` floats per action.
+fn concat_obs_action<F: Float>(obs: &[F], action: &[F], d: usize, k: usize, x: &mut Vec<F>) {
     x.clear();
-    for (o, &a) in obs.chunks_exact(d).zip(action) {
+    for (o, a) in obs.chunks_exact(d).zip(action.chunks_exact(k)) {
         x.extend_from_slice(o);
-        x.push(a);
+        x.extend_from_slice(a);
     }
 }
 
@@ -205,13 +205,19 @@ impl<F: Float> Critic<F> {
 }
 
 impl<F: Float> Learner<F> {
-    /// Fresh networks from the run seed's init streams. The precision is `F`'s whatever
-    /// `cfg.precision` says (the caller dispatches on it once, [`crate::train`]).
+    /// Fresh networks from the run seed's init streams, with one action. The precision is `F`'s
+    /// whatever `cfg.precision` says (the caller dispatches on it once, [`crate::train`]).
     pub fn new(cfg: &DdpgConfig, obs_dim: usize, seed: u64) -> Learner<F> {
+        Learner::with_action_dim(cfg, obs_dim, 1, seed)
+    }
+
+    /// Fresh networks for `action_dim` actions (IASA's two, docs/spec.md §12): the actor has
+    /// `action_dim` tanh outputs, the critic `obs_dim + action_dim` inputs.
+    pub fn with_action_dim(cfg: &DdpgConfig, obs_dim: usize, action_dim: usize, seed: u64) -> Learner<F> {
         let mut actor_sizes = vec![obs_dim];
         actor_sizes.extend(&cfg.hidden);
-        actor_sizes.push(1);
-        let mut critic_sizes = vec![obs_dim + 1];
+        actor_sizes.push(action_dim);
+        let mut critic_sizes = vec![obs_dim + action_dim];
         critic_sizes.extend(&cfg.hidden);
         critic_sizes.push(1);
         let actor = Mlp::new(actor_sizes, OutputActivation::Tanh, &mut Stream::new(seed, STREAM_ACTOR_INIT));
@@ -250,6 +256,11 @@ impl<F: Float> Learner<F> {
         self
     }
 
+    /// The actor's outputs per observation (1, or IASA's 2).
+    pub fn action_dim(&self) -> usize {
+        self.actor.n_out()
+    }
+
     /// Whether the buffer holds enough transitions for one minibatch.
     pub fn can_update(&self) -> bool {
         self.replay.len() >= self.cfg.batch_size
@@ -274,6 +285,7 @@ impl<F: Float> Learner<F> {
         sc: &mut Scratch<F>,
     ) -> Result<UpdateStats> {
         let d = self.obs_dim;
+        let k = self.action_dim();
         let cfg = &self.cfg;
         self.replay.sample(cfg.batch_size, &mut self.replay_rng, batch);
         let n = batch.size;
@@ -289,7 +301,7 @@ impl<F: Float> Learner<F> {
                 *a = (*a + F::from_f64(eps)).clamp(-F::ONE, F::ONE);
             }
         }
-        concat_obs_action(&batch.next_obs, &sc.a_next, d, &mut sc.x);
+        concat_obs_action(&batch.next_obs, &sc.a_next, d, k, &mut sc.x);
         self.critic.target.forward_into(&sc.x, n, &mut sc.tape_q);
         sc.q_next.clear();
         sc.q_next.extend_from_slice(sc.tape_q.output());
@@ -319,7 +331,7 @@ impl<F: Float> Learner<F> {
             p.normalise(&mut sc.y);
         }
 
-        concat_obs_action(&batch.obs, &batch.action, d, &mut sc.x);
+        concat_obs_action(&batch.obs, &batch.action, d, k, &mut sc.x);
         let (x, y) = (std::mem::take(&mut sc.x), std::mem::take(&mut sc.y));
         let (clip, tau) = (cfg.grad_clip_norm, cfg.tau_polyak);
         let huber = match self.critic_cfg.loss {
@@ -342,7 +354,7 @@ impl<F: Float> Learner<F> {
             // Deterministic policy gradient: ∇θ −mean Q(s, μθ(s)); with PopArt the normalised
             // critic's (the same direction, scaled by 1/σ, so the actor's step is scale-free too).
             self.actor.forward_into(&batch.obs, n, &mut sc.tape_a);
-            concat_obs_action(&batch.obs, sc.tape_a.output(), d, &mut sc.x);
+            concat_obs_action(&batch.obs, sc.tape_a.output(), d, k, &mut sc.x);
             self.critic.net.forward_into(&sc.x, n, &mut sc.tape_q);
             let n_f = F::from_f64(n as f64);
             let loss = -sc.tape_q.output().iter().copied().sum::<F>() / n_f;
@@ -351,10 +363,19 @@ impl<F: Float> Learner<F> {
             }
             sc.dq.clear();
             sc.dq.resize(n, -F::ONE / n_f);
-            // Only the action's row of the critic's input gradient (row `d` of `[obs; a]`).
-            let da = self.critic.net.backward_input_row_into(&sc.tape_q, &sc.dq, d, &mut sc.backward);
             sc.da.clear();
-            sc.da.extend_from_slice(da);
+            if k == 1 {
+                // Only the action's row of the critic's input gradient (row `d` of `[obs; a]`).
+                let da = self.critic.net.backward_input_row_into(&sc.tape_q, &sc.dq, d, &mut sc.backward);
+                sc.da.extend_from_slice(da);
+            } else {
+                // The action rows `d..d + k` of the whole input gradient, per sample in order.
+                let g = self.critic.net.backward_into(&sc.tape_q, &sc.dq, None, true, &mut sc.backward);
+                let g = g.expect("the input gradient was asked for");
+                for col in g.chunks_exact(d + k) {
+                    sc.da.extend_from_slice(&col[d..]);
+                }
+            }
             sc.grad.resize(self.actor.params.len(), F::ZERO);
             self.actor.backward_params_into(&sc.tape_a, &sc.da, &mut sc.grad, &mut sc.backward);
             clip_grad_norm(&mut sc.grad, cfg.grad_clip_norm);

@@ -699,8 +699,13 @@ impl<F: Float> Mlp<F> {
     /// network: the observation is f64 and rounded to `F` (nothing changes for f64), the output
     /// widened back to f64 (exact).
     pub fn forward_one(&self, x: &[f64]) -> f64 {
+        self.forward_one_outputs(x)[0]
+    }
+
+    /// [`Mlp::forward_one`] with every output (IASA's actor has two), widened to f64.
+    pub fn forward_one_outputs(&self, x: &[f64]) -> Vec<f64> {
         let x: Vec<F> = x.iter().map(|&v| F::from_f64(v)).collect();
-        self.forward(&x, 1).output()[0].to_f64()
+        self.forward(&x, 1).output().iter().map(|v| v.to_f64()).collect()
     }
 
     /// Backpropagate `d_out` (gradient of the loss w.r.t. the network output, `n_out × batch`)

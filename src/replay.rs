@@ -7,7 +7,8 @@ use serde::{Deserialize, Serialize};
 use crate::nn::Float;
 use crate::rng::Stream;
 
-/// Transitions stored column by column; `obs_dim` floats per observation.
+/// Transitions stored column by column; `obs_dim` floats per observation, one or more floats
+/// per action (IASA's `[a_P, a_I]`, docs/spec.md §12: the action width is fixed by the first push).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(bound = "F: Float")]
 pub struct Replay<F: Float = f64> {
@@ -62,24 +63,40 @@ impl<F: Float> Replay<F> {
     }
 
     pub fn len(&self) -> usize {
-        self.action.len()
+        self.reward.len()
     }
 
     pub fn is_empty(&self) -> bool {
-        self.action.is_empty()
+        self.reward.is_empty()
+    }
+
+    /// Floats per stored action (1 before anything is stored).
+    pub fn action_dim(&self) -> usize {
+        if self.reward.is_empty() {
+            1
+        } else {
+            self.action.len() / self.reward.len()
+        }
     }
 
     /// Store one transition (given in f64, stored rounded to `F`), overwriting the oldest once
     /// full.
     pub fn push(&mut self, obs: &[f64], action: f64, reward: f64, next_obs: &[f64], terminal: bool) {
+        self.push_actions(obs, &[action], reward, next_obs, terminal);
+    }
+
+    /// [`Replay::push`] with an action of several floats (IASA's `[a_P, a_I]`); every push to a
+    /// buffer has the same width.
+    pub fn push_actions(&mut self, obs: &[f64], action: &[f64], reward: f64, next_obs: &[f64], terminal: bool) {
         let d = self.obs_dim;
+        let k = action.len();
         let term = if terminal { F::ONE } else { F::ZERO };
-        let (action, reward) = (F::from_f64(action), F::from_f64(reward));
+        let reward = F::from_f64(reward);
         let to_f = |v: &f64| F::from_f64(*v);
         if self.len() < self.capacity {
             self.obs.extend(obs[..d].iter().map(to_f));
             self.next_obs.extend(next_obs[..d].iter().map(to_f));
-            self.action.push(action);
+            self.action.extend(action.iter().map(to_f));
             self.reward.push(reward);
             self.terminal.push(term);
         } else {
@@ -90,7 +107,9 @@ impl<F: Float> Replay<F> {
             for (dst, v) in self.next_obs[i * d..(i + 1) * d].iter_mut().zip(&next_obs[..d]) {
                 *dst = to_f(v);
             }
-            self.action[i] = action;
+            for (dst, v) in self.action[i * k..(i + 1) * k].iter_mut().zip(action) {
+                *dst = to_f(v);
+            }
             self.reward[i] = reward;
             self.terminal[i] = term;
             self.cursor = (i + 1) % self.capacity;
@@ -100,6 +119,7 @@ impl<F: Float> Replay<F> {
     /// Draw `size` indices uniformly (with replacement) and gather them into `out`.
     pub fn sample(&self, size: usize, rng: &mut Stream, out: &mut Batch<F>) {
         let d = self.obs_dim;
+        let k = self.action_dim();
         out.size = size;
         out.obs.clear();
         out.next_obs.clear();
@@ -110,7 +130,7 @@ impl<F: Float> Replay<F> {
             let i = rng.below(self.len());
             out.obs.extend_from_slice(&self.obs[i * d..(i + 1) * d]);
             out.next_obs.extend_from_slice(&self.next_obs[i * d..(i + 1) * d]);
-            out.action.push(self.action[i]);
+            out.action.extend_from_slice(&self.action[i * k..(i + 1) * k]);
             out.reward.push(self.reward[i]);
             out.terminal.push(self.terminal[i]);
         }

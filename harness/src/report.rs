@@ -4,7 +4,9 @@
 //! percentile intervals, the probability of improvement of each PI variant over qua (and of abs
 //! over qua on the fluctuation metrics) with intervals, per-seed success rates, the optimum under
 //! each objective (IPO-pi1, IPO-pi2), the ablation table, and a verdict computed from the
-//! intervals.
+//! intervals. When the sweep holds runs of the rival method IASA (docs/spec.md §12), it gets
+//! "DDPG-IASA" rows in every table with the same statistics, its probability of improvement over
+//! qua, pi1 and pi2, and its own verdict line; without them the report is what it was before.
 
 use std::fmt::Write as _;
 use std::fs;
@@ -76,6 +78,17 @@ fn fmt_interval(i: Option<Interval>, n: usize, f: fn(f64) -> String) -> String {
 /// adding or removing a cell moves no other (`stats::stream_for`).
 fn label(env: EnvKind, what: &str, policy: Policy, metric: &str, stat: &str) -> String {
     format!("{}/{what}/{}/{metric}/{stat}", env.name(), policy.name())
+}
+
+/// The methods a model's tables show: the paper's four variants, then IASA when the sweep has
+/// runs of it (a report of the four alone stays as it was).
+fn methods(sweep: &SweepData, env: EnvKind) -> Vec<RewardKind> {
+    RewardKind::METHODS.into_iter().filter(|k| !k.is_iasa() || !sweep.runs_of(env, *k).is_empty()).collect()
+}
+
+/// A paper number, or nothing where the paper has none (its NaN for IASA).
+fn paper_value(x: f64) -> Option<f64> {
+    Some(x).filter(|x| !x.is_nan())
 }
 
 /// The step budget of a model's default configuration (configs/*.toml `train.env_steps`).
@@ -150,7 +163,7 @@ pub fn write_table_csv(sweep: &SweepData, path: &Path) -> Result<()> {
                 );
                 w.serialize(row)?;
             }
-            for kind in RewardKind::ALL {
+            for kind in methods(sweep, env) {
                 let paper = paper_ddpg(env, kind);
                 for r in sweep.runs_of(env, kind) {
                     let sm = &r.summary;
@@ -164,8 +177,8 @@ pub fn write_table_csv(sweep: &SweepData, path: &Path) -> Result<()> {
                         sm.best_episode,
                         cells(r.metrics(Policy::Best)),
                         Some(sm.wall_seconds),
-                        Some(paper.0),
-                        Some(paper.1),
+                        paper_value(paper.0),
+                        paper_value(paper.1),
                         Some(sm.env_steps_budget),
                         Some(sm.env_steps),
                         Some(&sm.params_digest),
@@ -201,9 +214,25 @@ fn compare(
     better: Better,
     metric: &str,
 ) -> Comparison {
+    compare_with(sweep, env, kind, RewardKind::Qua, policy, f, better, metric)
+}
+
+/// [`compare`] against another method than qua (IASA against pi1 and pi2); the bootstrap stream
+/// is named after both.
+#[allow(clippy::too_many_arguments)]
+fn compare_with(
+    sweep: &SweepData,
+    env: EnvKind,
+    kind: RewardKind,
+    base: RewardKind,
+    policy: Policy,
+    f: fn(&Metrics) -> f64,
+    better: Better,
+    metric: &str,
+) -> Comparison {
     let c = sweep.sample(env, kind, policy, f);
-    let q = sweep.sample(env, RewardKind::Qua, policy, f);
-    let what = format!("{}-vs-qua", kind.name());
+    let q = sweep.sample(env, base, policy, f);
+    let what = format!("{}-vs-{}", kind.name(), base.name());
     Comparison {
         improvement: stats::improvement_interval(&c, &q, better, REPS, &label(env, &what, policy, metric, "poi")),
         n: (c.len(), q.len()),
@@ -337,10 +366,13 @@ fn paper_table(out: &mut String, sweep: &SweepData, env: EnvKind, policy: Policy
     };
     let ddpg_row = |out: &mut String, kind: RewardKind| {
         let (pe, pr) = paper_ddpg(env, kind);
+        let (pe, pr) = match (paper_value(pe), paper_value(pr)) {
+            (Some(e), Some(r)) => (fmt_e(e), format!("{r:.2}")),
+            _ => ("—".to_string(), "—".to_string()),
+        };
         let (em, ei, n) = cell_stats(sweep, env, kind, policy, "steady_state_error", sse, fmt_e);
         let (rm, ri, _) = cell_stats(sweep, env, kind, policy, "episodic_reward", reward, fmt_r);
-        let _ =
-            writeln!(out, "| {} | {em} | {ei} | {} | {rm} | {ri} | {:.2} | {n} |", method_label(kind), fmt_e(pe), pr);
+        let _ = writeln!(out, "| {} | {em} | {ei} | {pe} | {rm} | {ri} | {pr} | {n} |", method_label(kind));
     };
     for k in [RewardKind::Qua, RewardKind::Pi1, RewardKind::Pi2] {
         ipo_row(out, k);
@@ -350,11 +382,16 @@ fn paper_table(out: &mut String, sweep: &SweepData, env: EnvKind, policy: Policy
     }
     ipo_row(out, RewardKind::Abs);
     ddpg_row(out, RewardKind::Abs);
+    if methods(sweep, env).contains(&RewardKind::Iasa) {
+        // The rival method on the quadratic task reward (not in the paper).
+        ddpg_row(out, RewardKind::Iasa);
+    }
     out.push('\n');
 }
 
-/// One row of the improvement table: candidate, its wording, metric name, metric, direction.
-type ImprovementRow = (RewardKind, &'static str, &'static str, fn(&Metrics) -> f64, Better);
+/// One row of the improvement table: candidate, the method it is compared with, its wording,
+/// metric name, metric, direction.
+type ImprovementRow = (RewardKind, RewardKind, &'static str, &'static str, fn(&Metrics) -> f64, Better);
 
 /// One option's runs of one model: per variant, (seed, metrics) in seed order.
 type OptionRuns = (String, Vec<(RewardKind, Vec<(u64, Metrics)>)>);
@@ -363,21 +400,35 @@ type OptionRuns = (String, Vec<(RewardKind, Vec<(u64, Metrics)>)>);
 fn improvement_table(out: &mut String, sweep: &SweepData, env: EnvKind) {
     let _ = writeln!(out, "| Comparison | Metric | Policy | probability of improvement [95 % CI] | runs |");
     let _ = writeln!(out, "| --- | --- | --- | --- | --- |");
-    let rows: [ImprovementRow; 6] = [
-        (RewardKind::Pi1, "P(sse_pi1 < sse_qua)", "steady_state_error", sse, Better::Lower),
-        (RewardKind::Pi1, "P(reward_pi1 > reward_qua)", "episodic_reward", reward, Better::Higher),
-        (RewardKind::Pi2, "P(sse_pi2 < sse_qua)", "steady_state_error", sse, Better::Lower),
-        (RewardKind::Pi2, "P(reward_pi2 > reward_qua)", "episodic_reward", reward, Better::Higher),
-        (RewardKind::Abs, "P(peak_abs > peak_qua)", "rate_peak_after_transient", peak_after, Better::Higher),
-        (RewardKind::Abs, "P(TV_abs > TV_qua)", "rate_total_variation", total_variation, Better::Higher),
+    use RewardKind::{Abs, Iasa, Pi1, Pi2, Qua};
+    let mut rows: Vec<ImprovementRow> = vec![
+        (Pi1, Qua, "P(sse_pi1 < sse_qua)", "steady_state_error", sse, Better::Lower),
+        (Pi1, Qua, "P(reward_pi1 > reward_qua)", "episodic_reward", reward, Better::Higher),
+        (Pi2, Qua, "P(sse_pi2 < sse_qua)", "steady_state_error", sse, Better::Lower),
+        (Pi2, Qua, "P(reward_pi2 > reward_qua)", "episodic_reward", reward, Better::Higher),
+        (Abs, Qua, "P(peak_abs > peak_qua)", "rate_peak_after_transient", peak_after, Better::Higher),
+        (Abs, Qua, "P(TV_abs > TV_qua)", "rate_total_variation", total_variation, Better::Higher),
     ];
-    for (kind, what, metric, f, better) in rows {
+    if methods(sweep, env).contains(&Iasa) {
+        // The rival's question: an integrator in the policy against qua alone and against the
+        // integral term in the reward.
+        rows.extend([
+            (Iasa, Qua, "P(sse_iasa < sse_qua)", "steady_state_error", sse as fn(&Metrics) -> f64, Better::Lower),
+            (Iasa, Qua, "P(reward_iasa > reward_qua)", "episodic_reward", reward, Better::Higher),
+            (Iasa, Pi1, "P(sse_iasa < sse_pi1)", "steady_state_error", sse, Better::Lower),
+            (Iasa, Pi1, "P(reward_iasa > reward_pi1)", "episodic_reward", reward, Better::Higher),
+            (Iasa, Pi2, "P(sse_iasa < sse_pi2)", "steady_state_error", sse, Better::Lower),
+            (Iasa, Pi2, "P(reward_iasa > reward_pi2)", "episodic_reward", reward, Better::Higher),
+        ]);
+    }
+    for (kind, base, what, metric, f, better) in rows {
         for policy in [Policy::Final, Policy::Best] {
-            let c = compare(sweep, env, kind, policy, f, better, metric);
+            let c = compare_with(sweep, env, kind, base, policy, f, better, metric);
             let _ = writeln!(
                 out,
-                "| {} vs DDPG-qua | {what} (`{metric}`) | {} | {} | {} vs {} |",
+                "| {} vs {} | {what} (`{metric}`) | {} | {} | {} vs {} |",
                 method_label(kind),
+                method_label(base),
                 policy.name(),
                 fmt_interval(c.improvement, 2, fmt_p),
                 c.n.0,
@@ -395,7 +446,7 @@ fn success_table(out: &mut String, sweep: &SweepData, env: EnvKind) {
         "| Method | base optimum | final: successes (rate [95 % CI]) | best: successes (rate [95 % CI]) |"
     );
     let _ = writeln!(out, "| --- | --- | --- | --- |");
-    for kind in RewardKind::ALL {
+    for kind in methods(sweep, env) {
         let Some(opt) = sweep.base_optimum(env, kind) else { continue };
         let o = opt.metrics.episodic_reward;
         let cell = |policy: Policy| {
@@ -461,7 +512,11 @@ fn verdict(out: &mut String, sweep: &SweepData, env: EnvKind, policy: Policy) ->
             fmt_r(o.metrics.episodic_reward)
         );
     }
-    for kind in [RewardKind::Pi1, RewardKind::Pi2] {
+    let candidates: Vec<RewardKind> = methods(sweep, env)
+        .into_iter()
+        .filter(|k| matches!(k, RewardKind::Pi1 | RewardKind::Pi2 | RewardKind::Iasa))
+        .collect();
+    for kind in candidates {
         let e = compare(sweep, env, kind, policy, sse, Better::Lower, "steady_state_error");
         let r = compare(sweep, env, kind, policy, reward, Better::Higher, "episodic_reward");
         let cost = reward_cost_pct(sweep, env, kind, policy);
@@ -478,9 +533,29 @@ fn verdict(out: &mut String, sweep: &SweepData, env: EnvKind, policy: Policy) ->
             _ => String::new(),
         };
         let outcome = pi_outcome(sweep, env, kind, policy);
+        // IASA against the integral term in the reward, on both metrics.
+        let rival = if kind.is_iasa() {
+            let against = |base: RewardKind| {
+                let e = compare_with(sweep, env, kind, base, policy, sse, Better::Lower, "steady_state_error");
+                let r = compare_with(sweep, env, kind, base, policy, reward, Better::Higher, "episodic_reward");
+                format!(
+                    "P(sse < {b}'s) = {}, P(reward > {b}'s) = {}",
+                    fmt_interval(e.improvement, 2, fmt_p),
+                    fmt_interval(r.improvement, 2, fmt_p),
+                    b = base.name()
+                )
+            };
+            format!(
+                "; against the integral term in the reward: {}; {}",
+                against(RewardKind::Pi1),
+                against(RewardKind::Pi2)
+            )
+        } else {
+            String::new()
+        };
         let _ = writeln!(
             out,
-            "- {}: P(sse < qua's) = {}, P(reward > qua's) = {}, median reward cost against qua {} (positive: worse){ipo} — **{}**.",
+            "- {}: P(sse < qua's) = {}, P(reward > qua's) = {}, median reward cost against qua {} (positive: worse){ipo}{rival} — **{}**.",
             method_label(kind),
             fmt_interval(e.improvement, 2, fmt_p),
             fmt_interval(r.improvement, 2, fmt_p),
@@ -536,7 +611,7 @@ fn ablation_section(out: &mut String, sweep: &SweepData, envs: &[EnvKind]) {
     for env in envs {
         let mut options: Vec<OptionRuns> = vec![(
             "main runs".into(),
-            RewardKind::ALL
+            RewardKind::METHODS
                 .into_iter()
                 .map(|k| {
                     let v = sweep.runs_of(*env, k).iter().filter_map(|r| Some((r.seed, r.metrics(policy)?))).collect();
@@ -546,8 +621,8 @@ fn ablation_section(out: &mut String, sweep: &SweepData, envs: &[EnvKind]) {
         )];
         for a in &sweep.ablations {
             options.push((
-                a.option.clone(),
-                RewardKind::ALL.into_iter().map(|k| (k, a.metrics(*env, k, policy))).collect(),
+                if a.beyond_paper { format!("{} (beyond the paper)", a.option) } else { a.option.clone() },
+                RewardKind::METHODS.into_iter().map(|k| (k, a.metrics(*env, k, policy))).collect(),
             ));
         }
         for (option, cells) in &options {
@@ -608,6 +683,131 @@ fn ablation_section(out: &mut String, sweep: &SweepData, envs: &[EnvKind]) {
         }
     }
     out.push('\n');
+}
+
+/// One option's cells for the selection rule: per variant, its runs' (seed, metrics).
+type Cells = Vec<(RewardKind, Vec<(u64, Metrics)>)>;
+
+/// One row of the selection table: option, seeds, (gaps per variant, final score), best score.
+type SelectionRow = (String, usize, Option<(Vec<f64>, f64)>, Option<f64>);
+
+/// The selection rule's score of one option (docs/recipe.md): per variant the median over seeds
+/// of the normalised gap `(J_opt − J)/|J_opt|` of the base episodic reward against the variant's
+/// base optimum, then the median over the variants. `None` when a variant has no runs or no
+/// optimum (the rule needs all of them).
+pub fn selection_score(sweep: &SweepData, env: EnvKind, cells: &Cells) -> Option<(Vec<f64>, f64)> {
+    let mut gaps = Vec::new();
+    for (kind, runs) in cells {
+        let opt = sweep.base_optimum(env, *kind)?.metrics.episodic_reward;
+        if runs.is_empty() {
+            return None;
+        }
+        let g: Vec<f64> = runs.iter().map(|(_, m)| (opt - m.episodic_reward) / opt.abs()).collect();
+        gaps.push(stats::median(&g)?);
+    }
+    let score = stats::median(&gaps)?;
+    Some((gaps, score))
+}
+
+/// The recipe selection of docs/recipe.md, computed: for the main runs (restricted to the seeds
+/// the options were run on, so every row compares the same seeds) and each option, the
+/// normalised final gap per variant, its median over the variants (the score, lower is
+/// better) and the same on the best policies (the tie-break: scores within 1 % of the
+/// winner's). The winner is marked; the chosen values then apply to all variants of that model.
+fn selection_section(out: &mut String, sweep: &SweepData, envs: &[EnvKind]) {
+    if sweep.ablations.is_empty() {
+        return;
+    }
+    let _ = writeln!(
+        out,
+        "## Recipe selection (the rule of docs/recipe.md, computed)
+"
+    );
+    let _ = writeln!(
+        out,
+        "Per option: each variant's median over seeds of the normalised final gap (J_opt − J)/|J_opt| of the base episodic reward (qua, pi1, pi2 against IPO-qua; abs against IPO-abs; the rival IASA, when the options were run with it, as a fifth variant against IPO-qua), then the **score**, the median over the variants (lower is better); scores within 1 % of the lowest are tied and broken by the same score on the best policies. `main runs` are restricted to the options' seeds. Options beyond the paper (warm start, observing t/T and c_I) are never candidates and are left out.\n"
+    );
+    // IASA counts as a fifth variant (docs/recipe.md) once the search ran it; a search of the
+    // four variants alone is scored over those four, as it was planned.
+    let with_iasa = envs
+        .iter()
+        .any(|env| sweep.ablations.iter().any(|a| !a.metrics(*env, RewardKind::Iasa, Policy::Final).is_empty()));
+    let kinds: Vec<RewardKind> = RewardKind::METHODS.into_iter().filter(|k| with_iasa || !k.is_iasa()).collect();
+    let head: Vec<String> = kinds.iter().map(|k| format!("gap {}", k.name())).collect();
+    let _ = writeln!(out, "| Model | Option | seeds | {} | score (final) | score (best) | chosen |", head.join(" | "));
+    let _ = writeln!(out, "| --- | --- | --- |{} --- | --- | --- |", " --- |".repeat(kinds.len()));
+    for env in envs {
+        let seeds: Vec<u64> = {
+            let mut s: Vec<u64> = sweep.ablations.iter().flat_map(|a| a.runs.iter().map(|r| r.2)).collect();
+            s.sort_unstable();
+            s.dedup();
+            s
+        };
+        let cells_of = |policy: Policy| -> Vec<(String, Cells)> {
+            let mut v: Vec<(String, Cells)> = vec![(
+                "main runs".into(),
+                kinds
+                    .iter()
+                    .map(|&k| {
+                        let r = sweep
+                            .runs_of(*env, k)
+                            .iter()
+                            .filter(|r| seeds.contains(&r.seed))
+                            .filter_map(|r| Some((r.seed, r.metrics(policy)?)))
+                            .collect();
+                        (k, r)
+                    })
+                    .collect(),
+            )];
+            for a in sweep.ablations.iter().filter(|a| !a.beyond_paper) {
+                v.push((a.option.clone(), kinds.iter().map(|&k| (k, a.metrics(*env, k, policy))).collect()));
+            }
+            v
+        };
+        let finals = cells_of(Policy::Final);
+        let bests = cells_of(Policy::Best);
+        let rows: Vec<SelectionRow> = finals
+            .iter()
+            .zip(&bests)
+            .map(|((name, f), (_, b))| {
+                let n = f.iter().map(|(_, r)| r.len()).min().unwrap_or(0);
+                (name.clone(), n, selection_score(sweep, *env, f), selection_score(sweep, *env, b).map(|x| x.1))
+            })
+            .collect();
+        let chosen = choose(&rows.iter().map(|r| (r.2.as_ref().map(|x| x.1), r.3)).collect::<Vec<_>>());
+        for (i, (name, n, fin, best)) in rows.iter().enumerate() {
+            let gaps = match fin {
+                Some((g, _)) => g.iter().map(|x| format!("{x:.3}")).collect::<Vec<_>>().join(" | "),
+                None => vec!["—"; kinds.len()].join(" | "),
+            };
+            let _ = writeln!(
+                out,
+                "| {} | {name} | {n} | {gaps} | {} | {} | {} |",
+                model_title(*env),
+                fin.as_ref().map_or("—".into(), |x| format!("{:.3}", x.1)),
+                best.map_or("—".into(), |x| format!("{x:.3}")),
+                if chosen == Some(i) { "**yes**" } else { "" }
+            );
+        }
+    }
+    out.push('\n');
+}
+
+/// The rule's winner among `(final score, best score)` rows: the lowest final score; scores
+/// within 1 % of it (relative) are tied and the lowest best score among them wins. Rows
+/// without a score take no part; `None` when no row has one.
+pub fn choose(rows: &[(Option<f64>, Option<f64>)]) -> Option<usize> {
+    let low = rows.iter().filter_map(|r| r.0).filter(|x| x.is_finite()).fold(f64::INFINITY, f64::min);
+    if !low.is_finite() {
+        return None;
+    }
+    let tied: Vec<usize> =
+        (0..rows.len()).filter(|&i| rows[i].0.is_some_and(|x| x.is_finite() && x <= low + 0.01 * low.abs())).collect();
+    tied.iter().copied().min_by(|&a, &b| {
+        let ka = rows[a].1.unwrap_or(f64::INFINITY);
+        let kb = rows[b].1.unwrap_or(f64::INFINITY);
+        ka.total_cmp(&kb).then(a.cmp(&b))
+    })
 }
 
 fn seeds_text(seeds: u64) -> String {
@@ -715,6 +915,7 @@ pub fn report_text(sweep: &SweepData, figures: &[Figure]) -> String {
 
     o.push_str(&verdicts);
     ablation_section(&mut o, sweep, &envs);
+    selection_section(&mut o, sweep, &envs);
 
     let _ = writeln!(o, "## Rate fluctuations\n");
     let _ = writeln!(
@@ -742,7 +943,7 @@ pub fn report_text(sweep: &SweepData, figures: &[Figure]) -> String {
                 );
             }
         }
-        for kind in RewardKind::ALL {
+        for kind in methods(sweep, *env) {
             let med = |p: Policy, f: fn(&Metrics) -> f64| stats::median(&sweep.sample(*env, kind, p, f));
             let _ = writeln!(
                 o,
@@ -783,7 +984,7 @@ pub fn report_text(sweep: &SweepData, figures: &[Figure]) -> String {
     );
     let _ = writeln!(o, "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |");
     for env in &envs {
-        for kind in RewardKind::ALL {
+        for kind in methods(sweep, *env) {
             for r in sweep.runs_of(*env, kind) {
                 let f = r.metrics(Policy::Final).expect("a final policy always exists");
                 let b = r.metrics(Policy::Best);
@@ -954,6 +1155,71 @@ mod tests {
         metrics(0.05 * (s + 1.0), -21.0 - 0.1 * s, 3.0 + 0.1 * s, 27.0 + s)
     }
 
+    /// IASA's runs get their own rows, comparisons with qua, pi1 and pi2, and verdict line; a
+    /// sweep without them is reported without any IASA row.
+    #[test]
+    fn iasa_runs_get_rows_comparisons_and_a_verdict() {
+        let pi = |seed: u64| {
+            let q = qua(seed);
+            metrics(q.steady_state_error / 10.0, q.episodic_reward * 1.002, 0.3, 7.5)
+        };
+        let mut s = sweep(|kind, seed| match kind {
+            RewardKind::Qua => qua(seed),
+            RewardKind::Abs => abs(seed),
+            _ => pi(seed),
+        });
+        let plain = report_text(&s, &[]);
+        assert!(!plain.contains("IASA") && !plain.contains("iasa"), "no IASA runs, no IASA rows");
+        let mut table = std::env::temp_dir();
+        table.push(format!("pireward-report-iasa-{}.csv", std::process::id()));
+        // IASA: 10× lower errors than the PI variants, at qua's reward.
+        for seed in 0..10 {
+            let q = qua(seed);
+            let m = metrics(pi(seed).steady_state_error / 10.0, q.episodic_reward, 0.25, 7.2);
+            let env = EnvKind::Acc;
+            s.runs.push(RunData {
+                env,
+                kind: RewardKind::Iasa,
+                seed,
+                summary: summary(env, RewardKind::Iasa, seed, m),
+                curve: Vec::new(),
+                final_traj: Series::default(),
+                best_traj: None,
+            });
+        }
+        let text = report_text(&s, &[]);
+        for needle in [
+            "| DDPG-IASA | ",
+            "| DDPG-IASA vs DDPG-qua | P(sse_iasa < sse_qua) (`steady_state_error`) | final | 1.00 [1.00, 1.00] | 10 vs 10 |",
+            "| DDPG-IASA vs DDPG-qua-pi1 | P(sse_iasa < sse_pi1) (`steady_state_error`) | final | 0.99",
+            "| DDPG-IASA vs DDPG-qua-pi2 | P(reward_iasa > reward_pi2) (`episodic_reward`) | best | 0.64",
+            "DDPG-IASA cuts qua's steady-state error at little reward cost — **reproduced**",
+            "against the integral term in the reward: P(sse < pi1's) = 0.99",
+        ] {
+            assert!(text.contains(needle), "report lacks `{needle}`:\n{text}");
+        }
+        // The paper has no IASA row: its paper cells are dashes.
+        let row = text.lines().find(|l| l.starts_with("| DDPG-IASA | ")).unwrap();
+        assert_eq!(row.split(" | ").filter(|c| *c == "—").count(), 2, "{row}");
+        // Everything the four variants' report said is still said, in the same words.
+        for line in plain.lines().filter(|l| l.starts_with("| DDPG-qua-pi1 vs DDPG-qua |")) {
+            assert!(text.contains(line), "{line}");
+        }
+        write_table_csv(&s, &table).unwrap();
+        let csv = std::fs::read_to_string(&table).unwrap();
+        let _ = std::fs::remove_file(&table);
+        assert_eq!(csv.lines().filter(|l| l.starts_with("acc,iasa,")).count(), 10, "{csv}");
+        // The dot plot gets a fifth column: 5 methods × 10 seeds × (final, best), no paper cross.
+        let dir = std::env::temp_dir().join(format!("pireward-dots-iasa-{}", std::process::id()));
+        fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("seeds_acc.svg");
+        crate::figures::seed_dots(&path, &s, EnvKind::Acc).unwrap();
+        let svg = fs::read_to_string(&path).unwrap();
+        let _ = fs::remove_dir_all(&dir);
+        assert!(!svg.contains("NaN") && svg.contains("DDPG-IASA"), "{svg}");
+        assert_eq!(svg.matches("<circle").count(), 100);
+    }
+
     #[test]
     fn pi_clearly_better_at_little_cost_is_reproduced() {
         let s = sweep(|kind, seed| match kind {
@@ -1006,7 +1272,7 @@ mod tests {
                 let q = qua(seed);
                 metrics(q.steady_state_error - 0.005, q.episodic_reward, 0.3, 7.5)
             }
-            RewardKind::Pi2 | RewardKind::Qua => qua(seed),
+            RewardKind::Pi2 | RewardKind::Qua | RewardKind::Iasa => qua(seed),
             RewardKind::Abs => qua(seed),
         });
         let i = compare(&s, EnvKind::Acc, RewardKind::Pi1, Policy::Final, sse, Better::Lower, "steady_state_error")
@@ -1032,7 +1298,7 @@ mod tests {
                 RewardKind::Pi1 => metrics(q.steady_state_error * 10.0, q.episodic_reward, 0.3, 7.5),
                 // 100× lower errors, but every reward 20 % worse than every qua reward.
                 RewardKind::Pi2 => metrics(q.steady_state_error / 100.0, -11.5 - 0.01 * seed as f64, 0.3, 7.5),
-                RewardKind::Qua => q,
+                RewardKind::Qua | RewardKind::Iasa => q,
                 // abs fluctuates less than qua.
                 RewardKind::Abs => metrics(0.1, -21.0, 0.01, 1.0),
             }
@@ -1058,26 +1324,109 @@ mod tests {
     fn ablation_sweeps_are_read_and_tabled() {
         let dir = std::env::temp_dir().join(format!("pireward-ablation-{}", std::process::id()));
         let _ = fs::remove_dir_all(&dir);
+        let cfg = config::load(EnvKind::Acc, &Source::Default(EnvKind::Acc), &[]).unwrap();
         for kind in [RewardKind::Qua, RewardKind::Pi1] {
             for seed in 0..3 {
                 let run = dir.join("huber_loss").join("runs").join(format!("acc-{}-seed{seed}", kind.name()));
                 fs::create_dir_all(&run).unwrap();
                 let m = if kind == RewardKind::Qua { qua(seed) } else { metrics(1e-3, -9.4, 0.3, 7.5) };
                 crate::rundir::write_summary(&run, &summary(EnvKind::Acc, kind, seed, m)).unwrap();
+                fs::write(run.join("config.toml"), config::to_text(&cfg)).unwrap();
+                // The same runs, warm-started: an option beyond the paper.
+                let warm = dir.join("warm").join("runs").join(format!("acc-{}-seed{seed}", kind.name()));
+                fs::create_dir_all(&warm).unwrap();
+                crate::rundir::write_summary(&warm, &summary(EnvKind::Acc, kind, seed, m)).unwrap();
+                fs::write(warm.join("config.toml"), config::to_text(&cfg)).unwrap();
+                fs::write(warm.join("init_from.json"), "{}").unwrap();
             }
         }
         // An unfinished run (no summary) is left out.
         fs::create_dir_all(dir.join("huber_loss/runs/acc-pi2-seed0")).unwrap();
         let ablations = crate::results::load_ablations(&dir).unwrap();
-        assert_eq!(ablations.len(), 1);
+        assert_eq!(ablations.len(), 2);
         assert_eq!(ablations[0].option, "huber_loss");
         assert_eq!(ablations[0].runs.len(), 6);
+        assert!(!ablations[0].beyond_paper && ablations[1].beyond_paper);
         let mut s = sweep(|kind, seed| if kind == RewardKind::Abs { abs(seed) } else { qua(seed) });
         s.ablations = ablations;
         let text = report_text(&s, &[]);
         assert!(text.contains("| ACC | huber_loss | DDPG-qua-pi1 | 3 (not the main seeds) |"), "{text}");
         assert!(text.contains("| ACC | main runs | DDPG-qua | 10 |"), "{text}");
+        // Two of four variants: the selection rule has no score for the option.
+        assert!(text.contains("| ACC | huber_loss | 0 | — | — | — | — | — | — |  |"), "{text}");
+        assert!(text.contains("| ACC | warm (beyond the paper) | DDPG-qua-pi1 | 3 (not the main seeds) |"), "{text}");
+        // Never a candidate of the selection.
+        assert!(!text.contains("| ACC | warm | "), "{text}");
         assert!(crate::results::load_ablations(&dir.join("absent")).unwrap().is_empty());
+        let _ = fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn the_selection_rule_takes_the_lowest_score_and_breaks_ties_on_best_policies() {
+        // Lowest final score wins outright.
+        assert_eq!(choose(&[(Some(0.30), Some(0.1)), (Some(0.20), Some(0.5)), (None, Some(0.0))]), Some(1));
+        // 0.200 and 0.2015 are within 1 %: the better best-policy score (row 0) wins the tie.
+        assert_eq!(choose(&[(Some(0.2015), Some(0.05)), (Some(0.200), Some(0.07)), (Some(0.3), Some(0.0))]), Some(0));
+        // 0.203 is outside 1 % of 0.200: no tie.
+        assert_eq!(choose(&[(Some(0.203), Some(0.05)), (Some(0.200), Some(0.07))]), Some(1));
+        assert_eq!(choose(&[(None, None), (Some(f64::NAN), Some(0.1))]), None);
+    }
+
+    #[test]
+    fn the_selection_score_is_the_median_over_variants_of_median_gaps() {
+        // qua rewards -9.30 - 0.01 s against IPO-qua -9.110979; abs -21.0 - 0.1 s against -19.785839.
+        let s = sweep(|kind, seed| if kind == RewardKind::Abs { abs(seed) } else { qua(seed) });
+        let cells: Cells = RewardKind::ALL
+            .into_iter()
+            .map(|k| (k, s.runs_of(EnvKind::Acc, k).iter().map(|r| (r.seed, r.summary.metrics)).collect()))
+            .collect();
+        let (gaps, score) = selection_score(&s, EnvKind::Acc, &cells).unwrap();
+        let q = (-9.110979 - (-9.30 - 0.01 * 4.5)) / 9.110979;
+        let a = (-19.785839 - (-21.0 - 0.1 * 4.5)) / 19.785839;
+        assert!((gaps[0] - q).abs() < 1e-12 && (gaps[3] - a).abs() < 1e-12, "{gaps:?}");
+        // Three variants at q and one at a: the median over four is q.
+        assert!((score - q).abs() < 1e-12);
+        // A variant without runs leaves no score.
+        let mut partial = cells.clone();
+        partial[2].1.clear();
+        assert!(selection_score(&s, EnvKind::Acc, &partial).is_none());
+    }
+
+    /// IASA enters the selection rule as a fifth variant against IPO-qua once the search ran it;
+    /// a search of the four variants alone is scored over those four.
+    #[test]
+    fn the_selection_rule_takes_iasa_as_a_fifth_variant_against_ipo_qua() {
+        let dir = std::env::temp_dir().join(format!("pireward-selection-iasa-{}", std::process::id()));
+        let _ = fs::remove_dir_all(&dir);
+        let cfg = config::load(EnvKind::Acc, &Source::Default(EnvKind::Acc), &[]).unwrap();
+        let text_with = |methods: &[RewardKind]| {
+            let _ = fs::remove_dir_all(&dir);
+            for &kind in methods {
+                for seed in 0..3 {
+                    let run = dir.join("popart").join("runs").join(format!("acc-{}-seed{seed}", kind.name()));
+                    fs::create_dir_all(&run).unwrap();
+                    let m = if kind == RewardKind::Abs { abs(seed) } else { qua(seed) };
+                    crate::rundir::write_summary(&run, &summary(EnvKind::Acc, kind, seed, m)).unwrap();
+                    fs::write(run.join("config.toml"), config::to_text(&cfg)).unwrap();
+                }
+            }
+            let mut s = sweep(|kind, seed| if kind == RewardKind::Abs { abs(seed) } else { qua(seed) });
+            s.ablations = crate::results::load_ablations(&dir).unwrap();
+            (report_text(&s, &[]), s)
+        };
+        let (four, _) = text_with(&RewardKind::ALL);
+        assert!(four.contains("| gap abs | score (final)") && !four.contains("gap iasa"), "{four}");
+        let (five, s) = text_with(&RewardKind::METHODS);
+        assert!(five.contains("| gap abs | gap iasa | score (final)"), "{five}");
+        // The main runs have no IASA runs here, so only the option is scored.
+        let cells: Cells = RewardKind::METHODS
+            .into_iter()
+            .map(|k| (k, s.ablations[0].metrics(EnvKind::Acc, k, Policy::Final)))
+            .collect();
+        let (gaps, score) = selection_score(&s, EnvKind::Acc, &cells).unwrap();
+        let q = (-9.110979 - (-9.30 - 0.01)) / 9.110979;
+        assert_eq!(gaps.len(), 5);
+        assert!((gaps[4] - q).abs() < 1e-12 && (score - q).abs() < 1e-12, "{gaps:?}");
         let _ = fs::remove_dir_all(&dir);
     }
 

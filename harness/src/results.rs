@@ -13,9 +13,11 @@ use pireward::{Config, Env, EnvKind, Metrics, RewardKind, Trajectory};
 
 use crate::rundir::{self, Summary};
 
-/// The paper's DDPG rows (Tables III and IV; docs/spec.md §7): steady-state error [m], episodic reward.
+/// The paper's DDPG rows (Tables III and IV; docs/spec.md §7): steady-state error [m], episodic
+/// reward. The paper has no IASA row (the rival method, docs/spec.md §12): NaN for both.
 pub fn paper_ddpg(env: EnvKind, kind: RewardKind) -> (f64, f64) {
     match (env, kind) {
+        (_, RewardKind::Iasa) => (f64::NAN, f64::NAN),
         (EnvKind::Acc, RewardKind::Qua) => (2.7e-1, -9.24),
         (EnvKind::Acc, RewardKind::Pi1) => (7.3e-3, -9.30),
         (EnvKind::Acc, RewardKind::Pi2) => (9.2e-3, -9.44),
@@ -45,6 +47,7 @@ pub fn method_label(kind: RewardKind) -> &'static str {
         RewardKind::Pi1 => "DDPG-qua-pi1",
         RewardKind::Pi2 => "DDPG-qua-pi2",
         RewardKind::Abs => "DDPG-abs",
+        RewardKind::Iasa => "DDPG-IASA",
     }
 }
 
@@ -195,6 +198,10 @@ pub struct Ablation {
     /// The directory's name: the option it switches on.
     pub option: String,
     pub runs: Vec<(EnvKind, RewardKind, u64, Summary)>,
+    /// An option beyond the paper (docs/spec.md §8.1 e, f): a run warm-started with `--init-from`
+    /// (it holds `init_from.json`) or observing `t/T` and `c_I`. Shown labelled, never a
+    /// candidate of the recipe selection.
+    pub beyond_paper: bool,
 }
 
 impl Ablation {
@@ -222,7 +229,7 @@ pub fn parse_run_name(name: &str) -> Option<(EnvKind, RewardKind, u64)> {
     let (head, seed) = name.rsplit_once("-seed")?;
     let (env, kind) = head.split_once('-')?;
     let env = [EnvKind::Acc, EnvKind::Lane].into_iter().find(|e| e.name() == env)?;
-    let kind = RewardKind::ALL.into_iter().find(|k| k.name() == kind)?;
+    let kind = RewardKind::parse(kind)?;
     Some((env, kind, seed.parse().ok()?))
 }
 
@@ -251,14 +258,17 @@ pub fn load_ablations(dir: &Path) -> Result<Vec<Ablation>> {
             continue;
         }
         let mut runs = Vec::new();
+        let mut beyond_paper = false;
         for name in names(&runs_dir)? {
             let Some((env, kind, seed)) = parse_run_name(&name) else { continue };
             let run = runs_dir.join(&name);
             if rundir::summary_path(&run).exists() {
                 runs.push((env, kind, seed, rundir::read_summary(&run)?));
+                beyond_paper |= run.join("init_from.json").exists()
+                    || crate::config::read_run_config(&run)?.model.observe_time_and_integral;
             }
         }
-        out.push(Ablation { option, runs });
+        out.push(Ablation { option, runs, beyond_paper });
     }
     Ok(out)
 }

@@ -74,10 +74,10 @@ pub fn command(args: &TrainArgs) -> Result<()> {
         }
         None => resume,
     };
-    let s = run(&spec, resume, Progress::Auto, workers)?;
+    let s = run(&spec, resume, Progress::Auto, Stepping::Workers(workers))?;
     let m = &s.metrics;
     println!(
-        "{} {} seed {}: {} environment steps ({} episodes), {} updates in {:.1} s; final reward {:.4}, steady-state error {:.3e}, rate peak {:.3}; best {}",
+        "{} {} seed {}: {} environment steps ({} episodes), {} updates in {:.1} s; final reward {:.4}, steady-state error {:.3e}, rate peak after transient {:.3}; best {}",
         s.env,
         s.reward,
         s.seed,
@@ -87,7 +87,7 @@ pub fn command(args: &TrainArgs) -> Result<()> {
         s.wall_seconds,
         m.episodic_reward,
         m.steady_state_error,
-        m.rate_peak,
+        m.rate_peak_after_transient,
         s.best.map(|b| format!("reward {:.4} sse {:.3e}", b.episodic_reward, b.steady_state_error)).unwrap_or_else(|| "none".into())
     );
     println!("params_digest {}\ncurve_digest  {}", s.params_digest, s.curve_digest);
@@ -187,18 +187,52 @@ fn warm_start_as<F: Float, G: Float>(spec: &RunSpec, src_spec: &RunSpec, bytes: 
     spec.save_checkpoint(&trainer)
 }
 
+/// Who steps a run's environments.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Stepping {
+    /// This many worker processes (0: in this process; `mp::stepper`).
+    Workers(usize),
+    /// In this process, failing as a stepper failure when round `R` is due (the run then keeps
+    /// its last checkpoint and the error names [`STOPPED_ON_PURPOSE`]): `verify` stops a run whose
+    /// budget it cannot halve this way.
+    InProcessStoppingAt(u64),
+}
+
+/// What the error of a [`Stepping::InProcessStoppingAt`] run says.
+pub const STOPPED_ON_PURPOSE: &str = "verify: stopped on purpose";
+
+/// In-process stepping that fails at round `stop_round`.
+struct StopAt<F: Float> {
+    inner: Box<dyn Stepper<F>>,
+    stop_round: u64,
+}
+
+impl<F: Float> Stepper<F> for StopAt<F> {
+    fn step_round(
+        &mut self,
+        cmd: &pireward::train::RoundCommand,
+        actor: &pireward::nn::Mlp<F>,
+        out: &mut pireward::train::RoundOutput,
+    ) -> pireward::Result<()> {
+        if cmd.round >= self.stop_round {
+            return Err(pireward::Error::Stepper(format!("{STOPPED_ON_PURPOSE} at round {}", cmd.round)));
+        }
+        self.inner.step_round(cmd, actor, out)
+    }
+}
+
 /// Train `spec` to its step budget (`train.env_steps`). `resume` continues from the directory's checkpoint;
-/// without it a directory that already holds a run is refused. `workers` worker processes step the
-/// environments (0: in this process, `mp::stepper`). The learner's precision is `ddpg.precision`'s.
-pub fn run(spec: &RunSpec, resume: bool, progress: Progress, workers: usize) -> Result<Summary> {
+/// without it a directory that already holds a run is refused. The learner's precision is
+/// `ddpg.precision`'s.
+pub fn run(spec: &RunSpec, resume: bool, progress: Progress, stepping: Stepping) -> Result<Summary> {
     match spec.cfg().ddpg.precision {
-        Precision::F64 => run_as::<f64>(spec, resume, progress, workers),
-        Precision::F32 => run_as::<f32>(spec, resume, progress, workers),
+        Precision::F64 => run_as::<f64>(spec, resume, progress, stepping),
+        Precision::F32 => run_as::<f32>(spec, resume, progress, stepping),
     }
 }
 
 /// [`run`] with a learner of precision `F`.
-fn run_as<F: Float>(spec: &RunSpec, resume: bool, progress: Progress, workers: usize) -> Result<Summary> {
+fn run_as<F: Float>(spec: &RunSpec, resume: bool, progress: Progress, stepping: Stepping) -> Result<Summary> {
     let started = Instant::now();
     let cfg = spec.cfg();
     let env = Env::from_config(cfg)?;
@@ -227,7 +261,12 @@ fn run_as<F: Float>(spec: &RunSpec, resume: bool, progress: Progress, workers: u
     }
     // Atomic, like summary.json: a planner reading the directory meanwhile sees all or nothing.
     checkpoint::write_atomic(&dir.join("config.toml"), crate::config::to_text(cfg).as_bytes())?;
-    let mut stepper = crate::mp::stepper(workers, cfg, dir, &env, &trainer)?;
+    let mut stepper: Box<dyn Stepper<F>> = match stepping {
+        Stepping::Workers(workers) => crate::mp::stepper(workers, cfg, dir, &env, &trainer)?,
+        Stepping::InProcessStoppingAt(stop_round) => {
+            Box::new(StopAt { inner: Box::new(trainer.local_stepper(cfg, &env)), stop_round })
+        }
+    };
     let updates_before = trainer.learner.updates;
     let label = format!("{} {} seed {}", cfg.env().name(), spec.kind().name(), spec.seed());
 

@@ -1,9 +1,9 @@
 //! `pireward verify`: the reproducibility gate. Every smoke case (`configs/smoke/*.toml` × the four
-//! reward variants × the learner's two precisions, `ddpg.precision`) is trained three ways —
-//! in-process, with 2 worker processes, and stopped halfway then resumed — and every way's digests
-//! are compared with each other and with the committed snapshots
-//! (`snapshots/smoke-<env>-<reward>.snap` for f64, `smoke-<env>-<reward>-f32.snap` for f32,
-//! embedded at build time). One table, exit code 1 on any mismatch. `--defaults` checks seed 0 of every case at the default configs
+//! reward variants and the rival method IASA, docs/spec.md §12, × the learner's two precisions,
+//! `ddpg.precision`) is trained three ways — in-process, with 2 worker processes, and stopped
+//! halfway then resumed — and every way's digests are compared with each other and with the
+//! committed snapshots (`snapshots/smoke-<env>-<reward>.snap` for f64, `smoke-<env>-<reward>-f32.snap`
+//! for f32, embedded at build time). One table, exit code 1 on any mismatch. `--defaults` checks seed 0 of every case at the default configs
 //! (`configs/*.toml`) in-process against `snapshots/default-<env>-<reward>.snap`, so that a changed
 //! default shows up in review, not only a change of numerics (each case is a full training run).
 
@@ -18,7 +18,7 @@ use crate::cli::{self, Budget, VerifyArgs, Way};
 use crate::config::Source;
 use crate::rundir::{self, RunSpec, Summary};
 use crate::scheduler::{self, Job, Outcome, Plan, TrainCommand};
-use crate::train_cmd::{self, Progress};
+use crate::train_cmd::{self, Progress, Stepping};
 
 /// Which configurations a verification trains.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -47,14 +47,19 @@ fn snapshot_text(suite: Suite, env: EnvKind, reward: RewardKind, precision: Prec
                 (EnvKind::Lane, RewardKind::Abs) => snap!($s, "lane", "abs", $p),
                 (EnvKind::Lane, RewardKind::Pi1) => snap!($s, "lane", "pi1", $p),
                 (EnvKind::Lane, RewardKind::Pi2) => snap!($s, "lane", "pi2", $p),
+                // The rival method has a smoke case (f64); the default suite pins the paper's four.
+                (_, RewardKind::Iasa) => return None,
             }
         };
     }
-    match (suite, precision) {
-        (Suite::Smoke, Precision::F64) => Some(suite!("smoke", "")),
-        (Suite::Smoke, Precision::F32) => Some(suite!("smoke", "-f32")),
-        (Suite::Defaults, Precision::F64) => Some(suite!("default", "")),
-        (Suite::Defaults, Precision::F32) => None,
+    match (suite, env, reward, precision) {
+        (Suite::Smoke, EnvKind::Acc, RewardKind::Iasa, Precision::F64) => Some(snap!("smoke", "acc", "iasa", "")),
+        (Suite::Smoke, EnvKind::Lane, RewardKind::Iasa, Precision::F64) => Some(snap!("smoke", "lane", "iasa", "")),
+        (_, _, RewardKind::Iasa, Precision::F32) => None,
+        (Suite::Smoke, _, _, Precision::F64) => Some(suite!("smoke", "")),
+        (Suite::Smoke, _, _, Precision::F32) => Some(suite!("smoke", "-f32")),
+        (Suite::Defaults, _, _, Precision::F64) => Some(suite!("default", "")),
+        (Suite::Defaults, _, _, Precision::F32) => None,
     }
 }
 
@@ -121,13 +126,29 @@ fn one_way(way: Way, name: &str, reward: RewardKind, cfg: &pireward::Config, dir
     }
     let spec = RunSpec::new(cfg.clone(), reward, 0, out);
     match way {
-        Way::InProcess => train_cmd::run(&spec, false, Progress::Silent, 0),
+        Way::InProcess => train_cmd::run(&spec, false, Progress::Silent, Stepping::Workers(0)),
+        // IASA's penalty fade is laid over the budget, so its half-budget run would be another
+        // run: it is stopped at half the budget instead and resumed from its last periodic
+        // checkpoint with the same configuration.
+        Way::Resume if reward.is_iasa() && cfg.iasa.follows_budget() => {
+            let per_round = (cfg.train.n_envs * cfg.train.steps_per_round) as u64;
+            let stop_round = (cfg.train.env_steps / 2).div_ceil(per_round);
+            match train_cmd::run(&spec, false, Progress::Silent, Stepping::InProcessStoppingAt(stop_round)) {
+                Err(e) if format!("{e:#}").contains(train_cmd::STOPPED_ON_PURPOSE) => {}
+                Err(e) => return Err(e),
+                Ok(_) => bail!("the IASA run was to stop at round {stop_round} but finished"),
+            }
+            if !spec.checkpoint_path().exists() {
+                bail!("the IASA run stopped at round {stop_round} without a checkpoint (train.checkpoint_every_steps)");
+            }
+            train_cmd::run(&spec, true, Progress::Silent, Stepping::Workers(0))
+        }
         Way::Resume => {
             let mut first = cfg.clone();
             first.train.env_steps = (cfg.train.env_steps / 2).max(1);
             let half = RunSpec::new(first, reward, 0, spec.dir().to_path_buf());
-            train_cmd::run(&half, false, Progress::Silent, 0)?;
-            train_cmd::run(&spec, true, Progress::Silent, 0)
+            train_cmd::run(&half, false, Progress::Silent, Stepping::Workers(0))?;
+            train_cmd::run(&spec, true, Progress::Silent, Stepping::Workers(0))
         }
         Way::Workers => with_workers(&spec, name, dir),
     }
@@ -155,9 +176,14 @@ pub fn run(a: &VerifyArgs) -> Result<()> {
     std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
     let mut cases = Vec::new();
     let mut known = Vec::new();
+    // The smoke suite covers the rival IASA too (f64); the defaults, the paper's four variants.
+    let methods: &[RewardKind] = match suite {
+        Suite::Smoke => &RewardKind::METHODS,
+        Suite::Defaults => &RewardKind::ALL,
+    };
     for precision in Precision::ALL {
         for env in [EnvKind::Acc, EnvKind::Lane] {
-            for reward in RewardKind::ALL {
+            for &reward in methods {
                 if snapshot_text(suite, env, reward, precision).is_none() {
                     continue;
                 }
