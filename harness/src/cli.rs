@@ -311,8 +311,9 @@ pub struct VerifyArgs {
     /// configs, in-process only, against snapshots/default-*.snap (a full training run each).
     #[arg(long)]
     pub defaults: bool,
-    /// Only these cases (`acc-qua`, …, `lane-pi2`, and the f32 learner's `acc-qua-f32`, …,
-    /// `lane-pi2-f32`; repeatable). Default: all sixteen (with --defaults: the eight f64 ones).
+    /// Only these cases (`acc-qua`, …, `lane-pi2`, `acc-iasa`, `lane-iasa`, and the f32 learner's
+    /// `acc-qua-f32`, …, `lane-pi2-f32`; repeatable). Default: all eighteen (with --defaults: the
+    /// paper's eight variants, f64).
     #[arg(long = "case")]
     pub cases: Vec<String>,
     /// Which ways to run (repeatable). Default: all three.
