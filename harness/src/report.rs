@@ -275,9 +275,10 @@ fn reward_cost_pct(sweep: &SweepData, env: EnvKind, kind: RewardKind, policy: Po
 
 /// The PI claim for one variant: "reproduced" only when the interval of P(sse_PI < sse_qua) lies
 /// above 0.5 and the median reward cost is at most [`COST_LIMIT_PCT`]; "contradicted" when that
-/// interval lies below 0.5, or lies above it at a larger cost while the interval of
-/// P(reward_PI > reward_qua) lies below 0.5 (lower error, but reliably at a real cost);
-/// otherwise "inconclusive" with the seeds that would decide the undecided interval.
+/// interval lies below 0.5, or when — whatever the error interval says — the interval of
+/// P(reward_PI > reward_qua) lies below 0.5 at a median cost above the limit: the claim is "lower
+/// error *at little reward cost*", and its cost half is then reliably false; otherwise
+/// "inconclusive" with the seeds that would decide the undecided interval.
 pub fn pi_outcome(sweep: &SweepData, env: EnvKind, kind: RewardKind, policy: Policy) -> Outcome {
     let e = compare(sweep, env, kind, policy, sse, Better::Lower, "steady_state_error");
     let r = compare(sweep, env, kind, policy, reward, Better::Higher, "episodic_reward");
@@ -293,7 +294,10 @@ pub fn pi_outcome(sweep: &SweepData, env: EnvKind, kind: RewardKind, policy: Pol
             Direction::Worse => Outcome::Contradicted,
             _ => Outcome::Inconclusive(stats::seeds_needed(n, &ri)),
         },
-        Direction::Undecided => Outcome::Inconclusive(stats::seeds_needed(n, &ei)),
+        Direction::Undecided => match stats::direction(&ri) {
+            Direction::Worse if cost > COST_LIMIT_PCT => Outcome::Contradicted,
+            _ => Outcome::Inconclusive(stats::seeds_needed(n, &ei)),
+        },
     }
 }
 
@@ -635,7 +639,13 @@ fn ablation_section(out: &mut String, sweep: &SweepData, envs: &[EnvKind]) {
                     continue;
                 }
                 let seeds: Vec<u64> = runs.iter().map(|(s, _)| *s).collect();
-                let same = if seeds == main_seeds { String::new() } else { " (not the main seeds)".into() };
+                let same = if seeds == main_seeds {
+                    String::new()
+                } else if seeds.iter().all(|x| main_seeds.contains(x)) {
+                    format!(" (seeds {})", seed_list(&seeds))
+                } else {
+                    " (not the main seeds)".into()
+                };
                 let e: Vec<f64> = runs.iter().map(|(_, m)| sse(m)).collect();
                 let r: Vec<f64> = runs.iter().map(|(_, m)| reward(m)).collect();
                 let what = format!("ablation-{option}-{}", kind.name());
@@ -810,6 +820,20 @@ pub fn choose(rows: &[(Option<f64>, Option<f64>)]) -> Option<usize> {
     })
 }
 
+/// `0–4` for a contiguous run of seeds, else the list.
+fn seed_list(seeds: &[u64]) -> String {
+    match (seeds.first(), seeds.last()) {
+        (Some(a), Some(b)) if b - a + 1 == seeds.len() as u64 && seeds.windows(2).all(|w| w[1] == w[0] + 1) => {
+            if a == b {
+                a.to_string()
+            } else {
+                format!("{a}–{b}")
+            }
+        }
+        _ => seeds.iter().map(|x| x.to_string()).collect::<Vec<_>>().join(", "),
+    }
+}
+
 fn seeds_text(seeds: u64) -> String {
     if seeds == 1 {
         "0".into()
@@ -867,7 +891,7 @@ pub fn report_text(sweep: &SweepData, figures: &[Figure]) -> String {
     let mut verdicts = String::from("## Verdict (computed from the intervals)\n\n");
     let _ = writeln!(
         verdicts,
-        "A PI variant's claim is **reproduced** only when the 95 % interval of P(sse_PI < sse_qua) lies above 0.5 and its median episodic reward is within {COST_LIMIT_PCT} % of DDPG-qua's (the paper's cost); **contradicted** when that interval lies below 0.5 (or above it while the interval of P(reward_PI > reward_qua) lies below 0.5 at a larger cost); otherwise **inconclusive**, with the seeds per variant that would be expected to decide it if the interval shrank as 1/√n around the same estimate. The abs claim is reproduced when both intervals of P(abs > qua) on the fluctuation metrics lie above 0.5, contradicted when both lie below.\n"
+        "A PI variant's claim is **reproduced** only when the 95 % interval of P(sse_PI < sse_qua) lies above 0.5 and its median episodic reward is within {COST_LIMIT_PCT} % of DDPG-qua's (the paper's cost); **contradicted** when that interval lies below 0.5, or when the interval of P(reward_PI > reward_qua) lies below 0.5 at a median cost above {COST_LIMIT_PCT} % whatever the error does (the claim's \"at little reward cost\" is then reliably false); otherwise **inconclusive**, with the seeds per variant that would be expected to decide it if the interval shrank as 1/√n around the same estimate. The abs claim is reproduced when both intervals of P(abs > qua) on the fluctuation metrics lie above 0.5, contradicted when both lie below.\n"
     );
     let mut outcomes = Vec::new();
     for env in &envs {
@@ -1306,6 +1330,27 @@ mod tests {
         assert_eq!(pi_outcome(&s, EnvKind::Acc, RewardKind::Pi1, Policy::Final), Outcome::Contradicted);
         assert_eq!(pi_outcome(&s, EnvKind::Acc, RewardKind::Pi2, Policy::Final), Outcome::Contradicted);
         assert_eq!(abs_outcome(&s, EnvKind::Acc, Policy::Final), Outcome::Contradicted);
+        // Errors undecided (the same as qua's, seeds reversed), rewards reliably 20 % worse: the
+        // "at little reward cost" half is false, so the claim is contradicted; at a 1 % cost
+        // (within the limit) it stays inconclusive.
+        for (worse, want) in [(1.20, Outcome::Contradicted), (1.01, Outcome::Inconclusive(None))] {
+            let s = sweep(|kind, seed| {
+                let q = qua(seed);
+                match kind {
+                    RewardKind::Pi1 => {
+                        let r = qua(9 - seed);
+                        metrics(r.steady_state_error, q.episodic_reward * worse, 0.3, 7.5)
+                    }
+                    RewardKind::Abs => abs(seed),
+                    _ => q,
+                }
+            });
+            let got = pi_outcome(&s, EnvKind::Acc, RewardKind::Pi1, Policy::Final);
+            match want {
+                Outcome::Contradicted => assert_eq!(got, Outcome::Contradicted),
+                _ => assert!(matches!(got, Outcome::Inconclusive(_)), "{got:?}"),
+            }
+        }
     }
 
     #[test]
@@ -1350,11 +1395,13 @@ mod tests {
         let mut s = sweep(|kind, seed| if kind == RewardKind::Abs { abs(seed) } else { qua(seed) });
         s.ablations = ablations;
         let text = report_text(&s, &[]);
-        assert!(text.contains("| ACC | huber_loss | DDPG-qua-pi1 | 3 (not the main seeds) |"), "{text}");
+        assert!(text.contains("| ACC | huber_loss | DDPG-qua-pi1 | 3 (seeds 0–2) |"), "{text}");
         assert!(text.contains("| ACC | main runs | DDPG-qua | 10 |"), "{text}");
         // Two of four variants: the selection rule has no score for the option.
         assert!(text.contains("| ACC | huber_loss | 0 | — | — | — | — | — | — |  |"), "{text}");
-        assert!(text.contains("| ACC | warm (beyond the paper) | DDPG-qua-pi1 | 3 (not the main seeds) |"), "{text}");
+        assert!(text.contains("| ACC | warm (beyond the paper) | DDPG-qua-pi1 | 3 (seeds 0–2) |"), "{text}");
+        assert_eq!(seed_list(&[3, 5]), "3, 5");
+        assert_eq!(seed_list(&[11, 12]), "11–12");
         // Never a candidate of the selection.
         assert!(!text.contains("| ACC | warm | "), "{text}");
         assert!(crate::results::load_ablations(&dir.join("absent")).unwrap().is_empty());
