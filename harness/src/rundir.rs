@@ -83,10 +83,17 @@ impl RunSpec {
 /// budget, so a run with another budget is another run. The `[iasa]` section enters only the
 /// hash of an IASA run (docs/spec.md §12): the other methods never read it, and their hashes
 /// stay what they were before it existed; IASA's penalty fade is laid over the budget too.
+/// Likewise the `[pi]` section (the PI-weight curriculum, docs/spec.md §8.1 a) enters only the
+/// hashes of pi1 and pi2, the only variants with an ω4 to ramp: a qua, abs or IASA run is the
+/// same run, bit for bit, whatever `[pi]` holds, so a recipe that turns the ramp on keeps their
+/// finished runs.
 pub fn config_hash(cfg: &Config, kind: RewardKind, seed: u64) -> [u8; 32] {
     let mut c = cfg.clone();
     if !kind.is_iasa() {
         c.iasa = Default::default();
+    }
+    if !matches!(kind, RewardKind::Pi1 | RewardKind::Pi2) {
+        c.pi = Default::default();
     }
     let follows_budget = c.schedules_follow_budget() || (kind.is_iasa() && c.iasa.follows_budget());
     if !follows_budget {
@@ -306,6 +313,26 @@ mod tests {
             longer.train.env_steps += 1000;
             assert_eq!(config_hash(&flat, RewardKind::Qua, 0), config_hash(&longer, RewardKind::Qua, 0));
             assert_ne!(config_hash(&flat, RewardKind::Iasa, 0), config_hash(&longer, RewardKind::Iasa, 0));
+        }
+    }
+
+    /// The `[pi]` section enters only pi1's and pi2's hashes: a qua, abs or IASA run is the same
+    /// run whatever the PI-weight ramp says, so turning the ramp on keeps their finished runs.
+    #[test]
+    fn the_pi_ramp_enters_only_the_hashes_of_pi1_and_pi2() {
+        use pireward::EnvKind;
+        for env in [EnvKind::Acc, EnvKind::Lane] {
+            let cfg = crate::config::load(env, &crate::config::Source::Default(env), &[]).unwrap();
+            let mut off = cfg.clone();
+            off.pi.omega4_ramp_fraction = 0.0;
+            let mut on = cfg.clone();
+            on.pi.omega4_ramp_fraction = 0.5;
+            for kind in [RewardKind::Qua, RewardKind::Abs, RewardKind::Iasa] {
+                assert_eq!(config_hash(&on, kind, 1), config_hash(&off, kind, 1), "{kind:?}");
+            }
+            for kind in [RewardKind::Pi1, RewardKind::Pi2] {
+                assert_ne!(config_hash(&on, kind, 1), config_hash(&off, kind, 1), "{kind:?}");
+            }
         }
     }
 
