@@ -24,10 +24,14 @@ fn sha256_hex(text: &str) -> String {
 /// resuming. Never re-mint these to make a change pass; make the text match instead. Re-minted
 /// once, on purpose, when the budget moved to environment steps (issue 13: `train.episodes`,
 /// `eval_every`, `checkpoint_every` became `train.env_steps`, `eval_every_steps`,
-/// `checkpoint_every_steps`): runs of episode budgets are other runs.
+/// `checkpoint_every_steps`): runs of episode budgets are other runs. Re-minted again when
+/// session 4's search under the all-variant rule (docs/recipe.md) turned on the PI-weight ramp
+/// (`pi.omega4_ramp_fraction = 0.5`, both models) and the Huber critic loss (lane change): pi1
+/// and pi2 runs (ACC) and every run (lane change) at the old defaults are other runs; ACC's qua,
+/// abs and IASA runs keep their hashes (`[pi]` enters only pi1's and pi2's).
 const CANONICAL_SHA256: [(EnvKind, &str); 2] = [
-    (EnvKind::Acc, "0b22f91e80395f9de291e7e332c749107b7abd796ea09bc74e2c580a9a4dffc8"),
-    (EnvKind::Lane, "47f4fc40425094749034293dee21e9c3b53c00cfa773832f1f99cb8751c28b06"),
+    (EnvKind::Acc, "7e369a6cb86f993257900a56db558c5998d1fec8655ac982e71a51a880051de1"),
+    (EnvKind::Lane, "657171897ac8fe77bc46f57aaddede1e4037969c3e0e31fccae917901ede7a30"),
 ];
 
 #[test]

@@ -150,8 +150,9 @@ fn omega4_ramp_rises_linearly_over_its_fraction_of_the_budget_then_stays() {
     cfg.train.env_steps = 100;
     let env = Env::from_config(&cfg).unwrap();
     let mut t = Trainer::<f64>::new(&cfg, &env, RewardKind::Pi1, 0);
-    // Off (the default): exactly 1 at every progress, so the configured ω4 is used bit for bit.
-    assert_eq!(cfg.pi.omega4_ramp_fraction, 0.0);
+    // Off (the spec's default; the recipe turns it on): exactly 1 at every progress, so the
+    // configured ω4 is used bit for bit.
+    cfg.pi.omega4_ramp_fraction = 0.0;
     for steps in [0, 1, 50, 100, 200] {
         t.env_steps = steps;
         assert_eq!(t.next_command(&cfg).omega4_factor.to_bits(), 1f64.to_bits(), "off at {steps}");
@@ -336,6 +337,9 @@ fn observing_time_and_integral_appends_t_over_horizon_and_the_scaled_accumulator
 #[test]
 fn a_stabiliser_key_that_is_on_appears_in_the_canonical_text_and_round_trips() {
     let mut cfg = config(EnvKind::Lane);
+    // Every stabiliser off (the recipe turns the ramp and, on the lane change, Huber on).
+    cfg.pi = Default::default();
+    cfg.critic = Default::default();
     let off = toml::to_string(&cfg).unwrap();
     for key in ["omega4_ramp_fraction", "penalty_cap", "observe_time_and_integral", "[pi]", "[critic]"] {
         assert!(!off.contains(key), "an off key stays out of the canonical text: {key}");

@@ -301,7 +301,12 @@ mod tests {
             other.iasa.past_errors = 18;
             for kind in RewardKind::ALL {
                 assert!(cfg.schedules_follow_budget(), "the recipe's schedules keep the budget in the hash");
-                assert_eq!(config_hash(&cfg, kind, 3), without(&cfg, kind), "{kind:?}");
+                // (qua and abs hash `[pi]` at its defaults: the next test.)
+                let mut c = cfg.clone();
+                if !matches!(kind, RewardKind::Pi1 | RewardKind::Pi2) {
+                    c.pi = Default::default();
+                }
+                assert_eq!(config_hash(&cfg, kind, 3), without(&c, kind), "{kind:?}");
                 assert_eq!(config_hash(&other, kind, 3), config_hash(&cfg, kind, 3), "{kind:?}");
             }
             assert_ne!(config_hash(&other, RewardKind::Iasa, 3), config_hash(&cfg, RewardKind::Iasa, 3));

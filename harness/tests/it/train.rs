@@ -30,11 +30,14 @@ fn train_args(out: &Path, env_steps: u64, extra: &[&str]) -> Vec<String> {
         "train.eval_every_steps=300",
         "--set",
         "train.checkpoint_every_steps=300",
-        // Constant rates: only then may --resume extend the budget (schedules span it).
+        // Constant rates and a constant ω4: only then may --resume extend the budget (schedules
+        // and the PI-weight ramp span it).
         "--set",
         "ddpg.lr_final_fraction=1.0",
         "--set",
         "ddpg.noise_final_fraction=1.0",
+        "--set",
+        "pi.omega4_ramp_fraction=0",
     ]
     .iter()
     .map(|s| s.to_string())
