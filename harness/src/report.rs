@@ -244,6 +244,13 @@ fn compare_with(
 pub enum Outcome {
     Reproduced,
     Contradicted,
+    /// The claim "lower error at little reward cost" fails on its cost: the reward is reliably
+    /// worse than qua's by more than the limit. `error_lower` says whether the error half held
+    /// (the interval of P(sse < qua's) above 0.5) or was undecided, so a reader sees which half
+    /// of the claim the data support.
+    ContradictedOnCost {
+        error_lower: bool,
+    },
     /// Undecided; the number of seeds per variant that would be expected to decide it (`None`:
     /// a tie, which no number of seeds separates).
     Inconclusive(Option<usize>),
@@ -256,6 +263,12 @@ impl Outcome {
         match self {
             Outcome::Reproduced => "reproduced".into(),
             Outcome::Contradicted => "contradicted".into(),
+            Outcome::ContradictedOnCost { error_lower: true } => format!(
+                "contradicted on the cost (the error is reliably lower than qua's, but the reward reliably worse by more than {COST_LIMIT_PCT} %)"
+            ),
+            Outcome::ContradictedOnCost { error_lower: false } => format!(
+                "contradicted on the cost (the error undecided, the reward reliably worse by more than {COST_LIMIT_PCT} %)"
+            ),
             Outcome::Inconclusive(Some(n)) => format!("inconclusive (≈ {n} seeds per variant would decide it)"),
             Outcome::Inconclusive(None) => {
                 "inconclusive (the estimate is exactly 0.5: no seed count can be extrapolated from it)".into()
@@ -291,11 +304,11 @@ pub fn pi_outcome(sweep: &SweepData, env: EnvKind, kind: RewardKind, policy: Pol
         Direction::Worse => Outcome::Contradicted,
         Direction::Better if cost <= COST_LIMIT_PCT => Outcome::Reproduced,
         Direction::Better => match stats::direction(&ri) {
-            Direction::Worse => Outcome::Contradicted,
+            Direction::Worse => Outcome::ContradictedOnCost { error_lower: true },
             _ => Outcome::Inconclusive(stats::seeds_needed(n, &ri)),
         },
         Direction::Undecided => match stats::direction(&ri) {
-            Direction::Worse if cost > COST_LIMIT_PCT => Outcome::Contradicted,
+            Direction::Worse if cost > COST_LIMIT_PCT => Outcome::ContradictedOnCost { error_lower: false },
             _ => Outcome::Inconclusive(stats::seeds_needed(n, &ei)),
         },
     }
@@ -1328,12 +1341,17 @@ mod tests {
             }
         });
         assert_eq!(pi_outcome(&s, EnvKind::Acc, RewardKind::Pi1, Policy::Final), Outcome::Contradicted);
-        assert_eq!(pi_outcome(&s, EnvKind::Acc, RewardKind::Pi2, Policy::Final), Outcome::Contradicted);
+        assert_eq!(
+            pi_outcome(&s, EnvKind::Acc, RewardKind::Pi2, Policy::Final),
+            Outcome::ContradictedOnCost { error_lower: true }
+        );
         assert_eq!(abs_outcome(&s, EnvKind::Acc, Policy::Final), Outcome::Contradicted);
         // Errors undecided (the same as qua's, seeds reversed), rewards reliably 20 % worse: the
         // "at little reward cost" half is false, so the claim is contradicted; at a 1 % cost
         // (within the limit) it stays inconclusive.
-        for (worse, want) in [(1.20, Outcome::Contradicted), (1.01, Outcome::Inconclusive(None))] {
+        for (worse, want) in
+            [(1.20, Outcome::ContradictedOnCost { error_lower: false }), (1.01, Outcome::Inconclusive(None))]
+        {
             let s = sweep(|kind, seed| {
                 let q = qua(seed);
                 match kind {
@@ -1347,7 +1365,7 @@ mod tests {
             });
             let got = pi_outcome(&s, EnvKind::Acc, RewardKind::Pi1, Policy::Final);
             match want {
-                Outcome::Contradicted => assert_eq!(got, Outcome::Contradicted),
+                Outcome::ContradictedOnCost { .. } => assert_eq!(got, want),
                 _ => assert!(matches!(got, Outcome::Inconclusive(_)), "{got:?}"),
             }
         }
