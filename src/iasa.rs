@@ -132,13 +132,7 @@ impl Iasa {
 pub fn rollout<F: Float>(env: &Env, iasa: &Iasa, reward: &mut Reward, actor: &Mlp<F>) -> Trajectory {
     reward.reset();
     let t_len = env.horizon;
-    let mut traj = Trajectory {
-        states: Vec::with_capacity(t_len + 1),
-        actions: Vec::with_capacity(t_len),
-        rates: Vec::with_capacity(t_len),
-        base_costs: Vec::with_capacity(t_len),
-        rewards: Vec::with_capacity(t_len),
-    };
+    let mut traj = Trajectory::for_horizon(t_len);
     let base = env.obs_dim();
     let mut obs = vec![0.0; base + iasa.extra_obs()];
     let mut st = IasaState::default();

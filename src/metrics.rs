@@ -112,6 +112,17 @@ impl Metrics {
 }
 
 impl Trajectory {
+    /// An empty trajectory with room for a `horizon`-step episode (its states one more).
+    pub fn for_horizon(horizon: usize) -> Trajectory {
+        Trajectory {
+            states: Vec::with_capacity(horizon + 1),
+            actions: Vec::with_capacity(horizon),
+            rates: Vec::with_capacity(horizon),
+            base_costs: Vec::with_capacity(horizon),
+            rewards: Vec::with_capacity(horizon),
+        }
+    }
+
     pub fn metrics(&self, env: &Env) -> Metrics {
         let n = self.states.len();
         let tail = (env.horizon / 10).max(1).min(n);
@@ -139,13 +150,7 @@ pub fn rollout(env: &Env, kind: RewardKind, reward: &mut Reward, mut policy: imp
     debug_assert_eq!(reward.kind, kind);
     reward.reset();
     let t_len = env.horizon;
-    let mut traj = Trajectory {
-        states: Vec::with_capacity(t_len + 1),
-        actions: Vec::with_capacity(t_len),
-        rates: Vec::with_capacity(t_len),
-        base_costs: Vec::with_capacity(t_len),
-        rewards: Vec::with_capacity(t_len),
-    };
+    let mut traj = Trajectory::for_horizon(t_len);
     let mut s = env.initial_state;
     let mut obs = vec![0.0; env.obs_dim()];
     traj.states.push(s);
