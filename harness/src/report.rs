@@ -748,23 +748,39 @@ fn selection_section(out: &mut String, sweep: &SweepData, envs: &[EnvKind]) {
     );
     let _ = writeln!(
         out,
-        "Per option: each variant's median over seeds of the normalised final gap (J_opt − J)/|J_opt| of the base episodic reward (qua, pi1, pi2 against IPO-qua; abs against IPO-abs; the rival IASA, when the options were run with it, as a fifth variant against IPO-qua), then the **score**, the median over the variants (lower is better); scores within 1 % of the lowest are tied and broken by the same score on the best policies. `main runs` are restricted to the options' seeds. Options beyond the paper (warm start, observing t/T and c_I) are never candidates and are left out.\n"
+        "Per option: each variant's median over seeds of the normalised final gap (J_opt − J)/|J_opt| of the base episodic reward (qua, pi1, pi2 against IPO-qua; abs against IPO-abs; the rival IASA, when the options were run with it, as a fifth variant against IPO-qua), then the **score**, the median over the variants (lower is better); scores within 1 % of the lowest are tied and broken by the same score on the best policies. Every row is restricted to the seeds all options share (`seeds`: the fewest a variant has in that row; 0 = a variant missing, no score). Options beyond the paper (warm start, observing t/T and c_I) are never candidates and are left out.\n"
     );
     // IASA counts as a fifth variant (docs/recipe.md) once the search ran it; a search of the
     // four variants alone is scored over those four, as it was planned.
-    let with_iasa = envs
-        .iter()
-        .any(|env| sweep.ablations.iter().any(|a| !a.metrics(*env, RewardKind::Iasa, Policy::Final).is_empty()));
+    // Only when every candidate option holds IASA runs (on every model it covers): a row without
+    // them would have no score.
+    let candidates: Vec<&crate::results::Ablation> = sweep.ablations.iter().filter(|a| !a.beyond_paper).collect();
+    let covers = |a: &crate::results::Ablation, env: EnvKind| a.runs.iter().any(|r| r.0 == env);
+    let with_iasa = !candidates.is_empty()
+        && candidates.iter().all(|a| {
+            envs.iter()
+                .filter(|env| covers(a, **env))
+                .all(|env| !a.metrics(*env, RewardKind::Iasa, Policy::Final).is_empty())
+        });
     let kinds: Vec<RewardKind> = RewardKind::METHODS.into_iter().filter(|k| with_iasa || !k.is_iasa()).collect();
     let head: Vec<String> = kinds.iter().map(|k| format!("gap {}", k.name())).collect();
     let _ = writeln!(out, "| Model | Option | seeds | {} | score (final) | score (best) | chosen |", head.join(" | "));
     let _ = writeln!(out, "| --- | --- | --- |{} --- | --- | --- |", " --- |".repeat(kinds.len()));
     for env in envs {
+        // The seeds every candidate covering this model was run on, so every row compares the
+        // same seeds (an option run on more seeds is restricted too).
         let seeds: Vec<u64> = {
-            let mut s: Vec<u64> = sweep.ablations.iter().flat_map(|a| a.runs.iter().map(|r| r.2)).collect();
-            s.sort_unstable();
-            s.dedup();
-            s
+            let mut common: Option<Vec<u64>> = None;
+            for a in candidates.iter().filter(|a| covers(a, *env)) {
+                let mut s: Vec<u64> = a.runs.iter().filter(|r| r.0 == *env).map(|r| r.2).collect();
+                s.sort_unstable();
+                s.dedup();
+                common = Some(match common {
+                    None => s,
+                    Some(c) => c.into_iter().filter(|x| s.contains(x)).collect(),
+                });
+            }
+            common.unwrap_or_default()
         };
         let cells_of = |policy: Policy| -> Vec<(String, Cells)> {
             let mut v: Vec<(String, Cells)> = vec![(
@@ -782,8 +798,15 @@ fn selection_section(out: &mut String, sweep: &SweepData, envs: &[EnvKind]) {
                     })
                     .collect(),
             )];
-            for a in sweep.ablations.iter().filter(|a| !a.beyond_paper) {
-                v.push((a.option.clone(), kinds.iter().map(|&k| (k, a.metrics(*env, k, policy))).collect()));
+            for a in candidates.iter().filter(|a| covers(a, *env)) {
+                let cells = kinds
+                    .iter()
+                    .map(|&k| {
+                        let r = a.metrics(*env, k, policy).into_iter().filter(|(s, _)| seeds.contains(s)).collect();
+                        (k, r)
+                    })
+                    .collect();
+                v.push((a.option.clone(), cells));
             }
             v
         };
