@@ -149,11 +149,7 @@ pub fn rollout<F: Float>(env: &Env, iasa: &Iasa, reward: &mut Reward, actor: &Ml
         let r = reward.step(t, err, env.stage_cost(err, u, rate));
         iasa.advance(&mut st, a_p, err);
         s = env.step(&s, u);
-        traj.states.push(s);
-        traj.actions.push(u);
-        traj.rates.push(rate);
-        traj.base_costs.push(r.base_cost);
-        traj.rewards.push(r.reward);
+        traj.push_step(s, u, rate, &r);
     }
     traj
 }

@@ -112,6 +112,15 @@ impl Metrics {
 }
 
 impl Trajectory {
+    /// Record one step: the state it led to, the applied action, its rate and the step's costs.
+    pub fn push_step(&mut self, next: State, u: f64, rate: f64, r: &crate::reward::StepReward) {
+        self.states.push(next);
+        self.actions.push(u);
+        self.rates.push(rate);
+        self.base_costs.push(r.base_cost);
+        self.rewards.push(r.reward);
+    }
+
     /// An empty trajectory with room for a `horizon`-step episode (its states one more).
     pub fn for_horizon(horizon: usize) -> Trajectory {
         Trajectory {
@@ -160,11 +169,7 @@ pub fn rollout(env: &Env, kind: RewardKind, reward: &mut Reward, mut policy: imp
         let rate = env.rate(&s, u);
         let r = reward.step(t, env.error(&s), env.stage_cost(env.error(&s), u, rate));
         s = env.step(&s, u);
-        traj.states.push(s);
-        traj.actions.push(u);
-        traj.rates.push(rate);
-        traj.base_costs.push(r.base_cost);
-        traj.rewards.push(r.reward);
+        traj.push_step(s, u, rate, &r);
     }
     traj
 }
