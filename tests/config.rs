@@ -28,10 +28,12 @@ fn sha256_hex(text: &str) -> String {
 /// session 4's search under the all-variant rule (docs/recipe.md) turned on the PI-weight ramp
 /// (`pi.omega4_ramp_fraction = 0.5`, both models) and the Huber critic loss (lane change): pi1
 /// and pi2 runs (ACC) and every run (lane change) at the old defaults are other runs; ACC's qua,
-/// abs and IASA runs keep their hashes (`[pi]` enters only pi1's and pi2's).
+/// abs and IASA runs keep their hashes (`[pi]` enters only pi1's and pi2's). Re-minted (lane
+/// change only) when session 5 set the lane change's `ddpg.critic_lr` to 1e-4 (the critic-lr
+/// check on session 4's recipe won under the same rule, docs/recipe.md).
 const CANONICAL_SHA256: [(EnvKind, &str); 2] = [
     (EnvKind::Acc, "7e369a6cb86f993257900a56db558c5998d1fec8655ac982e71a51a880051de1"),
-    (EnvKind::Lane, "657171897ac8fe77bc46f57aaddede1e4037969c3e0e31fccae917901ede7a30"),
+    (EnvKind::Lane, "1850da2e8edc84471dfa9b6f3727275dd20f8c87dab7515309ab0bbdbc856f4c"),
 ];
 
 #[test]
