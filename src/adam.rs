@@ -43,13 +43,15 @@ impl<F: Float> Adam<F> {
     /// are computed in f64 as above and rounded to f32; the element-wise loop is the same
     /// sequence of operations in f32 (for f64 nothing is rounded: the same bits as before).
     ///
-    /// In f32 (`Float::FLUSH_SUBNORMAL_MOMENTS`) a moment that ends a step subnormal is set to +0.
-    /// The first moment of a parameter whose gradient has become exactly zero (a dead ReLU unit)
-    /// decays by `β1` a step into the subnormal range within a few hundred steps, and then stays
-    /// at the smallest subnormal (`0.9 × 2⁻¹⁴⁹` rounds back to `2⁻¹⁴⁹`); every operation on a
-    /// subnormal costs a microcode assist, which made f32 Adam 20 times slower on such elements
-    /// (docs/performance.md). Such a moment changes a parameter by less than `lr·2⁻¹²⁶/ε`. XLA's
-    /// CPU backend (the JAX peer) flushes every subnormal; here only these two stores do.
+    /// A moment that ends a step subnormal is set to +0, in both precisions. The first moment of
+    /// a parameter whose gradient has become exactly zero (a dead ReLU unit) decays by `β1` a step
+    /// into the subnormal range (after a few hundred steps in f32, about 6,600 in f64) and then
+    /// stays at the smallest subnormals (`0.9 × 2⁻¹⁰⁷⁴` rounds back to `2⁻¹⁰⁷⁴`); every operation
+    /// on a subnormal costs a microcode assist, which made Adam up to 20 times slower on such
+    /// elements and a default f64 training run 1.42× slower (docs/performance.md). Such a moment
+    /// changes its parameter by less than `lr·2⁻¹²⁶/ε` (f32) or `lr·2⁻¹⁰²²/ε` (f64), which rounds
+    /// away against any normal parameter: the flush left every f64 digest in `snapshots/` as it
+    /// was. XLA's CPU backend (the JAX peer) flushes every subnormal; here only these two stores do.
     pub fn step(&mut self, params: &mut DVector<F>, grad: &[F], lr: f64) {
         self.step += 1;
         let t = self.step as f64;
@@ -71,10 +73,8 @@ impl<F: Float> Adam<F> {
             for (((p, &g), m), v) in elements {
                 *m = b1 * *m + c1 * g;
                 *v = b2 * *v + c2 * (g * g);
-                if F::FLUSH_SUBNORMAL_MOMENTS {
-                    *m = flush_subnormal(*m);
-                    *v = flush_subnormal(*v);
-                }
+                *m = flush_subnormal(*m);
+                *v = flush_subnormal(*v);
                 let denom = v.sqrt() + eps;
                 *p -= step_size * (*m / denom);
             }
@@ -82,10 +82,8 @@ impl<F: Float> Adam<F> {
             for (((p, &g), m), v) in elements {
                 *m = b1 * *m + c1 * g;
                 *v = b2 * *v + c2 * (g * g);
-                if F::FLUSH_SUBNORMAL_MOMENTS {
-                    *m = flush_subnormal(*m);
-                    *v = flush_subnormal(*v);
-                }
+                *m = flush_subnormal(*m);
+                *v = flush_subnormal(*v);
                 let denom = v.sqrt() / bias2_sqrt + eps;
                 *p -= step_size * (*m / denom);
             }

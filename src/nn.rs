@@ -128,9 +128,6 @@ pub trait Float:
     const PRECISION: Precision;
     /// The smallest positive normal value.
     const MIN_POSITIVE: Self;
-    /// Whether Adam flushes subnormal moments to +0 after each step (`Adam::step`): f32 yes,
-    /// f64 no (its numbers predate the rule and stay as they are).
-    const FLUSH_SUBNORMAL_MOMENTS: bool;
     /// Little-endian bytes (8 for f64, 4 for f32), for digests.
     type Bytes: AsRef<[u8]>;
     /// `self·a + b`, exactly rounded (IEEE 754 fusedMultiplyAdd).
@@ -155,14 +152,13 @@ pub trait Float:
 }
 
 macro_rules! float_impl {
-    ($t:ty, $wide:expr, $precision:expr, $flush:expr, $tanh:path, $n:expr) => {
+    ($t:ty, $wide:expr, $precision:expr, $tanh:path, $n:expr) => {
         impl Float for $t {
             const ZERO: $t = 0.0;
             const ONE: $t = 1.0;
             const WIDE: bool = $wide;
             const PRECISION: Precision = $precision;
             const MIN_POSITIVE: $t = <$t>::MIN_POSITIVE;
-            const FLUSH_SUBNORMAL_MOMENTS: bool = $flush;
             type Bytes = [u8; $n];
             #[inline(always)]
             fn mul_add(self, a: $t, b: $t) -> $t {
@@ -212,8 +208,8 @@ macro_rules! float_impl {
     };
 }
 
-float_impl!(f64, false, Precision::F64, false, libm::tanh, 8);
-float_impl!(f32, true, Precision::F32, true, libm::tanhf, 4);
+float_impl!(f64, false, Precision::F64, libm::tanh, 8);
+float_impl!(f32, true, Precision::F32, libm::tanhf, 4);
 
 /// Output elements per tile of the product kernel (four AVX-512 registers of f64; for f32 the
 /// tiles are twice as wide, the same four registers).

@@ -230,7 +230,7 @@ fn clipping_leaves_small_gradients_alone_and_zero_means_off() {
 
 /// One Adam step transcribed naively in precision `F`, as `Adam::step` documents it: the scalars
 /// in f64, rounded to `F`, the element-wise loop in `F` with the division by `√(1 − β2ᵗ)` always
-/// taken, subnormal moments flushed to +0 in f32.
+/// taken, subnormal moments flushed to +0.
 fn naive_step<F: Float>(p: &mut [F], m: &mut [F], v: &mut [F], g: &[F], lr: f64, t: u64) {
     let (beta1, beta2, eps) = (0.9f64, 0.999f64, 1e-8f64);
     let bias1 = 1.0 - libm::pow(beta1, t as f64);
@@ -239,7 +239,7 @@ fn naive_step<F: Float>(p: &mut [F], m: &mut [F], v: &mut [F], g: &[F], lr: f64,
     let bias2_sqrt = F::from_f64(bias2.sqrt());
     let (c1, c2) = (F::from_f64(1.0 - beta1), F::from_f64(1.0 - beta2));
     let (b1, b2, eps) = (F::from_f64(beta1), F::from_f64(beta2), F::from_f64(eps));
-    let flush = |x: F| if F::FLUSH_SUBNORMAL_MOMENTS && x.abs() < F::MIN_POSITIVE { F::ZERO } else { x };
+    let flush = |x: F| if x.abs() < F::MIN_POSITIVE { F::ZERO } else { x };
     for i in 0..p.len() {
         m[i] = flush(b1 * m[i] + c1 * g[i]);
         v[i] = flush(b2 * v[i] + c2 * (g[i] * g[i]));
@@ -280,25 +280,28 @@ fn adam_matches_the_naive_transcription_in_f64_and_f32() {
     adam_matches_the_naive_transcription::<f32>();
 }
 
-/// A parameter whose gradient becomes exactly zero: its first moment decays by β1 a step. In f64
-/// it reaches the subnormal range and sticks at a few ulps of it (the f64 learner's numbers
-/// are kept as they always were); in f32 it is flushed to +0 instead of entering that range.
+/// A parameter whose gradient becomes exactly zero: its first moment decays by β1 a step until
+/// it would enter the subnormal range, and is then flushed to +0 (in both precisions), while the
+/// second moment (decaying by β2) stays normal; the parameter itself stops moving.
 #[test]
-fn a_decaying_moment_sticks_subnormal_in_f64_and_is_flushed_in_f32() {
-    fn decay<F: Float>(steps: usize) -> (F, F) {
+fn a_decaying_moment_is_flushed_to_zero_instead_of_going_subnormal() {
+    fn decay<F: Float>(steps: usize) -> (F, F, F) {
         let mut adam = Adam::<F>::new(1);
         let mut p = DVector::from_element(1, F::ONE);
         adam.step(&mut p, &[F::from_f64(0.1)], 1e-3);
         for _ in 0..steps {
             adam.step(&mut p, &[F::ZERO], 1e-3);
         }
-        (adam.m[0], adam.v[0])
+        (adam.m[0], adam.v[0], p[0])
     }
-    let (m, v) = decay::<f64>(8000);
-    assert!(m.is_subnormal(), "f64: m = {m:e}");
-    assert_eq!(decay::<f64>(9000).0, m, "f64: stuck where β1·m rounds back to m");
+    // f64: 0.01·0.9ᵏ is normal up to k ≈ 6,680; before that the moment is still there.
+    let (m, _, _) = decay::<f64>(6000);
+    assert!(m > 0.0 && !m.is_subnormal(), "f64 after 6,000 steps: m = {m:e}");
+    let (m, v, p) = decay::<f64>(8000);
+    assert_eq!(m.to_bits(), 0, "f64: m = {m:e} flushed to +0");
     assert!(v > 0.0 && !v.is_subnormal());
-    let (m, v) = decay::<f32>(1000);
+    assert_eq!(decay::<f64>(9000).2, p, "f64: the parameter no longer moves");
+    let (m, v, _) = decay::<f32>(1000);
     assert_eq!(m.to_bits(), 0, "f32: m = {m:e} flushed to +0");
     assert!(v > 0.0 && !v.is_subnormal());
 }
