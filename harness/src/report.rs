@@ -766,6 +766,7 @@ fn selection_section(out: &mut String, sweep: &SweepData, envs: &[EnvKind]) {
     let head: Vec<String> = kinds.iter().map(|k| format!("gap {}", k.name())).collect();
     let _ = writeln!(out, "| Model | Option | seeds | {} | score (final) | score (best) | chosen |", head.join(" | "));
     let _ = writeln!(out, "| --- | --- | --- |{} --- | --- | --- |", " --- |".repeat(kinds.len()));
+    let mut held_out: Vec<String> = Vec::new();
     for env in envs {
         // The seeds every candidate covering this model was run on, so every row compares the
         // same seeds (an option run on more seeds is restricted too).
@@ -782,7 +783,8 @@ fn selection_section(out: &mut String, sweep: &SweepData, envs: &[EnvKind]) {
             }
             common.unwrap_or_default()
         };
-        let cells_of = |policy: Policy| -> Vec<(String, Cells)> {
+        // Every row's cells on the given seeds: the main runs first, then each candidate.
+        let cells_on = |seeds: &[u64], policy: Policy| -> Vec<(String, Cells)> {
             let mut v: Vec<(String, Cells)> = vec![(
                 "main runs".into(),
                 kinds
@@ -810,6 +812,7 @@ fn selection_section(out: &mut String, sweep: &SweepData, envs: &[EnvKind]) {
             }
             v
         };
+        let cells_of = |policy: Policy| cells_on(&seeds, policy);
         let finals = cells_of(Policy::Final);
         let bests = cells_of(Policy::Best);
         let rows: Vec<SelectionRow> = finals
@@ -835,8 +838,68 @@ fn selection_section(out: &mut String, sweep: &SweepData, envs: &[EnvKind]) {
                 if chosen == Some(i) { "**yes**" } else { "" }
             );
         }
+        // The held-out check: the rows run on more seeds than the shared ones, scored by the
+        // same rule on the extra seeds they all have, which took no part in the choice.
+        let mut every: Vec<u64> = sweep.runs.iter().filter(|r| r.env == *env).map(|r| r.seed).collect();
+        for a in candidates.iter().filter(|a| covers(a, *env)) {
+            every.extend(a.runs.iter().filter(|r| r.0 == *env).map(|r| r.2));
+        }
+        every.sort_unstable();
+        every.dedup();
+        let extra: Vec<Vec<u64>> = cells_on(&every, Policy::Final)
+            .iter()
+            .map(|(_, cells)| {
+                let mut have: Vec<u64> = every.iter().copied().filter(|s| !seeds.contains(s)).collect();
+                for (_, runs) in cells {
+                    have.retain(|s| runs.iter().any(|(x, _)| x == s));
+                }
+                have
+            })
+            .collect();
+        let with_extra: Vec<usize> = (0..extra.len()).filter(|&i| !extra[i].is_empty()).collect();
+        let mut common: Vec<u64> = with_extra.first().map(|&i| extra[i].clone()).unwrap_or_default();
+        for &i in &with_extra {
+            common.retain(|s| extra[i].contains(s));
+        }
+        if with_extra.len() >= 2 && !common.is_empty() {
+            let union: Vec<u64> = {
+                let mut u: Vec<u64> = seeds.iter().chain(&common).copied().collect();
+                u.sort_unstable();
+                u
+            };
+            let held = cells_on(&common, Policy::Final);
+            let both = cells_on(&union, Policy::Final);
+            let scores: Vec<Option<f64>> =
+                with_extra.iter().map(|&i| selection_score(sweep, *env, &held[i].1).map(|x| x.1)).collect();
+            let low = scores.iter().flatten().copied().fold(f64::INFINITY, f64::min);
+            for (j, &i) in with_extra.iter().enumerate() {
+                let fmt = |x: Option<f64>| x.map_or("—".to_string(), |x| format!("{x:.3}"));
+                held_out.push(format!(
+                    "| {} | {} | {} | {} | {} | {} | {} |",
+                    model_title(*env),
+                    held[i].0,
+                    seed_list(&seeds),
+                    fmt(rows[i].2.as_ref().map(|x| x.1)),
+                    seed_list(&common),
+                    if scores[j] == Some(low) { format!("**{}**", fmt(scores[j])) } else { fmt(scores[j]) },
+                    fmt(selection_score(sweep, *env, &both[i].1).map(|x| x.1))
+                ));
+            }
+        }
     }
     out.push('\n');
+    if !held_out.is_empty() {
+        let _ = writeln!(
+            out,
+            "**Held-out check** (not part of the rule): the rows that were also run on seeds beyond the shared ones, scored by the same rule on the extra seeds they all have, which took no part in the choice (the lowest in bold), and on all their seeds together. A choice that does not hold on the held-out seeds was decided by the seeds' luck.\n"
+        );
+        let _ = writeln!(out, "| Model | Option | chosen on seeds | score | held-out seeds | score (held out) | score (all these seeds) |");
+        let _ = writeln!(out, "| --- | --- | --- | --- | --- | --- | --- |");
+        for line in held_out {
+            let _ = writeln!(out, "{line}");
+        }
+        out.push('\n');
+    }
 }
 
 /// The rule's winner among `(final score, best score)` rows: the lowest final score; scores
@@ -1515,6 +1578,50 @@ mod tests {
         let q = (-9.110979 - (-9.30 - 0.01)) / 9.110979;
         assert_eq!(gaps.len(), 5);
         assert!((gaps[4] - q).abs() < 1e-12 && (score - q).abs() < 1e-12, "{gaps:?}");
+        let _ = fs::remove_dir_all(&dir);
+    }
+
+    /// The held-out check scores the rows run on more seeds than the shared ones on their extra
+    /// seeds: an option that won on seeds 0–4 by luck loses on 5–9, and a row without extra
+    /// seeds takes no part.
+    #[test]
+    fn the_held_out_check_scores_the_extra_seeds_and_shows_a_lucky_choice() {
+        let dir = std::env::temp_dir().join(format!("pireward-held-out-{}", std::process::id()));
+        let _ = fs::remove_dir_all(&dir);
+        let cfg = config::load(EnvKind::Acc, &Source::Default(EnvKind::Acc), &[]).unwrap();
+        for kind in RewardKind::ALL {
+            for seed in 0..10 {
+                let lucky = seed < 5;
+                for (option, seeds) in [("lucky", 10), ("short", 5)] {
+                    if seed >= seeds {
+                        continue;
+                    }
+                    let run = dir.join(option).join("runs").join(format!("acc-{}-seed{seed}", kind.name()));
+                    fs::create_dir_all(&run).unwrap();
+                    let m = match (option, kind == RewardKind::Abs, lucky) {
+                        ("lucky", false, true) => metrics(0.1, -9.2, 0.3, 7.5),
+                        ("lucky", true, true) => metrics(0.1, -19.9, 0.3, 7.5),
+                        ("lucky", false, false) => metrics(0.1, -20.0, 0.3, 7.5),
+                        ("lucky", true, false) => metrics(0.1, -40.0, 0.3, 7.5),
+                        (_, true, _) => abs(seed),
+                        _ => qua(seed),
+                    };
+                    crate::rundir::write_summary(&run, &summary(EnvKind::Acc, kind, seed, m)).unwrap();
+                    fs::write(run.join("config.toml"), config::to_text(&cfg)).unwrap();
+                }
+            }
+        }
+        let mut s = sweep(|kind, seed| if kind == RewardKind::Abs { abs(seed) } else { qua(seed) });
+        s.ablations = crate::results::load_ablations(&dir).unwrap();
+        let text = report_text(&s, &[]);
+        // Chosen on the shared seeds 0–4 (gap (9.2 − 9.110979)/9.110979 = 0.0098).
+        assert!(text.contains("| ACC | lucky | 5 | 0.010 | 0.010 | 0.010 | 0.006 | 0.010 |"), "{text}");
+        assert!(text.contains("| **yes** |"), "{text}");
+        // Held out: main runs at seed 7's −9.37 (0.028), lucky at −20 (1.195); all ten seeds:
+        // main at the median −9.345 (0.026).
+        assert!(text.contains("| ACC | main runs | 0–4 | 0.023 | 5–9 | **0.028** | 0.026 |"), "{text}");
+        assert!(text.contains("| ACC | lucky | 0–4 | 0.010 | 5–9 | 1.195 |"), "{text}");
+        assert!(!text.contains("| ACC | short | 0–4 |"), "no extra seeds, no held-out row: {text}");
         let _ = fs::remove_dir_all(&dir);
     }
 
