@@ -12,12 +12,19 @@ use crate::nn::Float;
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(bound = "F: Float")]
 pub struct Adam<F: Float = f64> {
+    /// Decay rate of the first moment `m` per step, in (0, 1) (0.9 from [`Adam::new`]).
     pub beta1: f64,
+    /// Decay rate of the second moment `v` per step, in (0, 1) (0.999 from [`Adam::new`]).
     pub beta2: f64,
+    /// Added to the bias-corrected `√v` in the step's denominator, so a parameter with `v = 0`
+    /// moves by at most `lr·m/ε` (1e-8 from [`Adam::new`]).
     pub eps: f64,
     /// Updates taken so far (the `t` of bias correction).
     pub step: u64,
+    /// First moment per parameter: the decaying mean of the gradient, without bias correction.
     pub m: Vec<F>,
+    /// Second moment per parameter: the decaying mean of the squared gradient, without bias
+    /// correction (≥ 0).
     pub v: Vec<F>,
 }
 

@@ -23,8 +23,11 @@ use crate::rng::{
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(bound = "F: Float")]
 pub struct Critic<F: Float = f64> {
+    /// `Q(s, a)`: input `[obs; action]`, one identity output (normalised values under PopArt).
     pub net: Mlp<F>,
+    /// The Polyak-averaged copy of `net` (rate `ddpg.tau_polyak`) the TD target is computed with.
     pub target: Mlp<F>,
+    /// The optimiser of `net`'s parameters.
     pub opt: Adam<F>,
 }
 
@@ -36,15 +39,25 @@ pub struct Learner<F: Float = f64> {
     /// leaves it out, [`crate::config::Precision`], and decoding sets it from `F`).
     #[serde(deserialize_with = "cfg_of::<F, _>")]
     pub cfg: DdpgConfig,
+    /// Floats per policy observation: the actor's input size and the critic's before the
+    /// action (IASA's appended components included).
     pub obs_dim: usize,
+    /// `μ(s)`: tanh outputs in [-1, 1], one per action (IASA's two).
     pub actor: Mlp<F>,
+    /// The Polyak-averaged copy of `actor` (rate `ddpg.tau_polyak`) that picks the TD target's
+    /// next action.
     pub actor_target: Mlp<F>,
+    /// The optimiser of `actor`'s parameters.
     pub actor_opt: Adam<F>,
+    /// The critic (TD3's first).
     pub critic: Critic<F>,
     /// TD3's second critic.
     pub critic2: Option<Critic<F>>,
+    /// The transitions the minibatches are drawn from (`ddpg.replay_capacity` at most).
     pub replay: Replay<F>,
+    /// Draws the minibatches' indices (`rng::STREAM_REPLAY`).
     pub replay_rng: Stream,
+    /// Draws TD3's target-policy smoothing noise (`rng::STREAM_TD3_TARGET`; unused by DDPG).
     pub td3_rng: Stream,
     /// Gradient updates taken.
     pub updates: u64,
@@ -101,6 +114,9 @@ impl<F: Float> Default for Scratch<F> {
 /// Losses of one update, for progress reports.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct UpdateStats {
+    /// The first critic's mean loss over the minibatch before its step (squared error or
+    /// Huber, [`critic_loss_term`]); in PopArt's normalised units with `critic.value_norm =
+    /// "popart"`.
     pub critic_loss: f64,
     /// `None` when TD3 delayed the actor update.
     pub actor_loss: Option<f64>,

@@ -3,6 +3,7 @@
 //! global random state (see ARCHITECTURE.md for the invariants).
 
 #![forbid(unsafe_code)]
+#![warn(missing_docs)]
 
 pub mod adam;
 pub mod config;

@@ -10,9 +10,12 @@ use crate::reward::{Reward, RewardKind};
 /// One full evaluation episode: `T + 1` states and `T` of everything else.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Trajectory {
+    /// `s_0 … s_T`: the initial state, then the state each step led to.
     pub states: Vec<State>,
     /// Physical actions after the bounds.
     pub actions: Vec<f64>,
+    /// The rate term of each step ([`Env::rate`]: jerk in m/s³ for ACC, wheel-angle rate in
+    /// rad/s for the lane change).
     pub rates: Vec<f64>,
     /// The variant's base cost per step.
     pub base_costs: Vec<f64>,
@@ -132,6 +135,8 @@ impl Trajectory {
         }
     }
 
+    /// The metrics of docs/spec.md §5 of this episode in `env` (whose error and horizon define
+    /// the steady-state tail and the transient).
     pub fn metrics(&self, env: &Env) -> Metrics {
         let n = self.states.len();
         let tail = (env.horizon / 10).max(1).min(n);

@@ -39,13 +39,17 @@ pub enum OutputActivation {
 pub struct Mlp<F: Float = f64> {
     /// `[n_in, hidden..., n_out]`.
     pub sizes: Vec<usize>,
+    /// The output layer's activation (hidden layers are ReLU).
     pub output: OutputActivation,
+    /// Every layer's weights (`out × in`, column-major) then bias, layer by layer
+    /// ([`param_count`] values).
     pub params: DVector<F>,
 }
 
 /// The forward pass's record: the input and every layer's post-activation output.
 #[derive(Clone, Debug)]
 pub struct Tape<F = f64> {
+    /// Samples in the batch: the columns of every activation.
     pub batch: usize,
     /// `acts[0]` is the input, `acts[l + 1]` the output of layer `l`; each `features × batch`.
     pub acts: Vec<Vec<F>>,
@@ -120,7 +124,9 @@ pub trait Float:
     + Sync
     + 'static
 {
+    /// `+0`.
     const ZERO: Self;
+    /// `1`.
     const ONE: Self;
     /// Whether tiles are twice as many elements wide (f32: twice the lanes per register).
     const WIDE: bool;
@@ -138,16 +144,19 @@ pub trait Float:
     fn min(self, other: Self) -> Self;
     /// `clamp` as `f64::clamp` computes it.
     fn clamp(self, lo: Self, hi: Self) -> Self;
+    /// The magnitude, sign bit cleared (exact).
     fn abs(self) -> Self;
     /// The exactly rounded square root (IEEE 754 squareRoot).
     fn sqrt(self) -> Self;
     /// `libm`'s `tanh` (f64) or `tanhf` (f32).
     fn tanh(self) -> Self;
+    /// Neither infinite nor NaN.
     fn is_finite(self) -> bool;
     /// `v as Self`: exact for f64, rounded to nearest (ties to even) for f32.
     fn from_f64(v: f64) -> Self;
     /// `self as f64`: always exact.
     fn to_f64(self) -> f64;
+    /// The IEEE bit pattern as little-endian bytes (what the params digest hashes).
     fn to_le_bytes(self) -> Self::Bytes;
 }
 
@@ -640,10 +649,12 @@ impl<F: Float> Mlp<F> {
         Mlp { sizes, output, params: DVector::from_vec(params) }
     }
 
+    /// Floats per input sample (`sizes[0]`).
     pub fn n_in(&self) -> usize {
         self.sizes[0]
     }
 
+    /// Floats per output sample (the last of `sizes`).
     pub fn n_out(&self) -> usize {
         *self.sizes.last().expect("non-empty")
     }

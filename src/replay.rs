@@ -12,13 +12,20 @@ use crate::rng::Stream;
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(bound = "F: Float")]
 pub struct Replay<F: Float = f64> {
+    /// Most transitions held (`ddpg.replay_capacity`); the oldest is overwritten beyond it.
     pub capacity: usize,
+    /// Floats per stored observation.
     pub obs_dim: usize,
     /// Next slot to write once the buffer is full.
     pub cursor: usize,
+    /// The observations before each step, `obs_dim` per transition, slot after slot.
     pub obs: Vec<F>,
+    /// The observations after each step (before any episode reset), laid out as `obs`.
     pub next_obs: Vec<F>,
+    /// The executed actor-space actions in [-1, 1], [`Replay::action_dim`] per transition.
     pub action: Vec<F>,
+    /// The variant's reward per transition, envelope penalty included, before
+    /// `ddpg.reward_scale`.
     pub reward: Vec<F>,
     /// 1 where the target must not bootstrap (the envelope ended the episode), else 0.
     pub terminal: Vec<F>,
@@ -27,11 +34,17 @@ pub struct Replay<F: Float = f64> {
 /// A sampled minibatch, laid out for the networks (`obs_dim × batch` column-major).
 #[derive(Clone, Debug)]
 pub struct Batch<F = f64> {
+    /// Transitions in the minibatch (`ddpg.batch_size`).
     pub size: usize,
+    /// `obs_dim × size`: each sampled transition's observation, one column per sample.
     pub obs: Vec<F>,
+    /// `obs_dim × size`: the observations after the step.
     pub next_obs: Vec<F>,
+    /// `action_dim × size`: the executed actions.
     pub action: Vec<F>,
+    /// One reward per sample, as stored.
     pub reward: Vec<F>,
+    /// One 0/1 terminal flag per sample (1: no bootstrap).
     pub terminal: Vec<F>,
 }
 
@@ -49,6 +62,8 @@ impl<F> Default for Batch<F> {
 }
 
 impl<F: Float> Replay<F> {
+    /// An empty buffer for `capacity` transitions of `obs_dim`-float observations; nothing is
+    /// allocated until transitions arrive.
     pub fn new(capacity: usize, obs_dim: usize) -> Replay<F> {
         Replay {
             capacity,
@@ -62,10 +77,12 @@ impl<F: Float> Replay<F> {
         }
     }
 
+    /// Transitions held, at most `capacity`.
     pub fn len(&self) -> usize {
         self.reward.len()
     }
 
+    /// Whether nothing has been stored yet.
     pub fn is_empty(&self) -> bool {
         self.reward.is_empty()
     }

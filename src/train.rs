@@ -25,6 +25,7 @@ use crate::rng::{Stream, STREAM_ENV_BASE};
 /// What the learner tells the steppers at the start of a round.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct RoundCommand {
+    /// The round's index from 0: the version of the actor that steps it (labels errors).
     pub round: u64,
     /// Uniformly random actions, no noise (the warm-up).
     pub warmup: bool,
@@ -44,6 +45,8 @@ pub struct RoundCommand {
 pub struct Transition {
     /// The first `Env::obs_dim()` components are meaningful; the rest stay 0.
     pub obs: [f64; MAX_OBS],
+    /// The observation of the state the step led to (before any episode reset), laid out as
+    /// `obs`.
     pub next_obs: [f64; MAX_OBS],
     /// The executed actor-space action in [-1, 1] (noise included); IASA's `a_P`.
     pub action: f64,
@@ -51,25 +54,32 @@ pub struct Transition {
     pub action_i: f64,
     /// The variant's reward, the envelope penalty included.
     pub reward: f64,
+    /// The step's base cost `C_base,t` (positive; neither the PI term nor the envelope penalty).
     pub base_cost: f64,
     /// The envelope ended the episode (no bootstrap).
     pub terminal: bool,
     /// This step ended the episode (time limit or envelope).
     pub episode_end: bool,
-    /// Where `episode_end`: the episode's summed reward and its length in steps.
+    /// Where `episode_end`: the episode's summed reward and its length in steps (else 0).
     pub episode_return: f64,
+    /// See `episode_return`.
     pub episode_len: usize,
+    /// The instance that took the step.
     pub env_index: usize,
 }
 
 /// The whole state of one environment instance between rounds.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct EnvSnapshot {
+    /// The instance's index (its stream is `STREAM_ENV_BASE + env_index`).
     pub env_index: usize,
+    /// The state the next step starts from.
     pub state: [f64; MAX_STATE],
     /// Steps taken in the current episode.
     pub t: usize,
+    /// The reward's integral accumulator `c_I` (0 for qua, abs and IASA).
     pub c_integral: f64,
+    /// The current episode's summed reward so far.
     pub episode_return: f64,
     /// ChaCha word position of the instance's stream.
     #[serde(with = "word_pos_halves")]
@@ -164,6 +174,7 @@ impl EnvRunner {
         r
     }
 
+    /// The instance's whole state, from which [`EnvRunner::from_snapshot`] restores it.
     pub fn snapshot(&self) -> EnvSnapshot {
         EnvSnapshot {
             env_index: self.index,
@@ -350,7 +361,9 @@ pub trait Stepper<F: Float = f64> {
 /// Steps a contiguous range of environment instances in this process.
 #[derive(Clone, Debug)]
 pub struct LocalStepper {
+    /// The instances, in index order.
     pub runners: Vec<EnvRunner>,
+    /// Steps of each instance per round (`train.steps_per_round`).
     pub steps_per_round: usize,
 }
 
@@ -390,7 +403,9 @@ impl<F: Float> Stepper<F> for LocalStepper {
 pub struct CurvePoint {
     /// Training episodes finished when the evaluation ran.
     pub episode: u64,
+    /// Environment steps taken when the evaluation ran (all instances together).
     pub env_steps: u64,
+    /// The evaluation episode's metrics.
     pub metrics: Metrics,
 }
 
@@ -399,8 +414,11 @@ pub struct CurvePoint {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(bound = "F: Float")]
 pub struct BestPolicy<F: Float = f64> {
+    /// Training episodes finished when it was evaluated.
     pub episode: u64,
+    /// Its evaluation's metrics.
     pub metrics: Metrics,
+    /// The actor's parameter vector ([`crate::nn::Mlp::params`]).
     pub actor_params: Vec<F>,
 }
 
@@ -420,15 +438,23 @@ pub struct RoundEvents {
 #[derive(Clone, Debug, Serialize, Deserialize)]
 #[serde(bound = "F: Float")]
 pub struct Trainer<F: Float = f64> {
+    /// The method trained (a reward variant or IASA).
     pub kind: RewardKind,
+    /// The run's seed, from which every stream derives.
     pub seed: u64,
+    /// Networks, optimisers, replay and the learner's streams.
     pub learner: Learner<F>,
     /// Rounds completed (= the actor's parameter version).
     pub round: u64,
+    /// Environment steps taken, all instances together (the budget `train.env_steps` counts these).
     pub env_steps: u64,
+    /// Training episodes finished, all instances together.
     pub episodes_done: u64,
+    /// The learning curve: one point per evaluation, in order.
     pub curve: Vec<CurvePoint>,
+    /// The best evaluated actor so far (`None` before the first evaluation).
     pub best: Option<BestPolicy<F>>,
+    /// Every instance's state after the last round, in index order.
     pub env_snapshots: Vec<EnvSnapshot>,
     #[serde(skip)]
     scratch: RoundOutput,
