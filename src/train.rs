@@ -19,7 +19,7 @@ use crate::error::{Error, Result};
 use crate::iasa::{self, Iasa, IasaState};
 use crate::metrics::{rollout, Metrics, Trajectory};
 use crate::nn::{Float, Mlp};
-use crate::reward::{Reward, RewardKind};
+use crate::reward::{Reward, RewardKind, StepReward};
 use crate::rng::{Stream, STREAM_ENV_BASE};
 
 /// What the learner tells the steppers at the start of a round.
@@ -206,38 +206,8 @@ impl EnvRunner {
         let err = env.error(&self.state);
         let rate = env.rate(&self.state, u);
         let step_reward = self.reward.step(self.t, err, env.stage_cost(err, u, rate));
-        let next = env.step(&self.state, u);
-        burn(self.extra_step_work);
-        self.t += 1;
-        let terminal = env.outside_envelope(&next);
-        let truncated = self.t >= env.horizon;
-        let mut reward = step_reward.reward;
-        if terminal {
-            reward -= self.exit_penalty(&next);
-        }
-        self.episode_return += reward;
-        let mut tr = Transition {
-            obs: *obs,
-            action: a,
-            reward,
-            base_cost: step_reward.base_cost,
-            terminal,
-            episode_end: terminal || truncated,
-            env_index: self.index,
-            ..Transition::default()
-        };
-        env.observe(&next, self.t, self.reward.integral_observation(), &mut tr.next_obs[..d]);
-        if terminal || truncated {
-            tr.episode_return = self.episode_return;
-            tr.episode_len = self.t;
-            self.state = env.initial_state;
-            self.t = 0;
-            self.episode_return = 0.0;
-            self.reward.reset();
-        } else {
-            self.state = next;
-        }
-        tr
+        let tr = Transition { obs: *obs, action: a, ..Transition::default() };
+        self.finish_step(u, step_reward, tr, |reward| reward)
     }
 
     /// The charge for leaving the envelope into `next`: the cost of staying at the exit state
@@ -279,6 +249,25 @@ impl EnvRunner {
         let rate = env.rate(&self.state, u);
         let step_reward = self.reward.step(self.t, err, env.stage_cost(err, u, rate));
         iasa.advance(&mut self.iasa_state, a_p, err);
+        let tr = Transition { obs: *obs, action: a_p, action_i: a_i, ..Transition::default() };
+        self.finish_step(u, step_reward, tr, |task| iasa.shaped_reward(task, a_p, a_i, cmd.iasa_fade))
+    }
+
+    /// The tail [`EnvRunner::step`] and [`EnvRunner::step_iasa`] share, once the physical action
+    /// `u` is chosen and charged (`step_reward`): step the dynamics, end the episode at the
+    /// envelope (charging [`EnvRunner::exit_penalty`]) or at the time limit, turn the task reward
+    /// into the training reward (`shape`: the identity for the reward variants, IASA's faded
+    /// action penalties), and complete `tr` (whose observation and actions the caller set) with
+    /// the reward, the flags and the next observation, IASA's components included; at an
+    /// episode end, record the episode and reset every per-episode state.
+    fn finish_step(
+        &mut self,
+        u: f64,
+        step_reward: StepReward,
+        mut tr: Transition,
+        shape: impl FnOnce(f64) -> f64,
+    ) -> Transition {
+        let env = &self.env;
         let next = env.step(&self.state, u);
         burn(self.extra_step_work);
         self.t += 1;
@@ -288,22 +277,18 @@ impl EnvRunner {
         if terminal {
             task -= self.exit_penalty(&next);
         }
-        let reward = iasa.shaped_reward(task, a_p, a_i, cmd.iasa_fade);
+        let reward = shape(task);
         self.episode_return += reward;
-        let mut tr = Transition {
-            obs: *obs,
-            action: a_p,
-            action_i: a_i,
-            reward,
-            base_cost: step_reward.base_cost,
-            terminal,
-            episode_end: terminal || truncated,
-            env_index: self.index,
-            ..Transition::default()
-        };
-        let env = &self.env;
+        tr.reward = reward;
+        tr.base_cost = step_reward.base_cost;
+        tr.terminal = terminal;
+        tr.episode_end = terminal || truncated;
+        tr.env_index = self.index;
+        let base = env.obs_dim();
         env.observe(&next, self.t, self.reward.integral_observation(), &mut tr.next_obs[..base]);
-        iasa.observe(&self.iasa_state, env.error(&next), &mut tr.next_obs[base..d]);
+        if let Some(iasa) = &self.iasa {
+            iasa.observe(&self.iasa_state, env.error(&next), &mut tr.next_obs[base..base + iasa.extra_obs()]);
+        }
         if terminal || truncated {
             tr.episode_return = self.episode_return;
             tr.episode_len = self.t;
@@ -311,6 +296,7 @@ impl EnvRunner {
             self.t = 0;
             self.episode_return = 0.0;
             self.reward.reset();
+            // Already the default for the reward variants, which never change it.
             self.iasa_state = IasaState::default();
         } else {
             self.state = next;
