@@ -202,7 +202,7 @@ impl From<Config> for ConfigText {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ModelConfig {
-    /// Step length [s].
+    /// Step length \[s\].
     pub dt_s: f64,
     /// Episode length `T` in steps; 1 to [`limits::HORIZON`] (trajectories and the optimal
     /// baseline's programme grow with it).
@@ -235,9 +235,9 @@ fn is_zero(v: &f64) -> bool {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct AccParams {
-    /// Time headway `h` [s].
+    /// Time headway `h` \[s\].
     pub headway_s: f64,
-    /// Actuator lag `τ` [s].
+    /// Actuator lag `τ` \[s\].
     pub lag_s: f64,
 }
 
@@ -245,7 +245,7 @@ pub struct AccParams {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct LaneParams {
-    /// Mass `m` [kg].
+    /// Mass `m` \[kg\].
     pub mass_kg: f64,
     /// Yaw moment of inertia `I_z` [kg·m²].
     pub yaw_inertia_kgm2: f64,
@@ -253,11 +253,11 @@ pub struct LaneParams {
     pub k_front: f64,
     /// Rear cornering stiffness `k_r` [N/rad].
     pub k_rear: f64,
-    /// Distance from the centre of mass to the front axle `l_f` [m].
+    /// Distance from the centre of mass to the front axle `l_f` \[m\].
     pub l_front_m: f64,
-    /// Distance from the centre of mass to the rear axle `l_r` [m].
+    /// Distance from the centre of mass to the rear axle `l_r` \[m\].
     pub l_rear_m: f64,
-    /// Steering memory time constant `τ` [s]; with `τ = dt` Euler makes `δ_old' = δ`.
+    /// Steering memory time constant `τ` \[s\]; with `τ = dt` Euler makes `δ_old' = δ`.
     pub lag_s: f64,
 }
 
@@ -303,7 +303,7 @@ pub enum EnvelopePenalty {
 pub struct CostConfig {
     /// `(w1, w2, w3)`: error, action, rate.
     pub weights: [f64; 3],
-    /// Error normaliser (`e_nmax`, `y_nmax`) [m].
+    /// Error normaliser (`e_nmax`, `y_nmax`) \[m\].
     pub err_nmax: f64,
     /// Action normaliser `u_n`.
     pub u_n: f64,
@@ -315,7 +315,7 @@ pub struct CostConfig {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Pi1Config {
-    /// Normaliser of the integral `c_I` [m].
+    /// Normaliser of the integral `c_I` \[m\].
     pub c_nmax: f64,
     /// First transition whose error enters the integral; must be < `model.horizon`.
     pub t_threshold: usize,
@@ -327,7 +327,7 @@ pub struct Pi1Config {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Pi2Config {
-    /// Normaliser of the integral `c_I` [m].
+    /// Normaliser of the integral `c_I` \[m\].
     pub c_nmax: f64,
     /// The sigmoid's `a` in `κ(k) = 1/(1 + a·exp(T/2 − k))`.
     pub a: f64,

@@ -21,9 +21,9 @@ pub type State = [f64; MAX_STATE];
 pub enum Dynamics {
     /// ACC with the precomputed `α = exp(−dt/τ)`.
     Acc {
-        /// Time headway `h` [s].
+        /// Time headway `h` \[s\].
         headway_s: f64,
-        /// Actuator lag `τ` [s].
+        /// Actuator lag `τ` \[s\].
         lag_s: f64,
         /// `exp(−dt/τ)`.
         alpha: f64,
@@ -37,7 +37,7 @@ pub enum Dynamics {
 pub struct Env {
     /// The model and its parameters.
     pub dynamics: Dynamics,
-    /// Step length [s].
+    /// Step length \[s\].
     pub dt_s: f64,
     /// Steps per episode `T`.
     pub horizon: usize,
