@@ -767,6 +767,7 @@ fn selection_section(out: &mut String, sweep: &SweepData, envs: &[EnvKind]) {
     let _ = writeln!(out, "| Model | Option | seeds | {} | score (final) | score (best) | chosen |", head.join(" | "));
     let _ = writeln!(out, "| --- | --- | --- |{} --- | --- | --- |", " --- |".repeat(kinds.len()));
     let mut held_out: Vec<String> = Vec::new();
+    let mut confirm: Vec<String> = Vec::new();
     for env in envs {
         // The seeds every candidate covering this model was run on, so every row compares the
         // same seeds (an option run on more seeds is restricted too).
@@ -886,6 +887,46 @@ fn selection_section(out: &mut String, sweep: &SweepData, envs: &[EnvKind]) {
                 ));
             }
         }
+        // The confirmation step of docs/recipe.md: an option the rule chooses over the main runs
+        // is adopted only if it also beats them on held-out seeds both were run on.
+        match chosen {
+            Some(0) => confirm.push(format!(
+                "- {}: the main runs (the defaults) are the rule's choice; nothing to confirm.",
+                model_title(*env)
+            )),
+            Some(c) => {
+                let name = &rows[c].0;
+                let pair: Vec<u64> = extra[c].iter().copied().filter(|s| extra[0].contains(s)).collect();
+                if pair.is_empty() {
+                    confirm.push(format!(
+                        "- {}: the rule chooses `{name}`; **not confirmed yet**: it has no held-out seeds in common with the main runs (run it on seeds {} too).",
+                        model_title(*env),
+                        seed_list(&extra[0])
+                    ));
+                } else {
+                    let held = cells_on(&pair, Policy::Final);
+                    let (sc, sm) = (
+                        selection_score(sweep, *env, &held[c].1).map(|x| x.1),
+                        selection_score(sweep, *env, &held[0].1).map(|x| x.1),
+                    );
+                    let verdict = match (sc, sm) {
+                        (Some(a), Some(b)) if a < b => "**confirmed**: adopt it",
+                        (Some(_), Some(_)) => "**not confirmed**: the defaults stay",
+                        _ => "no score on the held-out seeds",
+                    };
+                    let fmt = |x: Option<f64>| x.map_or("—".to_string(), |x| format!("{x:.3}"));
+                    confirm.push(format!(
+                        "- {}: the rule chooses `{name}` on seeds {}; on the held-out seeds {} it scores {} against the main runs' {}: {verdict}.",
+                        model_title(*env),
+                        seed_list(&seeds),
+                        seed_list(&pair),
+                        fmt(sc),
+                        fmt(sm)
+                    ));
+                }
+            }
+            None => {}
+        }
     }
     out.push('\n');
     if !held_out.is_empty() {
@@ -896,6 +937,16 @@ fn selection_section(out: &mut String, sweep: &SweepData, envs: &[EnvKind]) {
         let _ = writeln!(out, "| Model | Option | chosen on seeds | score | held-out seeds | score (held out) | score (all these seeds) |");
         let _ = writeln!(out, "| --- | --- | --- | --- | --- | --- | --- |");
         for line in held_out {
+            let _ = writeln!(out, "{line}");
+        }
+        out.push('\n');
+    }
+    if !confirm.is_empty() {
+        let _ = writeln!(
+            out,
+            "**Confirmation** (docs/recipe.md, the rule's last step since session 5): an option chosen over the main runs is adopted only if it also beats them on seeds that took no part in the choice.\n"
+        );
+        for line in confirm {
             let _ = writeln!(out, "{line}");
         }
         out.push('\n');
@@ -1622,6 +1673,29 @@ mod tests {
         assert!(text.contains("| ACC | main runs | 0–4 | 0.023 | 5–9 | **0.028** | 0.026 |"), "{text}");
         assert!(text.contains("| ACC | lucky | 0–4 | 0.010 | 5–9 | 1.195 |"), "{text}");
         assert!(!text.contains("| ACC | short | 0–4 |"), "no extra seeds, no held-out row: {text}");
+        // The confirmation step: lucky won on seeds 0–4 and loses on 5–9.
+        assert!(
+            text.contains("- ACC: the rule chooses `lucky` on seeds 0–4; on the held-out seeds 5–9 it scores 1.195 against the main runs' 0.028: **not confirmed**: the defaults stay."),
+            "{text}"
+        );
+        // The same option good on seeds 5–9 too (−9.2, gap 0.0098 against the main runs' 0.028):
+        // confirmed.
+        for kind in RewardKind::ALL {
+            for seed in 5..10 {
+                let run = dir.join("lucky").join("runs").join(format!("acc-{}-seed{seed}", kind.name()));
+                let m =
+                    if kind == RewardKind::Abs { metrics(0.1, -19.9, 0.3, 7.5) } else { metrics(0.1, -9.2, 0.3, 7.5) };
+                crate::rundir::write_summary(&run, &summary(EnvKind::Acc, kind, seed, m)).unwrap();
+            }
+        }
+        s.ablations = crate::results::load_ablations(&dir).unwrap();
+        let text = report_text(&s, &[]);
+        assert!(
+            text.contains(
+                "on the held-out seeds 5–9 it scores 0.010 against the main runs' 0.028: **confirmed**: adopt it."
+            ),
+            "{text}"
+        );
         let _ = fs::remove_dir_all(&dir);
     }
 
