@@ -12,7 +12,7 @@ use serde::{Deserialize, Deserializer, Serialize};
 use crate::adam::{clip_grad_norm, Adam};
 use crate::config::{CriticConfig, CriticLoss, DdpgConfig, LearnerKind, ValueNorm};
 use crate::error::{Error, Result};
-use crate::nn::{BackwardScratch, Float, Mlp, OutputActivation, Tape};
+use crate::nn::{extend_short, BackwardScratch, Float, Mlp, OutputActivation, Tape};
 use crate::popart::PopArt;
 use crate::replay::{Batch, Replay};
 use crate::rng::{
@@ -143,8 +143,8 @@ pub fn critic_loss_term<F: Float>(diff: F, huber_delta: Option<F>) -> F {
 fn concat_obs_action<F: Float>(obs: &[F], action: &[F], d: usize, k: usize, x: &mut Vec<F>) {
     x.clear();
     for (o, a) in obs.chunks_exact(d).zip(action.chunks_exact(k)) {
-        x.extend_from_slice(o);
-        x.extend_from_slice(a);
+        extend_short(x, o);
+        extend_short(x, a);
     }
 }
 

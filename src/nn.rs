@@ -228,12 +228,14 @@ const TILE_ROWS: usize = 6;
 /// Input rows per tile of the weight gradient, and its output elements per tile.
 const PARAMS_ROWS: usize = 8;
 const PARAMS_OUT: usize = 16;
+/// Samples per block of the weight gradient.
+const PARAMS_SAMPLES: usize = 32;
 /// The narrowest tile: outputs past the last one are the narrow path's.
 const TILE_MIN: usize = 16;
 
 /// Samples computed together for the outputs past the last full tile (all outputs of a narrow
 /// layer such as the critic's last).
-const NARROW_SAMPLES: usize = 8;
+const NARROW_SAMPLES: usize = 16;
 
 /// What a product's store does to each finished sum (a const parameter, so that each kernel is
 /// compiled for one of them): nothing, the hidden layers' ReLU, or the backward pass's ReLU mask
@@ -451,11 +453,13 @@ fn params_tile<F: Float, const R: usize, const T: usize>(
             row.copy_from_slice(&dw[(k0 + r) * n_out + j0..(k0 + r) * n_out + j0 + T]);
         }
     }
-    for s in 0..batch {
-        let d: &[F; T] = dy[s * n_out + j0..s * n_out + j0 + T].try_into().expect("tile");
-        // Each row's input is read inside the row loop (see `fma_tile`).
+    // One sample at a time: its inputs and output gradient sliced once (to fixed-size arrays), so
+    // that the loop has no bounds checks; indexed per row, not iterated (see `fma_tile`).
+    for (xs, ds) in x.chunks_exact(n_in).zip(dy.chunks_exact(n_out)).take(batch) {
+        let d: &[F; T] = ds[j0..j0 + T].try_into().expect("tile");
+        let xs: &[F; R] = xs[k0..k0 + R].try_into().expect("tile");
         for (r, row) in acc.iter_mut().enumerate() {
-            let xv = x[s * n_in + k0 + r];
+            let xv = xs[r];
             for (a, &dv) in row.iter_mut().zip(d) {
                 *a = xv.mul_add(dv, *a);
             }
@@ -500,6 +504,34 @@ fn params_rows<F: Float, const R: usize>(
     }
 }
 
+/// Outputs `j0..j0 + T` of the weight gradient for every input row, `PARAMS_ROWS` rows at a time
+/// (fewer for the last rows).
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn params_cols<F: Float, const T: usize>(
+    add: bool,
+    x: &[F],
+    dy: &[F],
+    dw: &mut [F],
+    j0: usize,
+    n_in: usize,
+    n_out: usize,
+    batch: usize,
+) {
+    let mut k0 = 0;
+    while k0 < n_in {
+        let left = n_in - k0;
+        let nk = if left >= PARAMS_ROWS { PARAMS_ROWS } else { 1 << left.ilog2() };
+        match nk {
+            PARAMS_ROWS => params_tile::<F, PARAMS_ROWS, T>(add, x, dy, dw, k0, j0, n_in, n_out, batch),
+            4 => params_tile::<F, 4, T>(add, x, dy, dw, k0, j0, n_in, n_out, batch),
+            2 => params_tile::<F, 2, T>(add, x, dy, dw, k0, j0, n_in, n_out, batch),
+            _ => params_tile::<F, 1, T>(add, x, dy, dw, k0, j0, n_in, n_out, batch),
+        }
+        k0 += nk;
+    }
+}
+
 /// Where the weight-gradient sums start.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum GradInit {
@@ -531,18 +563,42 @@ pub fn dense_backward_params<F: Float>(
     assert_eq!(db.len(), n_out);
     let add = init == GradInit::Add;
     let full_j = n_out - n_out % PARAMS_OUT;
-    // Full output tiles, PARAMS_ROWS input rows at a time (fewer for the last rows).
-    let mut k0 = 0;
-    while k0 < n_in {
-        let left = n_in - k0;
-        let nk = if left >= PARAMS_ROWS { PARAMS_ROWS } else { 1 << left.ilog2() };
-        match nk {
-            8 => params_rows::<F, 8>(add, x, dy, dw, k0, n_in, n_out, batch),
-            4 => params_rows::<F, 4>(add, x, dy, dw, k0, n_in, n_out, batch),
-            2 => params_rows::<F, 2>(add, x, dy, dw, k0, n_in, n_out, batch),
-            _ => params_rows::<F, 1>(add, x, dy, dw, k0, n_in, n_out, batch),
+    if n_in >= PARAMS_ROWS {
+        // One output tile at a time across every input row: the tile's `dy` columns (T × batch)
+        // stay in L1 while the row tiles stream `x` past them (row tiles outer re-read all of
+        // `dy` from L2 for every row tile, and the loads, not the FMAs, bounded the loop).
+        let mut s0 = 0;
+        while s0 < batch {
+            let nb = PARAMS_SAMPLES.min(batch - s0);
+            let (xb, dyb) = (&x[s0 * n_in..(s0 + nb) * n_in], &dy[s0 * n_out..(s0 + nb) * n_out]);
+            let add = add || s0 > 0;
+            let mut j0 = 0;
+            if F::WIDE {
+                while j0 + 2 * PARAMS_OUT <= n_out {
+                    params_cols::<F, { 2 * PARAMS_OUT }>(add, xb, dyb, dw, j0, n_in, n_out, nb);
+                    j0 += 2 * PARAMS_OUT;
+                }
+            }
+            while j0 + PARAMS_OUT <= n_out {
+                params_cols::<F, PARAMS_OUT>(add, xb, dyb, dw, j0, n_in, n_out, nb);
+                j0 += PARAMS_OUT;
+            }
+            s0 += nb;
         }
-        k0 += nk;
+    } else {
+        // Full output tiles, PARAMS_ROWS input rows at a time (fewer for the last rows).
+        let mut k0 = 0;
+        while k0 < n_in {
+            let left = n_in - k0;
+            let nk = if left >= PARAMS_ROWS { PARAMS_ROWS } else { 1 << left.ilog2() };
+            match nk {
+                8 => params_rows::<F, 8>(add, x, dy, dw, k0, n_in, n_out, batch),
+                4 => params_rows::<F, 4>(add, x, dy, dw, k0, n_in, n_out, batch),
+                2 => params_rows::<F, 2>(add, x, dy, dw, k0, n_in, n_out, batch),
+                _ => params_rows::<F, 1>(add, x, dy, dw, k0, n_in, n_out, batch),
+            }
+            k0 += nk;
+        }
     }
     // The outputs past the last full tile (all of them for a narrow layer): computed together
     // across up to NARROW_ROWS input rows, whose values are contiguous within a sample, so that a
@@ -580,12 +636,35 @@ pub fn dense_backward_params<F: Float>(
             k0 += nk;
         }
     }
-    if !add {
-        db.fill(F::ZERO);
+    bias_gradient(add, dy, db, n_out, batch);
+}
+
+/// Outputs per block of the bias gradient: its partial sums stay in registers across the batch.
+const BIAS_OUT: usize = 64;
+
+/// `db (+)= Σ_s dy[:, s]`, plain additions in ascending `s`, from what `db` holds (`add`) or +0.
+fn bias_gradient<F: Float>(add: bool, dy: &[F], db: &mut [F], n_out: usize, batch: usize) {
+    let mut blocks = db.chunks_exact_mut(BIAS_OUT);
+    let mut j0 = 0;
+    for blk in &mut blocks {
+        let blk: &mut [F; BIAS_OUT] = blk.try_into().expect("block");
+        let mut acc = if add { *blk } else { [F::ZERO; BIAS_OUT] };
+        for ds in dy.chunks_exact(n_out).take(batch) {
+            let d: &[F; BIAS_OUT] = ds[j0..j0 + BIAS_OUT].try_into().expect("block");
+            for (a, &v) in acc.iter_mut().zip(d) {
+                *a += v;
+            }
+        }
+        *blk = acc;
+        j0 += BIAS_OUT;
     }
-    for s in 0..batch {
-        for (g, &d) in db.iter_mut().zip(&dy[s * n_out..(s + 1) * n_out]) {
-            *g += d;
+    let rest = blocks.into_remainder();
+    if !add {
+        rest.fill(F::ZERO);
+    }
+    for ds in dy.chunks_exact(n_out).take(batch) {
+        for (g, &v) in rest.iter_mut().zip(&ds[j0..]) {
+            *g += v;
         }
     }
 }
@@ -617,6 +696,29 @@ pub fn dense_backward_input_relu<F: Float>(
 /// contiguous in the column-major weights.
 pub fn dense_backward_input_row<F: Float>(w_col: &[F], dy: &[F], dx_row: &mut [F], n_out: usize, batch: usize) {
     product_kernel::<F, POST_NONE>(w_col, None, &[], dy, dx_row, n_out, 1, batch);
+}
+
+/// `dst.extend_from_slice(src)` for the short runs of the learner's glue (an observation, an
+/// action: a few floats per sample), copied inline for up to 8 floats: `extend_from_slice` of a
+/// run whose length is not known at compile time calls `memcpy`, and hundreds of such calls per
+/// update cost more than the copies (docs/performance.md).
+#[inline(always)]
+pub fn extend_short<F: Copy>(dst: &mut Vec<F>, src: &[F]) {
+    fn fixed<F: Copy, const N: usize>(dst: &mut Vec<F>, src: &[F]) {
+        let a: &[F; N] = src.try_into().expect("length matched");
+        dst.extend_from_slice(a);
+    }
+    match src.len() {
+        1 => dst.push(src[0]),
+        2 => fixed::<F, 2>(dst, src),
+        3 => fixed::<F, 3>(dst, src),
+        4 => fixed::<F, 4>(dst, src),
+        5 => fixed::<F, 5>(dst, src),
+        6 => fixed::<F, 6>(dst, src),
+        7 => fixed::<F, 7>(dst, src),
+        8 => fixed::<F, 8>(dst, src),
+        _ => dst.extend_from_slice(src),
+    }
 }
 
 /// Number of parameters of a network with these sizes (whatever its precision).

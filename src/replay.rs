@@ -4,7 +4,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::nn::Float;
+use crate::nn::{extend_short, Float};
 use crate::rng::Stream;
 
 /// Transitions stored column by column; `obs_dim` floats per observation, one or more floats
@@ -145,9 +145,9 @@ impl<F: Float> Replay<F> {
         out.terminal.clear();
         for _ in 0..size {
             let i = rng.below(self.len());
-            out.obs.extend_from_slice(&self.obs[i * d..(i + 1) * d]);
-            out.next_obs.extend_from_slice(&self.next_obs[i * d..(i + 1) * d]);
-            out.action.extend_from_slice(&self.action[i * k..(i + 1) * k]);
+            extend_short(&mut out.obs, &self.obs[i * d..(i + 1) * d]);
+            extend_short(&mut out.next_obs, &self.next_obs[i * d..(i + 1) * d]);
+            extend_short(&mut out.action, &self.action[i * k..(i + 1) * k]);
             out.reward.push(self.reward[i]);
             out.terminal.push(self.terminal[i]);
         }
