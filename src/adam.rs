@@ -40,11 +40,13 @@ impl<F: Float> Adam<F> {
     /// The moments keep PyTorch's separately rounded products (`β1·m + (1 − β1)·g`): fused, they
     /// drift from the numpy transcription of PyTorch (3e-15 relative on a cancelling element
     /// after 20 steps, `tests/adam.rs`) and save nothing measurable, since the loop is bound by
-    /// the division and square root.
+    /// the divider (the division and the square root).
     ///
     /// `f64::sqrt` is IEEE 754's exactly rounded square root, the same bits on every CPU (and
     /// the same as `libm::sqrt`, which the reference test checks); unlike a `libm` call it
-    /// vectorises, as do the divisions, so the loop runs at the vector units' rate.
+    /// vectorises, as do the divisions, so the loop runs at the vector units' rate. The division
+    /// by `√(1 − β2ᵗ)`, the same for every element, is [`div_by_constant`]: the division's bits
+    /// from its correctly rounded reciprocal and two fused multiply-adds, off the divider.
     ///
     /// In f32 the scalars `lr/(1 − β1ᵗ)`, `√(1 − β2ᵗ)`, `β1`, `1 − β1`, `β2`, `1 − β2` and `ε`
     /// are computed in f64 as above and rounded to f32; the element-wise loop is the same
@@ -75,8 +77,8 @@ impl<F: Float> Adam<F> {
         let elements = params.as_mut_slice().iter_mut().zip(grad).zip(&mut self.m).zip(&mut self.v);
         if bias2_sqrt == F::ONE {
             // Once `β2ᵗ` is below half an ulp of 1 (t ≳ 37,000 in f64, ≳ 16,600 in f32) the bias
-            // correction is exactly 1, and `x / 1 = x` exactly: the same bits without one of the
-            // two divisions that bound this loop.
+            // correction is exactly 1, and `x / 1 = x` exactly: the same bits without computing
+            // it.
             for (((p, &g), m), v) in elements {
                 *m = b1 * *m + c1 * g;
                 *v = b2 * *v + c2 * (g * g);
@@ -86,15 +88,43 @@ impl<F: Float> Adam<F> {
                 *p -= step_size * (*m / denom);
             }
         } else {
+            let inv = F::ONE / bias2_sqrt;
             for (((p, &g), m), v) in elements {
                 *m = b1 * *m + c1 * g;
                 *v = b2 * *v + c2 * (g * g);
                 *m = flush_subnormal(*m);
                 *v = flush_subnormal(*v);
-                let denom = v.sqrt() / bias2_sqrt + eps;
+                let denom = div_by_constant(v.sqrt(), bias2_sqrt, inv) + eps;
                 *p -= step_size * (*m / denom);
             }
         }
+    }
+}
+
+/// `a / c`, correctly rounded (the same bits as the division), from `inv` = `1 / c` correctly
+/// rounded, with two fused multiply-adds instead of the divider: `q0 = a·inv`, whose residual
+/// `a − q0·c` one fused multiply-add computes exactly, and `q = q0 + residual·inv`, rounded once.
+/// By Markstein's theorem on division (P. Markstein, *IA-64 and Elementary Functions*, 2000),
+/// if `inv` is the correctly rounded reciprocal and `q0` is within one ulp of `a / c`, this `q`
+/// is the correctly rounded quotient, in any binary format with round to
+/// nearest, barring overflow and underflow. Here `a = √v ≥ 0` with `v` zero or normal, and
+/// `c = √(1 − β2ᵗ)` in `[√(1 − β2), 1)`, so neither happens (a non-finite `a` is returned as the
+/// division would return it); `tests/adam.rs` compares it with the
+/// division bit for bit on random and binade-edge operands in both precisions (and 2·10⁹
+/// random f64 cases and every f32 significand of [1, 2) against 300 corrections were checked
+/// once, docs/performance.md). Adam's loop is bound by the divider (two divisions and a square
+/// root per element before this), so this took about a third of its time away.
+#[inline(always)]
+pub fn div_by_constant<F: Float>(a: F, c: F, inv: F) -> F {
+    let q0 = a * inv;
+    let residual = (-q0).mul_add(c, a);
+    let q = residual.mul_add(inv, q0);
+    // An overflowed moment (`a` = +∞, or NaN) divided by a positive finite `c` is `a` itself; the
+    // residual would be NaN. A select, not a branch: the loop stays vectorised.
+    if a.is_finite() {
+        q
+    } else {
+        a
     }
 }
 

@@ -2,7 +2,7 @@
 //! its documented summation order.
 
 use nalgebra::DVector;
-use pireward::adam::{clip_grad_norm, sum_of_squares, Adam, NORM_LANES};
+use pireward::adam::{clip_grad_norm, div_by_constant, sum_of_squares, Adam, NORM_LANES};
 use pireward::nn::Float;
 use pireward::rng::Stream;
 
@@ -304,4 +304,63 @@ fn a_decaying_moment_is_flushed_to_zero_instead_of_going_subnormal() {
     let (m, v, _) = decay::<f32>(1000);
     assert_eq!(m.to_bits(), 0, "f32: m = {m:e} flushed to +0");
     assert!(v > 0.0 && !v.is_subnormal());
+}
+
+/// `div_by_constant` (Adam's division by `√(1 − β2ᵗ)` through the correctly rounded reciprocal
+/// and two fused multiply-adds) gives the division's bits: for every bias correction a run meets
+/// (t = 1..40,000) with square roots of moments across the whole normal exponent range, for
+/// random operands, and for significands at both edges of their binades, in both precisions.
+fn div_by_constant_is_the_division<F: Float>() {
+    let corrections: Vec<F> = (1..=40_000u64).map(|t| F::from_f64((1.0 - libm::pow(0.999, t as f64)).sqrt())).collect();
+    let mut rng = Stream::new(3, 5001);
+    let mut check = |a: F, c: F| {
+        let got = div_by_constant(a, c, F::ONE / c);
+        assert_eq!(
+            got.to_f64().to_bits(),
+            (a / c).to_f64().to_bits(),
+            "{:?}: {:e} / {:e}",
+            F::PRECISION,
+            a.to_f64(),
+            c.to_f64()
+        );
+    };
+    let max_exp = if F::PRECISION == pireward::config::Precision::F64 { 1000.0 } else { 120.0 };
+    for (i, &c) in corrections.iter().enumerate().cycle().take(400_000) {
+        let v = F::from_f64(rng.uniform_in(1.0, 2.0) * libm::exp2(rng.uniform_in(-max_exp, max_exp).floor()));
+        check(v.sqrt(), c);
+        if i % 4 == 0 {
+            check(F::from_f64(rng.uniform_in(0.0, 1e3)), F::from_f64(rng.uniform_in(0.03, 1.0)));
+        }
+    }
+    // Significands next to 1 and next to 2, for both operands (c halved into [0.5, 1)).
+    let ulp =
+        F::from_f64(if F::PRECISION == pireward::config::Precision::F64 { f64::EPSILON } else { f32::EPSILON as f64 });
+    for ka in 0..200 {
+        for kc in 0..200 {
+            let (ka, kc) = (F::from_f64(ka as f64), F::from_f64(kc as f64));
+            for (a, c) in [
+                (F::ONE + ka * ulp, F::ONE + kc * ulp),
+                (F::from_f64(2.0) - ka * ulp, F::ONE + kc * ulp),
+                (F::ONE + ka * ulp, F::from_f64(2.0) - kc * ulp),
+                (F::from_f64(2.0) - ka * ulp, F::from_f64(2.0) - kc * ulp),
+            ] {
+                check(a, c * F::from_f64(0.5));
+            }
+        }
+    }
+    check(F::ZERO, corrections[0]);
+    // An overflowed second moment passes through as the division passes it.
+    let inf = F::from_f64(f64::INFINITY);
+    check(inf, corrections[0]);
+    let nan = F::from_f64(f64::NAN).sqrt();
+    assert_eq!(
+        div_by_constant(nan, corrections[7], F::ONE / corrections[7]).to_f64().to_bits(),
+        (nan / corrections[7]).to_f64().to_bits()
+    );
+}
+
+#[test]
+fn division_by_the_bias_correction_keeps_the_division_bits() {
+    div_by_constant_is_the_division::<f64>();
+    div_by_constant_is_the_division::<f32>();
 }
