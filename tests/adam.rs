@@ -313,7 +313,7 @@ fn a_decaying_moment_is_flushed_to_zero_instead_of_going_subnormal() {
 fn div_by_constant_is_the_division<F: Float>() {
     let corrections: Vec<F> = (1..=40_000u64).map(|t| F::from_f64((1.0 - libm::pow(0.999, t as f64)).sqrt())).collect();
     let mut rng = Stream::new(3, 5001);
-    let mut check = |a: F, c: F| {
+    let check = |a: F, c: F| {
         let got = div_by_constant(a, c, F::ONE / c);
         assert_eq!(
             got.to_f64().to_bits(),
