@@ -19,6 +19,7 @@ pub mod replay;
 pub mod reward;
 pub mod rng;
 pub mod train;
+pub mod vtanh;
 
 pub use config::{Config, EnvKind, Vehicle};
 pub use env::{Env, State};

@@ -150,6 +150,9 @@ pub trait Float:
     fn sqrt(self) -> Self;
     /// `libm`'s `tanh` (f64) or `tanhf` (f32).
     fn tanh(self) -> Self;
+    /// [`Float::tanh`] of every element in place, the same bits (f64: [`crate::vtanh`], which
+    /// vectorises; f32: element by element).
+    fn tanh_in_place(v: &mut [Self]);
     /// Neither infinite nor NaN.
     fn is_finite(self) -> bool;
     /// `v as Self`: exact for f64, rounded to nearest (ties to even) for f32.
@@ -161,7 +164,7 @@ pub trait Float:
 }
 
 macro_rules! float_impl {
-    ($t:ty, $wide:expr, $precision:expr, $tanh:path, $n:expr) => {
+    ($t:ty, $wide:expr, $precision:expr, $tanh:path, $tanh_in_place:expr, $n:expr) => {
         impl Float for $t {
             const ZERO: $t = 0.0;
             const ONE: $t = 1.0;
@@ -197,6 +200,9 @@ macro_rules! float_impl {
             fn tanh(self) -> $t {
                 $tanh(self)
             }
+            fn tanh_in_place(v: &mut [$t]) {
+                $tanh_in_place(v)
+            }
             #[inline(always)]
             fn is_finite(self) -> bool {
                 <$t>::is_finite(self)
@@ -217,8 +223,8 @@ macro_rules! float_impl {
     };
 }
 
-float_impl!(f64, false, Precision::F64, libm::tanh, 8);
-float_impl!(f32, true, Precision::F32, libm::tanhf, 4);
+float_impl!(f64, false, Precision::F64, libm::tanh, crate::vtanh::tanh_in_place, 8);
+float_impl!(f32, true, Precision::F32, libm::tanhf, |v: &mut [f32]| v.iter_mut().for_each(|x| *x = libm::tanhf(*x)), 4);
 
 /// Output elements per tile of the product kernel (four AVX-512 registers of f64; for f32 the
 /// tiles are twice as wide, the same four registers).
@@ -797,9 +803,7 @@ impl<F: Float> Mlp<F> {
                 dense_forward(w, b, &done[l], y, n_in, n_out, batch);
             }
             if l + 1 == n_layers && self.output == OutputActivation::Tanh {
-                for v in y.iter_mut() {
-                    *v = v.tanh();
-                }
+                F::tanh_in_place(y);
             }
         }
     }

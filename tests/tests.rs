@@ -24,3 +24,5 @@ mod nn;
 mod adam;
 // DDPG's critic and actor gradients against finite differences of the losses, and run determinism.
 mod ddpg;
+// The vectorisable tanh against libm's, bit for bit, on every branch boundary and random arguments.
+mod vtanh;
