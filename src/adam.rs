@@ -62,6 +62,15 @@ impl<F: Float> Adam<F> {
     /// away against any normal parameter: the flush left every f64 digest in `snapshots/` as it
     /// was. XLA's CPU backend (the JAX peer) flushes every subnormal; here only these two stores do.
     pub fn step(&mut self, params: &mut DVector<F>, grad: &[F], lr: f64) {
+        self.step_scaled(params, grad, F::ONE, lr);
+    }
+
+    /// [`Adam::step`] with the gradient `scale·grad` (each element rounded once, as
+    /// [`clip_grad_norm`] scales it in place; `scale = 1` changes no bit), and whether every
+    /// updated parameter is finite: the clipping's scaling pass and the learner's finiteness
+    /// pass folded into the divider-bound loop, where they cost nothing
+    /// ([`clip_scale`] gives the scale).
+    pub fn step_scaled(&mut self, params: &mut DVector<F>, grad: &[F], scale: F, lr: f64) -> bool {
         self.step += 1;
         let t = self.step as f64;
         let bias1 = 1.0 - libm::pow(self.beta1, t);
@@ -75,29 +84,36 @@ impl<F: Float> Adam<F> {
         assert!(grad.len() == n && self.m.len() == n && self.v.len() == n, "Adam: lengths differ");
         // Plain slices: nalgebra's element iterator is strided and does not vectorise.
         let elements = params.as_mut_slice().iter_mut().zip(grad).zip(&mut self.m).zip(&mut self.v);
+        // Folded without an early exit, so that the loop vectorises.
+        let mut bad = false;
         if bias2_sqrt == F::ONE {
             // Once `β2ᵗ` is below half an ulp of 1 (t ≳ 37,000 in f64, ≳ 16,600 in f32) the bias
             // correction is exactly 1, and `x / 1 = x` exactly: the same bits without computing
             // it.
             for (((p, &g), m), v) in elements {
+                let g = g * scale;
                 *m = b1 * *m + c1 * g;
                 *v = b2 * *v + c2 * (g * g);
                 *m = flush_subnormal(*m);
                 *v = flush_subnormal(*v);
                 let denom = v.sqrt() + eps;
                 *p -= step_size * (*m / denom);
+                bad |= !p.is_finite();
             }
         } else {
             let inv = F::ONE / bias2_sqrt;
             for (((p, &g), m), v) in elements {
+                let g = g * scale;
                 *m = b1 * *m + c1 * g;
                 *v = b2 * *v + c2 * (g * g);
                 *m = flush_subnormal(*m);
                 *v = flush_subnormal(*v);
                 let denom = div_by_constant(v.sqrt(), bias2_sqrt, inv) + eps;
                 *p -= step_size * (*m / denom);
+                bad |= !p.is_finite();
             }
         }
+        !bad
     }
 }
 
@@ -163,13 +179,20 @@ pub fn sum_of_squares<F: Float>(grad: &[F]) -> F {
 /// before clipping, `√(sum_of_squares(grad))`. In `F` throughout (`max_norm` and the 1e-12 guard
 /// rounded to `F`).
 pub fn clip_grad_norm<F: Float>(grad: &mut [F], max_norm: f64) -> F {
-    let norm = sum_of_squares(grad).sqrt();
-    let max = F::from_f64(max_norm);
-    if max_norm > 0.0 && norm > max {
-        let scale = max / (norm + F::from_f64(1e-12));
+    let (norm, scale) = clip_scale(grad, max_norm);
+    if let Some(scale) = scale {
         for g in grad.iter_mut() {
             *g *= scale;
         }
     }
     norm
+}
+
+/// The norm [`clip_grad_norm`] returns and the factor it would scale `grad` by (`None`: it
+/// leaves `grad` alone), without scaling: [`Adam::step_scaled`] applies it.
+pub fn clip_scale<F: Float>(grad: &[F], max_norm: f64) -> (F, Option<F>) {
+    let norm = sum_of_squares(grad).sqrt();
+    let max = F::from_f64(max_norm);
+    let scale = (max_norm > 0.0 && norm > max).then(|| max / (norm + F::from_f64(1e-12)));
+    (norm, scale)
 }

@@ -9,7 +9,7 @@
 
 use serde::{Deserialize, Deserializer, Serialize};
 
-use crate::adam::{clip_grad_norm, Adam};
+use crate::adam::{clip_scale, Adam};
 use crate::config::{CriticConfig, CriticLoss, DdpgConfig, LearnerKind, ValueNorm};
 use crate::error::{Error, Result};
 use crate::nn::{extend_short, BackwardScratch, Float, Mlp, OutputActivation, Tape};
@@ -148,20 +148,6 @@ fn concat_obs_action<F: Float>(obs: &[F], action: &[F], d: usize, k: usize, x: &
     }
 }
 
-/// Whether every element is finite, without an early exit so that the loop vectorises (the
-/// answer is almost always yes, and the whole slice is read either way).
-fn all_finite<F: Float>(v: &[F]) -> bool {
-    !v.iter().fold(false, |bad, x| bad | !x.is_finite())
-}
-
-fn check_finite<F: Float>(what: &str, v: &[F], round: u64) -> Result<()> {
-    if all_finite(v) {
-        Ok(())
-    } else {
-        Err(Error::NonFinite { round, what: what.to_string() })
-    }
-}
-
 impl<F: Float> Critic<F> {
     fn new(sizes: Vec<usize>, rng: &mut Stream) -> Critic<F> {
         let net = Mlp::new(sizes, OutputActivation::Identity, rng);
@@ -211,9 +197,10 @@ impl<F: Float> Critic<F> {
         // Written, not added to: no zeroing pass.
         sc.grad.resize(self.net.params.len(), F::ZERO);
         self.net.backward_params_into(&sc.tape_q, &sc.dq, &mut sc.grad, &mut sc.backward);
-        clip_grad_norm(&mut sc.grad, clip);
-        self.opt.step(&mut self.net.params, &sc.grad, lr);
-        if !all_finite(self.net.params.as_slice()) {
+        // Clipping's scale and the finiteness check are folded into Adam's loop (the same bits
+        // as `clip_grad_norm`, then `Adam::step`, then `all_finite`).
+        let (_, scale) = clip_scale(&sc.grad, clip);
+        if !self.opt.step_scaled(&mut self.net.params, &sc.grad, scale.unwrap_or(F::ONE), lr) {
             return Err(Error::NonFinite { round, what: format!("{name} parameters") });
         }
         Ok(loss.to_f64())
@@ -394,9 +381,10 @@ impl<F: Float> Learner<F> {
             }
             sc.grad.resize(self.actor.params.len(), F::ZERO);
             self.actor.backward_params_into(&sc.tape_a, &sc.da, &mut sc.grad, &mut sc.backward);
-            clip_grad_norm(&mut sc.grad, cfg.grad_clip_norm);
-            self.actor_opt.step(&mut self.actor.params, &sc.grad, actor_lr);
-            check_finite("actor parameters", self.actor.params.as_slice(), round)?;
+            let (_, scale) = clip_scale(&sc.grad, cfg.grad_clip_norm);
+            if !self.actor_opt.step_scaled(&mut self.actor.params, &sc.grad, scale.unwrap_or(F::ONE), actor_lr) {
+                return Err(Error::NonFinite { round, what: "actor parameters".into() });
+            }
             actor_loss = Some(loss.to_f64());
 
             self.actor_target.polyak_from(&self.actor, tau);

@@ -2,7 +2,7 @@
 //! its documented summation order.
 
 use nalgebra::DVector;
-use pireward::adam::{clip_grad_norm, div_by_constant, sum_of_squares, Adam, NORM_LANES};
+use pireward::adam::{clip_grad_norm, clip_scale, div_by_constant, sum_of_squares, Adam, NORM_LANES};
 use pireward::nn::Float;
 use pireward::rng::Stream;
 
@@ -363,4 +363,40 @@ fn div_by_constant_is_the_division<F: Float>() {
 fn division_by_the_bias_correction_keeps_the_division_bits() {
     div_by_constant_is_the_division::<f64>();
     div_by_constant_is_the_division::<f32>();
+}
+
+/// `Adam::step_scaled` with `clip_scale`'s factor is `clip_grad_norm` followed by `Adam::step`,
+/// bit for bit, with clipping active and not, in both precisions; it reports a non-finite update.
+fn scaled_step_is_clip_then_step<F: Float>() {
+    let n = 301;
+    let mut rng = Stream::new(4, 5002);
+    let mut v = |scale: f64| -> Vec<F> { (0..n).map(|_| F::from_f64(rng.uniform_in(-scale, scale))).collect() };
+    for (t0, grad_scale) in [(0u64, 0.01), (10, 1.0), (40_000, 1.0)] {
+        let mut a = Adam::<F>::new(n);
+        a.step = t0;
+        let mut b = a.clone();
+        let mut pa = DVector::from_vec(v(1.0));
+        let mut pb = pa.clone();
+        for _ in 0..4 {
+            let g = v(grad_scale);
+            let (_, scale) = clip_scale(&g, 1.0);
+            assert_eq!(scale.is_some(), grad_scale == 1.0, "a norm of about 10 is clipped, 0.1 is not");
+            assert!(a.step_scaled(&mut pa, &g, scale.unwrap_or(F::ONE), 1e-3));
+            let mut g2 = g.clone();
+            clip_grad_norm(&mut g2, 1.0);
+            b.step(&mut pb, &g2, 1e-3);
+            let bits = |x: &[F]| x.iter().map(|y| y.to_f64().to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(pa.as_slice()), bits(pb.as_slice()), "{:?} t0 {t0}", F::PRECISION);
+            assert_eq!((bits(&a.m), bits(&a.v)), (bits(&b.m), bits(&b.v)));
+        }
+    }
+    let mut a = Adam::<F>::new(2);
+    let mut p = DVector::from_vec(vec![F::ONE, F::from_f64(f64::INFINITY)]);
+    assert!(!a.step_scaled(&mut p, &[F::ZERO, F::ZERO], F::ONE, 1e-3), "an infinite parameter is reported");
+}
+
+#[test]
+fn a_scaled_step_is_clipping_then_a_step() {
+    scaled_step_is_clip_then_step::<f64>();
+    scaled_step_is_clip_then_step::<f32>();
 }
