@@ -234,6 +234,9 @@ const TILE_ROWS: usize = 6;
 /// Input rows per tile of the weight gradient, and its output elements per tile.
 const PARAMS_ROWS: usize = 8;
 const PARAMS_OUT: usize = 16;
+/// The f64 weight gradient's wider tile: rows and outputs.
+const WIDE_ROWS: usize = 6;
+const WIDE_OUT: usize = 32;
 /// Samples per block of the weight gradient.
 const PARAMS_SAMPLES: usize = 32;
 /// The narrowest tile: outputs past the last one are the narrow path's.
@@ -439,14 +442,18 @@ pub fn dense_forward_relu<F: Float>(w: &[F], b: &[F], x: &[F], y: &mut [F], n_in
 }
 
 /// One `R × T` block of the weight gradient: input rows `k0..k0 + R`, outputs `j0..j0 + T`, each
-/// element starting from what `dw` holds and taking one fused multiply-add per sample, ascending.
+/// element starting from what `dw` holds (`add`) or +0 and taking one fused multiply-add per
+/// sample, ascending. With `BIAS`, the block also sums the same outputs' bias gradient
+/// `db[j0..j0 + T] (+)= Σ_s dy[j, s]` (plain additions, ascending `s`) from the `dy` values it
+/// has loaded anyway: the callers pass it for one row block per output block.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn params_tile<F: Float, const R: usize, const T: usize>(
+fn params_tile<F: Float, const R: usize, const T: usize, const BIAS: bool>(
     add: bool,
     x: &[F],
     dy: &[F],
     dw: &mut [F],
+    db: &mut [F],
     k0: usize,
     j0: usize,
     n_in: usize,
@@ -454,9 +461,13 @@ fn params_tile<F: Float, const R: usize, const T: usize>(
     batch: usize,
 ) {
     let mut acc = [[F::ZERO; T]; R];
+    let mut bacc = [F::ZERO; T];
     if add {
         for (r, row) in acc.iter_mut().enumerate() {
             row.copy_from_slice(&dw[(k0 + r) * n_out + j0..(k0 + r) * n_out + j0 + T]);
+        }
+        if BIAS {
+            bacc.copy_from_slice(&db[j0..j0 + T]);
         }
     }
     // One sample at a time: its inputs and output gradient sliced once (to fixed-size arrays), so
@@ -470,20 +481,54 @@ fn params_tile<F: Float, const R: usize, const T: usize>(
                 *a = xv.mul_add(dv, *a);
             }
         }
+        if BIAS {
+            for (b, &dv) in bacc.iter_mut().zip(d) {
+                *b += dv;
+            }
+        }
     }
     for (r, row) in acc.iter().enumerate() {
         dw[(k0 + r) * n_out + j0..(k0 + r) * n_out + j0 + T].copy_from_slice(row);
     }
+    if BIAS {
+        db[j0..j0 + T].copy_from_slice(&bacc);
+    }
 }
 
-/// Input rows `k0..k0 + R` of the weight gradient for every output in full tiles.
+/// [`params_tile`] with `BIAS` chosen at run time (one call per block, not per sample).
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn params_rows<F: Float, const R: usize>(
+fn params_tile_bias<F: Float, const R: usize, const T: usize>(
+    bias: bool,
     add: bool,
     x: &[F],
     dy: &[F],
     dw: &mut [F],
+    db: &mut [F],
+    k0: usize,
+    j0: usize,
+    n_in: usize,
+    n_out: usize,
+    batch: usize,
+) {
+    if bias {
+        params_tile::<F, R, T, true>(add, x, dy, dw, db, k0, j0, n_in, n_out, batch);
+    } else {
+        params_tile::<F, R, T, false>(add, x, dy, dw, db, k0, j0, n_in, n_out, batch);
+    }
+}
+
+/// Input rows `k0..k0 + R` of the weight gradient for every output in full tiles, and with
+/// `bias` the full tiles' bias gradient.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn params_rows<F: Float, const R: usize>(
+    bias: bool,
+    add: bool,
+    x: &[F],
+    dy: &[F],
+    dw: &mut [F],
+    db: &mut [F],
     k0: usize,
     n_in: usize,
     n_out: usize,
@@ -493,32 +538,33 @@ fn params_rows<F: Float, const R: usize>(
     // One or two rows: 64 outputs at a time, so that at least eight vector sums are in flight.
     if R <= 2 {
         while j0 + 4 * PARAMS_OUT <= n_out {
-            params_tile::<F, R, { 4 * PARAMS_OUT }>(add, x, dy, dw, k0, j0, n_in, n_out, batch);
+            params_tile_bias::<F, R, { 4 * PARAMS_OUT }>(bias, add, x, dy, dw, db, k0, j0, n_in, n_out, batch);
             j0 += 4 * PARAMS_OUT;
         }
     }
     // f32: the same registers hold twice the elements.
     if F::WIDE {
         while j0 + 2 * PARAMS_OUT <= n_out {
-            params_tile::<F, R, { 2 * PARAMS_OUT }>(add, x, dy, dw, k0, j0, n_in, n_out, batch);
+            params_tile_bias::<F, R, { 2 * PARAMS_OUT }>(bias, add, x, dy, dw, db, k0, j0, n_in, n_out, batch);
             j0 += 2 * PARAMS_OUT;
         }
     }
     while j0 + PARAMS_OUT <= n_out {
-        params_tile::<F, R, PARAMS_OUT>(add, x, dy, dw, k0, j0, n_in, n_out, batch);
+        params_tile_bias::<F, R, PARAMS_OUT>(bias, add, x, dy, dw, db, k0, j0, n_in, n_out, batch);
         j0 += PARAMS_OUT;
     }
 }
 
-/// Outputs `j0..j0 + T` of the weight gradient for every input row, `PARAMS_ROWS` rows at a time
-/// (fewer for the last rows).
+/// Outputs `j0..j0 + T` of the weight gradient for every input row, `R` rows at a time (fewer
+/// for the last rows, whose block, having registers to spare, also sums the bias gradient).
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn params_cols<F: Float, const T: usize>(
+fn params_cols<F: Float, const R: usize, const T: usize>(
     add: bool,
     x: &[F],
     dy: &[F],
     dw: &mut [F],
+    db: &mut [F],
     j0: usize,
     n_in: usize,
     n_out: usize,
@@ -527,12 +573,13 @@ fn params_cols<F: Float, const T: usize>(
     let mut k0 = 0;
     while k0 < n_in {
         let left = n_in - k0;
-        let nk = if left >= PARAMS_ROWS { PARAMS_ROWS } else { 1 << left.ilog2() };
+        let nk = if left >= R { R } else { 1 << left.ilog2() };
+        let last = k0 + nk == n_in;
         match nk {
-            PARAMS_ROWS => params_tile::<F, PARAMS_ROWS, T>(add, x, dy, dw, k0, j0, n_in, n_out, batch),
-            4 => params_tile::<F, 4, T>(add, x, dy, dw, k0, j0, n_in, n_out, batch),
-            2 => params_tile::<F, 2, T>(add, x, dy, dw, k0, j0, n_in, n_out, batch),
-            _ => params_tile::<F, 1, T>(add, x, dy, dw, k0, j0, n_in, n_out, batch),
+            _ if nk == R => params_tile_bias::<F, R, T>(last, add, x, dy, dw, db, k0, j0, n_in, n_out, batch),
+            4 => params_tile_bias::<F, 4, T>(last, add, x, dy, dw, db, k0, j0, n_in, n_out, batch),
+            2 => params_tile_bias::<F, 2, T>(last, add, x, dy, dw, db, k0, j0, n_in, n_out, batch),
+            _ => params_tile_bias::<F, 1, T>(last, add, x, dy, dw, db, k0, j0, n_in, n_out, batch),
         }
         k0 += nk;
     }
@@ -581,12 +628,17 @@ pub fn dense_backward_params<F: Float>(
             let mut j0 = 0;
             if F::WIDE {
                 while j0 + 2 * PARAMS_OUT <= n_out {
-                    params_cols::<F, { 2 * PARAMS_OUT }>(add, xb, dyb, dw, j0, n_in, n_out, nb);
+                    params_cols::<F, PARAMS_ROWS, { 2 * PARAMS_OUT }>(add, xb, dyb, dw, db, j0, n_in, n_out, nb);
                     j0 += 2 * PARAMS_OUT;
+                }
+            } else {
+                while j0 + WIDE_OUT <= n_out {
+                    params_cols::<F, WIDE_ROWS, WIDE_OUT>(add, xb, dyb, dw, db, j0, n_in, n_out, nb);
+                    j0 += WIDE_OUT;
                 }
             }
             while j0 + PARAMS_OUT <= n_out {
-                params_cols::<F, PARAMS_OUT>(add, xb, dyb, dw, j0, n_in, n_out, nb);
+                params_cols::<F, PARAMS_ROWS, PARAMS_OUT>(add, xb, dyb, dw, db, j0, n_in, n_out, nb);
                 j0 += PARAMS_OUT;
             }
             s0 += nb;
@@ -597,11 +649,12 @@ pub fn dense_backward_params<F: Float>(
         while k0 < n_in {
             let left = n_in - k0;
             let nk = if left >= PARAMS_ROWS { PARAMS_ROWS } else { 1 << left.ilog2() };
+            let last = k0 + nk == n_in;
             match nk {
-                8 => params_rows::<F, 8>(add, x, dy, dw, k0, n_in, n_out, batch),
-                4 => params_rows::<F, 4>(add, x, dy, dw, k0, n_in, n_out, batch),
-                2 => params_rows::<F, 2>(add, x, dy, dw, k0, n_in, n_out, batch),
-                _ => params_rows::<F, 1>(add, x, dy, dw, k0, n_in, n_out, batch),
+                8 => params_rows::<F, 8>(last, add, x, dy, dw, db, k0, n_in, n_out, batch),
+                4 => params_rows::<F, 4>(last, add, x, dy, dw, db, k0, n_in, n_out, batch),
+                2 => params_rows::<F, 2>(last, add, x, dy, dw, db, k0, n_in, n_out, batch),
+                _ => params_rows::<F, 1>(last, add, x, dy, dw, db, k0, n_in, n_out, batch),
             }
             k0 += nk;
         }
@@ -642,34 +695,20 @@ pub fn dense_backward_params<F: Float>(
             k0 += nk;
         }
     }
-    bias_gradient(add, dy, db, n_out, batch);
+    // The bias gradient of the outputs the tiles did not cover (all of them without input rows).
+    let bias_from = if n_in == 0 { 0 } else { full_j };
+    bias_columns(add, dy, db, bias_from, n_out, batch);
 }
 
-/// Outputs per block of the bias gradient: its partial sums stay in registers across the batch.
-const BIAS_OUT: usize = 64;
-
-/// `db (+)= Σ_s dy[:, s]`, plain additions in ascending `s`, from what `db` holds (`add`) or +0.
-fn bias_gradient<F: Float>(add: bool, dy: &[F], db: &mut [F], n_out: usize, batch: usize) {
-    let mut blocks = db.chunks_exact_mut(BIAS_OUT);
-    let mut j0 = 0;
-    for blk in &mut blocks {
-        let blk: &mut [F; BIAS_OUT] = blk.try_into().expect("block");
-        let mut acc = if add { *blk } else { [F::ZERO; BIAS_OUT] };
-        for ds in dy.chunks_exact(n_out).take(batch) {
-            let d: &[F; BIAS_OUT] = ds[j0..j0 + BIAS_OUT].try_into().expect("block");
-            for (a, &v) in acc.iter_mut().zip(d) {
-                *a += v;
-            }
-        }
-        *blk = acc;
-        j0 += BIAS_OUT;
-    }
-    let rest = blocks.into_remainder();
+/// `db[j] (+)= Σ_s dy[j, s]` for the outputs `j_from..n_out`: plain additions in ascending `s`,
+/// from what `db` holds (`add`) or +0.
+fn bias_columns<F: Float>(add: bool, dy: &[F], db: &mut [F], j_from: usize, n_out: usize, batch: usize) {
+    let rest = &mut db[j_from..];
     if !add {
         rest.fill(F::ZERO);
     }
     for ds in dy.chunks_exact(n_out).take(batch) {
-        for (g, &v) in rest.iter_mut().zip(&ds[j0..]) {
+        for (g, &v) in rest.iter_mut().zip(&ds[j_from..]) {
             *g += v;
         }
     }
