@@ -46,6 +46,8 @@ pub struct Batch<F = f64> {
     pub reward: Vec<F>,
     /// One 0/1 terminal flag per sample (1: no bootstrap).
     pub terminal: Vec<F>,
+    /// The sampled indices, in draw order (kept to reuse the buffer).
+    pub index: Vec<usize>,
 }
 
 impl<F> Default for Batch<F> {
@@ -57,6 +59,7 @@ impl<F> Default for Batch<F> {
             action: Vec::new(),
             reward: Vec::new(),
             terminal: Vec::new(),
+            index: Vec::new(),
         }
     }
 }
@@ -143,8 +146,11 @@ impl<F: Float> Replay<F> {
         out.action.clear();
         out.reward.clear();
         out.terminal.clear();
-        for _ in 0..size {
-            let i = rng.below(self.len());
+        // Every index first (the same draws in the same order), then the copies: the random reads
+        // of a large buffer then overlap instead of waiting behind the stream's block refills.
+        out.index.clear();
+        out.index.extend((0..size).map(|_| rng.below(self.len())));
+        for &i in &out.index {
             extend_short(&mut out.obs, &self.obs[i * d..(i + 1) * d]);
             extend_short(&mut out.next_obs, &self.next_obs[i * d..(i + 1) * d]);
             extend_short(&mut out.action, &self.action[i * k..(i + 1) * k]);
