@@ -60,9 +60,11 @@ pub fn expm1_small(u: f64) -> f64 {
     let r_km1 = 0.5 * (x - e) - 0.5;
     let r_k1 = if x < -0.25 { -2.0 * (e - (x + 0.5)) } else { 1.0 + 2.0 * (x - e) };
     // 2^k and 2^-k from their exponent bits (k is an integer in [-1, 58] wherever it is used).
-    let kb = (k + 1023.0) as u64;
-    let twopk = f64::from_bits(kb << 52);
-    let uf = f64::from_bits(2046u64.saturating_sub(kb) << 52);
+    // The biased exponent 1023 ± k is read off the low bits of `1023 ± k + 2^52` (exact: an
+    // integer below 2^53), which vectorises where an f64 → integer conversion did not.
+    const MAGIC: f64 = 4_503_599_627_370_496.0; // 2^52
+    let twopk = f64::from_bits((k + (1023.0 + MAGIC)).to_bits() << 52);
+    let uf = f64::from_bits(((1023.0 + MAGIC) - k).to_bits() << 52);
     let r_far = (x - e + 1.0) * twopk - 1.0;
     let r_lt20 = (x - e + (1.0 - uf)) * twopk;
     let r_ge20 = (x - (e + uf) + 1.0) * twopk;
