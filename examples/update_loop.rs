@@ -1,5 +1,5 @@
 //! Profiling aid: `cargo build --release --example update_loop`, then
-//! `perf record target/release/examples/update_loop [f64|f32] [UPDATES]`. The same learner as
+//! `perf record target/release/examples/update_loop [f64|f32] [UPDATES]` (`LEARNER=td3` for TD3). The same learner as
 //! `pireward bench` (ACC sizes, batch 128, [64, 64], 10,000 random transitions); prints
 //! updates per second and a digest of the parameters, so two builds can be compared bit for bit
 //! (docs/performance.md).
@@ -40,6 +40,9 @@ fn main() {
     let mut cfg: DdpgConfig = v["ddpg"].clone().try_into().expect("configs/acc.toml [ddpg]");
     cfg.batch_size = 128;
     cfg.hidden = vec![64, 64];
+    if std::env::var("LEARNER").as_deref() == Ok("td3") {
+        cfg.learner = pireward::config::LearnerKind::Td3;
+    }
     match prec {
         "f32" => run::<f32>(&cfg, updates),
         _ => run::<f64>(&cfg, updates),

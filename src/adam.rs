@@ -71,6 +71,35 @@ impl<F: Float> Adam<F> {
     /// pass folded into the divider-bound loop, where they cost nothing
     /// ([`clip_scale`] gives the scale).
     pub fn step_scaled(&mut self, params: &mut DVector<F>, grad: &[F], scale: F, lr: f64) -> bool {
+        self.step_impl(params, grad, scale, lr, None)
+    }
+
+    /// [`Adam::step_scaled`], and then Polyak averaging of `target` towards the updated
+    /// parameters, `target ← (1 − τ)·target + τ·params` element by element exactly as
+    /// [`crate::nn::Mlp::polyak_from`] computes it (τ rounded to `F`, `1 − τ` in `F`), in the same
+    /// loop instead of another pass over both vectors. (If an updated parameter is not finite the
+    /// target has taken it in too; the learner then stops with an error either way.)
+    pub fn step_scaled_polyak(
+        &mut self,
+        params: &mut DVector<F>,
+        grad: &[F],
+        scale: F,
+        lr: f64,
+        target: &mut [F],
+        tau: f64,
+    ) -> bool {
+        assert_eq!(target.len(), params.len(), "Polyak target of the parameters' length");
+        self.step_impl(params, grad, scale, lr, Some((target, tau)))
+    }
+
+    fn step_impl(
+        &mut self,
+        params: &mut DVector<F>,
+        grad: &[F],
+        scale: F,
+        lr: f64,
+        polyak: Option<(&mut [F], f64)>,
+    ) -> bool {
         self.step += 1;
         let t = self.step as f64;
         let bias1 = 1.0 - libm::pow(self.beta1, t);
@@ -79,42 +108,84 @@ impl<F: Float> Adam<F> {
         let bias2_sqrt = F::from_f64(bias2.sqrt());
         let (b1, b2, eps) = (self.beta1, self.beta2, self.eps);
         let (c1, c2) = (F::from_f64(1.0 - b1), F::from_f64(1.0 - b2));
-        let (b1, b2, eps) = (F::from_f64(b1), F::from_f64(b2), F::from_f64(eps));
+        let k = Constants {
+            b1: F::from_f64(b1),
+            b2: F::from_f64(b2),
+            c1,
+            c2,
+            eps: F::from_f64(eps),
+            step_size,
+            scale,
+            bias2_sqrt,
+            inv: F::ONE / bias2_sqrt,
+        };
         let n = params.len();
         assert!(grad.len() == n && self.m.len() == n && self.v.len() == n, "Adam: lengths differ");
         // Plain slices: nalgebra's element iterator is strided and does not vectorise.
-        let elements = params.as_mut_slice().iter_mut().zip(grad).zip(&mut self.m).zip(&mut self.v);
-        // Folded without an early exit, so that the loop vectorises.
-        let mut bad = false;
-        if bias2_sqrt == F::ONE {
-            // Once `β2ᵗ` is below half an ulp of 1 (t ≳ 37,000 in f64, ≳ 16,600 in f32) the bias
-            // correction is exactly 1, and `x / 1 = x` exactly: the same bits without computing
-            // it.
-            for (((p, &g), m), v) in elements {
-                let g = g * scale;
-                *m = b1 * *m + c1 * g;
-                *v = b2 * *v + c2 * (g * g);
-                *m = flush_subnormal(*m);
-                *v = flush_subnormal(*v);
-                let denom = v.sqrt() + eps;
-                *p -= step_size * (*m / denom);
-                bad |= !p.is_finite();
-            }
-        } else {
-            let inv = F::ONE / bias2_sqrt;
-            for (((p, &g), m), v) in elements {
-                let g = g * scale;
-                *m = b1 * *m + c1 * g;
-                *v = b2 * *v + c2 * (g * g);
-                *m = flush_subnormal(*m);
-                *v = flush_subnormal(*v);
-                let denom = div_by_constant(v.sqrt(), bias2_sqrt, inv) + eps;
-                *p -= step_size * (*m / denom);
-                bad |= !p.is_finite();
-            }
+        let (p, m, v) = (params.as_mut_slice(), &mut self.m[..], &mut self.v[..]);
+        // Once `β2ᵗ` is below half an ulp of 1 (t ≳ 37,000 in f64, ≳ 16,600 in f32) the bias
+        // correction is exactly 1, and `x / 1 = x` exactly: the same bits without computing it.
+        match (bias2_sqrt == F::ONE, polyak) {
+            (true, None) => adam_loop::<F, true, false>(p, grad, m, v, &k, &mut [], F::ZERO),
+            (false, None) => adam_loop::<F, false, false>(p, grad, m, v, &k, &mut [], F::ZERO),
+            (true, Some((target, tau))) => adam_loop::<F, true, true>(p, grad, m, v, &k, target, F::from_f64(tau)),
+            (false, Some((target, tau))) => adam_loop::<F, false, true>(p, grad, m, v, &k, target, F::from_f64(tau)),
         }
-        !bad
     }
+}
+
+/// One step's scalars in `F`.
+struct Constants<F> {
+    b1: F,
+    b2: F,
+    c1: F,
+    c2: F,
+    eps: F,
+    step_size: F,
+    scale: F,
+    bias2_sqrt: F,
+    inv: F,
+}
+
+/// The element-wise loop of [`Adam::step_scaled`]: `ONE` when the second moment's bias
+/// correction is exactly 1, `POLYAK` to average `target` towards the updated parameters.
+/// Returns whether every updated parameter is finite (folded without an early exit, so that the
+/// loop vectorises).
+#[inline(always)]
+fn adam_loop<F: Float, const ONE: bool, const POLYAK: bool>(
+    params: &mut [F],
+    grad: &[F],
+    m: &mut [F],
+    v: &mut [F],
+    k: &Constants<F>,
+    target: &mut [F],
+    tau: F,
+) -> bool {
+    let keep = F::ONE - tau;
+    let mut bad = false;
+    let mut step = |p: &mut F, g: F, m: &mut F, v: &mut F| {
+        let g = g * k.scale;
+        *m = k.b1 * *m + k.c1 * g;
+        *v = k.b2 * *v + k.c2 * (g * g);
+        *m = flush_subnormal(*m);
+        *v = flush_subnormal(*v);
+        let root = if ONE { v.sqrt() } else { div_by_constant(v.sqrt(), k.bias2_sqrt, k.inv) };
+        let denom = root + k.eps;
+        *p -= k.step_size * (*m / denom);
+        bad |= !p.is_finite();
+    };
+    if POLYAK {
+        let elements = params.iter_mut().zip(grad).zip(m.iter_mut()).zip(v.iter_mut()).zip(target.iter_mut());
+        for ((((p, &g), m), v), t) in elements {
+            step(p, g, m, v);
+            *t = keep * *t + tau * *p;
+        }
+    } else {
+        for (((p, &g), m), v) in params.iter_mut().zip(grad).zip(m.iter_mut()).zip(v.iter_mut()) {
+            step(p, g, m, v);
+        }
+    }
+    !bad
 }
 
 /// `a / c`, correctly rounded (the same bits as the division), from `inv` = `1 / c` correctly

@@ -164,6 +164,7 @@ impl<F: Float> Critic<F> {
         lr: f64,
         clip: f64,
         huber_delta: Option<f64>,
+        polyak: Option<f64>,
         round: u64,
         name: &str,
         sc: &mut Scratch<F>,
@@ -199,8 +200,19 @@ impl<F: Float> Critic<F> {
         self.net.backward_params_into(&sc.tape_q, &sc.dq, &mut sc.grad, &mut sc.backward);
         // Clipping's scale and the finiteness check are folded into Adam's loop (the same bits
         // as `clip_grad_norm`, then `Adam::step`, then `all_finite`).
+        // With `polyak`, the target's averaging towards the updated parameters (due at the end
+        // of this update: nothing reads the target or changes the network in between) happens in
+        // the same loop.
         let (_, scale) = clip_scale(&sc.grad, clip);
-        if !self.opt.step_scaled(&mut self.net.params, &sc.grad, scale.unwrap_or(F::ONE), lr) {
+        let scale = scale.unwrap_or(F::ONE);
+        let finite = match polyak {
+            None => self.opt.step_scaled(&mut self.net.params, &sc.grad, scale, lr),
+            Some(tau) => {
+                let target = self.target.params.as_mut_slice();
+                self.opt.step_scaled_polyak(&mut self.net.params, &sc.grad, scale, lr, target, tau)
+            }
+        };
+        if !finite {
             return Err(Error::NonFinite { round, what: format!("{name} parameters") });
         }
         Ok(loss.to_f64())
@@ -341,9 +353,15 @@ impl<F: Float> Learner<F> {
             CriticLoss::Mse => None,
             CriticLoss::Huber => Some(self.critic_cfg.huber_delta),
         };
-        let critic_loss = self.critic.regress(&x, &y, critic_lr, clip, huber, round, "critic", sc);
+        // The targets are averaged on the updates that also step the actor (every one for DDPG,
+        // TD3's delayed ones), each inside its network's Adam loop.
+        let actor_due = cfg.learner == LearnerKind::Ddpg || (self.updates + 1).is_multiple_of(cfg.td3_policy_delay);
+        let polyak = actor_due.then_some(tau);
+        let critic_loss = self.critic.regress(&x, &y, critic_lr, clip, huber, polyak, round, "critic", sc);
         let critic_loss = match (critic_loss, &mut self.critic2) {
-            (Ok(l), Some(c2)) => c2.regress(&x, &y, critic_lr, clip, huber, round, "second critic", sc).map(|_| l),
+            (Ok(l), Some(c2)) => {
+                c2.regress(&x, &y, critic_lr, clip, huber, polyak, round, "second critic", sc).map(|_| l)
+            }
             (r, _) => r,
         };
         (sc.x, sc.y) = (x, y);
@@ -351,7 +369,6 @@ impl<F: Float> Learner<F> {
         self.updates += 1;
 
         let cfg = &self.cfg;
-        let actor_due = cfg.learner == LearnerKind::Ddpg || self.updates.is_multiple_of(cfg.td3_policy_delay);
         let mut actor_loss = None;
         if actor_due {
             // Deterministic policy gradient: ∇θ −mean Q(s, μθ(s)); with PopArt the normalised
@@ -382,16 +399,20 @@ impl<F: Float> Learner<F> {
             sc.grad.resize(self.actor.params.len(), F::ZERO);
             self.actor.backward_params_into(&sc.tape_a, &sc.da, &mut sc.grad, &mut sc.backward);
             let (_, scale) = clip_scale(&sc.grad, cfg.grad_clip_norm);
-            if !self.actor_opt.step_scaled(&mut self.actor.params, &sc.grad, scale.unwrap_or(F::ONE), actor_lr) {
+            let target = self.actor_target.params.as_mut_slice();
+            if !self.actor_opt.step_scaled_polyak(
+                &mut self.actor.params,
+                &sc.grad,
+                scale.unwrap_or(F::ONE),
+                actor_lr,
+                target,
+                tau,
+            ) {
                 return Err(Error::NonFinite { round, what: "actor parameters".into() });
             }
             actor_loss = Some(loss.to_f64());
-
-            self.actor_target.polyak_from(&self.actor, tau);
-            self.critic.target.polyak_from(&self.critic.net, tau);
-            if let Some(c2) = &mut self.critic2 {
-                c2.target.polyak_from(&c2.net, tau);
-            }
+            // The three targets were averaged inside the Adam loops (`Adam::step_scaled_polyak`),
+            // with the same bits as `Mlp::polyak_from` after this point.
         }
         Ok(UpdateStats { critic_loss, actor_loss })
     }

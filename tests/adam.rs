@@ -390,6 +390,21 @@ fn scaled_step_is_clip_then_step<F: Float>() {
             assert_eq!((bits(&a.m), bits(&a.v)), (bits(&b.m), bits(&b.v)));
         }
     }
+    // The Polyak-averaging variant: the same step, then `Mlp::polyak_from`'s arithmetic.
+    let (mut a, mut b) = (Adam::<F>::new(n), Adam::<F>::new(n));
+    let (mut pa, mut ta) = (DVector::from_vec(v(1.0)), v(1.0));
+    let (mut pb, mut tb) = (pa.clone(), ta.clone());
+    for _ in 0..4 {
+        let g = v(0.5);
+        assert!(a.step_scaled_polyak(&mut pa, &g, F::from_f64(0.75), 1e-3, &mut ta, 0.005));
+        assert!(b.step_scaled(&mut pb, &g, F::from_f64(0.75), 1e-3));
+        let (tau, keep) = (F::from_f64(0.005), F::ONE - F::from_f64(0.005));
+        for (t, &p) in tb.iter_mut().zip(pb.as_slice()) {
+            *t = keep * *t + tau * p;
+        }
+        let bits = |x: &[F]| x.iter().map(|y| y.to_f64().to_bits()).collect::<Vec<_>>();
+        assert_eq!((bits(pa.as_slice()), bits(&ta)), (bits(pb.as_slice()), bits(&tb)), "{:?}", F::PRECISION);
+    }
     let mut a = Adam::<F>::new(2);
     let mut p = DVector::from_vec(vec![F::ONE, F::from_f64(f64::INFINITY)]);
     assert!(!a.step_scaled(&mut p, &[F::ZERO, F::ZERO], F::ONE, 1e-3), "an infinite parameter is reported");
