@@ -237,8 +237,9 @@ const PARAMS_OUT: usize = 16;
 /// The f64 weight gradient's wider tile: rows and outputs.
 const WIDE_ROWS: usize = 6;
 const WIDE_OUT: usize = 32;
-/// Samples per block of the weight gradient.
-const PARAMS_SAMPLES: usize = 32;
+/// Samples per block of the weight gradient (by measurement: 64 a little faster than 32 or the
+/// whole batch of 128, docs/performance.md).
+const PARAMS_SAMPLES: usize = 64;
 /// The narrowest tile: outputs past the last one are the narrow path's.
 const TILE_MIN: usize = 16;
 
@@ -617,9 +618,11 @@ pub fn dense_backward_params<F: Float>(
     let add = init == GradInit::Add;
     let full_j = n_out - n_out % PARAMS_OUT;
     if n_in >= PARAMS_ROWS {
-        // One output tile at a time across every input row: the tile's `dy` columns (T × batch)
-        // stay in L1 while the row tiles stream `x` past them (row tiles outer re-read all of
-        // `dy` from L2 for every row tile, and the loads, not the FMAs, bounded the loop).
+        // In blocks of `PARAMS_SAMPLES` samples, each sum continuing from what the block before
+        // left in `dw`/`db` (so still ascending `s`); within a block one output tile at a time
+        // across every input row, so that the tile's `dy` columns stay in L1 while the row
+        // tiles stream `x` past them (row tiles outer re-read all of `dy` from L2 for every row
+        // tile, and the loads, not the FMAs, bounded the loop).
         let mut s0 = 0;
         while s0 < batch {
             let nb = PARAMS_SAMPLES.min(batch - s0);
