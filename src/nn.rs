@@ -976,7 +976,8 @@ impl<F: Float> Mlp<F> {
     }
 
     /// `self ← (1 − τ)·self + τ·source`, element by element, in `F` (`τ` rounded to `F` first,
-    /// then `1 − τ` in `F`).
+    /// then `1 − τ` in `F`). The learner does this inside Adam's loop
+    /// ([`crate::adam::Adam::step_scaled_polyak`]); this is the separate pass it is tested against.
     pub fn polyak_from(&mut self, source: &Mlp<F>, tau: f64) {
         let tau = F::from_f64(tau);
         let keep = F::ONE - tau;

@@ -3,7 +3,7 @@
 
 use nalgebra::DVector;
 use pireward::adam::{clip_grad_norm, clip_scale, div_by_constant, sum_of_squares, Adam, NORM_LANES};
-use pireward::nn::Float;
+use pireward::nn::{Float, Mlp, OutputActivation};
 use pireward::rng::Stream;
 
 // The reference values below were produced by this numpy script (numpy 2.4.6, float64) with
@@ -390,20 +390,20 @@ fn scaled_step_is_clip_then_step<F: Float>() {
             assert_eq!((bits(&a.m), bits(&a.v)), (bits(&b.m), bits(&b.v)));
         }
     }
-    // The Polyak-averaging variant: the same step, then `Mlp::polyak_from`'s arithmetic.
+    // The Polyak-averaging variant: the same step, then `Mlp::polyak_from` (a 300 → 1 network
+    // has the 301 parameters).
+    let net = |params: DVector<F>| Mlp { sizes: vec![300, 1], output: OutputActivation::Identity, params };
     let (mut a, mut b) = (Adam::<F>::new(n), Adam::<F>::new(n));
     let (mut pa, mut ta) = (DVector::from_vec(v(1.0)), v(1.0));
-    let (mut pb, mut tb) = (pa.clone(), ta.clone());
+    let (mut pb, mut target) = (pa.clone(), net(DVector::from_vec(ta.clone())));
     for _ in 0..4 {
         let g = v(0.5);
         assert!(a.step_scaled_polyak(&mut pa, &g, F::from_f64(0.75), 1e-3, &mut ta, 0.005));
         assert!(b.step_scaled(&mut pb, &g, F::from_f64(0.75), 1e-3));
-        let (tau, keep) = (F::from_f64(0.005), F::ONE - F::from_f64(0.005));
-        for (t, &p) in tb.iter_mut().zip(pb.as_slice()) {
-            *t = keep * *t + tau * p;
-        }
+        target.polyak_from(&net(pb.clone()), 0.005);
         let bits = |x: &[F]| x.iter().map(|y| y.to_f64().to_bits()).collect::<Vec<_>>();
-        assert_eq!((bits(pa.as_slice()), bits(&ta)), (bits(pb.as_slice()), bits(&tb)), "{:?}", F::PRECISION);
+        let want = (bits(pb.as_slice()), bits(target.params.as_slice()));
+        assert_eq!((bits(pa.as_slice()), bits(&ta)), want, "{:?}", F::PRECISION);
     }
     let mut a = Adam::<F>::new(2);
     let mut p = DVector::from_vec(vec![F::ONE, F::from_f64(f64::INFINITY)]);
