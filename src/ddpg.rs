@@ -198,11 +198,11 @@ impl<F: Float> Critic<F> {
         // Written, not added to: no zeroing pass.
         sc.grad.resize(self.net.params.len(), F::ZERO);
         self.net.backward_params_into(&sc.tape_q, &sc.dq, &mut sc.grad, &mut sc.backward);
-        // Clipping's scale and the finiteness check are folded into Adam's loop (the same bits
-        // as `clip_grad_norm`, then `Adam::step`, then `all_finite`).
-        // With `polyak`, the target's averaging towards the updated parameters (due at the end
-        // of this update: nothing reads the target or changes the network in between) happens in
-        // the same loop.
+        // Clipping's scale and the parameters' finiteness check are folded into Adam's loop (the
+        // same bits as `clip_grad_norm`, then `Adam::step`, then checking every parameter). With
+        // `polyak`, the target's averaging towards the updated parameters (due at the end of this
+        // update: nothing reads the target or changes the network in between) happens in the
+        // same loop.
         let (_, scale) = clip_scale(&sc.grad, clip);
         let scale = scale.unwrap_or(F::ONE);
         let finite = match polyak {
