@@ -345,8 +345,12 @@ pub struct EvalArgs {
     #[arg(long, value_name = "DIR")]
     pub run: PathBuf,
     /// Evaluate the best policy seen instead of the final one.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "target")]
     pub best: bool,
+    /// Evaluate the final target actor (the Polyak-averaged copy of the actor, rate
+    /// `ddpg.tau_polyak`, that the TD target is computed with) instead of the final actor.
+    #[arg(long)]
+    pub target: bool,
     /// Print one JSON object instead of a table.
     #[arg(long)]
     pub json: bool,

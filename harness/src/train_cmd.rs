@@ -417,9 +417,14 @@ fn eval_as<F: Float>(a: &EvalArgs, spec: &RunSpec, bytes: &[u8]) -> Result<()> {
     let path = spec.checkpoint_path();
     let trainer = checkpoint::decode::<F>(bytes, &spec.config_hash(), &path)?;
     let env = Env::from_config(spec.cfg())?;
-    let actor = if a.best { trainer.best_actor() } else { trainer.learner.actor.clone() };
+    let (actor, which) = if a.best {
+        (trainer.best_actor(), "best")
+    } else if a.target {
+        (trainer.learner.actor_target.clone(), "target")
+    } else {
+        (trainer.learner.actor.clone(), "final")
+    };
     let (_, m) = evaluate(spec.cfg(), &env, spec.kind(), &actor);
-    let which = if a.best { "best" } else { "final" };
     let (env_name, reward) = (spec.cfg().env().name(), spec.kind().name());
     if a.json {
         let mut v = serde_json::json!({

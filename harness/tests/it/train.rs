@@ -263,3 +263,38 @@ fn changed_config_reused_directory_and_missing_checkpoint_are_refused() {
     std::fs::create_dir_all(&empty).unwrap();
     refused(&train_args(&empty, 600, &["--resume"]), &["holds no checkpoint.bin to resume from"]);
 }
+
+/// `pireward eval` re-runs the evaluations of a run's checkpoint: the final and the best policy
+/// give the summary's metrics bit for bit, and `--target` evaluates the Polyak-averaged target
+/// actor, a different policy.
+#[test]
+fn eval_reproduces_the_summary_and_evaluates_the_target_actor() {
+    let dir = scratch("eval").join("run");
+    train_ok(&dir, 900, &[]);
+    let s = summary(&dir);
+    let eval = |flag: Option<&str>| -> serde_json::Value {
+        let mut a = vec!["eval".to_string(), "--run".to_string(), dir.display().to_string(), "--json".to_string()];
+        a.extend(flag.map(str::to_string));
+        let o = run(&a);
+        assert!(o.status.success(), "eval {flag:?}: {}", stderr(&o));
+        serde_json::from_slice(&o.stdout).unwrap()
+    };
+    let (fin, best, target) = (eval(None), eval(Some("--best")), eval(Some("--target")));
+    assert_eq!(
+        (fin["policy"].as_str(), best["policy"].as_str(), target["policy"].as_str()),
+        (Some("final"), Some("best"), Some("target"))
+    );
+    for key in ["episodic_reward", "steady_state_error", "rate_rms"] {
+        assert_eq!(fin[key], s[key], "final {key}");
+        assert_eq!(best[key], s["best"][key], "best {key}");
+    }
+    assert_ne!(target["episodic_reward"], fin["episodic_reward"], "the target actor is another policy");
+    let o = run(&[
+        "eval".to_string(),
+        "--run".to_string(),
+        dir.display().to_string(),
+        "--best".to_string(),
+        "--target".to_string(),
+    ]);
+    assert_eq!(o.status.code(), Some(2), "--best and --target together are refused: {}", stderr(&o));
+}
