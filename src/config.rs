@@ -681,6 +681,14 @@ pub struct TrainConfig {
     /// is discarded: a benchmark aid that makes stepping expensive. 0 = off; at most
     /// [`limits::EXTRA_STEP_WORK`].
     pub extra_step_work: u64,
+    /// Rate of an exponential average of the actor's parameters kept beside training and
+    /// evaluated at the end as a third policy (summary.json `average`, `pireward eval
+    /// --average`): after every update `avg ← (1 − r)·avg + r·actor`, element by element as the
+    /// targets' Polyak averaging computes it, from the initial actor. It changes no bit of
+    /// training. In [0, 1); 0 (the default) = off, and then left out of the canonical text, so
+    /// that the config hash is what it was before the key existed (docs/recipe.md, session 8).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub actor_average_rate: f64,
 }
 
 fn finite(key: &str, v: f64) -> Result<()> {
@@ -1009,6 +1017,10 @@ impl Config {
             "an update count",
         )?;
         at_most("train.extra_step_work", t.extra_step_work, limits::EXTRA_STEP_WORK, "a benchmark aid")?;
+        finite("train.actor_average_rate", t.actor_average_rate)?;
+        if !(0.0..1.0).contains(&t.actor_average_rate) {
+            return Err(config_err("train.actor_average_rate", "must be in [0, 1) (0 = off)", t.actor_average_rate));
+        }
         let ia = &self.iasa;
         non_negative("iasa.integrator_gain", ia.integrator_gain)?;
         non_negative("iasa.antiwindup_gain", ia.antiwindup_gain)?;

@@ -444,6 +444,12 @@ pub struct Trainer<F: Float = f64> {
     pub env_snapshots: Vec<EnvSnapshot>,
     #[serde(skip)]
     scratch: RoundOutput,
+    /// The exponential average of the actor's parameters (`train.actor_average_rate` > 0, else
+    /// `None`), in the learner's order and precision. Not in the payload's `Trainer` encoding:
+    /// a checkpoint appends it after everything else, so that every other checkpoint keeps its
+    /// bytes (harness `checkpoint.rs`).
+    #[serde(skip)]
+    pub actor_average: Option<Vec<F>>,
 }
 
 impl<F: Float> Trainer<F> {
@@ -464,7 +470,16 @@ impl<F: Float> Trainer<F> {
             best: None,
             env_snapshots,
             scratch: RoundOutput::default(),
+            actor_average: None,
         }
+        .with_fresh_average(cfg)
+    }
+
+    /// Start the actor's average at the current actor if `train.actor_average_rate` is on.
+    fn with_fresh_average(mut self, cfg: &Config) -> Trainer<F> {
+        self.actor_average =
+            (cfg.train.actor_average_rate > 0.0).then(|| self.learner.actor.params.as_slice().to_vec());
+        self
     }
 
     /// Warm start (beyond the paper, docs/spec.md §8.1 f): take the networks of another run's
@@ -511,6 +526,10 @@ impl<F: Float> Trainer<F> {
         if let (Some(p), Some(sp)) = (&mut l.popart, &source.popart) {
             // This run's step size, the source's statistics.
             (p.mean, p.second_moment, p.started) = (sp.mean, sp.second_moment, sp.started);
+        }
+        // The average starts again, at the taken actor.
+        if let Some(avg) = &mut self.actor_average {
+            avg.copy_from_slice(self.learner.actor.params.as_slice());
         }
         Ok(())
     }
@@ -631,6 +650,9 @@ impl<F: Float> Trainer<F> {
             let lr_factor = self.schedule_factor(cfg, cfg.ddpg.lr_final_fraction);
             for _ in 0..cfg.updates_per_round() {
                 self.learner.update(cfg.ddpg.actor_lr * lr_factor, cfg.ddpg.critic_lr * lr_factor, self.round)?;
+                if let Some(avg) = &mut self.actor_average {
+                    average_towards(avg, self.learner.actor.params.as_slice(), cfg.train.actor_average_rate);
+                }
             }
         }
         self.round += 1;
@@ -657,6 +679,15 @@ impl<F: Float> Trainer<F> {
     fn evaluate_point(&self, cfg: &Config, env: &Env) -> CurvePoint {
         let (_, metrics) = evaluate(cfg, env, self.kind, &self.learner.actor);
         CurvePoint { episode: self.episodes_done, env_steps: self.env_steps, metrics }
+    }
+
+    /// The actor with the averaged parameters (`None` if `train.actor_average_rate` is off).
+    pub fn average_actor(&self) -> Option<Mlp<F>> {
+        self.actor_average.as_ref().map(|avg| {
+            let mut a = self.learner.actor.clone();
+            a.params.as_mut_slice().copy_from_slice(avg);
+            a
+        })
     }
 
     /// The best actor seen by evaluation (or the current one before any evaluation).
@@ -686,6 +717,16 @@ impl<F: Float> Trainer<F> {
     /// f64 little-endian.
     pub fn curve_digest(&self) -> String {
         curve_digest(&self.curve)
+    }
+}
+
+/// `avg ← (1 − r)·avg + r·params`, element by element, with `r` rounded to `F` and `1 − r` in
+/// `F`: the same arithmetic as the targets' [`Mlp::polyak_from`].
+pub fn average_towards<F: Float>(avg: &mut [F], params: &[F], rate: f64) {
+    let rate = F::from_f64(rate);
+    let keep = F::ONE - rate;
+    for (a, &p) in avg.iter_mut().zip(params) {
+        *a = keep * *a + rate * p;
     }
 }
 

@@ -648,3 +648,52 @@ fn warm_start_takes_exactly_the_source_networks_and_nothing_else() {
     t3.warm_start_from(&pop_source).unwrap();
     assert_eq!(t3.learner.popart, pop_source.popart);
 }
+
+/// `train.actor_average_rate`: the average starts at the initial actor, follows
+/// `avg ← (1 − r)·avg + r·actor` after every update (the targets' Polyak arithmetic, bit for
+/// bit), and changes no bit of training; off (0), there is none.
+#[test]
+fn the_actor_average_follows_every_update_and_leaves_training_alone() {
+    let mut cfg = crate::snapshots::smoke_config(EnvKind::Acc);
+    cfg.train.env_steps = 400;
+    cfg.train.n_envs = 1; // one update a round, so that the test sees the actor after each
+    let env = Env::from_config(&cfg).unwrap();
+    let mut plain = Trainer::<f64>::new(&cfg, &env, RewardKind::Qua, 3);
+    assert!(plain.actor_average.is_none() && plain.average_actor().is_none());
+    cfg.train.actor_average_rate = 0.25;
+    let mut avg = Trainer::<f64>::new(&cfg, &env, RewardKind::Qua, 3);
+    assert_eq!(avg.actor_average.as_deref(), Some(avg.learner.actor.params.as_slice()), "starts at the initial actor");
+    // The same average through `Mlp::polyak_from`, one step per update.
+    let mut reference = avg.learner.actor.clone();
+    let (mut sa, mut sb) = (plain.local_stepper(&cfg, &env), avg.local_stepper(&cfg, &env));
+    let mut updates_seen = 0;
+    while !avg.is_done(&cfg) {
+        let before = avg.learner.updates;
+        plain.run_round(&cfg, &env, &mut sa).unwrap();
+        avg.run_round(&cfg, &env, &mut sb).unwrap();
+        assert!(avg.learner.updates - before <= 1, "one update a round");
+        if avg.learner.updates > before {
+            reference.polyak_from(&avg.learner.actor, 0.25);
+            updates_seen += 1;
+        }
+        assert_eq!(avg.actor_average.as_deref(), Some(reference.params.as_slice()), "round {}", avg.round);
+    }
+    assert!(updates_seen > 100, "the run must train: {updates_seen} updates");
+    assert_eq!(plain.params_digest(), avg.params_digest(), "the average changes no bit of training");
+    assert_eq!(plain.curve_digest(), avg.curve_digest());
+    assert_ne!(avg.average_actor().unwrap().params, avg.learner.actor.params, "an average, not the actor");
+}
+
+#[test]
+fn the_actor_average_rate_is_checked_and_left_out_of_the_text_when_off() {
+    let mut cfg = config(EnvKind::Lane);
+    assert!(!toml::to_string(&cfg).unwrap().contains("actor_average_rate"), "off: not in the canonical text");
+    for bad in [-0.1, 1.0, f64::NAN] {
+        cfg.train.actor_average_rate = bad;
+        let e = cfg.validate().unwrap_err().to_string();
+        assert!(e.contains("train.actor_average_rate"), "{bad}: {e}");
+    }
+    cfg.train.actor_average_rate = 1e-3;
+    cfg.validate().unwrap();
+    assert!(toml::to_string(&cfg).unwrap().contains("actor_average_rate = 0.001"));
+}

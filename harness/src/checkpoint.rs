@@ -1,7 +1,8 @@
 //! Binary checkpoints: a fixed header (magic, format version, config hash, payload length,
 //! payload SHA-256) followed by the postcard encoding of the core's `Trainer` (for an IASA run,
 //! then the postcard encoding of its instances' IASA states, docs/spec.md §12: appended, so the
-//! payload of every other run keeps its layout and version). Written atomically (temporary file,
+//! payload of every other run keeps its layout and version; likewise, last, the actor's average
+//! when `train.actor_average_rate` is on). Written atomically (temporary file,
 //! fsync, rename); a damaged, foreign or other-version file is refused whole.
 //!
 //! The payload is a `Trainer<F>` in the learner's precision (`ddpg.precision`): parameters, Adam
@@ -35,6 +36,9 @@ pub fn encode<F: Float>(trainer: &Trainer<F>, config_hash: &[u8; 32]) -> Result<
         let states = postcard::to_stdvec(&trainer.iasa_states()).context("cannot encode the IASA states")?;
         payload.extend_from_slice(&states);
     }
+    if let Some(avg) = &trainer.actor_average {
+        payload.extend_from_slice(&postcard::to_stdvec(avg).context("cannot encode the actor's average")?);
+    }
     let mut out = Vec::with_capacity(HEADER_LEN + payload.len());
     out.extend_from_slice(MAGIC);
     out.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
@@ -50,13 +54,31 @@ pub fn encode<F: Float>(trainer: &Trainer<F>, config_hash: &[u8; 32]) -> Result<
 pub fn decode<F: Float>(bytes: &[u8], expected_hash: &[u8; 32], origin: &Path) -> Result<Trainer<F>> {
     let payload = checked_payload(bytes, Some(expected_hash), origin)?;
     let o = origin.display();
-    let (mut trainer, rest) = postcard::take_from_bytes::<Trainer<F>>(payload)
+    let (mut trainer, mut rest) = postcard::take_from_bytes::<Trainer<F>>(payload)
         .map_err(|e| anyhow!("checkpoint {o}: cannot decode the payload: {e}"))?;
     if trainer.kind.is_iasa() {
-        let states: Vec<pireward::iasa::IasaState> =
-            postcard::from_bytes(rest).map_err(|e| anyhow!("checkpoint {o}: cannot decode the IASA states: {e}"))?;
+        let (states, after): (Vec<pireward::iasa::IasaState>, _) = postcard::take_from_bytes(rest)
+            .map_err(|e| anyhow!("checkpoint {o}: cannot decode the IASA states: {e}"))?;
         trainer.set_iasa_states(&states).map_err(|e| anyhow!("checkpoint {o}: {e}"))?;
-    } else if !rest.is_empty() {
+        rest = after;
+    }
+    // The config hash says whether the average is on (`train.actor_average_rate` enters the
+    // canonical text only when it is), so a checkpoint of this hash has it exactly when the
+    // configuration asks for it.
+    if !rest.is_empty() {
+        let (avg, after): (Vec<F>, _) = postcard::take_from_bytes(rest)
+            .map_err(|e| anyhow!("checkpoint {o}: cannot decode the actor's average: {e}"))?;
+        if avg.len() != trainer.learner.actor.params.len() {
+            bail!(
+                "checkpoint {o}: the actor's average has {} values, the actor {}",
+                avg.len(),
+                trainer.learner.actor.params.len()
+            );
+        }
+        trainer.actor_average = Some(avg);
+        rest = after;
+    }
+    if !rest.is_empty() {
         bail!("checkpoint {o}: {} bytes after the trainer", rest.len());
     }
     Ok(trainer)

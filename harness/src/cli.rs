@@ -345,12 +345,15 @@ pub struct EvalArgs {
     #[arg(long, value_name = "DIR")]
     pub run: PathBuf,
     /// Evaluate the best policy seen instead of the final one.
-    #[arg(long, conflicts_with = "target")]
+    #[arg(long, conflicts_with_all = ["target", "average"])]
     pub best: bool,
     /// Evaluate the final target actor (the Polyak-averaged copy of the actor, rate
     /// `ddpg.tau_polyak`, that the TD target is computed with) instead of the final actor.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "average")]
     pub target: bool,
+    /// Evaluate the run's exponential average of the actor (`train.actor_average_rate` > 0).
+    #[arg(long)]
+    pub average: bool,
     /// Print one JSON object instead of a table.
     #[arg(long)]
     pub json: bool,

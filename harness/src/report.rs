@@ -1270,6 +1270,7 @@ mod tests {
             metrics: m,
             best_episode: Some(2),
             best: Some(m),
+            average: None,
             params_digest: "p".into(),
             curve_digest: "c".into(),
             config_hash: "h".into(),

@@ -136,6 +136,10 @@ pub struct Summary {
     /// The best evaluated policy (by base episodic reward), if any evaluation ran.
     pub best_episode: Option<u64>,
     pub best: Option<Metrics>,
+    /// The actor's exponential average (`train.actor_average_rate` > 0), evaluated at the end;
+    /// absent when the average is off.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub average: Option<Metrics>,
     pub params_digest: String,
     pub curve_digest: String,
     pub config_hash: String,
@@ -387,6 +391,7 @@ mod tests {
             metrics: Metrics::from_values([0.1, 0.2, -0.3, -0.4, 0.5, 0.6, 0.7, 0.8]),
             best_episode: None,
             best: None,
+            average: None,
             params_digest: "p".into(),
             curve_digest: "c".into(),
             config_hash: "h".into(),

@@ -373,6 +373,14 @@ fn finish<F: Float>(
         crate::output::write_trajectory_csv(&dir.join("trajectory_best.csv"), env, &best_traj)?;
     }
     rundir::write_curve_csv(&dir.join("curve.csv"), &trainer.curve)?;
+    let average = match trainer.average_actor() {
+        Some(actor) => {
+            let (avg_traj, m) = evaluate(cfg, env, spec.kind(), &actor);
+            crate::output::write_trajectory_csv(&dir.join("trajectory_average.csv"), env, &avg_traj)?;
+            Some(m)
+        }
+        None => None,
+    };
     let summary = Summary {
         env: cfg.env().name().into(),
         reward: spec.kind().name().into(),
@@ -386,6 +394,7 @@ fn finish<F: Float>(
         metrics,
         best_episode: trainer.best.as_ref().map(|b| b.episode),
         best: trainer.best.as_ref().map(|b| b.metrics),
+        average,
         params_digest: trainer.params_digest(),
         curve_digest: trainer.curve_digest(),
         config_hash: spec.config_hash_hex(),
@@ -421,6 +430,14 @@ fn eval_as<F: Float>(a: &EvalArgs, spec: &RunSpec, bytes: &[u8]) -> Result<()> {
         (trainer.best_actor(), "best")
     } else if a.target {
         (trainer.learner.actor_target.clone(), "target")
+    } else if a.average {
+        let actor = trainer.average_actor().ok_or_else(|| {
+            anyhow::anyhow!(
+                "{}: the run kept no average of the actor (train.actor_average_rate is 0 in its config.toml)",
+                spec.dir().display()
+            )
+        })?;
+        (actor, "average")
     } else {
         (trainer.learner.actor.clone(), "final")
     };

@@ -298,3 +298,43 @@ fn eval_reproduces_the_summary_and_evaluates_the_target_actor() {
     ]);
     assert_eq!(o.status.code(), Some(2), "--best and --target together are refused: {}", stderr(&o));
 }
+
+/// With `train.actor_average_rate` on, a run keeps the actor's average in its checkpoints
+/// (a stopped and resumed run equals the uninterrupted one, average included), reports it in
+/// summary.json and trajectory_average.csv, and `eval --average` reproduces it; without it,
+/// `eval --average` says which key is off.
+#[test]
+fn the_actor_average_survives_a_resume_and_eval_reproduces_it() {
+    let root = scratch("average");
+    let (whole, split) = (root.join("whole"), root.join("split"));
+    let on = ["--set", "train.actor_average_rate=0.01"];
+    train_ok(&whole, 1800, &on);
+    train_ok(&split, 900, &on);
+    train_ok(&split, 1800, &[&["--resume"][..], &on[..]].concat());
+    assert_same_run(&whole, &split);
+    let s = summary(&whole);
+    assert!(s["average"]["episodic_reward"].is_number(), "summary.json has the average: {s}");
+    assert_ne!(s["average"], s["best"]);
+    let (a, b) = (
+        std::fs::read(whole.join("trajectory_average.csv")).unwrap(),
+        std::fs::read(split.join("trajectory_average.csv")).unwrap(),
+    );
+    assert!(a == b && !a.is_empty());
+    let o = run(&[
+        "eval".to_string(),
+        "--run".to_string(),
+        whole.display().to_string(),
+        "--average".to_string(),
+        "--json".to_string(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let e: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!((e["policy"].as_str(), &e["episodic_reward"]), (Some("average"), &s["average"]["episodic_reward"]));
+
+    let plain = root.join("plain");
+    train_ok(&plain, 900, &[]);
+    assert!(summary(&plain).get("average").is_none(), "off: no average in summary.json");
+    assert!(!plain.join("trajectory_average.csv").exists());
+    let o = run(&["eval".to_string(), "--run".to_string(), plain.display().to_string(), "--average".to_string()]);
+    assert!(!o.status.success() && stderr(&o).contains("train.actor_average_rate is 0"), "{}", stderr(&o));
+}
