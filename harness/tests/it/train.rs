@@ -264,6 +264,13 @@ fn changed_config_reused_directory_and_missing_checkpoint_are_refused() {
     refused(&train_args(&empty, 600, &["--resume"]), &["holds no checkpoint.bin to resume from"]);
 }
 
+/// `pireward eval --run DIR FLAGS...`.
+fn eval_run(dir: &Path, flags: &[&str]) -> std::process::Output {
+    let mut a = vec!["eval".to_string(), "--run".to_string(), dir.display().to_string()];
+    a.extend(flags.iter().map(|f| f.to_string()));
+    run(&a)
+}
+
 /// `pireward eval` re-runs the evaluations of a run's checkpoint: the final and the best policy
 /// give the summary's metrics bit for bit, and `--target` evaluates the Polyak-averaged target
 /// actor, a different policy.
@@ -273,9 +280,7 @@ fn eval_reproduces_the_summary_and_evaluates_the_target_actor() {
     train_ok(&dir, 900, &[]);
     let s = summary(&dir);
     let eval = |flag: Option<&str>| -> serde_json::Value {
-        let mut a = vec!["eval".to_string(), "--run".to_string(), dir.display().to_string(), "--json".to_string()];
-        a.extend(flag.map(str::to_string));
-        let o = run(&a);
+        let o = eval_run(&dir, &[&["--json"][..], flag.as_slice()].concat());
         assert!(o.status.success(), "eval {flag:?}: {}", stderr(&o));
         serde_json::from_slice(&o.stdout).unwrap()
     };
@@ -289,13 +294,7 @@ fn eval_reproduces_the_summary_and_evaluates_the_target_actor() {
         assert_eq!(best[key], s["best"][key], "best {key}");
     }
     assert_ne!(target["episodic_reward"], fin["episodic_reward"], "the target actor is another policy");
-    let o = run(&[
-        "eval".to_string(),
-        "--run".to_string(),
-        dir.display().to_string(),
-        "--best".to_string(),
-        "--target".to_string(),
-    ]);
+    let o = eval_run(&dir, &["--best", "--target"]);
     assert_eq!(o.status.code(), Some(2), "--best and --target together are refused: {}", stderr(&o));
 }
 
@@ -320,13 +319,7 @@ fn the_actor_average_survives_a_resume_and_eval_reproduces_it() {
         std::fs::read(split.join("trajectory_average.csv")).unwrap(),
     );
     assert!(a == b && !a.is_empty());
-    let o = run(&[
-        "eval".to_string(),
-        "--run".to_string(),
-        whole.display().to_string(),
-        "--average".to_string(),
-        "--json".to_string(),
-    ]);
+    let o = eval_run(&whole, &["--average", "--json"]);
     assert!(o.status.success(), "{}", stderr(&o));
     let e: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!((e["policy"].as_str(), &e["episodic_reward"]), (Some("average"), &s["average"]["episodic_reward"]));
@@ -335,6 +328,6 @@ fn the_actor_average_survives_a_resume_and_eval_reproduces_it() {
     train_ok(&plain, 900, &[]);
     assert!(summary(&plain).get("average").is_none(), "off: no average in summary.json");
     assert!(!plain.join("trajectory_average.csv").exists());
-    let o = run(&["eval".to_string(), "--run".to_string(), plain.display().to_string(), "--average".to_string()]);
+    let o = eval_run(&plain, &["--average"]);
     assert!(!o.status.success() && stderr(&o).contains("train.actor_average_rate is 0"), "{}", stderr(&o));
 }
