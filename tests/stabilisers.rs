@@ -654,14 +654,20 @@ fn warm_start_takes_exactly_the_source_networks_and_nothing_else() {
 /// bit), and changes no bit of training; off (0), there is none.
 #[test]
 fn the_actor_average_follows_every_update_and_leaves_training_alone() {
+    actor_average_follows_every_update::<f64>();
+    actor_average_follows_every_update::<f32>();
+}
+
+fn actor_average_follows_every_update<F: pireward::nn::Float>() {
     let mut cfg = crate::snapshots::smoke_config(EnvKind::Acc);
     cfg.train.env_steps = 400;
     cfg.train.n_envs = 1; // one update a round, so that the test sees the actor after each
+    cfg.ddpg.precision = F::PRECISION;
     let env = Env::from_config(&cfg).unwrap();
-    let mut plain = Trainer::<f64>::new(&cfg, &env, RewardKind::Qua, 3);
+    let mut plain = Trainer::<F>::new(&cfg, &env, RewardKind::Qua, 3);
     assert!(plain.actor_average.is_none() && plain.average_actor().is_none());
     cfg.train.actor_average_rate = 0.25;
-    let mut avg = Trainer::<f64>::new(&cfg, &env, RewardKind::Qua, 3);
+    let mut avg = Trainer::<F>::new(&cfg, &env, RewardKind::Qua, 3);
     assert_eq!(avg.actor_average.as_deref(), Some(avg.learner.actor.params.as_slice()), "starts at the initial actor");
     // The same average through `Mlp::polyak_from`, one step per update.
     let mut reference = avg.learner.actor.clone();
