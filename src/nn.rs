@@ -431,6 +431,17 @@ fn narrow_outputs<F: Float, const P: u8>(p: Product<'_, F>, x: &[F], y: &mut [F]
     }
 }
 
+/// `target ← (1 − τ)·target + τ·source`, element by element, in `F` (`τ` rounded to `F` first,
+/// then `1 − τ` in `F`): the Polyak step of [`Mlp::polyak_from`], for any parameter vector (the
+/// trainer's average of the actor uses it too).
+pub fn polyak<F: Float>(target: &mut [F], source: &[F], tau: f64) {
+    let tau = F::from_f64(tau);
+    let keep = F::ONE - tau;
+    for (t, &s) in target.iter_mut().zip(source) {
+        *t = keep * *t + tau * s;
+    }
+}
+
 /// `y[:, s] = b + Σ_k x[k, s]·W[:, k]` for each sample `s`: from `b`, one fused multiply-add per
 /// input, ascending `k`.
 pub fn dense_forward<F: Float>(w: &[F], b: &[F], x: &[F], y: &mut [F], n_in: usize, n_out: usize, batch: usize) {
@@ -979,11 +990,7 @@ impl<F: Float> Mlp<F> {
     /// then `1 − τ` in `F`). The learner does this inside Adam's loop
     /// ([`crate::adam::Adam::step_scaled_polyak`]); this is the separate pass it is tested against.
     pub fn polyak_from(&mut self, source: &Mlp<F>, tau: f64) {
-        let tau = F::from_f64(tau);
-        let keep = F::ONE - tau;
-        for (t, &s) in self.params.as_mut_slice().iter_mut().zip(source.params.as_slice()) {
-            *t = keep * *t + tau * s;
-        }
+        polyak(self.params.as_mut_slice(), source.params.as_slice(), tau);
     }
 
     /// The same network in precision `G`, every parameter converted through f64 (exact when

@@ -651,7 +651,7 @@ impl<F: Float> Trainer<F> {
             for _ in 0..cfg.updates_per_round() {
                 self.learner.update(cfg.ddpg.actor_lr * lr_factor, cfg.ddpg.critic_lr * lr_factor, self.round)?;
                 if let Some(avg) = &mut self.actor_average {
-                    average_towards(avg, self.learner.actor.params.as_slice(), cfg.train.actor_average_rate);
+                    crate::nn::polyak(avg, self.learner.actor.params.as_slice(), cfg.train.actor_average_rate);
                 }
             }
         }
@@ -717,16 +717,6 @@ impl<F: Float> Trainer<F> {
     /// f64 little-endian.
     pub fn curve_digest(&self) -> String {
         curve_digest(&self.curve)
-    }
-}
-
-/// `avg ← (1 − r)·avg + r·params`, element by element, with `r` rounded to `F` and `1 − r` in
-/// `F`: the same arithmetic as the targets' [`Mlp::polyak_from`].
-pub fn average_towards<F: Float>(avg: &mut [F], params: &[F], rate: f64) {
-    let rate = F::from_f64(rate);
-    let keep = F::ONE - rate;
-    for (a, &p) in avg.iter_mut().zip(params) {
-        *a = keep * *a + rate * p;
     }
 }
 
