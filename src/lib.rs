@@ -2,7 +2,7 @@
 //! baseline and a deterministic DDPG learner. Pure computation: no files, clocks, processes or
 //! global random state (see ARCHITECTURE.md for the invariants).
 
-#![forbid(unsafe_code)]
+#![deny(unsafe_code)]
 #![warn(missing_docs)]
 
 pub mod adam;

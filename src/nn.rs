@@ -226,22 +226,54 @@ macro_rules! float_impl {
 float_impl!(f64, false, Precision::F64, libm::tanh, crate::vtanh::tanh_in_place, 8);
 float_impl!(f32, true, Precision::F32, libm::tanhf, |v: &mut [f32]| v.iter_mut().for_each(|x| *x = libm::tanhf(*x)), 4);
 
-/// Output elements per tile of the product kernel (four AVX-512 registers of f64; for f32 the
-/// tiles are twice as wide, the same four registers).
-const TILE_OUT: usize = 32;
+// Tile sizes, chosen at compile time for the vector registers the build targets (never at run
+// time: docs/spec.md §9 forbids runtime CPU-feature dispatch). They decide only which output
+// elements are computed together, never the order of one element's sum, so every choice gives
+// the same bits; CI's qemu gates run a no-AVX-512 build against these digests. Sizes by
+// measurement (docs/performance.md, session 9): an AVX-512 CPU has 32 vector registers of 8 f64,
+// an AVX2 CPU 16 registers of 4 f64, and a tile sized for the first spilled its accumulators on
+// the second (the learner ran at 61 % of its speed there).
+#[cfg(target_feature = "avx512f")]
+mod tiles {
+    pub const TILE_OUT: usize = 32;
+    pub const TILE_ROWS: usize = 6;
+    pub const PARAMS_ROWS: usize = 8;
+    pub const PARAMS_OUT: usize = 16;
+    pub const WIDE_ROWS: usize = 6;
+    pub const WIDE_OUT: usize = 32;
+    pub const TILE_MIN: usize = 16;
+    pub const NARROW_ROWS: usize = 64;
+}
+#[cfg(not(target_feature = "avx512f"))]
+mod tiles {
+    pub const TILE_OUT: usize = 8;
+    pub const TILE_ROWS: usize = 6;
+    pub const PARAMS_ROWS: usize = 4;
+    pub const PARAMS_OUT: usize = 8;
+    pub const WIDE_ROWS: usize = 6;
+    pub const WIDE_OUT: usize = 8;
+    pub const TILE_MIN: usize = 4;
+    pub const NARROW_ROWS: usize = 32;
+}
+/// Output elements per tile of the product kernel (four AVX-512 registers of f64, or two AVX2
+/// ones; for f32 the tiles are twice as wide, the same registers).
+const TILE_OUT: usize = tiles::TILE_OUT;
 /// Samples per tile of the product kernel: each loaded weight vector is used this many times.
-const TILE_ROWS: usize = 6;
+const TILE_ROWS: usize = tiles::TILE_ROWS;
 /// Input rows per tile of the weight gradient, and its output elements per tile.
-const PARAMS_ROWS: usize = 8;
-const PARAMS_OUT: usize = 16;
+const PARAMS_ROWS: usize = tiles::PARAMS_ROWS;
+const PARAMS_OUT: usize = tiles::PARAMS_OUT;
 /// The f64 weight gradient's wider tile: rows and outputs.
-const WIDE_ROWS: usize = 6;
-const WIDE_OUT: usize = 32;
+const WIDE_ROWS: usize = tiles::WIDE_ROWS;
+const WIDE_OUT: usize = tiles::WIDE_OUT;
 /// Samples per block of the weight gradient (by measurement: 64 a little faster than 32 or the
 /// whole batch of 128, docs/performance.md).
 const PARAMS_SAMPLES: usize = 64;
 /// The narrowest tile: outputs past the last one are the narrow path's.
-const TILE_MIN: usize = 16;
+const TILE_MIN: usize = tiles::TILE_MIN;
+/// Input rows of the narrow weight gradient computed together (`NARROW_ROWS / lanes` vector
+/// sums in flight).
+const NARROW_ROWS: usize = tiles::NARROW_ROWS;
 
 /// Samples computed together for the outputs past the last full tile (all outputs of a narrow
 /// layer such as the critic's last).
@@ -279,15 +311,33 @@ fn store<F: Float, const P: u8, const N: usize>(y: &mut [F], o: usize, vals: &[F
 /// `acc[r][t] = fma(rows[r][i], b[i·b_step + t], acc[r][t])`. Each accumulator is one output
 /// element, so its terms are added in ascending `i` whatever `R` and `T` are; the lanes `t` are
 /// independent, which is what the compiler vectorises.
+///
+/// The one place the core allows `unsafe` (ARCHITECTURE.md, invariants): the loop reads
+/// without bounds checks, after asserting once that every read is in bounds. With checks, the
+/// loop carried three compare-and-branch pairs beside 12 FMAs on an AVX2 CPU, and the product
+/// kernel ran 14 % slower (docs/performance.md, session 9); no safe formulation tried removed
+/// them. Unchecked reads change which instructions run, never a value or an order.
 #[inline(always)]
+#[allow(unsafe_code)]
 fn fma_tile<F: Float, const R: usize, const T: usize>(rows: [&[F]; R], b: &[F], b_step: usize, acc: &mut [[F; T]; R]) {
     let len = rows[0].len();
+    if len == 0 {
+        return;
+    }
+    // Every row has `len` values, and the last weight vector read, b[(len − 1)·b_step ..][..T],
+    // lies inside `b` (checked arithmetic: an overflow fails the assertion instead of wrapping).
+    assert!(rows.iter().all(|r| r.len() == len));
+    let last = (len - 1).checked_mul(b_step).and_then(|o| o.checked_add(T));
+    assert!(last.is_some_and(|end| end <= b.len()));
     for i in 0..len {
-        let bv: &[F; T] = b[i * b_step..i * b_step + T].try_into().expect("tile");
+        // SAFETY: i < len, so i·b_step + T ≤ (len − 1)·b_step + T ≤ b.len() (asserted above),
+        // and i < rows[r].len() for every r (asserted above). `[F; T]` has the alignment of `F`.
+        let bv: &[F; T] = unsafe { &*b.as_ptr().add(i * b_step).cast::<[F; T]>() };
         // Each row's scalar is read inside the row loop: reading the `R` scalars as one array
         // lets LLVM vectorise across rows with gathers, which is much slower.
         for (row, xs) in acc.iter_mut().zip(&rows) {
-            let av = xs[i];
+            // SAFETY: as above, i < len = xs.len().
+            let av = unsafe { *xs.get_unchecked(i) };
             for (acc_v, &bv) in row.iter_mut().zip(bv) {
                 *acc_v = av.mul_add(bv, *acc_v);
             }
@@ -675,8 +725,7 @@ pub fn dense_backward_params<F: Float>(
     }
     // The outputs past the last full tile (all of them for a narrow layer): computed together
     // across up to NARROW_ROWS input rows, whose values are contiguous within a sample, so that a
-    // full block keeps NARROW_ROWS / 8 independent vector sums in flight.
-    const NARROW_ROWS: usize = 64;
+    // full block keeps NARROW_ROWS / lanes independent vector sums in flight.
     for j in full_j..n_out {
         let mut k0 = 0;
         while k0 < n_in {

@@ -1,8 +1,9 @@
 //! `pireward bench`: the learner's gradient updates per second (batch 128, hidden [64, 64], ACC) in
 //! both precisions (`ddpg.precision` f64 and f32), its FLOP count, GFLOP/s and fraction of the
-//! CPU's assumed peak in that precision, the kernels' GFLOP/s alone in f64 and f32, environment
-//! steps per second for both models, the policy's single-observation forward pass, and the peak
-//! resident memory of a short training run at the default ACC configuration (a child process).
+//! CPU's fused multiply-add peak in that precision (measured here), the kernels' GFLOP/s alone in
+//! f64 and f32, environment steps per second for both models, the policy's single-observation
+//! forward pass, and the peak resident memory of a short training run at the default ACC
+//! configuration (a child process).
 //! Each rate is the median of several repetitions after a warm-up, so a noisy shared machine
 //! moves it less.
 
@@ -51,23 +52,62 @@ pub fn flops_per_update(ddpg: &pireward::config::DdpgConfig, obs_dim: usize, bat
         + pass_flops(&actor, batch, true)
 }
 
-/// The f64 peak this figure is compared with: 2.6 GHz (the nominal clock `/proc/cpuinfo` reports
-/// on the machines this was written on) × 2 FMA units × 8 f64 lanes (AVX-512) × 2 FLOP per fused
-/// multiply-add. A loop of independent `vfmadd231pd zmm` measured about 71 GFLOP/s on the same
-/// vCPU (docs/performance.md), so the nominal peak is not reachable in practice.
-pub const PEAK_GFLOPS_F64: f64 = 2.6 * 2.0 * 8.0 * 2.0;
-
-/// The f32 peak: the same, with 16 f32 lanes per 512-bit register.
-pub const PEAK_GFLOPS_F32: f64 = 2.6 * 2.0 * 16.0 * 2.0;
+/// Independent f64 sums in the peak loop: enough to cover the fused multiply-add's latency on
+/// two FMA units, few enough to stay in the vector registers the build targets (16 of 32 zmm on
+/// AVX-512, 12 of 16 ymm with AVX, 12 of 16 xmm otherwise). Chosen at compile time, like the
+/// kernels' tiles; f32 uses twice as many, in the same registers.
+#[cfg(target_feature = "avx512f")]
+const PEAK_CHAINS_F64: usize = 16 * 8;
+#[cfg(all(not(target_feature = "avx512f"), target_feature = "avx"))]
+const PEAK_CHAINS_F64: usize = 12 * 4;
+#[cfg(not(target_feature = "avx"))]
+const PEAK_CHAINS_F64: usize = 12 * 2;
 
 /// How the peaks are derived (reported with them).
-pub const PEAK_DERIVATION: &str = "nominal: 2.6 GHz (/proc/cpuinfo of the AVX-512 Xeon VM this was measured on) x 2 FMA units x 8 f64 (16 f32) lanes per 512-bit register x 2 FLOP per fused multiply-add; a loop of independent vfmadd231pd zmm measured about 71 GFLOP/s f64 on it (docs/performance.md)";
+pub const PEAK_DERIVATION: &str = "measured on this CPU: the median over the repetitions of a loop of independent fused multiply-adds (F::mul_add, one vector register per chain, as many chains as the build's registers allow), 2 FLOP each; the fastest this build's vector width and clock reach on this core";
 
-/// The assumed peak of a precision.
-pub fn peak_gflops(precision: Precision) -> f64 {
-    match precision {
-        Precision::F64 => PEAK_GFLOPS_F64,
-        Precision::F32 => PEAK_GFLOPS_F32,
+/// One repetition count of the peak loop: `rounds` times, every chain `a ← fma(a, m, c)`.
+fn peak_loop<F: Float, const N: usize>(reps: usize) -> f64 {
+    let m = F::from_f64(1.0 - 1e-9);
+    let c = F::from_f64(1e-9);
+    let mut acc = [F::ZERO; N];
+    for (i, a) in acc.iter_mut().enumerate() {
+        *a = F::from_f64(i as f64 * 1e-3);
+    }
+    let rounds = 100_000u64;
+    let (per_second, _) = time_reps(reps, || {
+        for _ in 0..rounds {
+            for a in acc.iter_mut() {
+                *a = a.mul_add(m, c);
+            }
+        }
+        std::hint::black_box(&acc);
+        rounds
+    });
+    per_second * 2.0 * N as f64 / 1e9
+}
+
+/// This CPU's fused multiply-add peak in each precision [GFLOP/s], measured (see
+/// [`PEAK_DERIVATION`]).
+pub struct Peak {
+    /// f64 GFLOP/s.
+    pub f64: f64,
+    /// f32 GFLOP/s.
+    pub f32: f64,
+}
+
+impl Peak {
+    /// Measures both precisions, `reps` repetitions each.
+    pub fn measure(reps: usize) -> Peak {
+        Peak { f64: peak_loop::<f64, PEAK_CHAINS_F64>(reps), f32: peak_loop::<f32, { 2 * PEAK_CHAINS_F64 }>(reps) }
+    }
+
+    /// The peak of a precision.
+    pub fn of(&self, precision: Precision) -> f64 {
+        match precision {
+            Precision::F64 => self.f64,
+            Precision::F32 => self.f32,
+        }
     }
 }
 
@@ -131,8 +171,8 @@ struct LearnerRate {
 }
 
 impl LearnerRate {
-    fn json(&self) -> serde_json::Value {
-        let peak = peak_gflops(self.precision);
+    fn json(&self, peak: &Peak) -> serde_json::Value {
+        let peak = peak.of(self.precision);
         serde_json::json!({
             "updates_per_second": self.updates_per_second,
             "updates_per_cpu_second": self.updates_per_cpu_second,
@@ -230,6 +270,7 @@ pub fn run(json: bool, reps: usize) -> Result<()> {
     let lane_steps = env_rate(EnvKind::Lane)?;
 
     let kernel_f64 = kernel_gflops::<f64>(reps);
+    let peak = Peak::measure(reps);
     let kernel_f32 = kernel_gflops::<f32>(reps);
 
     let actor = Mlp::<f64>::new(vec![3, 64, 64, 1], OutputActivation::Tanh, &mut Stream::new(0, 1));
@@ -259,12 +300,12 @@ pub fn run(json: bool, reps: usize) -> Result<()> {
             "updates_per_cpu_second": updates_per_cpu_second,
             "flops_per_update": flops,
             "gflops": gflops,
-            "peak_gflops_f64": PEAK_GFLOPS_F64,
-            "peak_gflops_f32": PEAK_GFLOPS_F32,
+            "peak_gflops_f64": peak.f64,
+            "peak_gflops_f32": peak.f32,
             "peak_derivation": PEAK_DERIVATION,
-            "fraction_of_peak": gflops / PEAK_GFLOPS_F64,
-            "f64": rates[0].json(),
-            "f32": rates[1].json(),
+            "fraction_of_peak": gflops / peak.f64,
+            "f64": rates[0].json(&peak),
+            "f32": rates[1].json(&peak),
             "f32_over_f64": rates[1].updates_per_second / rates[0].updates_per_second,
             "default_train_peak_rss_kib": {
                 "f64": rss[0],
@@ -288,9 +329,9 @@ pub fn run(json: bool, reps: usize) -> Result<()> {
         println!("pireward bench (median of {reps} repetitions, one thread)");
         println!("  learner (ACC, batch 128, hidden [64, 64]), FLOP per update {flops:.3e}:");
         for r in &rates {
-            let peak = peak_gflops(r.precision);
+            let peak = peak.of(r.precision);
             println!(
-                "    {}: {:.0} updates per wall second, {:.0} per CPU second; {:.2} GFLOP/s, {:.0} % of the assumed {} peak ({peak:.1} GFLOP/s)",
+                "    {}: {:.0} updates per wall second, {:.0} per CPU second; {:.2} GFLOP/s, {:.0} % of the measured {} peak ({peak:.1} GFLOP/s)",
                 r.precision.name(),
                 r.updates_per_second,
                 r.updates_per_cpu_second,
