@@ -232,8 +232,10 @@ float_impl!(f32, true, Precision::F32, libm::tanhf, |v: &mut [f32]| v.iter_mut()
 // the same bits; CI's qemu gates run a no-AVX-512 build against these digests. Sizes by
 // measurement (docs/performance.md, session 9): an AVX-512 CPU has 32 vector registers of 8 f64,
 // an AVX2 CPU 16 registers of 4 f64, and a tile sized for the first spilled its accumulators on
-// the second (the learner ran at 61 % of its speed there).
-#[cfg(target_feature = "avx512f")]
+// the second (the learner ran at 61 % of its speed there). `--cfg pireward_avx512_tiles` selects
+// the AVX-512 set on any CPU (slower there, the same bits), so that CI runs both sets whatever
+// its machine has (.ci/run).
+#[cfg(any(target_feature = "avx512f", pireward_avx512_tiles))]
 mod tiles {
     pub const TILE_OUT: usize = 32;
     pub const TILE_ROWS: usize = 6;
@@ -244,7 +246,7 @@ mod tiles {
     pub const TILE_MIN: usize = 16;
     pub const NARROW_ROWS: usize = 64;
 }
-#[cfg(not(target_feature = "avx512f"))]
+#[cfg(not(any(target_feature = "avx512f", pireward_avx512_tiles)))]
 mod tiles {
     pub const TILE_OUT: usize = 8;
     pub const TILE_ROWS: usize = 6;
