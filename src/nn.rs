@@ -245,6 +245,8 @@ mod tiles {
     pub const WIDE_OUT: usize = 32;
     pub const TILE_MIN: usize = 16;
     pub const NARROW_ROWS: usize = 64;
+    /// Output elements of a one- or two-row weight-gradient tile.
+    pub const PARAMS_FEW_OUT: usize = 64;
 }
 #[cfg(not(any(target_feature = "avx512f", pireward_avx512_tiles)))]
 mod tiles {
@@ -256,6 +258,8 @@ mod tiles {
     pub const WIDE_OUT: usize = 8;
     pub const TILE_MIN: usize = 4;
     pub const NARROW_ROWS: usize = 32;
+    /// Output elements of a one- or two-row weight-gradient tile.
+    pub const PARAMS_FEW_OUT: usize = 16;
 }
 /// Output elements per tile of the product kernel (four AVX-512 registers of f64, or two AVX2
 /// ones; for f32 the tiles are twice as wide, the same registers).
@@ -599,11 +603,14 @@ fn params_rows<F: Float, const R: usize>(
     batch: usize,
 ) {
     let mut j0 = 0;
-    // One or two rows: 64 outputs at a time, so that at least eight vector sums are in flight.
+    // One or two rows: `PARAMS_FEW_OUT` outputs at a time (64 on AVX-512, 16 on AVX2), so that
+    // at least eight vector sums are in flight without spilling (on AVX2, 64 outputs of two rows
+    // needed all 16 registers for the sums alone: the actor's 3 → 64 weight gradient took 4.4
+    // µs, 2.7 with 16).
     if R <= 2 {
-        while j0 + 4 * PARAMS_OUT <= n_out {
-            params_tile_bias::<F, R, { 4 * PARAMS_OUT }>(bias, add, x, dy, dw, db, k0, j0, n_in, n_out, batch);
-            j0 += 4 * PARAMS_OUT;
+        while j0 + tiles::PARAMS_FEW_OUT <= n_out {
+            params_tile_bias::<F, R, { tiles::PARAMS_FEW_OUT }>(bias, add, x, dy, dw, db, k0, j0, n_in, n_out, batch);
+            j0 += tiles::PARAMS_FEW_OUT;
         }
     }
     // f32: the same registers hold twice the elements.
