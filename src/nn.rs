@@ -245,7 +245,6 @@ mod tiles {
     pub const WIDE_OUT: usize = 32;
     pub const TILE_MIN: usize = 16;
     pub const NARROW_ROWS: usize = 64;
-    /// Output elements of a one- or two-row weight-gradient tile.
     pub const PARAMS_FEW_OUT: usize = 64;
 }
 #[cfg(not(any(target_feature = "avx512f", pireward_avx512_tiles)))]
@@ -258,7 +257,6 @@ mod tiles {
     pub const WIDE_OUT: usize = 8;
     pub const TILE_MIN: usize = 4;
     pub const NARROW_ROWS: usize = 32;
-    /// Output elements of a one- or two-row weight-gradient tile.
     pub const PARAMS_FEW_OUT: usize = 16;
 }
 /// Output elements per tile of the product kernel (four AVX-512 registers of f64, or two AVX2
@@ -280,6 +278,8 @@ const TILE_MIN: usize = tiles::TILE_MIN;
 /// Input rows of the narrow weight gradient computed together (`NARROW_ROWS / lanes` vector
 /// sums in flight).
 const NARROW_ROWS: usize = tiles::NARROW_ROWS;
+/// Output elements of a one- or two-row weight-gradient tile.
+const PARAMS_FEW_OUT: usize = tiles::PARAMS_FEW_OUT;
 
 /// Samples computed together for the outputs past the last full tile (all outputs of a narrow
 /// layer such as the critic's last).
@@ -608,9 +608,9 @@ fn params_rows<F: Float, const R: usize>(
     // needed all 16 registers for the sums alone: the actor's 3 → 64 weight gradient took 4.4
     // µs, 2.7 with 16).
     if R <= 2 {
-        while j0 + tiles::PARAMS_FEW_OUT <= n_out {
-            params_tile_bias::<F, R, { tiles::PARAMS_FEW_OUT }>(bias, add, x, dy, dw, db, k0, j0, n_in, n_out, batch);
-            j0 += tiles::PARAMS_FEW_OUT;
+        while j0 + PARAMS_FEW_OUT <= n_out {
+            params_tile_bias::<F, R, { PARAMS_FEW_OUT }>(bias, add, x, dy, dw, db, k0, j0, n_in, n_out, batch);
+            j0 += PARAMS_FEW_OUT;
         }
     }
     // f32: the same registers hold twice the elements.

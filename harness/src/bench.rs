@@ -270,8 +270,8 @@ pub fn run(json: bool, reps: usize) -> Result<()> {
     let lane_steps = env_rate(EnvKind::Lane)?;
 
     let kernel_f64 = kernel_gflops::<f64>(reps);
-    let peak = Peak::measure(reps);
     let kernel_f32 = kernel_gflops::<f32>(reps);
+    let peak = Peak::measure(reps);
 
     let actor = Mlp::<f64>::new(vec![3, 64, 64, 1], OutputActivation::Tanh, &mut Stream::new(0, 1));
     let calls = 20_000u64;
