@@ -18,6 +18,13 @@ use pireward::nn::{
 use std::hint::black_box;
 use std::time::Instant;
 
+// The allocator `pireward` runs with (large buffers on cache lines), so that this measures it.
+#[path = "../harness/src/line_aligned.rs"]
+#[allow(unsafe_code, dead_code)]
+mod line_aligned;
+#[global_allocator]
+static ALLOCATOR: line_aligned::LineAligned = line_aligned::LineAligned;
+
 fn time(name: &str, macs: usize, mut f: impl FnMut()) {
     if let Some(filter) = std::env::args().nth(1) {
         if !name.contains(&filter) {

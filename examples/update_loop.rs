@@ -9,6 +9,13 @@ use pireward::ddpg::Learner;
 use pireward::nn::Float;
 use pireward::rng::Stream;
 
+// The allocator `pireward` runs with (large buffers on cache lines), so that this measures it.
+#[path = "../harness/src/line_aligned.rs"]
+#[allow(unsafe_code, dead_code)]
+mod line_aligned;
+#[global_allocator]
+static ALLOCATOR: line_aligned::LineAligned = line_aligned::LineAligned;
+
 fn run<F: Float>(cfg: &DdpgConfig, updates: u64) {
     let mut learner = Learner::<F>::new(cfg, 3, 0);
     let mut rng = Stream::new(0, 99);

@@ -20,6 +20,7 @@ mod cli;
 mod cmd_baseline;
 mod config;
 mod figures;
+mod line_aligned;
 mod mp;
 mod output;
 mod report;
@@ -38,6 +39,10 @@ mod verify;
 use std::process::ExitCode;
 
 use clap::Parser;
+
+/// Large buffers on cache lines: the learner's vector loads never straddle one (`line_aligned`).
+#[global_allocator]
+static ALLOCATOR: line_aligned::LineAligned = line_aligned::LineAligned;
 
 use cli::{Cli, Command};
 
