@@ -69,8 +69,11 @@ use wire::{Record, WireCommand};
 
 /// Shortest round timeout; a worker that sends nothing for this long counts as hung.
 const MIN_ROUND_TIMEOUT: Duration = Duration::from_millis(1500);
-/// Start-up: process launch plus handshake.
-const HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(20);
+/// Start-up: process launch plus handshake. A dead worker is reported at once (liveness); this
+/// bounds only a live one that has not announced itself. 20 s was too short on a loaded node:
+/// with five Slurm tasks of one test, other tests and a 2-job reproduction on 2 vCPUs, a worker
+/// announced itself after the learner had given up (session 11).
+const HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(60);
 
 /// Worker `w`'s environments out of `m` shared by `n` workers.
 pub fn share(m: usize, n: usize, w: usize) -> (usize, usize) {

@@ -247,6 +247,31 @@ fn a_sweep_through_slurm_equals_the_local_one() {
     let _ = std::fs::remove_dir_all(&root);
 }
 
+/// Waits up to 120 s for the first checkpoint of `run_dir`, a run of the Slurm sweep `out`; on a
+/// timeout the panic shows the tasks' logs, which say why (a failed task never checkpoints).
+#[track_caller]
+fn wait_for_checkpoint(run_dir: &Path, out: &Path) {
+    let until = Instant::now() + Duration::from_secs(120);
+    while !run_dir.join("checkpoint.bin").exists() {
+        if Instant::now() >= until {
+            let mut logs = String::new();
+            if let Ok(entries) = std::fs::read_dir(out.join("slurm")) {
+                let mut paths: Vec<PathBuf> = entries.flatten().map(|e| e.path()).collect();
+                paths.sort();
+                for p in paths.iter().filter(|p| p.extension().is_some_and(|e| e == "log")) {
+                    let text = std::fs::read_to_string(p).unwrap_or_default();
+                    logs.push_str(&format!("--- {}\n{text}\n", p.display()));
+                }
+            }
+            panic!(
+                "timed out after 120 s waiting for the first checkpoint of {}; the tasks' logs:\n{logs}",
+                run_dir.display()
+            );
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
 /// Poll `f` every 100 ms for up to `secs` seconds.
 #[track_caller]
 fn wait_for(secs: u64, what: &str, mut f: impl FnMut() -> bool) {
@@ -278,7 +303,7 @@ fn a_task_stopped_by_sigterm_resumes_bit_identical() {
     // would. Slurm sends SIGTERM to every process of the task (learner and worker); the
     // requeued task must resume from the checkpoint the learner wrote on the way out.
     let run_dir = out.join("runs/acc-qua-seed0");
-    wait_for(120, "the first checkpoint of acc-qua-seed0", || run_dir.join("checkpoint.bin").exists());
+    wait_for_checkpoint(&run_dir, &out);
     assert!(!run_dir.join("summary.json").exists(), "the run must still be going when it is requeued");
     let claim = json(&out.join("claim.json"));
     let job = claim["job"].as_str().unwrap().to_string();
@@ -316,7 +341,7 @@ fn ctrl_c_while_waiting_cancels_the_job_and_the_same_command_resumes() {
     let args = one_seed("acc", 30, &out, &["--set", "train.checkpoint_every_steps=1200", "--backend", "slurm"]);
     let child = Command::new(BIN).args(&args).stdin(Stdio::null()).stderr(Stdio::piped()).spawn().unwrap();
     let run_dir = out.join("runs/acc-qua-seed0");
-    wait_for(120, "the first checkpoint of acc-qua-seed0", || run_dir.join("checkpoint.bin").exists());
+    wait_for_checkpoint(&run_dir, &out);
     let job = json(&out.join("claim.json"))["job"].as_str().unwrap().to_string();
     // SAFETY: kill(2) with the pid of our own live child.
     unsafe {
