@@ -251,35 +251,37 @@ fn a_sweep_through_slurm_equals_the_local_one() {
 /// timeout the panic shows the tasks' logs, which say why (a failed task never checkpoints).
 #[track_caller]
 fn wait_for_checkpoint(run_dir: &Path, out: &Path) {
-    let until = Instant::now() + Duration::from_secs(120);
-    while !run_dir.join("checkpoint.bin").exists() {
+    if poll_until(120, || run_dir.join("checkpoint.bin").exists()) {
+        return;
+    }
+    let mut logs = String::new();
+    if let Ok(entries) = std::fs::read_dir(out.join("slurm")) {
+        let mut paths: Vec<PathBuf> = entries.flatten().map(|e| e.path()).collect();
+        paths.sort();
+        for p in paths.iter().filter(|p| p.extension().is_some_and(|e| e == "log")) {
+            let text = std::fs::read_to_string(p).unwrap_or_default();
+            logs.push_str(&format!("--- {}\n{text}\n", p.display()));
+        }
+    }
+    panic!("timed out after 120 s waiting for the first checkpoint of {}; the tasks' logs:\n{logs}", run_dir.display());
+}
+
+/// Polls `f` every 100 ms for up to `secs` seconds; whether it became true.
+fn poll_until(secs: u64, mut f: impl FnMut() -> bool) -> bool {
+    let until = Instant::now() + Duration::from_secs(secs);
+    while !f() {
         if Instant::now() >= until {
-            let mut logs = String::new();
-            if let Ok(entries) = std::fs::read_dir(out.join("slurm")) {
-                let mut paths: Vec<PathBuf> = entries.flatten().map(|e| e.path()).collect();
-                paths.sort();
-                for p in paths.iter().filter(|p| p.extension().is_some_and(|e| e == "log")) {
-                    let text = std::fs::read_to_string(p).unwrap_or_default();
-                    logs.push_str(&format!("--- {}\n{text}\n", p.display()));
-                }
-            }
-            panic!(
-                "timed out after 120 s waiting for the first checkpoint of {}; the tasks' logs:\n{logs}",
-                run_dir.display()
-            );
+            return false;
         }
         std::thread::sleep(Duration::from_millis(100));
     }
+    true
 }
 
-/// Poll `f` every 100 ms for up to `secs` seconds.
+/// Asserts that `f` becomes true within `secs` seconds (polled every 100 ms).
 #[track_caller]
-fn wait_for(secs: u64, what: &str, mut f: impl FnMut() -> bool) {
-    let until = Instant::now() + Duration::from_secs(secs);
-    while !f() {
-        assert!(Instant::now() < until, "timed out after {secs} s waiting for {what}");
-        std::thread::sleep(Duration::from_millis(100));
-    }
+fn wait_for(secs: u64, what: &str, f: impl FnMut() -> bool) {
+    assert!(poll_until(secs, f), "timed out after {secs} s waiting for {what}");
 }
 
 #[test]
