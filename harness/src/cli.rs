@@ -443,17 +443,26 @@ pub struct ReproduceArgs {
     pub set: Vec<String>,
     /// Leave out the rival method IASA (docs/spec.md §12), which by default runs as a fifth
     /// method beside the four reward variants, with the same seeds and budgets.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "methods")]
     pub no_iasa: bool,
+    /// Train only these methods (comma-separated, e.g. `--methods qua,pi2`); the report shows
+    /// the others as "—" and their claims as not assessable. Runs already in DIR of the methods
+    /// left out are neither trained nor reported (default: all four variants and IASA).
+    #[arg(long, value_enum, value_delimiter = ',', value_name = "METHOD,...")]
+    pub methods: Vec<RewardArg>,
     #[command(flatten)]
     pub backend: BackendArgs,
 }
 
 impl ReproduceArgs {
-    /// The methods this reproduction trains: the four reward variants, then IASA unless
-    /// `--no-iasa`.
+    /// The methods this reproduction trains, in the report's order (the four reward variants,
+    /// then IASA): those `--methods` names, else all of them but IASA under `--no-iasa`.
     pub fn methods(&self) -> Vec<RewardKind> {
-        RewardKind::METHODS.into_iter().filter(|k| !(self.no_iasa && k.is_iasa())).collect()
+        let named: Vec<RewardKind> = self.methods.iter().map(|m| RewardKind::from(*m)).collect();
+        RewardKind::METHODS
+            .into_iter()
+            .filter(|k| if named.is_empty() { !(self.no_iasa && k.is_iasa()) } else { named.contains(k) })
+            .collect()
     }
 
     /// Refuse a `MODEL:` prefix that names no model.

@@ -5,7 +5,7 @@
 
 use std::path::Path;
 
-use crate::common::{ok, run, scratch};
+use crate::common::{ok, refused, run, scratch};
 
 /// The tiny learner both the sweep and the standalone run use.
 const SMALL: [&str; 6] =
@@ -167,5 +167,37 @@ fn a_foreign_run_directory_is_refused_before_anything_starts() {
     assert!(!o.status.success());
     assert!(err.contains("holds a run of another configuration") && err.contains("lane-qua-seed0"), "{err}");
     assert!(!out.join("runs/lane-pi1-seed0").exists(), "nothing may start");
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+#[test]
+fn methods_trains_and_reports_only_the_named_ones() {
+    let out = scratch("methods");
+    let args = ["reproduce", "--env", "acc", "--seeds", "2", "--env-steps", "450", "--methods", "pi2,qua"];
+    let stderr = ok(&run(&[&args[..], &SMALL, &["--out", out.to_str().unwrap()]].concat()));
+    assert!(stderr.contains("4 runs (4 trained"), "{stderr}");
+    let mut dirs: Vec<String> =
+        std::fs::read_dir(out.join("runs")).unwrap().map(|e| e.unwrap().file_name().into_string().unwrap()).collect();
+    dirs.sort();
+    assert_eq!(dirs, ["acc-pi2-seed0", "acc-pi2-seed1", "acc-qua-seed0", "acc-qua-seed1"]);
+
+    let csv = std::fs::read_to_string(out.join("table.csv")).unwrap();
+    let methods: Vec<&str> = csv.lines().skip(1).map(|l| l.split(',').nth(1).unwrap()).collect();
+    assert_eq!(methods.iter().filter(|m| !m.starts_with("optimal-")).count(), 4, "{csv}");
+    assert!(methods.iter().all(|m| m.starts_with("optimal-") || *m == "qua" || *m == "pi2"), "{csv}");
+
+    let report = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(report.contains("P(sse_pi2 < sse_qua)"), "pi2 is compared with qua");
+    assert!(report.contains("not assessable (no runs)"), "pi1's claim has no runs");
+    assert!(!report.contains("DDPG-IASA"), "IASA was not named");
+    for f in ["fig3_acc_spacing_error.svg", "seeds_acc.svg", "learning_acc.svg"] {
+        let svg = std::fs::read_to_string(out.join("figures").join(f)).unwrap();
+        assert!(svg.starts_with("<svg") && !svg.contains("NaN"), "{f}");
+    }
+
+    // --methods names the methods itself: --no-iasa beside it is refused, and so is a typo.
+    let o = out.to_str().unwrap();
+    refused(&["reproduce", "--methods", "qua", "--no-iasa", "--out", o], &["--no-iasa", "--methods"]);
+    refused(&["reproduce", "--methods", "qua,pi3", "--out", o], &["pi3", "possible values"]);
     let _ = std::fs::remove_dir_all(&out);
 }
