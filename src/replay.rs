@@ -7,8 +7,11 @@ use serde::{Deserialize, Serialize};
 use crate::nn::{extend_short, Float};
 use crate::rng::Stream;
 
-/// Transitions stored column by column; `obs_dim` floats per observation, one or more floats
-/// per action (IASA's `[a_P, a_I]`, docs/spec.md §12: the action width is fixed by the first push).
+/// Transitions stored one record after another, each record `[obs, next_obs, action, reward,
+/// terminal]` (`2 · obs_dim + action_dim + 2` floats), so that a sampled transition is one or two
+/// cache lines of one array instead of five reads from five arrays. `obs_dim` floats per
+/// observation, one or more floats per action (IASA's `[a_P, a_I]`, docs/spec.md §12: the action
+/// width is fixed by the first push).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(bound = "F: Float")]
 pub struct Replay<F: Float = f64> {
@@ -16,19 +19,15 @@ pub struct Replay<F: Float = f64> {
     pub capacity: usize,
     /// Floats per stored observation.
     pub obs_dim: usize,
+    /// Floats per stored action; 0 until the first push fixes it.
+    pub action_dim: usize,
     /// Next slot to write once the buffer is full.
     pub cursor: usize,
-    /// The observations before each step, `obs_dim` per transition, slot after slot.
-    pub obs: Vec<F>,
-    /// The observations after each step (before any episode reset), laid out as `obs`.
-    pub next_obs: Vec<F>,
-    /// The executed actor-space actions in [-1, 1], [`Replay::action_dim`] per transition.
-    pub action: Vec<F>,
-    /// The variant's reward per transition, envelope penalty included, before
-    /// `ddpg.reward_scale`.
-    pub reward: Vec<F>,
-    /// 1 where the target must not bootstrap (the envelope ended the episode), else 0.
-    pub terminal: Vec<F>,
+    /// The records, slot after slot: the observation before the step, the observation after it
+    /// (before any episode reset), the executed actor-space action in [-1, 1], the variant's
+    /// reward (envelope penalty included, before `ddpg.reward_scale`) and the terminal flag (1
+    /// where the target must not bootstrap: the envelope ended the episode; else 0).
+    pub records: Vec<F>,
 }
 
 /// A sampled minibatch, laid out for the networks (`obs_dim × batch` column-major).
@@ -68,35 +67,34 @@ impl<F: Float> Replay<F> {
     /// An empty buffer for `capacity` transitions of `obs_dim`-float observations; nothing is
     /// allocated until transitions arrive.
     pub fn new(capacity: usize, obs_dim: usize) -> Replay<F> {
-        Replay {
-            capacity,
-            obs_dim,
-            cursor: 0,
-            obs: vec![],
-            next_obs: vec![],
-            action: vec![],
-            reward: vec![],
-            terminal: vec![],
+        Replay { capacity, obs_dim, action_dim: 0, cursor: 0, records: vec![] }
+    }
+
+    /// Floats per record (0 before the first push).
+    fn stride(&self) -> usize {
+        if self.action_dim == 0 {
+            0
+        } else {
+            2 * self.obs_dim + self.action_dim + 2
         }
     }
 
     /// Transitions held, at most `capacity`.
     pub fn len(&self) -> usize {
-        self.reward.len()
+        match self.stride() {
+            0 => 0,
+            w => self.records.len() / w,
+        }
     }
 
     /// Whether nothing has been stored yet.
     pub fn is_empty(&self) -> bool {
-        self.reward.is_empty()
+        self.records.is_empty()
     }
 
     /// Floats per stored action (1 before anything is stored).
     pub fn action_dim(&self) -> usize {
-        if self.reward.is_empty() {
-            1
-        } else {
-            self.action.len() / self.reward.len()
-        }
+        self.action_dim.max(1)
     }
 
     /// Store one transition (given in f64, stored rounded to `F`), overwriting the oldest once
@@ -109,29 +107,21 @@ impl<F: Float> Replay<F> {
     /// buffer has the same width.
     pub fn push_actions(&mut self, obs: &[f64], action: &[f64], reward: f64, next_obs: &[f64], terminal: bool) {
         let d = self.obs_dim;
-        let k = action.len();
+        if self.action_dim == 0 {
+            self.action_dim = action.len();
+        }
+        assert_eq!(action.len(), self.action_dim, "every push to a replay buffer has the same action width");
+        let w = self.stride();
         let term = if terminal { F::ONE } else { F::ZERO };
-        let reward = F::from_f64(reward);
         let to_f = |v: &f64| F::from_f64(*v);
+        let values = obs[..d].iter().chain(&next_obs[..d]).chain(action).map(to_f).chain([F::from_f64(reward), term]);
         if self.len() < self.capacity {
-            self.obs.extend(obs[..d].iter().map(to_f));
-            self.next_obs.extend(next_obs[..d].iter().map(to_f));
-            self.action.extend(action.iter().map(to_f));
-            self.reward.push(reward);
-            self.terminal.push(term);
+            self.records.extend(values);
         } else {
             let i = self.cursor;
-            for (dst, v) in self.obs[i * d..(i + 1) * d].iter_mut().zip(&obs[..d]) {
-                *dst = to_f(v);
+            for (dst, v) in self.records[i * w..(i + 1) * w].iter_mut().zip(values) {
+                *dst = v;
             }
-            for (dst, v) in self.next_obs[i * d..(i + 1) * d].iter_mut().zip(&next_obs[..d]) {
-                *dst = to_f(v);
-            }
-            for (dst, v) in self.action[i * k..(i + 1) * k].iter_mut().zip(action) {
-                *dst = to_f(v);
-            }
-            self.reward[i] = reward;
-            self.terminal[i] = term;
             self.cursor = (i + 1) % self.capacity;
         }
     }
@@ -140,6 +130,7 @@ impl<F: Float> Replay<F> {
     pub fn sample(&self, size: usize, rng: &mut Stream, out: &mut Batch<F>) {
         let d = self.obs_dim;
         let k = self.action_dim();
+        let w = self.stride();
         out.size = size;
         out.obs.clear();
         out.next_obs.clear();
@@ -151,11 +142,12 @@ impl<F: Float> Replay<F> {
         out.index.clear();
         out.index.extend((0..size).map(|_| rng.below(self.len())));
         for &i in &out.index {
-            extend_short(&mut out.obs, &self.obs[i * d..(i + 1) * d]);
-            extend_short(&mut out.next_obs, &self.next_obs[i * d..(i + 1) * d]);
-            extend_short(&mut out.action, &self.action[i * k..(i + 1) * k]);
-            out.reward.push(self.reward[i]);
-            out.terminal.push(self.terminal[i]);
+            let r = &self.records[i * w..(i + 1) * w];
+            extend_short(&mut out.obs, &r[..d]);
+            extend_short(&mut out.next_obs, &r[d..2 * d]);
+            extend_short(&mut out.action, &r[2 * d..2 * d + k]);
+            out.reward.push(r[2 * d + k]);
+            out.terminal.push(r[2 * d + k + 1]);
         }
     }
 }

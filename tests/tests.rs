@@ -24,5 +24,7 @@ mod nn;
 mod adam;
 // DDPG's critic and actor gradients against finite differences of the losses, and run determinism.
 mod ddpg;
+// The replay ring against a plain list of transitions.
+mod replay;
 // The vectorisable tanh against libm's, bit for bit, on every branch boundary and random arguments.
 mod vtanh;

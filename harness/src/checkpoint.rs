@@ -25,8 +25,9 @@ use sha2::{Digest, Sha256};
 pub const MAGIC: &[u8; 8] = b"PIRWCKPT";
 /// Bump whenever the payload layout changes; older files are then refused with a clear message.
 /// Version 2 (issue 13): `Metrics` gained `rate_peak_after_transient` and `rate_total_variation`,
-/// and the learner carries its `[critic]` settings and PopArt statistics.
-pub const FORMAT_VERSION: u32 = 2;
+/// and the learner carries its `[critic]` settings and PopArt statistics. Version 3 (issue 12):
+/// the replay holds one record per transition instead of five arrays.
+pub const FORMAT_VERSION: u32 = 3;
 const HEADER_LEN: usize = 8 + 4 + 32 + 8 + 32;
 
 /// Encode `trainer` behind the header.

@@ -219,8 +219,8 @@ fn damaged_checkpoints_are_refused() {
         ("magic", Box::new(|b: &mut Vec<u8>| b[0..8].copy_from_slice(b"NOTACKPT")), vec!["wrong magic number".into()]),
         (
             "version",
-            Box::new(|b: &mut Vec<u8>| b[8..12].copy_from_slice(&3u32.to_le_bytes())),
-            vec!["format version 3, this build reads version 2".into()],
+            Box::new(|b: &mut Vec<u8>| b[8..12].copy_from_slice(&4u32.to_le_bytes())),
+            vec!["format version 4, this build reads version 3".into()],
         ),
         ("hash", Box::new(|b: &mut Vec<u8>| b[20] ^= 1), vec!["written with a different configuration".into()]),
     ];
