@@ -33,6 +33,16 @@ impl RewardKind {
     pub const METHODS: [RewardKind; 5] =
         [RewardKind::Qua, RewardKind::Pi1, RewardKind::Pi2, RewardKind::Abs, RewardKind::Iasa];
 
+    /// The variants with an integral term in the reward: the ones the PI-weight curriculum
+    /// (`[pi]`) acts on, and the candidates the report holds against qua ("lower error at little
+    /// reward cost"). A new variant of that kind is added here (docs/extending.md).
+    pub const INTEGRAL: [RewardKind; 2] = [RewardKind::Pi1, RewardKind::Pi2];
+
+    /// Whether this variant has an integral term ([`RewardKind::INTEGRAL`]).
+    pub fn has_integral(self) -> bool {
+        RewardKind::INTEGRAL.contains(&self)
+    }
+
     /// The name as `--reward` and the reports spell it.
     pub fn name(self) -> &'static str {
         match self {

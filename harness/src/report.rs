@@ -80,6 +80,12 @@ fn label(env: EnvKind, what: &str, policy: Policy, metric: &str, stat: &str) -> 
     format!("{}/{what}/{}/{metric}/{stat}", env.name(), policy.name())
 }
 
+/// qua, then the variants with an integral term, in the paper's order (the rows of Tables III and
+/// IV above abs).
+fn qua_and_integral() -> impl Iterator<Item = RewardKind> {
+    [RewardKind::Qua].into_iter().chain(RewardKind::INTEGRAL)
+}
+
 /// The methods a model's tables show: the paper's four variants, then IASA when the sweep has
 /// runs of it (a report of the four alone stays as it was).
 fn methods(sweep: &SweepData, env: EnvKind) -> Vec<RewardKind> {
@@ -391,10 +397,10 @@ fn paper_table(out: &mut String, sweep: &SweepData, env: EnvKind, policy: Policy
         let (rm, ri, _) = cell_stats(sweep, env, kind, policy, "episodic_reward", reward, fmt_r);
         let _ = writeln!(out, "| {} | {em} | {ei} | {pe} | {rm} | {ri} | {pr} | {n} |", method_label(kind));
     };
-    for k in [RewardKind::Qua, RewardKind::Pi1, RewardKind::Pi2] {
+    for k in qua_and_integral() {
         ipo_row(out, k);
     }
-    for k in [RewardKind::Qua, RewardKind::Pi1, RewardKind::Pi2] {
+    for k in qua_and_integral() {
         ddpg_row(out, k);
     }
     ipo_row(out, RewardKind::Abs);
@@ -408,7 +414,7 @@ fn paper_table(out: &mut String, sweep: &SweepData, env: EnvKind, policy: Policy
 
 /// One row of the improvement table: candidate, the method it is compared with, its wording,
 /// metric name, metric, direction.
-type ImprovementRow = (RewardKind, RewardKind, &'static str, &'static str, fn(&Metrics) -> f64, Better);
+type ImprovementRow = (RewardKind, RewardKind, String, &'static str, fn(&Metrics) -> f64, Better);
 
 /// One option's runs of one model: per variant, (seed, metrics) in seed order.
 type OptionRuns = (String, Vec<(RewardKind, Vec<(u64, Metrics)>)>);
@@ -417,26 +423,34 @@ type OptionRuns = (String, Vec<(RewardKind, Vec<(u64, Metrics)>)>);
 fn improvement_table(out: &mut String, sweep: &SweepData, env: EnvKind) {
     let _ = writeln!(out, "| Comparison | Metric | Policy | probability of improvement [95 % CI] | runs |");
     let _ = writeln!(out, "| --- | --- | --- | --- | --- |");
-    use RewardKind::{Abs, Iasa, Pi1, Pi2, Qua};
-    let mut rows: Vec<ImprovementRow> = vec![
-        (Pi1, Qua, "P(sse_pi1 < sse_qua)", "steady_state_error", sse, Better::Lower),
-        (Pi1, Qua, "P(reward_pi1 > reward_qua)", "episodic_reward", reward, Better::Higher),
-        (Pi2, Qua, "P(sse_pi2 < sse_qua)", "steady_state_error", sse, Better::Lower),
-        (Pi2, Qua, "P(reward_pi2 > reward_qua)", "episodic_reward", reward, Better::Higher),
-        (Abs, Qua, "P(peak_abs > peak_qua)", "rate_peak_after_transient", peak_after, Better::Higher),
-        (Abs, Qua, "P(TV_abs > TV_qua)", "rate_total_variation", total_variation, Better::Higher),
-    ];
+    use RewardKind::{Abs, Iasa, Qua};
+    // A candidate's two questions against a base: its error lower, its reward higher.
+    let error_and_reward = |kind: RewardKind, base: RewardKind| -> [ImprovementRow; 2] {
+        let (k, b) = (kind.name(), base.name());
+        [
+            (kind, base, format!("P(sse_{k} < sse_{b})"), "steady_state_error", sse, Better::Lower),
+            (kind, base, format!("P(reward_{k} > reward_{b})"), "episodic_reward", reward, Better::Higher),
+        ]
+    };
+    let mut rows: Vec<ImprovementRow> =
+        RewardKind::INTEGRAL.into_iter().flat_map(|k| error_and_reward(k, Qua)).collect();
+    rows.extend([
+        (
+            Abs,
+            Qua,
+            "P(peak_abs > peak_qua)".into(),
+            "rate_peak_after_transient",
+            peak_after as fn(&Metrics) -> f64,
+            Better::Higher,
+        ),
+        (Abs, Qua, "P(TV_abs > TV_qua)".into(), "rate_total_variation", total_variation, Better::Higher),
+    ]);
     if methods(sweep, env).contains(&Iasa) {
         // The rival's question: an integrator in the policy against qua alone and against the
         // integral term in the reward.
-        rows.extend([
-            (Iasa, Qua, "P(sse_iasa < sse_qua)", "steady_state_error", sse as fn(&Metrics) -> f64, Better::Lower),
-            (Iasa, Qua, "P(reward_iasa > reward_qua)", "episodic_reward", reward, Better::Higher),
-            (Iasa, Pi1, "P(sse_iasa < sse_pi1)", "steady_state_error", sse, Better::Lower),
-            (Iasa, Pi1, "P(reward_iasa > reward_pi1)", "episodic_reward", reward, Better::Higher),
-            (Iasa, Pi2, "P(sse_iasa < sse_pi2)", "steady_state_error", sse, Better::Lower),
-            (Iasa, Pi2, "P(reward_iasa > reward_pi2)", "episodic_reward", reward, Better::Higher),
-        ]);
+        for base in [Qua].into_iter().chain(RewardKind::INTEGRAL) {
+            rows.extend(error_and_reward(Iasa, base));
+        }
     }
     for (kind, base, what, metric, f, better) in rows {
         for policy in [Policy::Final, Policy::Best] {
@@ -498,7 +512,7 @@ fn optimum_table(out: &mut String, sweep: &SweepData, env: EnvKind) {
     let Some(q) = sweep.optimal_of(env, RewardKind::Qua) else { return };
     let _ = writeln!(out, "| Problem | base episodic reward (−Σ C_qua) | cost vs IPO-qua | objective Σ r_t (training_return) | steady-state error [m] |");
     let _ = writeln!(out, "| --- | --- | --- | --- | --- |");
-    for kind in [RewardKind::Qua, RewardKind::Pi1, RewardKind::Pi2] {
+    for kind in qua_and_integral() {
         let Some(o) = sweep.optimal_of(env, kind) else { continue };
         let m = &o.metrics;
         let cost = (q.metrics.episodic_reward - m.episodic_reward) / q.metrics.episodic_reward.abs() * 100.0;
@@ -529,10 +543,8 @@ fn verdict(out: &mut String, sweep: &SweepData, env: EnvKind, policy: Policy) ->
             fmt_r(o.metrics.episodic_reward)
         );
     }
-    let candidates: Vec<RewardKind> = methods(sweep, env)
-        .into_iter()
-        .filter(|k| matches!(k, RewardKind::Pi1 | RewardKind::Pi2 | RewardKind::Iasa))
-        .collect();
+    let candidates: Vec<RewardKind> =
+        methods(sweep, env).into_iter().filter(|k| k.has_integral() || k.is_iasa()).collect();
     for kind in candidates {
         let e = compare(sweep, env, kind, policy, sse, Better::Lower, "steady_state_error");
         let r = compare(sweep, env, kind, policy, reward, Better::Higher, "episodic_reward");
@@ -562,11 +574,8 @@ fn verdict(out: &mut String, sweep: &SweepData, env: EnvKind, policy: Policy) ->
                     b = base.name()
                 )
             };
-            format!(
-                "; against the integral term in the reward: {}; {}",
-                against(RewardKind::Pi1),
-                against(RewardKind::Pi2)
-            )
+            let each: Vec<String> = RewardKind::INTEGRAL.into_iter().map(against).collect();
+            format!("; against the integral term in the reward: {}", each.join("; "))
         } else {
             String::new()
         };

@@ -92,7 +92,7 @@ pub fn config_hash(cfg: &Config, kind: RewardKind, seed: u64) -> [u8; 32] {
     if !kind.is_iasa() {
         c.iasa = Default::default();
     }
-    if !matches!(kind, RewardKind::Pi1 | RewardKind::Pi2) {
+    if !kind.has_integral() {
         c.pi = Default::default();
     }
     let follows_budget = c.schedules_follow_budget() || (kind.is_iasa() && c.iasa.follows_budget());
@@ -307,7 +307,7 @@ mod tests {
                 assert!(cfg.schedules_follow_budget(), "the recipe's schedules keep the budget in the hash");
                 // (qua and abs hash `[pi]` at its defaults: the next test.)
                 let mut c = cfg.clone();
-                if !matches!(kind, RewardKind::Pi1 | RewardKind::Pi2) {
+                if !kind.has_integral() {
                     c.pi = Default::default();
                 }
                 assert_eq!(config_hash(&cfg, kind, 3), without(&c, kind), "{kind:?}");
@@ -339,7 +339,7 @@ mod tests {
             for kind in [RewardKind::Qua, RewardKind::Abs, RewardKind::Iasa] {
                 assert_eq!(config_hash(&on, kind, 1), config_hash(&off, kind, 1), "{kind:?}");
             }
-            for kind in [RewardKind::Pi1, RewardKind::Pi2] {
+            for kind in RewardKind::INTEGRAL {
                 assert_ne!(config_hash(&on, kind, 1), config_hash(&off, kind, 1), "{kind:?}");
             }
         }
