@@ -87,5 +87,6 @@ fn two_float_actions_are_stored_whole() {
 #[test]
 fn an_empty_buffer_has_nothing_and_one_float_actions() {
     let r = Replay::<f64>::new(10, 3);
-    assert!(r.is_empty() && r.len() == 0 && r.action_dim() == 1);
+    assert!(r.is_empty());
+    assert_eq!((r.len(), r.action_dim()), (0, 1));
 }
