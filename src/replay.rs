@@ -8,7 +8,7 @@ use crate::nn::{extend_short, Float};
 use crate::rng::Stream;
 
 /// Transitions stored one record after another, each record `[obs, next_obs, action, reward,
-/// terminal]` (`2 · obs_dim + action_dim + 2` floats), so that a sampled transition is one or two
+/// terminal]` (`2 · obs_dim + action_width + 2` floats), so that a sampled transition is one or two
 /// cache lines of one array instead of five reads from five arrays. `obs_dim` floats per
 /// observation, one or more floats per action (IASA's `[a_P, a_I]`, docs/spec.md §12: the action
 /// width is fixed by the first push).
@@ -20,7 +20,7 @@ pub struct Replay<F: Float = f64> {
     /// Floats per stored observation.
     pub obs_dim: usize,
     /// Floats per stored action; 0 until the first push fixes it.
-    pub action_dim: usize,
+    pub action_width: usize,
     /// Next slot to write once the buffer is full.
     pub cursor: usize,
     /// The records, slot after slot: the observation before the step, the observation after it
@@ -67,15 +67,15 @@ impl<F: Float> Replay<F> {
     /// An empty buffer for `capacity` transitions of `obs_dim`-float observations; nothing is
     /// allocated until transitions arrive.
     pub fn new(capacity: usize, obs_dim: usize) -> Replay<F> {
-        Replay { capacity, obs_dim, action_dim: 0, cursor: 0, records: vec![] }
+        Replay { capacity, obs_dim, action_width: 0, cursor: 0, records: vec![] }
     }
 
     /// Floats per record (0 before the first push).
     fn stride(&self) -> usize {
-        if self.action_dim == 0 {
+        if self.action_width == 0 {
             0
         } else {
-            2 * self.obs_dim + self.action_dim + 2
+            2 * self.obs_dim + self.action_width + 2
         }
     }
 
@@ -94,7 +94,7 @@ impl<F: Float> Replay<F> {
 
     /// Floats per stored action (1 before anything is stored).
     pub fn action_dim(&self) -> usize {
-        self.action_dim.max(1)
+        self.action_width.max(1)
     }
 
     /// Store one transition (given in f64, stored rounded to `F`), overwriting the oldest once
@@ -107,10 +107,10 @@ impl<F: Float> Replay<F> {
     /// buffer has the same width.
     pub fn push_actions(&mut self, obs: &[f64], action: &[f64], reward: f64, next_obs: &[f64], terminal: bool) {
         let d = self.obs_dim;
-        if self.action_dim == 0 {
-            self.action_dim = action.len();
+        if self.action_width == 0 {
+            self.action_width = action.len();
         }
-        assert_eq!(action.len(), self.action_dim, "every push to a replay buffer has the same action width");
+        assert_eq!(action.len(), self.action_width, "every push to a replay buffer has the same action width");
         let w = self.stride();
         let term = if terminal { F::ONE } else { F::ZERO };
         let to_f = |v: &f64| F::from_f64(*v);
