@@ -10,10 +10,12 @@ use anyhow::{anyhow, Result};
 use pireward::{EnvKind, RewardKind};
 use plotters::coord::ranged1d::{AsRangedCoord, Ranged, ValueFormatter};
 use plotters::prelude::*;
+use plotters::style::text_anchor::{HPos, Pos, VPos};
 
 use pireward::train::CurvePoint;
 
-use crate::results::{method_label, model_title, paper_ddpg, rate_unit, Figure, Policy, Series, SweepData};
+use crate::report::AblationRow;
+use crate::results::{method_label, model_title, paper_ddpg, rate_unit, Figure, Place, Policy, Series, SweepData};
 
 /// One drawn curve with its optional band (min and max per point over seeds).
 struct Line {
@@ -412,6 +414,148 @@ pub fn seed_dots(path: &Path, sweep: &SweepData, env: EnvKind) -> Result<()> {
     root.present().map_err(|e| err(&e))
 }
 
+/// The ablation figure of one model: for every row of the report's ablation table, the median
+/// steady-state error (left) and the median episodic cost −Σ C_base (right) with their 95 %
+/// intervals, on log axes, one line per option and method, grouped by option under its name;
+/// dashed lines mark the optimal baselines' costs. It shows at a glance what the table's columns
+/// say row by row (e.g. how each variant's error moves with the budget).
+pub fn ablation_chart(path: &Path, sweep: &SweepData, env: EnvKind, rows: &[AblationRow]) -> Result<()> {
+    let err = |e: &dyn std::fmt::Display| anyhow!("{}: {e}", path.display());
+    // Slot of every row, top to bottom: a heading slot per option, then one per method.
+    let mut slots: Vec<(usize, Option<&AblationRow>, &str)> = Vec::new();
+    for (i, row) in rows.iter().enumerate() {
+        if i == 0 || rows[i - 1].option != row.option {
+            slots.push((slots.len(), None, row.option.as_str()));
+        }
+        slots.push((slots.len(), Some(row), ""));
+    }
+    let n = slots.len().max(1) as f64;
+    let y_of = |slot: usize| n - slot as f64 - 0.5;
+    let (top_margin, bottom_area, row_px) = (50u32, 45u32, 18u32);
+    let height = top_margin + bottom_area + 20 + row_px * slots.len().max(1) as u32;
+    let root = SVGBackend::new(path, (1200, height)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(&e))?;
+    let title = format!(
+        "{}: ablations, final policies (median and 95 % interval over seeds; dashed: optimal cost, black IPO-qua, grey IPO-abs)",
+        model_title(env)
+    );
+    root.draw_text(&title, &("sans-serif", 16).into_text_style(&root), (12, 12)).map_err(|e| err(&e))?;
+    let body = root.margin(top_margin, 0, 0, 0);
+    let (labels, plots) = body.split_horizontally(280);
+    let (left, right) = plots.split_horizontally(460);
+
+    let range = |vals: &mut dyn Iterator<Item = f64>| {
+        let (lo, hi) =
+            vals.filter(|v| v.is_finite() && *v > 0.0).fold((f64::INFINITY, 0.0f64), |(a, b), v| (a.min(v), b.max(v)));
+        if lo.is_finite() && hi > 0.0 {
+            (lo / 2.0, (hi * 2.0).max(lo * 10.0))
+        } else {
+            (1e-3, 1.0)
+        }
+    };
+    let sse_iv = |r: &AblationRow| r.sse.map(|i| (magnitude(i.estimate), magnitude(i.lo), magnitude(i.hi)));
+    // A reward interval [lo, hi] is a cost interval [−hi, −lo].
+    let cost_iv = |r: &AblationRow| r.reward.map(|i| (cost(i.estimate), cost(i.hi), cost(i.lo)));
+    let optima: Vec<(f64, RGBColor)> = [(RewardKind::Qua, OPTIMAL_QUA), (RewardKind::Abs, OPTIMAL_ABS)]
+        .into_iter()
+        .filter_map(|(k, c)| sweep.base_optimum(env, k).map(|o| (cost(o.metrics.episodic_reward), c)))
+        .collect();
+    let sse_range = range(&mut rows.iter().filter_map(sse_iv).flat_map(|(e, l, h)| [e, l, h]));
+    let cost_range =
+        range(&mut rows.iter().filter_map(cost_iv).flat_map(|(e, l, h)| [e, l, h]).chain(optima.iter().map(|o| o.0)));
+
+    let mut row_pixels = Vec::new();
+    for (area, (lo, hi), x_desc, iv, is_left) in [
+        (
+            &left,
+            sse_range,
+            "steady-state error |err_T| [m] (log)",
+            &sse_iv as &dyn Fn(&AblationRow) -> Option<(f64, f64, f64)>,
+            true,
+        ),
+        (&right, cost_range, "episodic cost −Σ C_base (log)", &cost_iv, false),
+    ] {
+        let mut chart = ChartBuilder::on(area)
+            .margin_right(16)
+            .x_label_area_size(bottom_area)
+            .y_label_area_size(8)
+            .build_cartesian_2d((lo..hi).log_scale(), 0f64..n)
+            .map_err(|e| err(&e))?;
+        // Errors span decades; costs mostly lie within one, where plain numbers read better.
+        let tick = |v: &f64| {
+            if is_left {
+                format!("{v:.0e}")
+            } else if *v >= 1.0 {
+                format!("{v:.0}")
+            } else {
+                format!("{v:.2}")
+            }
+        };
+        chart
+            .configure_mesh()
+            .x_desc(x_desc)
+            .x_labels(if is_left { 6 } else { 10 })
+            .x_label_formatter(&tick)
+            .y_labels(0)
+            .disable_y_mesh()
+            .max_light_lines(4)
+            .light_line_style(RGBColor(235, 235, 235))
+            .draw()
+            .map_err(|e| err(&e))?;
+        // A rule above every option's heading.
+        for &(slot, row, _) in &slots {
+            if row.is_none() && slot > 0 {
+                let y = y_of(slot) + 0.5;
+                chart
+                    .draw_series(std::iter::once(PathElement::new(vec![(lo, y), (hi, y)], RGBColor(190, 190, 190))))
+                    .map_err(|e| err(&e))?;
+            }
+        }
+        if !is_left {
+            for &(c, color) in &optima {
+                chart
+                    .draw_series(DashedLineSeries::new(vec![(c, 0.0), (c, n)], 6, 4, color.stroke_width(1)))
+                    .map_err(|e| err(&e))?;
+            }
+        }
+        for &(slot, row, _) in &slots {
+            let Some(row) = row else { continue };
+            let Some((est, l, h)) = iv(row) else { continue };
+            let y = y_of(slot);
+            let c = variant_color(row.kind);
+            if row.runs > 1 {
+                chart
+                    .draw_series(std::iter::once(PathElement::new(vec![(l, y), (h, y)], c.stroke_width(2))))
+                    .map_err(|e| err(&e))?;
+            }
+            chart.draw_series(std::iter::once(Circle::new((est, y), 4, c.filled()))).map_err(|e| err(&e))?;
+        }
+        if is_left {
+            row_pixels = slots.iter().map(|&(slot, _, _)| chart.backend_coord(&(lo, y_of(slot))).1).collect();
+        }
+    }
+    // The labels, level with their rows: option headings, then the methods in their colours.
+    let (label_x, _) = labels.get_base_pixel();
+    for (&(_, row, heading), &py) in slots.iter().zip(&row_pixels) {
+        let (text, style) = match row {
+            None => (heading.to_string(), ("sans-serif", 14).into_text_style(&root)),
+            Some(r) => (
+                match r.seeds_note.trim().strip_prefix('(').and_then(|n| n.strip_suffix(')')) {
+                    Some(note) => format!("{} ({}, {note})", method_label(r.kind), r.runs),
+                    None => format!("{} ({})", method_label(r.kind), r.runs),
+                },
+                ("sans-serif", 13).into_font().color(&variant_color(r.kind)),
+            ),
+        };
+        let x = label_x + if row.is_none() { 12 } else { 28 };
+        root.draw_text(&text, &style.pos(Pos::new(HPos::Left, VPos::Center)), (x, py)).map_err(|e| err(&e))?;
+    }
+    if rows.is_empty() {
+        root.draw_text("no runs", &("sans-serif", 18).into_text_style(&root), (300, 80)).map_err(|e| err(&e))?;
+    }
+    root.present().map_err(|e| err(&e))
+}
+
 /// Write every figure of the sweep into `dir`; returns them in report order. The time-series
 /// figures exist for the final policies (`fig*.svg`, embedded in the report) and for the best
 /// ones (`fig*_best.svg`); the per-seed dot plots and the learning curves are one per model.
@@ -451,7 +595,7 @@ pub fn write_all(sweep: &SweepData, dir: &Path) -> Result<Vec<Figure>> {
             time_series(&dir.join(&file), &title, &log_title, &err_label, &lines, true, steps, dt)?;
             figs.push(Figure {
                 file,
-                beside_tables: None,
+                place: Place::Figures,
                 policy,
                 caption: format!(
                     "{title}, the paper's Fig. {}: first {steps} steps; below, its magnitude on a log axis.",
@@ -464,7 +608,7 @@ pub fn write_all(sweep: &SweepData, dir: &Path) -> Result<Vec<Figure>> {
             time_series(&dir.join(&file), &title, "", &rate_label, &lines, false, steps, dt)?;
             figs.push(Figure {
                 file,
-                beside_tables: None,
+                place: Place::Figures,
                 policy,
                 caption: format!("{title}, the paper's Fig. {}: first {steps} steps.", paper_figs.1),
             });
@@ -473,7 +617,7 @@ pub fn write_all(sweep: &SweepData, dir: &Path) -> Result<Vec<Figure>> {
         seed_dots(&dir.join(&file), sweep, env)?;
         figs.push(Figure {
             file,
-            beside_tables: Some(env),
+            place: Place::Tables(env),
             policy: Policy::Final,
             caption: format!(
                 "{}: steady-state error of every seed and variant (log axis); filled dots: final policies, hollow: best policies, ×: the paper's single run.",
@@ -484,7 +628,7 @@ pub fn write_all(sweep: &SweepData, dir: &Path) -> Result<Vec<Figure>> {
         learning_curves(&dir.join(&file), sweep, env)?;
         figs.push(Figure {
             file,
-            beside_tables: None,
+            place: Place::Figures,
             policy: Policy::Final,
             caption: format!(
                 "{}: learning curves (deterministic evaluations every {} environment steps); the line is the seed whose final episodic reward is the median, the band spans all seeds.",
@@ -492,6 +636,19 @@ pub fn write_all(sweep: &SweepData, dir: &Path) -> Result<Vec<Figure>> {
                 sweep.config(env).train.eval_every_steps
             ),
         });
+        if sweep.ablations.iter().any(|a| a.runs.iter().any(|r| r.0 == env)) {
+            let file = format!("ablations_{}.svg", env.name());
+            ablation_chart(&dir.join(&file), sweep, env, &crate::report::ablation_rows(sweep, env))?;
+            figs.push(Figure {
+                file,
+                place: Place::Ablations(env),
+                policy: Policy::Final,
+                caption: format!(
+                    "{}: every row of the ablation table, final policies: median steady-state error (left) and median episodic cost −Σ C_base (right) with 95 % intervals, log axes; the number after a method is its seeds.",
+                    model_title(env)
+                ),
+            });
+        }
     }
     Ok(figs)
 }

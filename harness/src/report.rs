@@ -16,7 +16,8 @@ use anyhow::{Context, Result};
 use pireward::{EnvKind, Metrics, RewardKind};
 
 use crate::results::{
-    is_success, method_label, model_title, paper_ddpg, paper_ipo, rate_unit, Figure, Policy, SweepData, SUCCESS_GAP,
+    is_success, method_label, model_title, paper_ddpg, paper_ipo, rate_unit, Figure, Place, Policy, SweepData,
+    SUCCESS_GAP,
 };
 use crate::stats::{self, Better, Direction, Interval};
 
@@ -616,8 +617,99 @@ fn verdict(out: &mut String, sweep: &SweepData, env: EnvKind, policy: Policy) ->
     outcomes
 }
 
-/// The ablation table: each option's sweep × variant, beside the main runs.
-fn ablation_section(out: &mut String, sweep: &SweepData, envs: &[EnvKind]) {
+/// One row of the ablation table and of its figure: one option's runs of one method, final
+/// policies.
+pub struct AblationRow {
+    /// The option as shown: "main runs", or the ablation directory's name ("(beyond the paper)"
+    /// appended for such options).
+    pub option: String,
+    pub kind: RewardKind,
+    pub runs: usize,
+    /// Empty for the main seeds, " (seeds …)" for a subset of them, " (not the main seeds)".
+    pub seeds_note: String,
+    pub sse: Option<Interval>,
+    pub reward: Option<Interval>,
+    /// P(sse < qua's) against DDPG-qua of the same option; `None` for qua itself.
+    pub poi: Option<Interval>,
+    /// Runs within the success gap of the variant's base optimum (`None`: no optimum).
+    pub successes: Option<usize>,
+}
+
+/// The ablation rows of one model, in the table's order: the main runs, then each ablation sweep
+/// (by directory name), each with its methods in `RewardKind::METHODS` order; a method without
+/// runs in an option has no row. Every interval is drawn from a stream named after its row.
+pub fn ablation_rows(sweep: &SweepData, env: EnvKind) -> Vec<AblationRow> {
+    let policy = Policy::Final;
+    let main_seeds: Vec<u64> = (0..sweep.seeds).collect();
+    let mut options: Vec<OptionRuns> = vec![(
+        "main runs".into(),
+        RewardKind::METHODS
+            .into_iter()
+            .map(|k| {
+                let v = sweep.runs_of(env, k).iter().filter_map(|r| Some((r.seed, r.metrics(policy)?))).collect();
+                (k, v)
+            })
+            .collect(),
+    )];
+    for a in &sweep.ablations {
+        options.push((
+            if a.beyond_paper { format!("{} (beyond the paper)", a.option) } else { a.option.clone() },
+            RewardKind::METHODS.into_iter().map(|k| (k, a.metrics(env, k, policy))).collect(),
+        ));
+    }
+    let mut rows = Vec::new();
+    for (option, cells) in &options {
+        let qua: Vec<f64> = cells
+            .iter()
+            .find(|(k, _)| *k == RewardKind::Qua)
+            .map_or(vec![], |(_, v)| v.iter().map(|(_, m)| sse(m)).collect());
+        for (kind, runs) in cells {
+            if runs.is_empty() {
+                continue;
+            }
+            let seeds: Vec<u64> = runs.iter().map(|(s, _)| *s).collect();
+            let seeds_note = if seeds == main_seeds {
+                String::new()
+            } else if seeds.iter().all(|x| main_seeds.contains(x)) {
+                format!(" (seeds {})", seed_list(&seeds))
+            } else {
+                " (not the main seeds)".into()
+            };
+            let e: Vec<f64> = runs.iter().map(|(_, m)| sse(m)).collect();
+            let r: Vec<f64> = runs.iter().map(|(_, m)| reward(m)).collect();
+            let what = format!("ablation-{option}-{}", kind.name());
+            let interval = |xs: &[f64], metric: &str| {
+                stats::interval_of(xs, stats::median, REPS, &label(env, &what, policy, metric, "median"))
+            };
+            let poi = (*kind != RewardKind::Qua).then(|| {
+                stats::improvement_interval(
+                    &e,
+                    &qua,
+                    Better::Lower,
+                    REPS,
+                    &label(env, &what, policy, "steady_state_error", "poi"),
+                )
+            });
+            rows.push(AblationRow {
+                option: option.clone(),
+                kind: *kind,
+                runs: runs.len(),
+                seeds_note,
+                sse: interval(&e, "steady_state_error"),
+                reward: interval(&r, "episodic_reward"),
+                poi: poi.flatten(),
+                successes: sweep
+                    .base_optimum(env, *kind)
+                    .map(|o| r.iter().filter(|&&x| is_success(x, o.metrics.episodic_reward)).count()),
+            });
+        }
+    }
+    rows
+}
+
+/// The ablation table: each option's sweep × variant, beside the main runs; below each model's
+/// rows its figure, when `figures` holds one.
+fn ablation_section(out: &mut String, sweep: &SweepData, envs: &[EnvKind], figures: &[Figure]) {
     let _ = writeln!(out, "## Ablations\n");
     if sweep.ablations.is_empty() {
         let _ = writeln!(
@@ -632,89 +724,27 @@ fn ablation_section(out: &mut String, sweep: &SweepData, envs: &[EnvKind]) {
     );
     let _ = writeln!(out, "| Model | Option | Method | seeds | sse median [95 % CI] | reward median [95 % CI] | P(sse < qua's) [95 % CI] | successes |");
     let _ = writeln!(out, "| --- | --- | --- | --- | --- | --- | --- | --- |");
-    let policy = Policy::Final;
-    let main_seeds: Vec<u64> = (0..sweep.seeds).collect();
     for env in envs {
-        let mut options: Vec<OptionRuns> = vec![(
-            "main runs".into(),
-            RewardKind::METHODS
-                .into_iter()
-                .map(|k| {
-                    let v = sweep.runs_of(*env, k).iter().filter_map(|r| Some((r.seed, r.metrics(policy)?))).collect();
-                    (k, v)
-                })
-                .collect(),
-        )];
-        for a in &sweep.ablations {
-            options.push((
-                if a.beyond_paper { format!("{} (beyond the paper)", a.option) } else { a.option.clone() },
-                RewardKind::METHODS.into_iter().map(|k| (k, a.metrics(*env, k, policy))).collect(),
-            ));
-        }
-        for (option, cells) in &options {
-            let qua: Vec<f64> = cells
-                .iter()
-                .find(|(k, _)| *k == RewardKind::Qua)
-                .map_or(vec![], |(_, v)| v.iter().map(|(_, m)| sse(m)).collect());
-            for (kind, runs) in cells {
-                if runs.is_empty() {
-                    continue;
-                }
-                let seeds: Vec<u64> = runs.iter().map(|(s, _)| *s).collect();
-                let same = if seeds == main_seeds {
-                    String::new()
-                } else if seeds.iter().all(|x| main_seeds.contains(x)) {
-                    format!(" (seeds {})", seed_list(&seeds))
-                } else {
-                    " (not the main seeds)".into()
-                };
-                let e: Vec<f64> = runs.iter().map(|(_, m)| sse(m)).collect();
-                let r: Vec<f64> = runs.iter().map(|(_, m)| reward(m)).collect();
-                let what = format!("ablation-{option}-{}", kind.name());
-                let em = stats::interval_of(
-                    &e,
-                    stats::median,
-                    REPS,
-                    &label(*env, &what, policy, "steady_state_error", "median"),
-                );
-                let rm = stats::interval_of(
-                    &r,
-                    stats::median,
-                    REPS,
-                    &label(*env, &what, policy, "episodic_reward", "median"),
-                );
-                let poi = if *kind == RewardKind::Qua {
-                    "—".into()
-                } else {
-                    let i = stats::improvement_interval(
-                        &e,
-                        &qua,
-                        Better::Lower,
-                        REPS,
-                        &label(*env, &what, policy, "steady_state_error", "poi"),
-                    );
-                    fmt_interval(i, 2, fmt_p)
-                };
-                let ok = sweep.base_optimum(*env, *kind).map_or("—".into(), |o| {
-                    format!(
-                        "{} of {}",
-                        r.iter().filter(|&&x| is_success(x, o.metrics.episodic_reward)).count(),
-                        r.len()
-                    )
-                });
-                let _ = writeln!(
-                    out,
-                    "| {} | {option} | {} | {}{same} | {} | {} | {poi} | {ok} |",
-                    model_title(*env),
-                    method_label(*kind),
-                    runs.len(),
-                    fmt_interval(em, e.len(), fmt_e),
-                    fmt_interval(rm, r.len(), fmt_r),
-                );
-            }
+        for row in ablation_rows(sweep, *env) {
+            let poi = if row.kind == RewardKind::Qua { "—".into() } else { fmt_interval(row.poi, 2, fmt_p) };
+            let ok = row.successes.map_or("—".into(), |n| format!("{n} of {}", row.runs));
+            let _ = writeln!(
+                out,
+                "| {} | {} | {} | {}{} | {} | {} | {poi} | {ok} |",
+                model_title(*env),
+                row.option,
+                method_label(row.kind),
+                row.runs,
+                row.seeds_note,
+                fmt_interval(row.sse, row.runs, fmt_e),
+                fmt_interval(row.reward, row.runs, fmt_r),
+            );
         }
     }
     out.push('\n');
+    for f in figures.iter().filter(|f| matches!(f.place, Place::Ablations(_))) {
+        let _ = writeln!(out, "![{}](figures/{})\n\n*{}*\n", f.caption, f.file, f.caption);
+    }
 }
 
 /// One option's cells for the selection rule: per variant, its runs' (seed, metrics).
@@ -1076,7 +1106,7 @@ pub fn report_text(sweep: &SweepData, figures: &[Figure]) -> String {
             let _ = writeln!(o, "## Table {n} — {} ({} policy)\n", model_title(*env), policy.name());
             paper_table(&mut o, sweep, *env, policy);
         }
-        for f in figures.iter().filter(|f| f.beside_tables == Some(*env)) {
+        for f in figures.iter().filter(|f| f.place == Place::Tables(*env)) {
             let _ = writeln!(o, "![{}](figures/{})\n\n*{}*\n", f.caption, f.file, f.caption);
         }
         let _ = writeln!(o, "### {}: probability of improvement over DDPG-qua\n", model_title(*env));
@@ -1097,7 +1127,7 @@ pub fn report_text(sweep: &SweepData, figures: &[Figure]) -> String {
     }
 
     o.push_str(&verdicts);
-    ablation_section(&mut o, sweep, &envs);
+    ablation_section(&mut o, sweep, &envs, figures);
     selection_section(&mut o, sweep, &envs);
 
     let _ = writeln!(o, "## Rate fluctuations\n");
@@ -1148,7 +1178,7 @@ pub fn report_text(sweep: &SweepData, figures: &[Figure]) -> String {
         o,
         "Each variant's line is its median seed (the seed whose episodic reward is the median, lower middle for an even count); the shaded band spans all seeds (min to max per step). The optimal baselines are the black (IPO-qua) and dashed grey (IPO-abs) lines. The embedded figures show the final policies; the best policies' versions are linked below them.\n"
     );
-    for f in figures.iter().filter(|f| f.policy == Policy::Final && f.beside_tables.is_none()) {
+    for f in figures.iter().filter(|f| f.policy == Policy::Final && f.place == Place::Figures) {
         let _ = writeln!(o, "![{}](figures/{})\n\n*{}*\n", f.caption, f.file, f.caption);
     }
     let best: Vec<String> = figures
@@ -1570,6 +1600,38 @@ mod tests {
         // Never a candidate of the selection.
         assert!(!text.contains("| ACC | warm | "), "{text}");
         assert!(crate::results::load_ablations(&dir.join("absent")).unwrap().is_empty());
+
+        // The figure: a heading per option, a label per row, and one dot per row and panel.
+        let rows = ablation_rows(&s, EnvKind::Acc);
+        assert_eq!(rows.len(), 4 + 2 + 2, "main runs: the four variants; huber_loss and warm: qua and pi1");
+        let path = dir.join("ablations_acc.svg");
+        crate::figures::ablation_chart(&path, &s, EnvKind::Acc, &rows).unwrap();
+        let svg = fs::read_to_string(&path).unwrap();
+        for text in
+            ["main runs", "huber_loss", "warm (beyond the paper)", "DDPG-qua-pi1 (3, seeds 0–2)", "DDPG-qua (10)"]
+        {
+            assert!(
+                svg.contains(&format!(">{text}<")) || svg.contains(&format!(">\n{text}\n<")),
+                "no `{text}` in the figure"
+            );
+        }
+        assert_eq!(svg.matches("<circle").count(), 2 * rows.len(), "one dot per row in each panel");
+        assert!(!svg.contains("NaN"));
+        let fig = Figure {
+            file: "ablations_acc.svg".into(),
+            place: Place::Ablations(EnvKind::Acc),
+            policy: Policy::Final,
+            caption: "the ablations".into(),
+        };
+        let text = report_text(&s, &[fig]);
+        let at = |needle: &str| text.find(needle).unwrap_or_else(|| panic!("no `{needle}`"));
+        assert!(at("| ACC | warm (beyond the paper) |") < at("(figures/ablations_acc.svg)"));
+        assert!(at("(figures/ablations_acc.svg)") < at("## Recipe selection"));
+        assert_eq!(
+            text.matches("(figures/ablations_acc.svg)").count(),
+            1,
+            "embedded once, not in the Figures section too"
+        );
         let _ = fs::remove_dir_all(&dir);
     }
 

@@ -362,13 +362,24 @@ pub fn min_max(v: &[f64]) -> (f64, f64) {
     v.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &x| (lo.min(x), hi.max(x)))
 }
 
+/// Where the report shows a figure.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Place {
+    /// Beside the model's Table III / IV (the per-seed dot plot).
+    Tables(EnvKind),
+    /// Below the model's rows of the ablation table.
+    Ablations(EnvKind),
+    /// In the Figures section at the end.
+    Figures,
+}
+
 /// One figure written for the report.
 #[derive(Clone, Debug)]
 pub struct Figure {
     /// File name inside the figures directory.
     pub file: String,
-    /// Shown beside the model's tables (the per-seed dot plot), not in the Figures section.
-    pub beside_tables: Option<EnvKind>,
+    /// Where the report shows it.
+    pub place: Place,
     /// Which policies' trajectories it shows (learning curves: `Final`).
     pub policy: Policy,
     pub caption: String,

@@ -71,6 +71,8 @@ fn reduced_sweep_writes_everything_and_skips_on_rerun() {
     ] {
         assert!(report.contains(needle), "report.md lacks `{needle}`");
     }
+    // No ablation sweeps beside it: no ablation figure.
+    assert!(!out.join("figures/ablations_acc.svg").exists() && !report.contains("ablations_acc.svg"));
     for f in FIGURES {
         let svg = std::fs::read_to_string(out.join("figures").join(f)).unwrap();
         assert!(svg.starts_with("<svg") && svg.contains("<text") && svg.contains("<polyline"), "{f} is no chart");
