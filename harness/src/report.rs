@@ -1610,10 +1610,8 @@ mod tests {
         for text in
             ["main runs", "huber_loss", "warm (beyond the paper)", "DDPG-qua-pi1 (3, seeds 0–2)", "DDPG-qua (10)"]
         {
-            assert!(
-                svg.contains(&format!(">{text}<")) || svg.contains(&format!(">\n{text}\n<")),
-                "no `{text}` in the figure"
-            );
+            // plotters writes each text on a line of its own inside its element.
+            assert!(svg.contains(&format!(">\n{text}\n<")), "no `{text}` in the figure");
         }
         assert_eq!(svg.matches("<circle").count(), 2 * rows.len(), "one dot per row in each panel");
         assert!(!svg.contains("NaN"));
