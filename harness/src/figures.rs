@@ -482,9 +482,14 @@ pub fn ablation_chart(path: &Path, sweep: &SweepData, env: EnvKind, rows: &[Abla
             .build_cartesian_2d((lo..hi).log_scale(), 0f64..n)
             .map_err(|e| err(&e))?;
         // Errors span decades; costs mostly lie within one, where plain numbers read better.
+        // Costs are labelled at 1, 2, 3 and 5 times a power of ten only, so that the labels of a
+        // long axis do not run into each other near its end.
         let tick = |v: &f64| {
+            let lead = v / 10f64.powf(v.log10().floor());
             if is_left {
                 format!("{v:.0e}")
+            } else if ![1.0, 2.0, 3.0, 5.0].iter().any(|l| (lead - l).abs() < 1e-6) {
+                String::new()
             } else if *v >= 1.0 {
                 format!("{v:.0}")
             } else {
