@@ -564,7 +564,7 @@ pub fn ablation_chart(path: &Path, sweep: &SweepData, env: EnvKind, rows: &[Abla
 /// Write every figure of the sweep into `dir`; returns them in report order. The time-series
 /// figures exist for the final policies (`fig*.svg`, embedded in the report) and for the best
 /// ones (`fig*_best.svg`); the per-seed dot plots and the learning curves are one per model.
-pub fn write_all(sweep: &SweepData, dir: &Path) -> Result<Vec<Figure>> {
+pub fn write_all(sweep: &SweepData, ablations: &[(EnvKind, Vec<AblationRow>)], dir: &Path) -> Result<Vec<Figure>> {
     let mut figs = Vec::new();
     for env in sweep.envs() {
         let dt = sweep.config(env).model.dt_s;
@@ -641,9 +641,10 @@ pub fn write_all(sweep: &SweepData, dir: &Path) -> Result<Vec<Figure>> {
                 sweep.config(env).train.eval_every_steps
             ),
         });
-        if sweep.ablations.iter().any(|a| a.runs.iter().any(|r| r.0 == env)) {
+        let rows = ablations.iter().find(|(e, _)| *e == env).map(|(_, r)| r);
+        if let Some(rows) = rows.filter(|_| sweep.ablations.iter().any(|a| a.runs.iter().any(|r| r.0 == env))) {
             let file = format!("ablations_{}.svg", env.name());
-            ablation_chart(&dir.join(&file), sweep, env, &crate::report::ablation_rows(sweep, env))?;
+            ablation_chart(&dir.join(&file), sweep, env, rows)?;
             figs.push(Figure {
                 file,
                 place: Place::Ablations(env),

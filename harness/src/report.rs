@@ -283,6 +283,18 @@ impl Outcome {
             Outcome::NotAssessable => "not assessable (no runs)".into(),
         }
     }
+
+    /// The verdict in a few words, for a table cell: the seed estimate and the half that held
+    /// are left to [`Outcome::text`].
+    pub fn short(&self) -> &'static str {
+        match self {
+            Outcome::Reproduced => "reproduced",
+            Outcome::Contradicted => "contradicted",
+            Outcome::ContradictedOnCost { .. } => "contradicted on the cost",
+            Outcome::Inconclusive(_) => "inconclusive",
+            Outcome::NotAssessable => "—",
+        }
+    }
 }
 
 /// The relative episodic-reward cost of `kind` against qua in percent, from the medians
@@ -306,17 +318,23 @@ pub fn pi_outcome(sweep: &SweepData, env: EnvKind, kind: RewardKind, policy: Pol
     else {
         return Outcome::NotAssessable;
     };
-    let n = e.n.0.min(e.n.1);
-    match stats::direction(&ei) {
+    pi_decision(&ei, &ri, cost, e.n.0.min(e.n.1))
+}
+
+/// The rule of [`pi_outcome`] on its inputs: the intervals of P(sse_PI < sse_qua) and
+/// P(reward_PI > reward_qua), the median reward cost in percent and the smaller sample size.
+/// The ablation table decides each option's rows by it too.
+fn pi_decision(ei: &Interval, ri: &Interval, cost: f64, n: usize) -> Outcome {
+    match stats::direction(ei) {
         Direction::Worse => Outcome::Contradicted,
         Direction::Better if cost <= COST_LIMIT_PCT => Outcome::Reproduced,
-        Direction::Better => match stats::direction(&ri) {
+        Direction::Better => match stats::direction(ri) {
             Direction::Worse => Outcome::ContradictedOnCost { error_lower: true },
-            _ => Outcome::Inconclusive(stats::seeds_needed(n, &ri)),
+            _ => Outcome::Inconclusive(stats::seeds_needed(n, ri)),
         },
-        Direction::Undecided => match stats::direction(&ri) {
+        Direction::Undecided => match stats::direction(ri) {
             Direction::Worse if cost > COST_LIMIT_PCT => Outcome::ContradictedOnCost { error_lower: false },
-            _ => Outcome::Inconclusive(stats::seeds_needed(n, &ei)),
+            _ => Outcome::Inconclusive(stats::seeds_needed(n, ei)),
         },
     }
 }
@@ -625,19 +643,98 @@ pub struct AblationRow {
     pub option: String,
     pub kind: RewardKind,
     pub runs: usize,
+    /// The seeds of the runs, ascending.
+    pub seeds: Vec<u64>,
     /// Empty for the main seeds, " (seeds …)" for a subset of them, " (not the main seeds)".
     pub seeds_note: String,
     pub sse: Option<Interval>,
     pub reward: Option<Interval>,
     /// P(sse < qua's) against DDPG-qua of the same option; `None` for qua itself.
     pub poi: Option<Interval>,
+    /// P(reward > qua's) against DDPG-qua of the same option; `None` for qua itself and for abs,
+    /// whose reward is on another scale (−Σ C_abs).
+    pub por: Option<Interval>,
+    /// The median reward cost against qua's of the same option in percent (positive: worse);
+    /// `None` for qua itself and for abs.
+    pub cost_pct: Option<f64>,
+    /// The PI claim decided on this option's runs by the main verdict's rule ([`pi_outcome`]),
+    /// for pi1, pi2 and IASA; `None` for qua and abs.
+    pub outcome: Option<Outcome>,
     /// Runs within the success gap of the variant's base optimum (`None`: no optimum).
     pub successes: Option<usize>,
 }
 
+/// The columns of `ablations.csv`, one row per row of the ablation table.
+const ABLATIONS_CSV_HEADER: [&str; 20] = [
+    "env",
+    "option",
+    "method",
+    "seeds",
+    "seed_list",
+    "sse_median",
+    "sse_lo",
+    "sse_hi",
+    "reward_median",
+    "reward_lo",
+    "reward_hi",
+    "cost_pct",
+    "p_sse_lower",
+    "p_sse_lower_lo",
+    "p_sse_lower_hi",
+    "p_reward_higher",
+    "p_reward_higher_lo",
+    "p_reward_higher_hi",
+    "pi_claim",
+    "successes",
+];
+
+/// Write the ablation table as `ablations.csv` (columns [`ABLATIONS_CSV_HEADER`]; an empty cell
+/// where the table shows "—"; numbers at full precision; `seed_list` as in the table, with ASCII
+/// hyphens for ranges).
+pub fn write_ablations_csv(table: &[(EnvKind, Vec<AblationRow>)], path: &Path) -> Result<()> {
+    let write = || -> Result<()> {
+        let mut w = csv::Writer::from_path(path)?;
+        w.write_record(ABLATIONS_CSV_HEADER)?;
+        let num = |x: Option<f64>| x.map_or(String::new(), |v| v.to_string());
+        let three = |i: Option<Interval>| [num(i.map(|i| i.estimate)), num(i.map(|i| i.lo)), num(i.map(|i| i.hi))];
+        for (env, rows) in table {
+            for row in rows {
+                let mut rec = vec![
+                    env.name().to_string(),
+                    row.option.clone(),
+                    row.kind.name().to_string(),
+                    row.runs.to_string(),
+                    seed_list(&row.seeds).replace('–', "-"),
+                ];
+                rec.extend(three(row.sse));
+                rec.extend(three(row.reward));
+                rec.push(num(row.cost_pct));
+                rec.extend(three(row.poi));
+                rec.extend(three(row.por));
+                rec.push(
+                    row.outcome.as_ref().filter(|o| **o != Outcome::NotAssessable).map_or("", Outcome::short).into(),
+                );
+                rec.push(row.successes.map_or(String::new(), |n| n.to_string()));
+                w.write_record(&rec)?;
+            }
+        }
+        w.flush()?;
+        Ok(())
+    };
+    write().with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// Every model's ablation rows ([`ablation_rows`]), computed once per report and shared by the
+/// table, its figure and `ablations.csv`.
+pub fn ablation_table(sweep: &SweepData) -> Vec<(EnvKind, Vec<AblationRow>)> {
+    sweep.envs().map(|env| (env, ablation_rows(sweep, env))).collect()
+}
+
 /// The ablation rows of one model, in the table's order: the main runs, then each ablation sweep
 /// (by directory name), each with its methods in `RewardKind::METHODS` order; a method without
-/// runs in an option has no row. Every interval is drawn from a stream named after its row.
+/// runs in an option has no row. Every interval is drawn from a stream named after its row,
+/// except the main runs' P(sse < qua's) and P(reward > qua's), which draw the verdict's streams
+/// and so equal the verdict lines' intervals.
 pub fn ablation_rows(sweep: &SweepData, env: EnvKind) -> Vec<AblationRow> {
     let policy = Policy::Final;
     let main_seeds: Vec<u64> = (0..sweep.seeds).collect();
@@ -659,10 +756,10 @@ pub fn ablation_rows(sweep: &SweepData, env: EnvKind) -> Vec<AblationRow> {
     }
     let mut rows = Vec::new();
     for (option, cells) in &options {
-        let qua: Vec<f64> = cells
-            .iter()
-            .find(|(k, _)| *k == RewardKind::Qua)
-            .map_or(vec![], |(_, v)| v.iter().map(|(_, m)| sse(m)).collect());
+        let qua_runs = cells.iter().find(|(k, _)| *k == RewardKind::Qua).map_or(&[][..], |(_, v)| &v[..]);
+        let qua: Vec<f64> = qua_runs.iter().map(|(_, m)| sse(m)).collect();
+        let qua_r: Vec<f64> = qua_runs.iter().map(|(_, m)| reward(m)).collect();
+        let main = option == "main runs";
         for (kind, runs) in cells {
             if runs.is_empty() {
                 continue;
@@ -681,23 +778,38 @@ pub fn ablation_rows(sweep: &SweepData, env: EnvKind) -> Vec<AblationRow> {
             let interval = |xs: &[f64], metric: &str| {
                 stats::interval_of(xs, stats::median, REPS, &label(env, &what, policy, metric, "median"))
             };
-            let poi = (*kind != RewardKind::Qua).then(|| {
-                stats::improvement_interval(
-                    &e,
-                    &qua,
-                    Better::Lower,
-                    REPS,
-                    &label(env, &what, policy, "steady_state_error", "poi"),
-                )
+            // The main runs' comparisons draw the verdict's streams (`compare`'s labels).
+            let vs = if main { format!("{}-vs-qua", kind.name()) } else { what.clone() };
+            let compare_qua = |c: &[f64], base: &[f64], better: Better, metric: &str| {
+                if *kind == RewardKind::Qua {
+                    return None;
+                }
+                stats::improvement_interval(c, base, better, REPS, &label(env, &vs, policy, metric, "poi"))
+            };
+            let poi = compare_qua(&e, &qua, Better::Lower, "steady_state_error");
+            // abs's reward is −Σ C_abs, another scale: its reward is not compared with qua's.
+            let same_base = *kind != RewardKind::Abs;
+            let por = compare_qua(&r, &qua_r, Better::Higher, "episodic_reward").filter(|_| same_base);
+            let cost_pct = match (*kind != RewardKind::Qua && same_base, stats::median(&r), stats::median(&qua_r)) {
+                (true, Some(p), Some(q)) => Some((q - p) / q.abs() * 100.0),
+                _ => None,
+            };
+            let outcome = (kind.has_integral() || kind.is_iasa()).then(|| match (&poi, &por, cost_pct) {
+                (Some(ei), Some(ri), Some(c)) => pi_decision(ei, ri, c, e.len().min(qua.len())),
+                _ => Outcome::NotAssessable,
             });
             rows.push(AblationRow {
                 option: option.clone(),
                 kind: *kind,
                 runs: runs.len(),
+                seeds: seeds.clone(),
                 seeds_note,
                 sse: interval(&e, "steady_state_error"),
                 reward: interval(&r, "episodic_reward"),
-                poi: poi.flatten(),
+                poi,
+                por,
+                cost_pct,
+                outcome,
                 successes: sweep
                     .base_optimum(env, *kind)
                     .map(|o| r.iter().filter(|&&x| is_success(x, o.metrics.episodic_reward)).count()),
@@ -709,7 +821,7 @@ pub fn ablation_rows(sweep: &SweepData, env: EnvKind) -> Vec<AblationRow> {
 
 /// The ablation table: each option's sweep × variant, beside the main runs; below each model's
 /// rows its figure, when `figures` holds one.
-fn ablation_section(out: &mut String, sweep: &SweepData, envs: &[EnvKind], figures: &[Figure]) {
+fn ablation_section(out: &mut String, sweep: &SweepData, table: &[(EnvKind, Vec<AblationRow>)], figures: &[Figure]) {
     let _ = writeln!(out, "## Ablations\n");
     if sweep.ablations.is_empty() {
         let _ = writeln!(
@@ -720,17 +832,25 @@ fn ablation_section(out: &mut String, sweep: &SweepData, envs: &[EnvKind], figur
     }
     let _ = writeln!(
         out,
-        "Each option switched on for all four variants, final policies; `main runs` are this sweep's own. P(sse < qua's) compares with DDPG-qua **of the same option**.\n"
+        "Each option switched on for all four variants, final policies; `main runs` are this sweep's own. The cost (of the median reward, positive: worse), P(sse < qua's) and P(reward > qua's) compare with DDPG-qua **of the same option**, and the PI claim is decided on them by the verdict's rule (above); the main runs' intervals are the verdict's. Also in `ablations.csv`.\n"
     );
-    let _ = writeln!(out, "| Model | Option | Method | seeds | sse median [95 % CI] | reward median [95 % CI] | P(sse < qua's) [95 % CI] | successes |");
-    let _ = writeln!(out, "| --- | --- | --- | --- | --- | --- | --- | --- |");
-    for env in envs {
-        for row in ablation_rows(sweep, *env) {
-            let poi = if row.kind == RewardKind::Qua { "—".into() } else { fmt_interval(row.poi, 2, fmt_p) };
+    let _ = writeln!(out, "| Model | Option | Method | seeds | sse median [95 % CI] | reward median [95 % CI] | cost vs qua's | P(sse < qua's) [95 % CI] | P(reward > qua's) [95 % CI] | PI claim | successes |");
+    let _ = writeln!(out, "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |");
+    for (env, rows) in table {
+        for row in rows {
+            let vs = |i: Option<Interval>| {
+                if row.kind == RewardKind::Qua {
+                    "—".into()
+                } else {
+                    fmt_interval(i, 2, fmt_p)
+                }
+            };
             let ok = row.successes.map_or("—".into(), |n| format!("{n} of {}", row.runs));
+            let cost = row.cost_pct.map_or("—".into(), |c| fmt_pct(c, 1, true));
+            let claim = row.outcome.as_ref().map_or("—", Outcome::short);
             let _ = writeln!(
                 out,
-                "| {} | {} | {} | {}{} | {} | {} | {poi} | {ok} |",
+                "| {} | {} | {} | {}{} | {} | {} | {cost} | {} | {} | {claim} | {ok} |",
                 model_title(*env),
                 row.option,
                 method_label(row.kind),
@@ -738,6 +858,8 @@ fn ablation_section(out: &mut String, sweep: &SweepData, envs: &[EnvKind], figur
                 row.seeds_note,
                 fmt_interval(row.sse, row.runs, fmt_e),
                 fmt_interval(row.reward, row.runs, fmt_r),
+                vs(row.poi),
+                vs(row.por),
             );
         }
     }
@@ -1031,13 +1153,25 @@ fn seeds_text(seeds: u64) -> String {
     }
 }
 
-/// Write `report.md`.
-pub fn write_report(sweep: &SweepData, figures: &[Figure], path: &Path) -> Result<()> {
-    fs::write(path, report_text(sweep, figures)).with_context(|| format!("cannot write {}", path.display()))
+/// Write `report.md`, with the ablation rows of [`ablation_table`].
+pub fn write_report(
+    sweep: &SweepData,
+    figures: &[Figure],
+    ablations: &[(EnvKind, Vec<AblationRow>)],
+    path: &Path,
+) -> Result<()> {
+    fs::write(path, report_text_with(sweep, figures, ablations))
+        .with_context(|| format!("cannot write {}", path.display()))
 }
 
-/// The text of `report.md`.
+/// The text of `report.md` (computes the ablation rows itself; the tests' shorthand).
+#[cfg(test)]
 pub fn report_text(sweep: &SweepData, figures: &[Figure]) -> String {
+    report_text_with(sweep, figures, &ablation_table(sweep))
+}
+
+/// The text of `report.md` from rows already computed by [`ablation_table`].
+pub fn report_text_with(sweep: &SweepData, figures: &[Figure], ablations: &[(EnvKind, Vec<AblationRow>)]) -> String {
     let mut o = String::new();
     let envs: Vec<EnvKind> = sweep.envs().collect();
     let _ = writeln!(o, "# Reproduction of the paper's Tables III and IV\n");
@@ -1127,7 +1261,7 @@ pub fn report_text(sweep: &SweepData, figures: &[Figure]) -> String {
     }
 
     o.push_str(&verdicts);
-    ablation_section(&mut o, sweep, &envs, figures);
+    ablation_section(&mut o, sweep, ablations, figures);
     selection_section(&mut o, sweep, &envs);
 
     let _ = writeln!(o, "## Rate fluctuations\n");
@@ -1604,6 +1738,45 @@ mod tests {
         // The figure: a heading per option, a label per row, and one dot per row and panel.
         let rows = ablation_rows(&s, EnvKind::Acc);
         assert_eq!(rows.len(), 4 + 2 + 2, "main runs: the four variants; huber_loss and warm: qua and pi1");
+        // The PI claim per option, by the verdict's rule. huber_loss: pi1's error is always below
+        // qua's and its reward always worse, by 0.97 % of qua's median (−9.4 against −9.31).
+        let huber_pi1 = rows.iter().find(|r| r.option == "huber_loss" && r.kind == RewardKind::Pi1).unwrap();
+        assert_eq!(huber_pi1.poi.map(|i| (i.estimate, i.lo, i.hi)), Some((1.0, 1.0, 1.0)));
+        assert_eq!(huber_pi1.por.map(|i| (i.estimate, i.hi)), Some((0.0, 0.0)));
+        assert!((huber_pi1.cost_pct.unwrap() - 0.09 / 9.31 * 100.0).abs() < 1e-9);
+        assert_eq!(huber_pi1.outcome, Some(Outcome::Reproduced), "cost 0.97 % is within the limit");
+        assert!(text.contains("| +1.0 % | 1.00 [1.00, 1.00] | 0.00 [0.00, 0.00] | reproduced | "), "{text}");
+        // The main runs' intervals and claims are the verdict's own: the same streams.
+        for kind in [RewardKind::Pi1, RewardKind::Pi2] {
+            let row = rows.iter().find(|r| r.option == "main runs" && r.kind == kind).unwrap();
+            let verdict =
+                |f, better, metric| compare(&s, EnvKind::Acc, kind, Policy::Final, f, better, metric).improvement;
+            assert_eq!(row.poi, verdict(sse, Better::Lower, "steady_state_error"));
+            assert_eq!(row.por, verdict(reward, Better::Higher, "episodic_reward"));
+            assert_eq!(row.outcome, Some(pi_outcome(&s, EnvKind::Acc, kind, Policy::Final)));
+        }
+        let main_qua = rows.iter().find(|r| r.option == "main runs" && r.kind == RewardKind::Qua).unwrap();
+        assert!(main_qua.poi.is_none() && main_qua.cost_pct.is_none() && main_qua.outcome.is_none());
+        let main_abs = rows.iter().find(|r| r.kind == RewardKind::Abs).unwrap();
+        assert!(main_abs.outcome.is_none(), "abs has no PI claim");
+        assert!(
+            main_abs.poi.is_some() && main_abs.por.is_none() && main_abs.cost_pct.is_none(),
+            "−Σ C_abs is no C_qua"
+        );
+
+        // ablations.csv: one record per row, the table's numbers at full precision.
+        let csv_path = dir.join("ablations.csv");
+        write_ablations_csv(&[(EnvKind::Acc, ablation_rows(&s, EnvKind::Acc))], &csv_path).unwrap();
+        let mut r = csv::Reader::from_path(&csv_path).unwrap();
+        assert_eq!(r.headers().unwrap().iter().collect::<Vec<_>>(), ABLATIONS_CSV_HEADER);
+        let recs: Vec<csv::StringRecord> = r.records().map(Result::unwrap).collect();
+        assert_eq!(recs.len(), rows.len());
+        let rec = recs.iter().find(|r| &r[1] == "huber_loss" && &r[2] == "pi1").unwrap();
+        assert_eq!((&rec[0], &rec[3], &rec[4]), ("acc", "3", "0-2"));
+        assert_eq!(rec[11].parse::<f64>().unwrap(), huber_pi1.cost_pct.unwrap());
+        assert_eq!((&rec[12], &rec[18]), ("1", "reproduced"));
+        let qua_rec = recs.iter().find(|r| &r[1] == "main runs" && &r[2] == "qua").unwrap();
+        assert_eq!((&qua_rec[11], &qua_rec[12], &qua_rec[18]), ("", "", ""), "qua is not compared with itself");
         let path = dir.join("ablations_acc.svg");
         crate::figures::ablation_chart(&path, &s, EnvKind::Acc, &rows).unwrap();
         let svg = fs::read_to_string(&path).unwrap();

@@ -145,9 +145,13 @@ pub fn run(args: ReproduceArgs) -> Result<()> {
         timing: SweepTiming { wall_seconds: started.elapsed().as_secs_f64(), ..timing.clone() },
         ablations: results::load_ablations(&out.join("ablations"))?,
     };
-    let figures = crate::figures::write_all(&sweep, &out.join("figures"))?;
+    let ablations = report::ablation_table(&sweep);
+    let figures = crate::figures::write_all(&sweep, &ablations, &out.join("figures"))?;
     report::write_table_csv(&sweep, &out.join("table.csv"))?;
-    report::write_report(&sweep, &figures, &out.join("report.md"))?;
+    if !sweep.ablations.is_empty() {
+        report::write_ablations_csv(&ablations, &out.join("ablations.csv"))?;
+    }
+    report::write_report(&sweep, &figures, &ablations, &out.join("report.md"))?;
     eprintln!(
         "reproduce: {} runs ({} trained, {} resumed, {} skipped, {} failed) in {:.1} s; report {}",
         plan.jobs.len(),

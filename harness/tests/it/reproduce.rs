@@ -71,8 +71,9 @@ fn reduced_sweep_writes_everything_and_skips_on_rerun() {
     ] {
         assert!(report.contains(needle), "report.md lacks `{needle}`");
     }
-    // No ablation sweeps beside it: no ablation figure.
+    // No ablation sweeps beside it: no ablation figure and no ablations.csv.
     assert!(!out.join("figures/ablations_acc.svg").exists() && !report.contains("ablations_acc.svg"));
+    assert!(!out.join("ablations.csv").exists());
     for f in FIGURES {
         let svg = std::fs::read_to_string(out.join("figures").join(f)).unwrap();
         assert!(svg.starts_with("<svg") && svg.contains("<text") && svg.contains("<polyline"), "{f} is no chart");
@@ -143,6 +144,35 @@ fn reduced_sweep_writes_everything_and_skips_on_rerun() {
     let third = reproduce(&out);
     assert!(third.contains("1 resumed") && third.contains("9 skipped"), "{third}");
     assert_eq!(digest("lane-abs-seed0"), before);
+
+    // The sweep's own ACC runs, linked as an ablation (how a held-out subset of seeds is shown):
+    // the rerun tables them, draws their figure and writes ablations.csv, whose medians are the
+    // main runs' medians.
+    let linked = out.join("ablations/linked/runs");
+    std::fs::create_dir_all(&linked).unwrap();
+    for m in ["qua", "pi1", "pi2", "abs"] {
+        let name = format!("acc-{m}-seed0");
+        std::os::unix::fs::symlink(out.join("runs").join(&name), linked.join(&name)).unwrap();
+    }
+    let fourth = reproduce(&out);
+    assert!(fourth.contains("0 trained"), "{fourth}");
+    assert!(out.join("figures/ablations_acc.svg").exists() && !out.join("figures/ablations_lane.svg").exists());
+    let mut r = csv::Reader::from_path(out.join("ablations.csv")).unwrap();
+    let h = r.headers().unwrap().clone();
+    let col = |name: &str| h.iter().position(|c| c == name).unwrap_or_else(|| panic!("no column {name}"));
+    let recs: Vec<csv::StringRecord> = r.records().map(Result::unwrap).collect();
+    let of = |option: &str, method: &str| {
+        recs.iter().find(|r| &r[col("option")] == option && &r[col("method")] == method && &r[col("env")] == "acc")
+    };
+    for m in ["qua", "pi1", "pi2", "abs"] {
+        let (main, link) = (of("main runs", m).unwrap(), of("linked", m).unwrap());
+        for c in ["seeds", "seed_list", "sse_median", "reward_median", "cost_pct", "successes"] {
+            assert_eq!(main[col(c)], link[col(c)], "{m} {c}");
+        }
+    }
+    assert_eq!(&of("linked", "pi1").unwrap()[col("seed_list")], "0");
+    let report = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(report.contains("| ACC | linked | DDPG-qua-pi1 | 1 | "), "{report}");
     let _ = std::fs::remove_dir_all(&out);
 }
 
