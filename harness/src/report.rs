@@ -733,8 +733,8 @@ pub fn ablation_table(sweep: &SweepData) -> Vec<(EnvKind, Vec<AblationRow>)> {
 /// The ablation rows of one model, in the table's order: the main runs, then each ablation sweep
 /// (by directory name), each with its methods in `RewardKind::METHODS` order; a method without
 /// runs in an option has no row. Every interval is drawn from a stream named after its row,
-/// except the main runs' P(sse < qua's) and P(reward > qua's), which draw the verdict's streams
-/// and so equal the verdict lines' intervals.
+/// except the main runs': their medians draw the streams of Tables III/IV and their P(sse <
+/// qua's) and P(reward > qua's) the verdict's, so they equal those numbers.
 pub fn ablation_rows(sweep: &SweepData, env: EnvKind) -> Vec<AblationRow> {
     let policy = Policy::Final;
     let main_seeds: Vec<u64> = (0..sweep.seeds).collect();
@@ -775,10 +775,12 @@ pub fn ablation_rows(sweep: &SweepData, env: EnvKind) -> Vec<AblationRow> {
             let e: Vec<f64> = runs.iter().map(|(_, m)| sse(m)).collect();
             let r: Vec<f64> = runs.iter().map(|(_, m)| reward(m)).collect();
             let what = format!("ablation-{option}-{}", kind.name());
+            // The main runs' medians draw Table III/IV's streams (`cell_stats`' labels) and their
+            // comparisons the verdict's (`compare`'s), so they repeat those numbers exactly.
+            let cell = if main { kind.name().to_string() } else { what.clone() };
             let interval = |xs: &[f64], metric: &str| {
-                stats::interval_of(xs, stats::median, REPS, &label(env, &what, policy, metric, "median"))
+                stats::interval_of(xs, stats::median, REPS, &label(env, &cell, policy, metric, "median"))
             };
-            // The main runs' comparisons draw the verdict's streams (`compare`'s labels).
             let vs = if main { format!("{}-vs-qua", kind.name()) } else { what.clone() };
             let compare_qua = |c: &[f64], base: &[f64], better: Better, metric: &str| {
                 if *kind == RewardKind::Qua {
@@ -1754,6 +1756,8 @@ mod tests {
             assert_eq!(row.poi, verdict(sse, Better::Lower, "steady_state_error"));
             assert_eq!(row.por, verdict(reward, Better::Higher, "episodic_reward"));
             assert_eq!(row.outcome, Some(pi_outcome(&s, EnvKind::Acc, kind, Policy::Final)));
+            let table = cell_stats(&s, EnvKind::Acc, kind, Policy::Final, "steady_state_error", sse, fmt_e).0;
+            assert_eq!(fmt_interval(row.sse, row.runs, fmt_e), table, "the Table's median cell");
         }
         let main_qua = rows.iter().find(|r| r.option == "main runs" && r.kind == RewardKind::Qua).unwrap();
         assert!(main_qua.poi.is_none() && main_qua.cost_pct.is_none() && main_qua.outcome.is_none());
