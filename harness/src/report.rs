@@ -464,6 +464,22 @@ fn improvement_table(out: &mut String, sweep: &SweepData, env: EnvKind) {
         ),
         (Abs, Qua, "P(TV_abs > TV_qua)".into(), "rate_total_variation", total_variation, Better::Higher),
     ]);
+    // The paper's "without the jerky control of abs": each integral variant's fluctuation
+    // against abs's (shown, not part of a verdict).
+    for k in RewardKind::INTEGRAL {
+        let n = k.name();
+        rows.extend([
+            (
+                k,
+                Abs,
+                format!("P(peak_{n} < peak_abs)"),
+                "rate_peak_after_transient",
+                peak_after as fn(&Metrics) -> f64,
+                Better::Lower,
+            ),
+            (k, Abs, format!("P(TV_{n} < TV_abs)"), "rate_total_variation", total_variation, Better::Lower),
+        ]);
+    }
     if methods(sweep, env).contains(&Iasa) {
         // The rival's question: an integrator in the policy against qua alone and against the
         // integral term in the reward.
@@ -1604,6 +1620,13 @@ mod tests {
         ] {
             assert!(text.contains(needle), "report lacks `{needle}`");
         }
+        // pi1's total variation (7.5) is below every abs run's (27 … 36): the paper's "without
+        // abs's jerk", shown against abs.
+        assert!(text.contains("| DDPG-qua-pi1 vs DDPG-abs | P(TV_pi1 < TV_abs) (`rate_total_variation`) | final | 1.00 [1.00, 1.00] | 10 vs 10 |"), "{text}");
+        assert!(
+            text.contains("| DDPG-qua-pi2 vs DDPG-abs | P(peak_pi2 < peak_abs) (`rate_peak_after_transient`) | best |"),
+            "{text}"
+        );
         // P(sse_pi1 < sse_qua) is 1 in every resample: the interval is the point.
         assert!(text.contains("| DDPG-qua-pi1 vs DDPG-qua | P(sse_pi1 < sse_qua) (`steady_state_error`) | final | 1.00 [1.00, 1.00] | 10 vs 10 |"), "{text}");
         // qua's rewards −9.30 … −9.39 are all within 10 % of −9.111: ten successes; abs's

@@ -61,6 +61,7 @@ fn reduced_sweep_writes_everything_and_skips_on_rerun() {
         "DDPG-IASA",
         "P(sse_iasa < sse_pi1)",
         "P(reward_iasa > reward_pi2)",
+        "P(TV_pi1 < TV_abs)",
         "IQM",
         "probability of improvement",
         "success rates",
