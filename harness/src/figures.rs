@@ -528,7 +528,7 @@ pub fn ablation_chart(path: &Path, sweep: &SweepData, env: EnvKind, rows: &[Abla
             let Some((est, l, h)) = iv(row) else { continue };
             let y = y_of(slot);
             let c = variant_color(row.kind);
-            if row.runs > 1 {
+            if row.runs() > 1 {
                 chart
                     .draw_series(std::iter::once(PathElement::new(vec![(l, y), (h, y)], c.stroke_width(2))))
                     .map_err(|e| err(&e))?;
@@ -546,8 +546,8 @@ pub fn ablation_chart(path: &Path, sweep: &SweepData, env: EnvKind, rows: &[Abla
             None => (heading.to_string(), ("sans-serif", 14).into_text_style(&root)),
             Some(r) => (
                 match r.seeds_note.trim().strip_prefix('(').and_then(|n| n.strip_suffix(')')) {
-                    Some(note) => format!("{} ({}, {note})", method_label(r.kind), r.runs),
-                    None => format!("{} ({})", method_label(r.kind), r.runs),
+                    Some(note) => format!("{} ({}, {note})", method_label(r.kind), r.runs()),
+                    None => format!("{} ({})", method_label(r.kind), r.runs()),
                 },
                 ("sans-serif", 13).into_font().color(&variant_color(r.kind)),
             ),

@@ -297,12 +297,18 @@ impl Outcome {
     }
 }
 
+/// The relative cost of an episodic reward against a base one in percent (positive: `variant`
+/// is worse than `base`).
+fn cost_pct(variant: f64, base: f64) -> f64 {
+    (base - variant) / base.abs() * 100.0
+}
+
 /// The relative episodic-reward cost of `kind` against qua in percent, from the medians
 /// (positive: the variant's reward is worse).
 fn reward_cost_pct(sweep: &SweepData, env: EnvKind, kind: RewardKind, policy: Policy) -> Option<f64> {
     let p = stats::median(&sweep.sample(env, kind, policy, reward))?;
     let q = stats::median(&sweep.sample(env, RewardKind::Qua, policy, reward))?;
-    Some((q - p) / q.abs() * 100.0)
+    Some(cost_pct(p, q))
 }
 
 /// The PI claim for one variant: "reproduced" only when the interval of P(sse_PI < sse_qua) lies
@@ -550,7 +556,7 @@ fn optimum_table(out: &mut String, sweep: &SweepData, env: EnvKind) {
     for kind in qua_and_integral() {
         let Some(o) = sweep.optimal_of(env, kind) else { continue };
         let m = &o.metrics;
-        let cost = (q.metrics.episodic_reward - m.episodic_reward) / q.metrics.episodic_reward.abs() * 100.0;
+        let cost = cost_pct(m.episodic_reward, q.metrics.episodic_reward);
         let _ = writeln!(
             out,
             "| IPO-{} | {:.6} | {} | {:.6} | {:.1e} |",
@@ -587,11 +593,7 @@ fn verdict(out: &mut String, sweep: &SweepData, env: EnvKind, policy: Policy) ->
         let ipo = match (sweep.optimal_of(env, kind), sweep.optimal_of(env, RewardKind::Qua)) {
             (Some(p), Some(q)) => format!(
                 "; at the optimum the integral term costs {} (IPO-{} vs IPO-qua)",
-                fmt_pct(
-                    (q.metrics.episodic_reward - p.metrics.episodic_reward) / q.metrics.episodic_reward.abs() * 100.0,
-                    3,
-                    false
-                ),
+                fmt_pct(cost_pct(p.metrics.episodic_reward, q.metrics.episodic_reward), 3, false),
                 kind.name()
             ),
             _ => String::new(),
@@ -658,8 +660,7 @@ pub struct AblationRow {
     /// appended for such options).
     pub option: String,
     pub kind: RewardKind,
-    pub runs: usize,
-    /// The seeds of the runs, ascending.
+    /// The seeds of the runs, ascending (their count is the row's runs).
     pub seeds: Vec<u64>,
     /// Empty for the main seeds, " (seeds …)" for a subset of them, " (not the main seeds)".
     pub seeds_note: String,
@@ -678,6 +679,13 @@ pub struct AblationRow {
     pub outcome: Option<Outcome>,
     /// Runs within the success gap of the variant's base optimum (`None`: no optimum).
     pub successes: Option<usize>,
+}
+
+impl AblationRow {
+    /// The number of runs (seeds) in the row.
+    pub fn runs(&self) -> usize {
+        self.seeds.len()
+    }
 }
 
 /// The columns of `ablations.csv`, one row per row of the ablation table.
@@ -719,7 +727,7 @@ pub fn write_ablations_csv(table: &[(EnvKind, Vec<AblationRow>)], path: &Path) -
                     env.name().to_string(),
                     row.option.clone(),
                     row.kind.name().to_string(),
-                    row.runs.to_string(),
+                    row.runs().to_string(),
                     seed_list(&row.seeds).replace('–', "-"),
                 ];
                 rec.extend(three(row.sse));
@@ -809,7 +817,7 @@ pub fn ablation_rows(sweep: &SweepData, env: EnvKind) -> Vec<AblationRow> {
             let same_base = *kind != RewardKind::Abs;
             let por = compare_qua(&r, &qua_r, Better::Higher, "episodic_reward").filter(|_| same_base);
             let cost_pct = match (*kind != RewardKind::Qua && same_base, stats::median(&r), stats::median(&qua_r)) {
-                (true, Some(p), Some(q)) => Some((q - p) / q.abs() * 100.0),
+                (true, Some(p), Some(q)) => Some(cost_pct(p, q)),
                 _ => None,
             };
             let outcome = (kind.has_integral() || kind.is_iasa()).then(|| match (&poi, &por, cost_pct) {
@@ -819,8 +827,7 @@ pub fn ablation_rows(sweep: &SweepData, env: EnvKind) -> Vec<AblationRow> {
             rows.push(AblationRow {
                 option: option.clone(),
                 kind: *kind,
-                runs: runs.len(),
-                seeds: seeds.clone(),
+                seeds,
                 seeds_note,
                 sse: interval(&e, "steady_state_error"),
                 reward: interval(&r, "episodic_reward"),
@@ -863,7 +870,7 @@ fn ablation_section(out: &mut String, sweep: &SweepData, table: &[(EnvKind, Vec<
                     fmt_interval(i, 2, fmt_p)
                 }
             };
-            let ok = row.successes.map_or("—".into(), |n| format!("{n} of {}", row.runs));
+            let ok = row.successes.map_or("—".into(), |n| format!("{n} of {}", row.runs()));
             let cost = row.cost_pct.map_or("—".into(), |c| fmt_pct(c, 1, true));
             let claim = row.outcome.as_ref().map_or("—", Outcome::short);
             let _ = writeln!(
@@ -872,10 +879,10 @@ fn ablation_section(out: &mut String, sweep: &SweepData, table: &[(EnvKind, Vec<
                 model_title(*env),
                 row.option,
                 method_label(row.kind),
-                row.runs,
+                row.runs(),
                 row.seeds_note,
-                fmt_interval(row.sse, row.runs, fmt_e),
-                fmt_interval(row.reward, row.runs, fmt_r),
+                fmt_interval(row.sse, row.runs(), fmt_e),
+                fmt_interval(row.reward, row.runs(), fmt_r),
                 vs(row.poi),
                 vs(row.por),
             );
@@ -1780,7 +1787,7 @@ mod tests {
             assert_eq!(row.por, verdict(reward, Better::Higher, "episodic_reward"));
             assert_eq!(row.outcome, Some(pi_outcome(&s, EnvKind::Acc, kind, Policy::Final)));
             let table = cell_stats(&s, EnvKind::Acc, kind, Policy::Final, "steady_state_error", sse, fmt_e).0;
-            assert_eq!(fmt_interval(row.sse, row.runs, fmt_e), table, "the Table's median cell");
+            assert_eq!(fmt_interval(row.sse, row.runs(), fmt_e), table, "the Table's median cell");
         }
         let main_qua = rows.iter().find(|r| r.option == "main runs" && r.kind == RewardKind::Qua).unwrap();
         assert!(main_qua.poi.is_none() && main_qua.cost_pct.is_none() && main_qua.outcome.is_none());
