@@ -420,10 +420,14 @@ pub struct ReproduceArgs {
     /// Which models to run.
     #[arg(long, value_enum, default_value_t = EnvChoice::All)]
     pub env: EnvChoice,
-    /// Number of seeds; runs use seeds 0..S-1 (default: 10, the minimum per cell for
-    /// intervals that can say anything).
+    /// Number of seeds; runs use seeds F..F+S-1, F the `--first-seed` (default: 10, the issue's
+    /// minimum per cell for intervals that can say anything).
     #[arg(long, default_value_t = DEFAULT_SEEDS)]
     pub seeds: u64,
+    /// The first seed, F (default 0). A sweep of `--first-seed 40 --seeds 30` covers seeds
+    /// 40–69 only: fresh seeds for a held-out test, or one machine's share of a larger cell.
+    #[arg(long, value_name = "F", default_value_t = 0)]
+    pub first_seed: u64,
     /// Training runs at a time (default: the available cores).
     #[arg(long)]
     pub jobs: Option<usize>,

@@ -761,7 +761,7 @@ pub fn ablation_table(sweep: &SweepData) -> Vec<(EnvKind, Vec<AblationRow>)> {
 /// qua's) and P(reward > qua's) the verdict's, so they equal those numbers.
 pub fn ablation_rows(sweep: &SweepData, env: EnvKind) -> Vec<AblationRow> {
     let policy = Policy::Final;
-    let main_seeds: Vec<u64> = (0..sweep.seeds).collect();
+    let main_seeds: Vec<u64> = sweep.seeds.clone().collect();
     let mut options: Vec<OptionRuns> = vec![(
         "main runs".into(),
         RewardKind::METHODS
@@ -1170,11 +1170,12 @@ fn seed_list(seeds: &[u64]) -> String {
     }
 }
 
-fn seeds_text(seeds: u64) -> String {
-    if seeds == 1 {
-        "0".into()
+/// `0–9` (or `40` for one seed) for the main runs' seeds.
+fn seeds_text(seeds: &std::ops::Range<u64>) -> String {
+    if seeds.end - seeds.start == 1 {
+        seeds.start.to_string()
     } else {
-        format!("0–{}", seeds - 1)
+        format!("{}–{}", seeds.start, seeds.end - 1)
     }
 }
 
@@ -1208,8 +1209,8 @@ pub fn report_text_with(sweep: &SweepData, figures: &[Figure], ablations: &[(Env
     let _ = writeln!(
         o,
         "- Seeds: {} ({} per variant), {} training runs at a time",
-        seeds_text(sweep.seeds),
-        sweep.seeds,
+        seeds_text(&sweep.seeds),
+        sweep.seeds.end - sweep.seeds.start,
         sweep.jobs
     );
     for env in &envs {
@@ -1254,7 +1255,7 @@ pub fn report_text_with(sweep: &SweepData, figures: &[Figure], ablations: &[(Env
             list.iter().map(|(claim, outcome)| format!("{claim} — **{}**", outcome.text())).collect();
         let _ = writeln!(o, "- {}, {} policy: {}", model_title(*env), policy.name(), items.join("; "));
     }
-    if sweep.seeds == 1 {
+    if sweep.seeds.end - sweep.seeds.start == 1 {
         let _ = writeln!(o, "- a single seed per variant: no interval says anything");
     }
     o.push('\n');
@@ -1401,7 +1402,7 @@ pub fn report_text_with(sweep: &SweepData, figures: &[Figure], ablations: &[(Env
         run_seconds / 60.0
     );
     let is_default = envs.len() == 2
-        && sweep.seeds == crate::cli::DEFAULT_SEEDS
+        && sweep.seeds == (0..crate::cli::DEFAULT_SEEDS)
         && sweep.overrides.is_empty()
         && envs.iter().all(|e| sweep.config(*e).train.env_steps == default_env_steps(*e));
     if t.skipped > 0 || t.resumed > 0 {
@@ -1506,7 +1507,7 @@ mod tests {
         .map(|(kind, metrics)| OptimalData { env, kind, metrics, converged: true, traj: Series::default() })
         .to_vec();
         SweepData {
-            seeds: 10,
+            seeds: 0..10,
             jobs: 2,
             configs: vec![(env, cfg)],
             overrides: Vec::new(),

@@ -1,6 +1,6 @@
 //! `pireward reproduce`: the paper's whole experiment in one command. It solves the optimal
 //! baseline, trains every reward variant (and the rival method IASA, docs/spec.md §12, unless
-//! `--no-iasa`) on every selected model for seeds `0..S-1` as child
+//! `--no-iasa`) on every selected model for seeds `F..F+S-1` (`--first-seed F`, default 0) as child
 //! `pireward train` processes (`J` at a time, so a crash stays contained and every run is
 //! bit-identical to running it alone), then writes `report.md`, `table.csv` and the figures.
 //!
@@ -35,6 +35,10 @@ pub fn run(args: ReproduceArgs) -> Result<()> {
     if args.seeds == 0 {
         bail!("--seeds must be at least 1");
     }
+    let Some(end) = args.first_seed.checked_add(args.seeds) else {
+        bail!("--first-seed {} with --seeds {} passes the largest seed, {}", args.first_seed, args.seeds, u64::MAX);
+    };
+    let seeds = args.first_seed..end;
     args.check_prefixes()?;
     let jobs = cli::jobs_or_cores(args.jobs);
     let out = &args.out;
@@ -52,7 +56,7 @@ pub fn run(args: ReproduceArgs) -> Result<()> {
     let mut refusals = Vec::new();
     for (env, cfg) in &configs {
         for kind in args.methods() {
-            for seed in 0..args.seeds {
+            for seed in seeds.clone() {
                 let name = run_name(*env, kind, seed);
                 let dir = out.join("runs").join(&name);
                 let spec = RunSpec::new(cfg.clone(), kind, seed, dir.clone());
@@ -125,7 +129,7 @@ pub fn run(args: ReproduceArgs) -> Result<()> {
     let mut missing = Vec::new();
     for (env, cfg) in &configs {
         for kind in args.methods() {
-            for seed in 0..args.seeds {
+            for seed in seeds.clone() {
                 let name = run_name(*env, kind, seed);
                 match RunData::load(*env, kind, seed, &out.join("runs").join(&name), cfg.train.env_steps) {
                     Ok(r) => runs.push(r),
@@ -135,7 +139,7 @@ pub fn run(args: ReproduceArgs) -> Result<()> {
         }
     }
     let sweep = SweepData {
-        seeds: args.seeds,
+        seeds: seeds.clone(),
         jobs,
         configs: configs.clone(),
         overrides: args.set.clone(),

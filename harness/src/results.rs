@@ -287,7 +287,8 @@ pub struct SweepTiming {
 
 /// Everything the report and the figures are made of.
 pub struct SweepData {
-    pub seeds: u64,
+    /// The main runs' seeds, `F..F+S` (`reproduce --first-seed F --seeds S`).
+    pub seeds: std::ops::Range<u64>,
     pub jobs: usize,
     pub configs: Vec<(EnvKind, Config)>,
     pub overrides: Vec<String>,

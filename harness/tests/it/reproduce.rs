@@ -228,8 +228,52 @@ fn methods_trains_and_reports_only_the_named_ones() {
         assert!(svg.starts_with("<svg") && !svg.contains("NaN"), "{f}");
     }
 
-    // --methods names the methods itself: --no-iasa beside it is refused, and so is a typo.
+    // --first-seed: a sweep of seed 1 alone trains only that seed, bit-identical to the same
+    // seed in the sweep above, and a sweep whose runs/ links to finished runs trains nothing.
+    let digest =
+        |dir: &Path, name: &str| json(&dir.join("runs").join(name).join("summary.json"))["params_digest"].clone();
+    let fresh = scratch("first_seed");
+    let args =
+        ["reproduce", "--env", "acc", "--first-seed", "1", "--seeds", "1", "--env-steps", "450", "--methods", "qua"];
+    let stderr = ok(&run(&[&args[..], &SMALL, &["--out", fresh.to_str().unwrap()]].concat()));
+    assert!(stderr.contains("1 runs (1 trained"), "{stderr}");
+    let dirs: Vec<String> =
+        std::fs::read_dir(fresh.join("runs")).unwrap().map(|e| e.unwrap().file_name().into_string().unwrap()).collect();
+    assert_eq!(dirs, ["acc-qua-seed1"]);
+    assert_eq!(digest(&fresh, "acc-qua-seed1"), digest(&out, "acc-qua-seed1"));
+    let report = std::fs::read_to_string(fresh.join("report.md")).unwrap();
+    assert!(report.contains("- Seeds: 1 (1 per variant)"), "{report}");
+    let linked = scratch("first_seed_linked");
+    std::fs::create_dir_all(linked.join("runs")).unwrap();
+    for name in ["acc-qua-seed1", "acc-pi2-seed1"] {
+        std::os::unix::fs::symlink(out.join("runs").join(name), linked.join("runs").join(name)).unwrap();
+    }
+    let args = [
+        "reproduce",
+        "--env",
+        "acc",
+        "--first-seed",
+        "1",
+        "--seeds",
+        "1",
+        "--env-steps",
+        "450",
+        "--methods",
+        "qua,pi2",
+    ];
+    let stderr = ok(&run(&[&args[..], &SMALL, &["--out", linked.to_str().unwrap()]].concat()));
+    assert!(stderr.contains("0 trained") && stderr.contains("2 skipped"), "{stderr}");
+    let table = std::fs::read_to_string(linked.join("table.csv")).unwrap();
+    assert_eq!(table.lines().filter(|l| l.contains(",qua,") || l.contains(",pi2,")).count(), 2, "{table}");
     let o = out.to_str().unwrap();
+    refused(
+        &["reproduce", "--first-seed", "18446744073709551615", "--seeds", "2", "--out", o],
+        &["--first-seed", "largest seed"],
+    );
+    let _ = std::fs::remove_dir_all(&fresh);
+    let _ = std::fs::remove_dir_all(&linked);
+
+    // --methods names the methods itself: --no-iasa beside it is refused, and so is a typo.
     refused(&["reproduce", "--methods", "qua", "--no-iasa", "--out", o], &["--no-iasa", "--methods"]);
     refused(&["reproduce", "--methods", "qua,pi3", "--out", o], &["pi3", "possible values"]);
     let _ = std::fs::remove_dir_all(&out);
