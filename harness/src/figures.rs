@@ -141,6 +141,24 @@ fn identity(v: f64) -> f64 {
     v
 }
 
+/// The values `m · 10^k` within `[lo, hi]` for every lead `m`, ascending.
+fn log_ticks(lo: f64, hi: f64, leads: &[f64]) -> Vec<f64> {
+    if !(lo > 0.0 && hi >= lo && hi.is_finite()) {
+        return Vec::new();
+    }
+    let mut out = Vec::new();
+    for k in (lo.log10().floor() as i32)..=(hi.log10().ceil() as i32) {
+        for m in leads {
+            let v = m * 10f64.powi(k);
+            if v >= lo * (1.0 - 1e-9) && v <= hi * (1.0 + 1e-9) {
+                out.push(v);
+            }
+        }
+    }
+    out.sort_by(f64::total_cmp);
+    out
+}
+
 /// Magnitudes for a log axis; zero is mapped onto the floor.
 const LOG_FLOOR: f64 = 1e-12;
 fn magnitude(v: f64) -> f64 {
@@ -475,21 +493,26 @@ pub fn ablation_chart(path: &Path, sweep: &SweepData, env: EnvKind, rows: &[Abla
         ),
         (&right, cost_range, "episodic cost −Σ C_base (log)", &cost_iv, false),
     ] {
+        // Errors span decades and are labelled at powers of ten; costs mostly lie within one,
+        // where plain numbers read better, labelled at 1, 2, 3 and 5 times a power of ten (so the
+        // labels of a long axis do not run into each other near its end, and a narrow one, such
+        // as 3–40, still has a label below 10). Light lines at every integer multiple.
+        let leads: &[f64] = if is_left { &[1.0] } else { &[1.0, 2.0, 3.0, 5.0] };
+        let mut bold = log_ticks(lo, hi, leads);
+        if bold.len() < 2 {
+            bold = log_ticks(lo, hi, &[1.0, 2.0, 3.0, 5.0]);
+        }
+        let light = log_ticks(lo, hi, &[1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0]);
+        let x = (lo..hi).log_scale().with_key_points(bold).with_light_points(light);
         let mut chart = ChartBuilder::on(area)
             .margin_right(16)
             .x_label_area_size(bottom_area)
             .y_label_area_size(8)
-            .build_cartesian_2d((lo..hi).log_scale(), 0f64..n)
+            .build_cartesian_2d(x, 0f64..n)
             .map_err(|e| err(&e))?;
-        // Errors span decades; costs mostly lie within one, where plain numbers read better.
-        // Costs are labelled at 1, 2, 3 and 5 times a power of ten only, so that the labels of a
-        // long axis do not run into each other near its end.
         let tick = |v: &f64| {
-            let lead = v / 10f64.powf(v.log10().floor());
             if is_left {
                 format!("{v:.0e}")
-            } else if ![1.0, 2.0, 3.0, 5.0].iter().any(|l| (lead - l).abs() < 1e-6) {
-                String::new()
             } else if *v >= 1.0 {
                 format!("{v:.0}")
             } else {
@@ -499,7 +522,6 @@ pub fn ablation_chart(path: &Path, sweep: &SweepData, env: EnvKind, rows: &[Abla
         chart
             .configure_mesh()
             .x_desc(x_desc)
-            .x_labels(if is_left { 6 } else { 10 })
             .x_label_formatter(&tick)
             .y_labels(0)
             .disable_y_mesh()
@@ -657,4 +679,18 @@ pub fn write_all(sweep: &SweepData, ablations: &[(EnvKind, Vec<AblationRow>)], d
         }
     }
     Ok(figs)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::log_ticks;
+
+    #[test]
+    fn log_ticks_label_a_narrow_cost_axis_below_ten() {
+        // The lane change's ablation cost axis: 1, 2, 3, 5 × 10^k within it, so 3 and 5 too.
+        assert_eq!(log_ticks(2.4, 45.0, &[1.0, 2.0, 3.0, 5.0]), [3.0, 5.0, 10.0, 20.0, 30.0]);
+        assert_eq!(log_ticks(3e-3, 0.2, &[1.0]), [1e-2, 1e-1]);
+        assert_eq!(log_ticks(1.0, 1.0, &[1.0]), [1.0], "an end on a tick counts");
+        assert!(log_ticks(0.0, 5.0, &[1.0]).is_empty() && log_ticks(5.0, 2.0, &[1.0]).is_empty());
+    }
 }
