@@ -280,9 +280,12 @@ pub struct SweepArgs {
     /// Reward variant the learner sees.
     #[arg(long, value_enum)]
     pub reward: RewardArg,
-    /// Seeds 0..S for every combination.
+    /// Number of seeds of every combination: F..F+S-1, F the `--first-seed`.
     #[arg(long, default_value_t = 3)]
     pub seeds: u64,
+    /// The first seed, F (default 0; `--first-seed 5 --seeds 5` is seeds 5–9, a held-out check).
+    #[arg(long, value_name = "F", default_value_t = 0)]
+    pub first_seed: u64,
     /// One grid axis, `KEY=V1,V2,...` with a dotted config key (repeatable; commas inside
     /// brackets do not split: `ddpg.hidden=[64,64],[128,128]`). None: the defaults alone.
     #[arg(long = "set", value_name = "KEY=V1,V2,...")]

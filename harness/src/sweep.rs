@@ -95,7 +95,7 @@ fn dir_name(combo: &[(String, String)]) -> String {
 struct Sweep<'a> {
     env: EnvKind,
     reward: RewardKind,
-    seeds: u64,
+    seeds: std::ops::Range<u64>,
     axes: Vec<Axis>,
     out: &'a Path,
 }
@@ -104,7 +104,10 @@ struct Sweep<'a> {
 pub fn run(a: &SweepArgs) -> Result<()> {
     a.backend.check()?;
     let axes = a.set.iter().map(|x| parse_axis(x)).collect::<Result<Vec<_>>>()?;
-    let sw = Sweep { env: a.env.into(), reward: a.reward.into(), seeds: a.seeds, axes, out: &a.out };
+    let Some(end) = a.first_seed.checked_add(a.seeds) else {
+        bail!("--first-seed {} with --seeds {} passes the largest seed, {}", a.first_seed, a.seeds, u64::MAX);
+    };
+    let sw = Sweep { env: a.env.into(), reward: a.reward.into(), seeds: a.first_seed..end, axes, out: &a.out };
     let source = Source::file_or_default(sw.env, a.config.as_deref());
     let combos = combinations(&sw.axes);
     let mut plan = Plan::new()?;
@@ -114,7 +117,7 @@ pub fn run(a: &SweepArgs) -> Result<()> {
         // Resolve here, so a bad key or value is refused before anything runs.
         let cfg = cli::resolve(sw.env, &source, &sets, Budget { env_steps: a.env_steps, envs: None })
             .map_err(|e| anyhow!("--set {}: {e:#}", sets.join(" --set ")))?;
-        for seed in 0..sw.seeds {
+        for seed in sw.seeds.clone() {
             let name = format!("{}-seed{seed}", dir_name(combo));
             let dir = sw.out.join("runs").join(&name);
             let spec = RunSpec::new(cfg.clone(), sw.reward, seed, dir.clone());
@@ -242,10 +245,11 @@ fn write_outputs(a: &Sweep, combos: &[Combo], rows: &[Row]) -> Result<()> {
     }
     aggs.sort_by(|x, y| y.final_med.total_cmp(&x.final_med).then(y.best_med.total_cmp(&x.best_med)));
     let mut md = format!(
-        "# sweep: {} {}, seeds 0..{}\n\nSorted by the selection rule: median final base episodic reward (higher is better), ties by the best policy's.\n\n",
+        "# sweep: {} {}, seeds {}..{}\n\nSorted by the selection rule: median final base episodic reward (higher is better), ties by the best policy's.\n\n",
         a.env.name(),
         a.reward.name(),
-        a.seeds
+        a.seeds.start,
+        a.seeds.end
     );
     md.push_str("| combination | seeds | final reward: median [min, max] | best reward: median [min, max] | final sse (median) | best sse (median) |\n|---|---|---|---|---|---|\n");
     for g in &aggs {

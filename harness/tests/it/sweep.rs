@@ -58,6 +58,16 @@ fn grid_rows_equal_the_runs_summaries_and_a_second_call_skips() {
     let (ok, text) = sweep(&out, &["--set", "ddpg.actor_lr=1e-4,1e-3"]);
     assert!(ok, "{text}");
     assert!(text.contains("4 runs (4 already complete)"), "the second call trains nothing:\n{text}");
+    // --first-seed 1: seeds 1 and 2, so seed 1 is found complete and only seed 2 trains.
+    let (ok, text) = sweep(&out, &["--set", "ddpg.actor_lr=1e-4,1e-3", "--first-seed", "1"]);
+    assert!(ok, "{text}");
+    assert!(text.contains("4 runs (2 already complete)"), "{text}");
+    let csv = std::fs::read_to_string(out.join("sweep.csv")).unwrap();
+    let seed_col = csv.lines().next().unwrap().split(',').position(|h| h == "seed").unwrap();
+    let mut seeds: Vec<&str> = csv.lines().skip(1).map(|l| l.split(',').nth(seed_col).unwrap()).collect();
+    seeds.sort_unstable();
+    assert_eq!(seeds, ["1", "1", "2", "2"], "{csv}");
+    assert!(std::fs::read_to_string(out.join("sweep.md")).unwrap().contains("seeds 1..3"));
     let _ = std::fs::remove_dir_all(&out);
 }
 
