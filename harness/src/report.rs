@@ -1210,7 +1210,7 @@ pub fn report_text_with(sweep: &SweepData, figures: &[Figure], ablations: &[(Env
         o,
         "- Seeds: {} ({} per variant), {} training runs at a time",
         seeds_text(&sweep.seeds),
-        sweep.seeds.end - sweep.seeds.start,
+        sweep.seed_count(),
         sweep.jobs
     );
     for env in &envs {
@@ -1255,7 +1255,7 @@ pub fn report_text_with(sweep: &SweepData, figures: &[Figure], ablations: &[(Env
             list.iter().map(|(claim, outcome)| format!("{claim} — **{}**", outcome.text())).collect();
         let _ = writeln!(o, "- {}, {} policy: {}", model_title(*env), policy.name(), items.join("; "));
     }
-    if sweep.seeds.end - sweep.seeds.start == 1 {
+    if sweep.seed_count() == 1 {
         let _ = writeln!(o, "- a single seed per variant: no interval says anything");
     }
     o.push('\n');

@@ -301,6 +301,11 @@ pub struct SweepData {
 }
 
 impl SweepData {
+    /// How many seeds the main runs have per method (`--seeds`).
+    pub fn seed_count(&self) -> u64 {
+        self.seeds.end - self.seeds.start
+    }
+
     pub fn envs(&self) -> impl Iterator<Item = EnvKind> + '_ {
         self.configs.iter().map(|(e, _)| *e)
     }
