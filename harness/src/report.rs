@@ -954,6 +954,7 @@ fn selection_section(out: &mut String, sweep: &SweepData, envs: &[EnvKind]) {
     let _ = writeln!(out, "| --- | --- | --- |{} --- | --- | --- |", " --- |".repeat(kinds.len()));
     let mut held_out: Vec<String> = Vec::new();
     let mut confirm: Vec<String> = Vec::new();
+    let mut no_common: Vec<&str> = Vec::new();
     for env in envs {
         // The seeds every candidate covering this model was run on, so every row compares the
         // same seeds (an option run on more seeds is restricted too).
@@ -999,6 +1000,9 @@ fn selection_section(out: &mut String, sweep: &SweepData, envs: &[EnvKind]) {
             }
             v
         };
+        if seeds.is_empty() {
+            no_common.push(model_title(*env));
+        }
         let cells_of = |policy: Policy| cells_on(&seeds, policy);
         let finals = cells_of(Policy::Final);
         let bests = cells_of(Policy::Best);
@@ -1115,6 +1119,13 @@ fn selection_section(out: &mut String, sweep: &SweepData, envs: &[EnvKind]) {
         }
     }
     out.push('\n');
+    if !no_common.is_empty() {
+        let _ = writeln!(
+            out,
+            "{}: no seed is shared by all the options, so no row has a score and the rule chooses nothing. The rule compares options of a search, each run on the same seeds; options on other seeds (a held-out subset, fresh seeds) are not such a search.\n",
+            no_common.join(", ")
+        );
+    }
     if !held_out.is_empty() {
         let _ = writeln!(
             out,
@@ -1907,6 +1918,32 @@ mod tests {
         let q = (-9.110979 - (-9.30 - 0.01)) / 9.110979;
         assert_eq!(gaps.len(), 5);
         assert!((gaps[4] - q).abs() < 1e-12 && (score - q).abs() < 1e-12, "{gaps:?}");
+        let _ = fs::remove_dir_all(&dir);
+    }
+
+    /// Options on seeds of their own (fresh seeds beside the main runs' 0–9) share none with each
+    /// other, so the selection has no score and says why instead of choosing.
+    #[test]
+    fn options_that_share_no_seed_get_no_choice_and_a_reason() {
+        let dir = std::env::temp_dir().join(format!("pireward-no-common-{}", std::process::id()));
+        let _ = fs::remove_dir_all(&dir);
+        let cfg = config::load(EnvKind::Acc, &Source::Default(EnvKind::Acc), &[]).unwrap();
+        for (option, seeds) in [("fresh", 10..15), ("other", 20..25)] {
+            for kind in RewardKind::ALL {
+                for seed in seeds.clone() {
+                    let run = dir.join(option).join("runs").join(format!("acc-{}-seed{seed}", kind.name()));
+                    fs::create_dir_all(&run).unwrap();
+                    let m = if kind == RewardKind::Abs { abs(seed) } else { qua(seed) };
+                    crate::rundir::write_summary(&run, &summary(EnvKind::Acc, kind, seed, m)).unwrap();
+                    fs::write(run.join("config.toml"), config::to_text(&cfg)).unwrap();
+                }
+            }
+        }
+        let mut s = sweep(|kind, seed| if kind == RewardKind::Abs { abs(seed) } else { qua(seed) });
+        s.ablations = crate::results::load_ablations(&dir).unwrap();
+        let text = report_text(&s, &[]);
+        assert!(text.contains("| ACC | fresh | 0 | — |") && !text.contains("| **yes** |"), "{text}");
+        assert!(text.contains("ACC: no seed is shared by all the options, so no row has a score"), "{text}");
         let _ = fs::remove_dir_all(&dir);
     }
 
