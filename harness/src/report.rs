@@ -1894,11 +1894,8 @@ mod tests {
             let _ = fs::remove_dir_all(&dir);
             for &kind in methods {
                 for seed in 0..3 {
-                    let run = dir.join("popart").join("runs").join(format!("acc-{}-seed{seed}", kind.name()));
-                    fs::create_dir_all(&run).unwrap();
                     let m = if kind == RewardKind::Abs { abs(seed) } else { qua(seed) };
-                    crate::rundir::write_summary(&run, &summary(EnvKind::Acc, kind, seed, m)).unwrap();
-                    fs::write(run.join("config.toml"), config::to_text(&cfg)).unwrap();
+                    write_option_run(&dir, "popart", kind, seed, m, &cfg);
                 }
             }
             let mut s = sweep(|kind, seed| if kind == RewardKind::Abs { abs(seed) } else { qua(seed) });
@@ -1921,6 +1918,15 @@ mod tests {
         let _ = fs::remove_dir_all(&dir);
     }
 
+    /// One ACC run of an ablation option, `DIR/<option>/runs/acc-<kind>-seed<S>`: its summary with
+    /// these metrics and the config.
+    fn write_option_run(dir: &Path, option: &str, kind: RewardKind, seed: u64, m: Metrics, cfg: &pireward::Config) {
+        let run = dir.join(option).join("runs").join(format!("acc-{}-seed{seed}", kind.name()));
+        fs::create_dir_all(&run).unwrap();
+        crate::rundir::write_summary(&run, &summary(EnvKind::Acc, kind, seed, m)).unwrap();
+        fs::write(run.join("config.toml"), config::to_text(cfg)).unwrap();
+    }
+
     /// Options on seeds of their own (fresh seeds beside the main runs' 0–9) share none with each
     /// other, so the selection has no score and says why instead of choosing.
     #[test]
@@ -1931,11 +1937,8 @@ mod tests {
         for (option, seeds) in [("fresh", 10..15), ("other", 20..25)] {
             for kind in RewardKind::ALL {
                 for seed in seeds.clone() {
-                    let run = dir.join(option).join("runs").join(format!("acc-{}-seed{seed}", kind.name()));
-                    fs::create_dir_all(&run).unwrap();
                     let m = if kind == RewardKind::Abs { abs(seed) } else { qua(seed) };
-                    crate::rundir::write_summary(&run, &summary(EnvKind::Acc, kind, seed, m)).unwrap();
-                    fs::write(run.join("config.toml"), config::to_text(&cfg)).unwrap();
+                    write_option_run(&dir, option, kind, seed, m, &cfg);
                 }
             }
         }
