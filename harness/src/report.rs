@@ -261,6 +261,8 @@ pub enum Outcome {
     /// Undecided; the number of seeds per variant that would be expected to decide it (`None`:
     /// a tie, which no number of seeds separates).
     Inconclusive(Option<usize>),
+    /// A two-metric claim held reliably on one metric and failed reliably on the other.
+    Mixed,
     /// No runs to compare.
     NotAssessable,
 }
@@ -280,6 +282,9 @@ impl Outcome {
             Outcome::Inconclusive(None) => {
                 "inconclusive (the estimate is exactly 0.5: no seed count can be extrapolated from it)".into()
             }
+            Outcome::Mixed => {
+                "mixed (reliably better on one fluctuation metric, reliably worse on the other)".into()
+            }
             Outcome::NotAssessable => "not assessable (no runs)".into(),
         }
     }
@@ -292,6 +297,7 @@ impl Outcome {
             Outcome::Contradicted => "contradicted",
             Outcome::ContradictedOnCost { .. } => "contradicted on the cost",
             Outcome::Inconclusive(_) => "inconclusive",
+            Outcome::Mixed => "mixed",
             Outcome::NotAssessable => "—",
         }
     }
@@ -373,6 +379,40 @@ pub fn abs_outcome(sweep: &SweepData, env: EnvKind, policy: Policy) -> Outcome {
         Outcome::Contradicted
     } else {
         Outcome::Inconclusive(if tie { None } else { needed })
+    }
+}
+
+/// The paper's "without the jerky control of abs" for one integral variant: its fluctuation
+/// against abs's on both metrics (docs/spec.md §5), P(PI < abs). "reproduced" (smoother than
+/// abs) when neither interval lies below 0.5 and at least one above; "contradicted" (jerkier)
+/// when neither lies above and at least one below; "mixed" when one lies above and the other
+/// below; otherwise "inconclusive" (both contain 0.5). This is the rule docs/recipe.md fixed
+/// before session 15's fresh-seed test, weaker than [`abs_outcome`]'s "both": the paper claims
+/// only that the PI rewards avoid abs's jerk, not that they beat it on every measure.
+pub fn smoother_than_abs_outcome(sweep: &SweepData, env: EnvKind, kind: RewardKind, policy: Policy) -> Outcome {
+    let mut better = 0;
+    let mut worse = 0;
+    let mut needed: Option<usize> = None;
+    let mut tie = false;
+    for (f, name) in
+        [(peak_after as fn(&Metrics) -> f64, "rate_peak_after_transient"), (total_variation, "rate_total_variation")]
+    {
+        let c = compare_with(sweep, env, kind, RewardKind::Abs, policy, f, Better::Lower, name);
+        let Some(i) = c.improvement else { return Outcome::NotAssessable };
+        match stats::direction(&i) {
+            Direction::Better => better += 1,
+            Direction::Worse => worse += 1,
+            Direction::Undecided => match stats::seeds_needed(c.n.0.min(c.n.1), &i) {
+                Some(k) => needed = Some(needed.map_or(k, |m| m.max(k))),
+                None => tie = true,
+            },
+        }
+    }
+    match (better, worse) {
+        (0, 0) => Outcome::Inconclusive(if tie { None } else { needed }),
+        (_, 0) => Outcome::Reproduced,
+        (0, _) => Outcome::Contradicted,
+        _ => Outcome::Mixed,
     }
 }
 
@@ -471,7 +511,7 @@ fn improvement_table(out: &mut String, sweep: &SweepData, env: EnvKind) {
         (Abs, Qua, "P(TV_abs > TV_qua)".into(), "rate_total_variation", total_variation, Better::Higher),
     ]);
     // The paper's "without the jerky control of abs": each integral variant's fluctuation
-    // against abs's (shown, not part of a verdict).
+    // against abs's (the verdict's `smoother_than_abs_outcome` reads these rows).
     for k in RewardKind::INTEGRAL {
         let n = k.name();
         rows.extend([
@@ -649,6 +689,23 @@ fn verdict(out: &mut String, sweep: &SweepData, env: EnvKind, policy: Policy) ->
         outcome.text()
     );
     outcomes.push(("DDPG-abs fluctuates more than DDPG-qua".into(), outcome));
+    // The paper's "without the jerky control of abs", per integral variant.
+    for kind in RewardKind::INTEGRAL {
+        let against = |f: fn(&Metrics) -> f64, metric: &str| {
+            let c = compare_with(sweep, env, kind, RewardKind::Abs, policy, f, Better::Lower, metric);
+            fmt_interval(c.improvement, 2, fmt_p)
+        };
+        let outcome = smoother_than_abs_outcome(sweep, env, kind, policy);
+        let _ = writeln!(
+            out,
+            "- {} against DDPG-abs: P(rate peak after the transient < abs's) = {}, P(rate total variation < abs's) = {} — **{}**.",
+            method_label(kind),
+            against(peak_after, "rate_peak_after_transient"),
+            against(total_variation, "rate_total_variation"),
+            outcome.text()
+        );
+        outcomes.push((format!("{} avoids DDPG-abs's jerky control", method_label(kind)), outcome));
+    }
     out.push('\n');
     outcomes
 }
@@ -1251,7 +1308,7 @@ pub fn report_text_with(sweep: &SweepData, figures: &[Figure], ablations: &[(Env
     let mut verdicts = String::from("## Verdict (computed from the intervals)\n\n");
     let _ = writeln!(
         verdicts,
-        "A PI variant's claim is **reproduced** only when the 95 % interval of P(sse_PI < sse_qua) lies above 0.5 and its median episodic reward is within {COST_LIMIT_PCT} % of DDPG-qua's (the paper's cost); **contradicted** when that interval lies below 0.5, or when the interval of P(reward_PI > reward_qua) lies below 0.5 at a median cost above {COST_LIMIT_PCT} % whatever the error does (the claim's \"at little reward cost\" is then reliably false); otherwise **inconclusive**, with the seeds per variant that would be expected to decide it if the interval shrank as 1/√n around the same estimate. The abs claim is reproduced when both intervals of P(abs > qua) on the fluctuation metrics lie above 0.5, contradicted when both lie below.\n"
+        "A PI variant's claim is **reproduced** only when the 95 % interval of P(sse_PI < sse_qua) lies above 0.5 and its median episodic reward is within {COST_LIMIT_PCT} % of DDPG-qua's (the paper's cost); **contradicted** when that interval lies below 0.5, or when the interval of P(reward_PI > reward_qua) lies below 0.5 at a median cost above {COST_LIMIT_PCT} % whatever the error does (the claim's \"at little reward cost\" is then reliably false); otherwise **inconclusive**, with the seeds per variant that would be expected to decide it if the interval shrank as 1/√n around the same estimate. The abs claim is reproduced when both intervals of P(abs > qua) on the fluctuation metrics lie above 0.5, contradicted when both lie below. A PI variant's \"without the jerky control of abs\" is reproduced (smoother than abs) when neither interval of P(PI < abs) on the fluctuation metrics lies below 0.5 and at least one lies above, contradicted (jerkier) when neither lies above and at least one below, mixed when one lies above and the other below.\n"
     );
     let mut outcomes = Vec::new();
     for env in &envs {
@@ -1620,6 +1677,9 @@ mod tests {
             assert_eq!(pi_outcome(&s, EnvKind::Acc, RewardKind::Pi1, policy), Outcome::Reproduced);
             assert_eq!(pi_outcome(&s, EnvKind::Acc, RewardKind::Pi2, policy), Outcome::Reproduced);
             assert_eq!(abs_outcome(&s, EnvKind::Acc, policy), Outcome::Reproduced);
+            for kind in RewardKind::INTEGRAL {
+                assert_eq!(smoother_than_abs_outcome(&s, EnvKind::Acc, kind, policy), Outcome::Reproduced);
+            }
         }
         let text = report_text(&s, &[]);
         for needle in [
@@ -1654,6 +1714,52 @@ mod tests {
         assert!(text.contains("| DDPG-abs | IPO-abs -19.786 | 8 of 10"), "{text}");
         // The optimum under each objective: pi1's cost against IPO-qua.
         assert!(text.contains("| IPO-pi1 | -9.117641 | 0.073 % |"), "{text}");
+    }
+
+    /// "Without the jerky control of abs" by the rule fixed before session 15's test: smoother
+    /// when neither fluctuation interval of P(PI < abs) lies below 0.5 and one lies above.
+    #[test]
+    fn smoother_than_abs_needs_one_metric_above_and_none_below() {
+        // abs: peak 3.0 … 3.9, TV 27 … 36.
+        let cases: [(fn(u64) -> (f64, f64), fn(u64) -> (f64, f64), Outcome, Outcome); 2] = [
+            // pi1 lower on the peak, abs's own TV (a tie); pi2 above abs on both.
+            (
+                |s| (0.3, 27.0 + s as f64),
+                |s| (10.0 + s as f64, 100.0 + s as f64),
+                Outcome::Reproduced,
+                Outcome::Contradicted,
+            ),
+            // pi1 lower on the peak, higher on TV; pi2 abs's own fluctuation on both.
+            (
+                |_| (0.3, 100.0),
+                |s| (3.0 + 0.1 * s as f64, 27.0 + s as f64),
+                Outcome::Mixed,
+                Outcome::Inconclusive(None),
+            ),
+        ];
+        for (pi1, pi2, want1, want2) in cases {
+            let s = sweep(|kind, seed| {
+                let q = qua(seed);
+                let with = |(peak, tv): (f64, f64)| metrics(q.steady_state_error, q.episodic_reward, peak, tv);
+                match kind {
+                    RewardKind::Pi1 => with(pi1(seed)),
+                    RewardKind::Pi2 => with(pi2(seed)),
+                    RewardKind::Abs => abs(seed),
+                    RewardKind::Qua | RewardKind::Iasa => q,
+                }
+            });
+            assert_eq!(smoother_than_abs_outcome(&s, EnvKind::Acc, RewardKind::Pi1, Policy::Final), want1);
+            assert_eq!(smoother_than_abs_outcome(&s, EnvKind::Acc, RewardKind::Pi2, Policy::Final), want2);
+            let text = report_text(&s, &[]);
+            for (label, want) in [("DDPG-qua-pi1", &want1), ("DDPG-qua-pi2", &want2)] {
+                let line = format!("{label} avoids DDPG-abs's jerky control — **{}**", want.text());
+                assert!(text.contains(&line), "report lacks `{line}`");
+            }
+        }
+        // Without abs runs (`reproduce --methods qua,pi1,pi2`) nothing is assessed.
+        let mut s = sweep(|_, seed| qua(seed));
+        s.runs.retain(|r| r.kind != RewardKind::Abs);
+        assert_eq!(smoother_than_abs_outcome(&s, EnvKind::Acc, RewardKind::Pi1, Policy::Final), Outcome::NotAssessable);
     }
 
     #[test]
