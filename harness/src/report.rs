@@ -1721,7 +1721,9 @@ mod tests {
     #[test]
     fn smoother_than_abs_needs_one_metric_above_and_none_below() {
         // abs: peak 3.0 … 3.9, TV 27 … 36.
-        let cases: [(fn(u64) -> (f64, f64), fn(u64) -> (f64, f64), Outcome, Outcome); 2] = [
+        // Per seed, a variant's (peak after the transient, total variation).
+        type Fluctuation = fn(u64) -> (f64, f64);
+        let cases: [(Fluctuation, Fluctuation, Outcome, Outcome); 2] = [
             // pi1 lower on the peak, abs's own TV (a tie); pi2 above abs on both.
             (
                 |s| (0.3, 27.0 + s as f64),
