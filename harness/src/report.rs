@@ -351,28 +351,46 @@ fn pi_decision(ei: &Interval, ri: &Interval, cost: f64, n: usize) -> Outcome {
     }
 }
 
-/// The abs claim: abs fluctuates more than qua, on both fluctuation metrics (docs/spec.md §5):
-/// "reproduced" when both intervals of P(abs > qua) lie above 0.5, "contradicted" when both lie
-/// below, otherwise "inconclusive" (with the larger of the seed counts of the undecided ones).
-pub fn abs_outcome(sweep: &SweepData, env: EnvKind, policy: Policy) -> Outcome {
-    let mut dirs = Vec::new();
+/// `kind` against `base` on both fluctuation metrics (docs/spec.md §5), `better` the claimed
+/// direction: the two directions, then for the undecided ones the largest seed estimate and
+/// whether one was a tie (no estimate). `None` when either side has no runs.
+fn fluctuation_directions(
+    sweep: &SweepData,
+    env: EnvKind,
+    kind: RewardKind,
+    base: RewardKind,
+    policy: Policy,
+    better: Better,
+) -> Option<([Direction; 2], Option<usize>, bool)> {
+    let mut dirs = [Direction::Undecided; 2];
     let mut needed: Option<usize> = None;
     let mut tie = false;
-    for (f, name) in
-        [(peak_after as fn(&Metrics) -> f64, "rate_peak_after_transient"), (total_variation, "rate_total_variation")]
-    {
-        // "Improvement" here is the paper's claimed direction: abs larger.
-        let c = compare(sweep, env, RewardKind::Abs, policy, f, Better::Higher, name);
-        let Some(i) = c.improvement else { return Outcome::NotAssessable };
-        let d = stats::direction(&i);
-        if d == Direction::Undecided {
+    let metrics =
+        [(peak_after as fn(&Metrics) -> f64, "rate_peak_after_transient"), (total_variation, "rate_total_variation")];
+    for (d, (f, name)) in dirs.iter_mut().zip(metrics) {
+        let c = compare_with(sweep, env, kind, base, policy, f, better, name);
+        let i = c.improvement?;
+        *d = stats::direction(&i);
+        if *d == Direction::Undecided {
             match stats::seeds_needed(c.n.0.min(c.n.1), &i) {
                 Some(k) => needed = Some(needed.map_or(k, |m| m.max(k))),
                 None => tie = true,
             }
         }
-        dirs.push(d);
     }
+    Some((dirs, needed, tie))
+}
+
+/// The abs claim: abs fluctuates more than qua, on both fluctuation metrics (docs/spec.md §5):
+/// "reproduced" when both intervals of P(abs > qua) lie above 0.5, "contradicted" when both lie
+/// below, otherwise "inconclusive" (with the larger of the seed counts of the undecided ones).
+pub fn abs_outcome(sweep: &SweepData, env: EnvKind, policy: Policy) -> Outcome {
+    // "Improvement" here is the paper's claimed direction: abs larger.
+    let Some((dirs, needed, tie)) =
+        fluctuation_directions(sweep, env, RewardKind::Abs, RewardKind::Qua, policy, Better::Higher)
+    else {
+        return Outcome::NotAssessable;
+    };
     if dirs.iter().all(|d| *d == Direction::Better) {
         Outcome::Reproduced
     } else if dirs.iter().all(|d| *d == Direction::Worse) {
@@ -383,36 +401,24 @@ pub fn abs_outcome(sweep: &SweepData, env: EnvKind, policy: Policy) -> Outcome {
 }
 
 /// The paper's "without the jerky control of abs" for one integral variant: its fluctuation
-/// against abs's on both metrics (docs/spec.md §5), P(PI < abs). "reproduced" (smoother than
-/// abs) when neither interval lies below 0.5 and at least one above; "contradicted" (jerkier)
-/// when neither lies above and at least one below; "mixed" when one lies above and the other
-/// below; otherwise "inconclusive" (both contain 0.5). This is the rule docs/recipe.md fixed
-/// before session 15's fresh-seed test, weaker than [`abs_outcome`]'s "both": the paper claims
-/// only that the PI rewards avoid abs's jerk, not that they beat it on every measure.
+/// against abs's on both metrics, P(PI < abs). "reproduced" (smoother than abs) when neither
+/// interval lies below 0.5 and at least one above; "contradicted" (jerkier) when neither lies
+/// above and at least one below; "mixed" when one lies above and the other below; otherwise
+/// "inconclusive" (both contain 0.5). This is the rule docs/recipe.md fixed before session 15's
+/// fresh-seed test, weaker than [`abs_outcome`]'s "both": the paper claims only that the PI
+/// rewards avoid abs's jerk, not that they beat it on every measure.
 pub fn smoother_than_abs_outcome(sweep: &SweepData, env: EnvKind, kind: RewardKind, policy: Policy) -> Outcome {
-    let mut better = 0;
-    let mut worse = 0;
-    let mut needed: Option<usize> = None;
-    let mut tie = false;
-    for (f, name) in
-        [(peak_after as fn(&Metrics) -> f64, "rate_peak_after_transient"), (total_variation, "rate_total_variation")]
-    {
-        let c = compare_with(sweep, env, kind, RewardKind::Abs, policy, f, Better::Lower, name);
-        let Some(i) = c.improvement else { return Outcome::NotAssessable };
-        match stats::direction(&i) {
-            Direction::Better => better += 1,
-            Direction::Worse => worse += 1,
-            Direction::Undecided => match stats::seeds_needed(c.n.0.min(c.n.1), &i) {
-                Some(k) => needed = Some(needed.map_or(k, |m| m.max(k))),
-                None => tie = true,
-            },
-        }
-    }
+    let Some((dirs, needed, tie)) = fluctuation_directions(sweep, env, kind, RewardKind::Abs, policy, Better::Lower)
+    else {
+        return Outcome::NotAssessable;
+    };
+    let better = dirs.contains(&Direction::Better);
+    let worse = dirs.contains(&Direction::Worse);
     match (better, worse) {
-        (0, 0) => Outcome::Inconclusive(if tie { None } else { needed }),
-        (_, 0) => Outcome::Reproduced,
-        (0, _) => Outcome::Contradicted,
-        _ => Outcome::Mixed,
+        (false, false) => Outcome::Inconclusive(if tie { None } else { needed }),
+        (true, false) => Outcome::Reproduced,
+        (false, true) => Outcome::Contradicted,
+        (true, true) => Outcome::Mixed,
     }
 }
 
