@@ -352,27 +352,33 @@ fn pi_decision(ei: &Interval, ri: &Interval, cost: f64, n: usize) -> Outcome {
 }
 
 /// `kind` against `base` on both fluctuation metrics (docs/spec.md §5), `better` the claimed
-/// direction: the two directions, then for the undecided ones the largest seed estimate and
-/// whether one was a tie (no estimate). `None` when either side has no runs.
-fn fluctuation_directions(
+/// direction: the rate's peak after the transient, then its total variation. The verdict lines
+/// print these intervals and decide on them, so each is drawn once.
+fn fluctuation_comparisons(
     sweep: &SweepData,
     env: EnvKind,
     kind: RewardKind,
     base: RewardKind,
     policy: Policy,
     better: Better,
-) -> Option<([Direction; 2], Option<usize>, bool)> {
+) -> [Comparison; 2] {
+    [
+        compare_with(sweep, env, kind, base, policy, peak_after, better, "rate_peak_after_transient"),
+        compare_with(sweep, env, kind, base, policy, total_variation, better, "rate_total_variation"),
+    ]
+}
+
+/// The directions of [`fluctuation_comparisons`], then for the undecided ones the largest seed
+/// estimate and whether one was a tie (no estimate). `None` when either side has no runs.
+fn fluctuation_directions(comparisons: &[Comparison; 2]) -> Option<([Direction; 2], Option<usize>, bool)> {
     let mut dirs = [Direction::Undecided; 2];
     let mut needed: Option<usize> = None;
     let mut tie = false;
-    let metrics =
-        [(peak_after as fn(&Metrics) -> f64, "rate_peak_after_transient"), (total_variation, "rate_total_variation")];
-    for (d, (f, name)) in dirs.iter_mut().zip(metrics) {
-        let c = compare_with(sweep, env, kind, base, policy, f, better, name);
-        let i = c.improvement?;
-        *d = stats::direction(&i);
+    for (d, c) in dirs.iter_mut().zip(comparisons) {
+        let i = c.improvement.as_ref()?;
+        *d = stats::direction(i);
         if *d == Direction::Undecided {
-            match stats::seeds_needed(c.n.0.min(c.n.1), &i) {
+            match stats::seeds_needed(c.n.0.min(c.n.1), i) {
                 Some(k) => needed = Some(needed.map_or(k, |m| m.max(k))),
                 None => tie = true,
             }
@@ -384,11 +390,21 @@ fn fluctuation_directions(
 /// The abs claim: abs fluctuates more than qua, on both fluctuation metrics (docs/spec.md §5):
 /// "reproduced" when both intervals of P(abs > qua) lie above 0.5, "contradicted" when both lie
 /// below, otherwise "inconclusive" (with the larger of the seed counts of the undecided ones).
+/// (The verdict itself calls [`abs_decision`] on the comparisons it prints.)
+#[cfg(test)]
 pub fn abs_outcome(sweep: &SweepData, env: EnvKind, policy: Policy) -> Outcome {
-    // "Improvement" here is the paper's claimed direction: abs larger.
-    let Some((dirs, needed, tie)) =
-        fluctuation_directions(sweep, env, RewardKind::Abs, RewardKind::Qua, policy, Better::Higher)
-    else {
+    abs_decision(&abs_comparisons(sweep, env, policy))
+}
+
+/// abs against qua on both fluctuation metrics; "improvement" here is the paper's claimed
+/// direction: abs larger.
+fn abs_comparisons(sweep: &SweepData, env: EnvKind, policy: Policy) -> [Comparison; 2] {
+    fluctuation_comparisons(sweep, env, RewardKind::Abs, RewardKind::Qua, policy, Better::Higher)
+}
+
+/// The rule of [`abs_outcome`] on its comparisons.
+fn abs_decision(comparisons: &[Comparison; 2]) -> Outcome {
+    let Some((dirs, needed, tie)) = fluctuation_directions(comparisons) else {
         return Outcome::NotAssessable;
     };
     if dirs.iter().all(|d| *d == Direction::Better) {
@@ -407,9 +423,15 @@ pub fn abs_outcome(sweep: &SweepData, env: EnvKind, policy: Policy) -> Outcome {
 /// "inconclusive" (both contain 0.5). This is the rule docs/recipe.md fixed before session 15's
 /// fresh-seed test, weaker than [`abs_outcome`]'s "both": the paper claims only that the PI
 /// rewards avoid abs's jerk, not that they beat it on every measure.
+/// (The verdict itself calls [`smoother_than_abs_decision`] on the comparisons it prints.)
+#[cfg(test)]
 pub fn smoother_than_abs_outcome(sweep: &SweepData, env: EnvKind, kind: RewardKind, policy: Policy) -> Outcome {
-    let Some((dirs, needed, tie)) = fluctuation_directions(sweep, env, kind, RewardKind::Abs, policy, Better::Lower)
-    else {
+    smoother_than_abs_decision(&fluctuation_comparisons(sweep, env, kind, RewardKind::Abs, policy, Better::Lower))
+}
+
+/// The rule of [`smoother_than_abs_outcome`] on its comparisons (P(PI < abs)).
+fn smoother_than_abs_decision(comparisons: &[Comparison; 2]) -> Outcome {
+    let Some((dirs, needed, tie)) = fluctuation_directions(comparisons) else {
         return Outcome::NotAssessable;
     };
     let better = dirs.contains(&Direction::Better);
@@ -517,7 +539,7 @@ fn improvement_table(out: &mut String, sweep: &SweepData, env: EnvKind) {
         (Abs, Qua, "P(TV_abs > TV_qua)".into(), "rate_total_variation", total_variation, Better::Higher),
     ]);
     // The paper's "without the jerky control of abs": each integral variant's fluctuation
-    // against abs's (the verdict's `smoother_than_abs_outcome` reads these rows).
+    // against abs's (the verdict's `smoother_than_abs_decision` decides on the same intervals: one named stream each).
     for k in RewardKind::INTEGRAL {
         let n = k.name();
         rows.extend([
@@ -673,8 +695,7 @@ fn verdict(out: &mut String, sweep: &SweepData, env: EnvKind, policy: Policy) ->
         );
         outcomes.push((format!("{} cuts qua's steady-state error at little reward cost", method_label(kind)), outcome));
     }
-    let p = compare(sweep, env, RewardKind::Abs, policy, peak_after, Better::Higher, "rate_peak_after_transient");
-    let t = compare(sweep, env, RewardKind::Abs, policy, total_variation, Better::Higher, "rate_total_variation");
+    let [p, t] = abs_comparisons(sweep, env, policy);
     let ipo = match (sweep.optimal_of(env, RewardKind::Abs), sweep.optimal_of(env, RewardKind::Qua)) {
         (Some(a), Some(q)) => format!(
             "; the optimal baselines: peak {:.3} vs {:.3}, total variation {:.3} vs {:.3} {}",
@@ -686,7 +707,7 @@ fn verdict(out: &mut String, sweep: &SweepData, env: EnvKind, policy: Policy) ->
         ),
         _ => String::new(),
     };
-    let outcome = abs_outcome(sweep, env, policy);
+    let outcome = abs_decision(&[p.clone(), t.clone()]);
     let _ = writeln!(
         out,
         "- DDPG-abs: P(rate peak after the transient > qua's) = {}, P(rate total variation > qua's) = {}{ipo} — **{}**.",
@@ -697,17 +718,15 @@ fn verdict(out: &mut String, sweep: &SweepData, env: EnvKind, policy: Policy) ->
     outcomes.push(("DDPG-abs fluctuates more than DDPG-qua".into(), outcome));
     // The paper's "without the jerky control of abs", per integral variant.
     for kind in RewardKind::INTEGRAL {
-        let against = |f: fn(&Metrics) -> f64, metric: &str| {
-            let c = compare_with(sweep, env, kind, RewardKind::Abs, policy, f, Better::Lower, metric);
-            fmt_interval(c.improvement, 2, fmt_p)
-        };
-        let outcome = smoother_than_abs_outcome(sweep, env, kind, policy);
+        let comparisons = fluctuation_comparisons(sweep, env, kind, RewardKind::Abs, policy, Better::Lower);
+        let outcome = smoother_than_abs_decision(&comparisons);
+        let [p, t] = comparisons;
         let _ = writeln!(
             out,
             "- {} against DDPG-abs: P(rate peak after the transient < abs's) = {}, P(rate total variation < abs's) = {} — **{}**.",
             method_label(kind),
-            against(peak_after, "rate_peak_after_transient"),
-            against(total_variation, "rate_total_variation"),
+            fmt_interval(p.improvement, 2, fmt_p),
+            fmt_interval(t.improvement, 2, fmt_p),
             outcome.text()
         );
         outcomes.push((format!("{} avoids DDPG-abs's jerky control", method_label(kind)), outcome));
