@@ -539,7 +539,8 @@ fn improvement_table(out: &mut String, sweep: &SweepData, env: EnvKind) {
         (Abs, Qua, "P(TV_abs > TV_qua)".into(), "rate_total_variation", total_variation, Better::Higher),
     ]);
     // The paper's "without the jerky control of abs": each integral variant's fluctuation
-    // against abs's (the verdict's `smoother_than_abs_decision` decides on the same intervals: one named stream each).
+    // against abs's (the verdict's `smoother_than_abs_decision` decides on the same intervals:
+    // one named stream each).
     for k in RewardKind::INTEGRAL {
         let n = k.name();
         rows.extend([
@@ -695,7 +696,9 @@ fn verdict(out: &mut String, sweep: &SweepData, env: EnvKind, policy: Policy) ->
         );
         outcomes.push((format!("{} cuts qua's steady-state error at little reward cost", method_label(kind)), outcome));
     }
-    let [p, t] = abs_comparisons(sweep, env, policy);
+    let comparisons = abs_comparisons(sweep, env, policy);
+    let outcome = abs_decision(&comparisons);
+    let [p, t] = comparisons;
     let ipo = match (sweep.optimal_of(env, RewardKind::Abs), sweep.optimal_of(env, RewardKind::Qua)) {
         (Some(a), Some(q)) => format!(
             "; the optimal baselines: peak {:.3} vs {:.3}, total variation {:.3} vs {:.3} {}",
@@ -707,7 +710,6 @@ fn verdict(out: &mut String, sweep: &SweepData, env: EnvKind, policy: Policy) ->
         ),
         _ => String::new(),
     };
-    let outcome = abs_decision(&[p.clone(), t.clone()]);
     let _ = writeln!(
         out,
         "- DDPG-abs: P(rate peak after the transient > qua's) = {}, P(rate total variation > qua's) = {}{ipo} — **{}**.",
