@@ -434,7 +434,7 @@ pub struct ReproduceArgs {
     /// Training runs at a time (default: the available cores).
     #[arg(long)]
     pub jobs: Option<usize>,
-    /// Sweep directory: runs/, optimal/, logs/, figures/, report.md, table.csv.
+    /// Sweep directory: runs/, optimal/, logs/, figures/, report.md, table.csv, learning.csv.
     #[arg(long, value_name = "DIR", default_value = "runs/reproduce")]
     pub out: PathBuf,
     /// Budget of every run in environment steps (replaces train.env_steps; default: each

@@ -16,7 +16,7 @@ use anyhow::{Context, Result};
 use pireward::{EnvKind, Metrics, RewardKind};
 
 use crate::results::{
-    is_success, method_label, model_title, paper_ddpg, paper_ipo, rate_unit, Figure, Place, Policy, SweepData,
+    is_success, method_label, model_title, paper_ddpg, paper_ipo, rate_unit, Figure, Place, Policy, RunData, SweepData,
     SUCCESS_GAP,
 };
 use crate::stats::{self, Better, Direction, Interval};
@@ -198,6 +198,143 @@ pub fn write_table_csv(sweep: &SweepData, path: &Path) -> Result<()> {
         Ok(())
     };
     write().with_context(|| format!("cannot write {}", path.display()))
+}
+
+// ---------------------------------------------------------------------------------------------
+// learning.csv and the learning table: where the runs stand over the budget (descriptive)
+
+/// One evaluation step of a method's learning curves, summarised over the seeds evaluated there.
+#[derive(Clone, Debug, PartialEq)]
+pub struct LearningPoint {
+    /// Environment steps taken when the evaluations ran.
+    pub env_steps: u64,
+    /// Seeds with an evaluation at this step.
+    pub seeds: usize,
+    /// Base episodic reward of the evaluated policies: 25 % quantile, median, 75 % quantile.
+    pub reward: [f64; 3],
+    /// Steady-state error of the evaluated policies: the same three quantiles.
+    pub sse: [f64; 3],
+}
+
+/// The quartiles and the median (`numpy.percentile`'s interpolation); NaN for no values.
+fn quartiles(xs: &[f64]) -> [f64; 3] {
+    [0.25, 0.5, 0.75].map(|q| stats::quantile(xs, q).unwrap_or(f64::NAN))
+}
+
+/// A method's learning curves over its seeds, one point per evaluation step, in step order:
+/// the median and the quartiles across seeds of each evaluation's base episodic reward and
+/// steady-state error (the figure `learning_<model>.svg` draws one seed and the band of all).
+pub fn learning_points(sweep: &SweepData, env: EnvKind, kind: RewardKind) -> Vec<LearningPoint> {
+    let mut at: std::collections::BTreeMap<u64, (Vec<f64>, Vec<f64>)> = std::collections::BTreeMap::new();
+    for r in sweep.runs_of(env, kind) {
+        for c in &r.curve {
+            let cell = at.entry(c.env_steps).or_default();
+            cell.0.push(c.metrics.episodic_reward);
+            cell.1.push(c.metrics.steady_state_error);
+        }
+    }
+    at.into_iter()
+        .map(|(env_steps, (reward, sse))| LearningPoint {
+            env_steps,
+            seeds: reward.len(),
+            reward: quartiles(&reward),
+            sse: quartiles(&sse),
+        })
+        .collect()
+}
+
+/// The environment steps of a run's best evaluation by base episodic reward (the first of equal
+/// ones, as training keeps its best policy), or `None` for a run without evaluations.
+pub fn best_evaluation_steps(r: &RunData) -> Option<u64> {
+    let mut best: Option<(u64, f64)> = None;
+    for c in &r.curve {
+        let x = c.metrics.episodic_reward;
+        if best.is_none_or(|(_, b)| x > b) {
+            best = Some((c.env_steps, x));
+        }
+    }
+    best.map(|(steps, _)| steps)
+}
+
+/// The columns of `learning.csv`.
+pub const LEARNING_CSV_HEADER: [&str; 10] = [
+    "env",
+    "method",
+    "env_steps",
+    "seeds",
+    "reward_q25",
+    "reward_median",
+    "reward_q75",
+    "sse_q25",
+    "sse_median",
+    "sse_q75",
+];
+
+/// Write `learning.csv`: per model, method and evaluation step, [`learning_points`] at full
+/// precision, for plotting the curves over seeds elsewhere.
+pub fn write_learning_csv(sweep: &SweepData, path: &Path) -> Result<()> {
+    let write = || -> Result<()> {
+        let mut w = csv::Writer::from_path(path)?;
+        w.write_record(LEARNING_CSV_HEADER)?;
+        for env in sweep.envs() {
+            for kind in methods(sweep, env) {
+                for p in learning_points(sweep, env, kind) {
+                    let mut rec = vec![
+                        env.name().to_string(),
+                        kind.name().to_string(),
+                        p.env_steps.to_string(),
+                        p.seeds.to_string(),
+                    ];
+                    rec.extend(p.reward.iter().chain(&p.sse).map(f64::to_string));
+                    w.write_record(&rec)?;
+                }
+            }
+        }
+        w.flush()?;
+        Ok(())
+    };
+    write().with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// The fractions of the budget the learning table shows before the end.
+const LEARNING_FRACTIONS: [(u64, u64, &str); 4] = [(1, 8, "1/8"), (1, 4, "1/4"), (1, 2, "1/2"), (3, 4, "3/4")];
+
+/// The learning table: per method, the median over seeds of the evaluated reward at fractions of
+/// the budget (the last evaluation at or before each), the final and the best policies' medians,
+/// and where the best evaluations came. Descriptive; nothing is decided on it.
+fn learning_section(out: &mut String, sweep: &SweepData, envs: &[EnvKind]) {
+    let _ = writeln!(
+        out,
+        "## Learning over the budget
+"
+    );
+    let _ = writeln!(
+        out,
+        "Descriptive, nothing is decided on it. Median over seeds of the deterministic evaluation's base episodic reward at fractions of the step budget (the last evaluation at or before each), of the final policy's and of each seed's best evaluation, and the median step at which the best evaluation came. A final median below the earlier ones is drift after the best. Every evaluation step's median and quartiles, with the steady-state error's, are in `learning.csv`.\n"
+    );
+    let fractions: Vec<&str> = LEARNING_FRACTIONS.iter().map(|f| f.2).collect();
+    let _ = writeln!(out, "| Model | Method | seeds | {} | final | best | best at (steps) |", fractions.join(" | "));
+    let _ = writeln!(out, "|{}", " --- |".repeat(6 + fractions.len()));
+    let cell = |x: Option<f64>| x.filter(|x| !x.is_nan()).map_or("—".into(), fmt_r);
+    for env in envs {
+        let budget = sweep.config(*env).train.env_steps;
+        for kind in methods(sweep, *env) {
+            let runs = sweep.runs_of(*env, kind);
+            if runs.is_empty() {
+                continue;
+            }
+            let points = learning_points(sweep, *env, kind);
+            let at = |a: u64, b: u64| points.iter().rfind(|p| p.env_steps <= budget * a / b).map(|p| p.reward[1]);
+            let best_at: Vec<f64> = runs.iter().filter_map(|r| best_evaluation_steps(r)).map(|s| s as f64).collect();
+            let mut row = vec![model_title(*env).to_string(), method_label(kind).to_string(), runs.len().to_string()];
+            row.extend(LEARNING_FRACTIONS.iter().map(|&(a, b, _)| cell(at(a, b))));
+            row.push(cell(stats::median(&sweep.sample(*env, kind, Policy::Final, reward))));
+            row.push(cell(stats::median(&sweep.sample(*env, kind, Policy::Best, reward))));
+            row.push(stats::median(&best_at).map_or("—".into(), |s| format!("{s:.0}")));
+            let _ = writeln!(out, "| {} |", row.join(" | "));
+        }
+    }
+    out.push('\n');
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -1427,6 +1564,7 @@ pub fn report_text_with(sweep: &SweepData, figures: &[Figure], ablations: &[(Env
         }
     }
     o.push('\n');
+    learning_section(&mut o, sweep, &envs);
 
     let _ = writeln!(o, "## Figures\n");
     let _ = writeln!(
@@ -2165,5 +2303,65 @@ mod tests {
         assert_eq!(svg.matches("<circle").count(), 80, "{svg}");
         assert!(svg.contains("DDPG-qua-pi2"), "the variants label the axis");
         let _ = fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn learning_table_and_csv_follow_the_curves_over_seeds() {
+        use pireward::train::CurvePoint;
+        // qua's ten seeds evaluated at 1/8, 1/4, 1/2, 3/4 and the end of ACC's 80,000-step
+        // budget, seed s at −100 − s, −20 − s, −10 − s (its best), −12 − s, −15 − s; seed 9 also
+        // at 30,000 steps with its best reward, so its best came first there.
+        let mut s = sweep(|_, seed| qua(seed));
+        assert_eq!(s.config(EnvKind::Acc).train.env_steps, 80_000);
+        for r in s.runs.iter_mut().filter(|r| r.kind == RewardKind::Qua) {
+            let x = r.seed as f64;
+            let mut points = vec![(10_000, -100.0), (20_000, -20.0), (40_000, -10.0), (60_000, -12.0), (80_000, -15.0)];
+            if r.seed == 9 {
+                points.insert(2, (30_000, -10.0));
+            }
+            r.curve = points
+                .into_iter()
+                .map(|(env_steps, reward)| CurvePoint {
+                    episode: env_steps / 600,
+                    env_steps,
+                    metrics: metrics(0.1 * x, reward - x, 0.3, 7.0),
+                })
+                .collect();
+        }
+        let qua_run = |seed: u64| s.runs.iter().find(|r| r.kind == RewardKind::Qua && r.seed == seed).unwrap();
+        assert_eq!(best_evaluation_steps(qua_run(9)), Some(30_000), "the first of equal rewards");
+        assert_eq!(best_evaluation_steps(qua_run(0)), Some(40_000));
+        let pi1_run = s.runs.iter().find(|r| r.kind == RewardKind::Pi1).unwrap();
+        assert_eq!(best_evaluation_steps(pi1_run), None, "no evaluations");
+
+        let points = learning_points(&s, EnvKind::Acc, RewardKind::Qua);
+        let steps: Vec<u64> = points.iter().map(|p| p.env_steps).collect();
+        assert_eq!(steps, [10_000, 20_000, 30_000, 40_000, 60_000, 80_000], "in step order");
+        let first = &points[0];
+        assert_eq!((first.seeds, first.reward), (10, [-106.75, -104.5, -102.25]), "numpy's quartiles");
+        assert_eq!(points[2].seeds, 1, "only seed 9 was evaluated at 30,000");
+        assert!((first.sse[1] - 0.45).abs() < 1e-12, "{:?}", first.sse);
+        assert!(learning_points(&s, EnvKind::Acc, RewardKind::Pi1).is_empty());
+
+        let text = report_text(&s, &[]);
+        let row = text.lines().find(|l| l.starts_with("| ACC | DDPG-qua | 10 |")).expect("a learning row for qua");
+        assert_eq!(row, "| ACC | DDPG-qua | 10 | -104.500 | -24.500 | -14.500 | -16.500 | -9.345 | -9.345 | 40000 |");
+        let pi1 = text.lines().find(|l| l.starts_with("| ACC | DDPG-qua-pi1 | 10 |")).unwrap();
+        assert_eq!(pi1.matches(" — ").count(), 5, "no curves: four fractions and the best step: {pi1}");
+        let at = |needle: &str| text.find(needle).unwrap_or_else(|| panic!("no `{needle}`"));
+        assert!(at("## Rate fluctuations") < at("## Learning over the budget"));
+        assert!(at("## Learning over the budget") < at("## Figures"));
+
+        let path = std::env::temp_dir().join(format!("pireward-learning-{}.csv", std::process::id()));
+        write_learning_csv(&s, &path).unwrap();
+        let csv = fs::read_to_string(&path).unwrap();
+        let _ = fs::remove_file(&path);
+        let mut lines = csv.lines();
+        assert_eq!(lines.next(), Some(LEARNING_CSV_HEADER.join(",").as_str()));
+        assert_eq!(
+            lines.next().map(|l| l.split(',').take(7).collect::<Vec<_>>().join(",")).as_deref(),
+            Some("acc,qua,10000,10,-106.75,-104.5,-102.25")
+        );
+        assert_eq!(csv.lines().count(), 1 + 6, "one row per qua evaluation step, none for methods without curves");
     }
 }

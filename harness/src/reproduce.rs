@@ -2,7 +2,7 @@
 //! baseline, trains every reward variant (and the rival method IASA, docs/spec.md §12, unless
 //! `--no-iasa`) on every selected model for seeds `F..F+S-1` (`--first-seed F`, default 0) as child
 //! `pireward train` processes (`J` at a time, so a crash stays contained and every run is
-//! bit-identical to running it alone), then writes `report.md`, `table.csv` and the figures.
+//! bit-identical to running it alone), then writes `report.md`, `table.csv`, `learning.csv` and the figures.
 //!
 //! Re-running is cheap and safe: a run directory whose `summary.json` carries this sweep's
 //! config hash and episode count is skipped, one with only a checkpoint is resumed, and one that
@@ -152,6 +152,7 @@ pub fn run(args: ReproduceArgs) -> Result<()> {
     let ablations = report::ablation_table(&sweep);
     let figures = crate::figures::write_all(&sweep, &ablations, &out.join("figures"))?;
     report::write_table_csv(&sweep, &out.join("table.csv"))?;
+    report::write_learning_csv(&sweep, &out.join("learning.csv"))?;
     if !sweep.ablations.is_empty() {
         report::write_ablations_csv(&ablations, &out.join("ablations.csv"))?;
     }

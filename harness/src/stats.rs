@@ -25,6 +25,12 @@ pub fn median(xs: &[f64]) -> Option<f64> {
     Some(if n % 2 == 1 { v[n / 2] } else { 0.5 * (v[n / 2 - 1] + v[n / 2]) })
 }
 
+/// The `q`-quantile (`0 ≤ q ≤ 1`) by linear interpolation between closest ranks, as
+/// `numpy.percentile`'s default; `None` for no values.
+pub fn quantile(xs: &[f64], q: f64) -> Option<f64> {
+    (!xs.is_empty()).then(|| quantile_sorted(&sorted(xs), q))
+}
+
 /// The interquartile mean: the mean of the values left after dropping `⌊n/4⌋` from each end of
 /// the sorted sample — `scipy.stats.trim_mean(x, 0.25)`, which is what `rliable`'s
 /// `aggregate_iqm` computes. For fewer than four values nothing is dropped.

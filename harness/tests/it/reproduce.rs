@@ -69,9 +69,40 @@ fn reduced_sweep_writes_everything_and_skips_on_rerun() {
         "Verdict",
         "Wall time",
         "Per-seed",
+        "Learning over the budget",
     ] {
         assert!(report.contains(needle), "report.md lacks `{needle}`");
     }
+    // learning.csv: with one seed a method, every row is that run's evaluation in curve.csv.
+    let learning = std::fs::read_to_string(out.join("learning.csv")).unwrap();
+    let mut lines = learning.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let mut n_points = 0;
+    for line in lines {
+        let row: Vec<&str> = line.split(',').collect();
+        let (env, method, steps) = (row[0], row[1], row[2]);
+        assert_eq!(row[3], "1", "{line}");
+        let curve =
+            std::fs::read_to_string(out.join("runs").join(format!("{env}-{method}-seed0")).join("curve.csv")).unwrap();
+        let mut curve_lines = curve.lines();
+        let curve_header: Vec<&str> = curve_lines.next().unwrap().split(',').collect();
+        let point: Vec<&str> = curve_lines
+            .map(|l| l.split(',').collect::<Vec<&str>>())
+            .find(|c| c[curve_header.iter().position(|h| *h == "env_steps").unwrap()] == steps)
+            .unwrap_or_else(|| panic!("{env} {method}: no evaluation at {steps} steps"));
+        for (q, col) in
+            [("reward_q25", "episodic_reward"), ("reward_median", "episodic_reward"), ("sse_q75", "steady_state_error")]
+        {
+            assert_eq!(cell(&row, &header, q), cell(&point, &curve_header, col), "{line}");
+        }
+        n_points += 1;
+    }
+    let evaluations: usize = ["acc", "lane"]
+        .iter()
+        .flat_map(|env| ["qua", "pi1", "pi2", "abs", "iasa"].map(|m| format!("{env}-{m}-seed0")))
+        .map(|run| std::fs::read_to_string(out.join("runs").join(run).join("curve.csv")).unwrap().lines().count() - 1)
+        .sum();
+    assert!(n_points > 0 && n_points == evaluations, "{n_points} rows, {evaluations} evaluations");
     // No ablation sweeps beside it: no ablation figure and no ablations.csv.
     assert!(!out.join("figures/ablations_acc.svg").exists() && !report.contains("ablations_acc.svg"));
     assert!(!out.join("ablations.csv").exists());
