@@ -60,7 +60,8 @@ pub enum Command {
     /// Replay an action sequence from a file and print its metrics.
     Simulate(SimulateArgs),
     /// Reproduce the paper: the optimal baseline and every reward variant on both models over
-    /// several seeds, then DIR/report.md (Tables III and IV), DIR/table.csv and the figures.
+    /// several seeds, then DIR/report.md (Tables III and IV), DIR/table.csv, DIR/learning.csv and
+    /// the figures.
     Reproduce(ReproduceArgs),
     /// Print the per-run commands of a plan file (DIR/jobs.tsv, written by `reproduce` and
     /// `sweep`), one a line for GNU parallel; run one of them (`--index I`, e.g. a Kubernetes

@@ -303,11 +303,7 @@ const LEARNING_FRACTIONS: [(u64, u64, &str); 4] = [(1, 8, "1/8"), (1, 4, "1/4"),
 /// the budget (the last evaluation at or before each), the final and the best policies' medians,
 /// and where the best evaluations came. Descriptive; nothing is decided on it.
 fn learning_section(out: &mut String, sweep: &SweepData, envs: &[EnvKind]) {
-    let _ = writeln!(
-        out,
-        "## Learning over the budget
-"
-    );
+    let _ = writeln!(out, "## Learning over the budget\n");
     let _ = writeln!(
         out,
         "Descriptive, nothing is decided on it. Median over seeds of the deterministic evaluation's base episodic reward at fractions of the step budget (the last evaluation at or before each), of the final policy's and of each seed's best evaluation, and the median step at which the best evaluation came. A final median below the earlier ones is drift after the best. Every evaluation step's median and quartiles, with the steady-state error's, are in `learning.csv`.\n"
