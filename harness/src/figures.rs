@@ -194,6 +194,7 @@ fn panel<Y>(
     lines: &[Line],
     tf: fn(f64) -> f64,
     log: bool,
+    x_fmt: Option<fn(&f64) -> String>,
 ) -> Result<()>
 where
     Y: AsRangedCoord<Value = f64>,
@@ -213,6 +214,9 @@ where
     mesh.x_desc(x_label).y_desc(y_label).light_line_style(RGBColor(235, 235, 235));
     if log {
         mesh.y_label_formatter(&decade);
+    }
+    if let Some(f) = &x_fmt {
+        mesh.x_label_formatter(f);
     }
     mesh.draw().map_err(|e| err(&e))?;
     let finite = |xs: &[f64], ys: &[f64]| -> Vec<(f64, f64)> {
@@ -280,7 +284,7 @@ fn time_series(
     if log_panel {
         let (top, bottom) = root.split_vertically(height / 2);
         let (lo, hi) = linear_y(lines);
-        panel(&top, title, &x_label, y_label, x, lo..hi, lines, identity, false)?;
+        panel(&top, title, &x_label, y_label, x, lo..hi, lines, identity, false, None)?;
         let (lo, hi) = log_y(lines, magnitude);
         panel(
             &bottom,
@@ -292,16 +296,28 @@ fn time_series(
             lines,
             magnitude,
             true,
+            None,
         )?;
     } else {
         let (lo, hi) = linear_y(lines);
-        panel(&root, title, &x_label, y_label, x, lo..hi, lines, identity, false)?;
+        panel(&root, title, &x_label, y_label, x, lo..hi, lines, identity, false, None)?;
     }
     root.present().map_err(|e| anyhow!("{}: {e}", path.display()))
 }
 
 fn cost(v: f64) -> f64 {
     (-v).max(LOG_FLOOR)
+}
+
+/// An environment-step tick: whole thousands as `20k` (plotters' own labels read `20000.0`, and
+/// the last one was cut at the right edge), anything else as a whole number.
+fn steps_label(v: &f64) -> String {
+    let r = v.round();
+    if r != 0.0 && r % 1000.0 == 0.0 {
+        format!("{}k", r / 1000.0)
+    } else {
+        format!("{r}")
+    }
 }
 
 /// The learning curves of one model: steady-state error and episodic cost against environment
@@ -323,6 +339,7 @@ fn learning_curves(path: &Path, sweep: &SweepData, env: EnvKind) -> Result<()> {
         &sse_lines,
         magnitude,
         true,
+        Some(steps_label),
     )?;
     let mut cost_lines = curve_lines(sweep, env, |c| c.metrics.episodic_reward);
     let x = x_range(&cost_lines, env_steps);
@@ -349,6 +366,7 @@ fn learning_curves(path: &Path, sweep: &SweepData, env: EnvKind) -> Result<()> {
         &cost_lines,
         cost,
         true,
+        Some(steps_label),
     )?;
     root.present().map_err(|e| anyhow!("{}: {e}", path.display()))
 }
@@ -683,7 +701,15 @@ pub fn write_all(sweep: &SweepData, ablations: &[(EnvKind, Vec<AblationRow>)], d
 
 #[cfg(test)]
 mod tests {
-    use super::log_ticks;
+    use super::{log_ticks, steps_label};
+
+    #[test]
+    fn step_ticks_read_in_thousands() {
+        assert_eq!(steps_label(&20000.0), "20k");
+        assert_eq!(steps_label(&640000.0), "640k");
+        assert_eq!(steps_label(&0.0), "0");
+        assert_eq!(steps_label(&2500.4), "2500", "not a whole thousand: the whole number");
+    }
 
     #[test]
     fn log_ticks_label_a_narrow_cost_axis_below_ten() {
