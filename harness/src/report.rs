@@ -1151,7 +1151,7 @@ fn selection_section(out: &mut String, sweep: &SweepData, envs: &[EnvKind]) {
     );
     let _ = writeln!(
         out,
-        "Per option: each variant's median over seeds of the normalised final gap (J_opt − J)/|J_opt| of the base episodic reward (qua, pi1, pi2 against IPO-qua; abs against IPO-abs; the rival IASA, when the options were run with it, as a fifth variant against IPO-qua), then the **score**, the median over the variants (lower is better); scores within 1 % of the lowest are tied and broken by the same score on the best policies. Every row is restricted to the seeds all options share (`seeds`: the fewest a variant has in that row; 0 = a variant missing, no score). Options beyond the paper (warm start, observing t/T and c_I) are never candidates and are left out.\n"
+        "Per option: each variant's median over seeds of the normalised final gap (J_opt − J)/|J_opt| of the base episodic reward (qua, pi1, pi2 against IPO-qua; abs against IPO-abs; the rival IASA, when the options were run with it, as a fifth variant against IPO-qua), then the **score**, the median over the variants (lower is better); scores within 1 % of the lowest are tied and broken by the same score on the best policies. Every row is restricted to the seeds all options share (`seeds`: the fewest a variant has in that row; 0 = a variant missing, no score); an option that shares no seed with the main runs (a test on fresh seeds) is not an option of the search and is named below the table. Options beyond the paper (warm start, observing t/T and c_I) are never candidates and are left out.\n"
     );
     // IASA counts as a fifth variant (docs/recipe.md) once the search ran it; a search of the
     // four variants alone is scored over those four, as it was planned.
@@ -1167,20 +1167,50 @@ fn selection_section(out: &mut String, sweep: &SweepData, envs: &[EnvKind]) {
         });
     let kinds: Vec<RewardKind> = RewardKind::METHODS.into_iter().filter(|k| with_iasa || !k.is_iasa()).collect();
     let head: Vec<String> = kinds.iter().map(|k| format!("gap {}", k.name())).collect();
-    let _ = writeln!(out, "| Model | Option | seeds | {} | score (final) | score (best) | chosen |", head.join(" | "));
-    let _ = writeln!(out, "| --- | --- | --- |{} --- | --- | --- |", " --- |".repeat(kinds.len()));
     let mut held_out: Vec<String> = Vec::new();
     let mut confirm: Vec<String> = Vec::new();
     let mut no_common: Vec<&str> = Vec::new();
+    let mut apart_lines: Vec<String> = Vec::new();
+    let mut table: Vec<String> = Vec::new();
+    let seeds_of = |a: &crate::results::Ablation, env: EnvKind| -> Vec<u64> {
+        let mut s: Vec<u64> = a.runs.iter().filter(|r| r.0 == env).map(|r| r.2).collect();
+        s.sort_unstable();
+        s.dedup();
+        s
+    };
     for env in envs {
-        // The seeds every candidate covering this model was run on, so every row compares the
-        // same seeds (an option run on more seeds is restricted too).
+        // An option sharing no seed with the main runs (a test on fresh seeds) is not an option
+        // of this search: it is left out, named, rather than emptying every row's shared seeds.
+        let main_seeds: Vec<u64> = {
+            let mut s: Vec<u64> = sweep.runs.iter().filter(|r| r.env == *env).map(|r| r.seed).collect();
+            s.sort_unstable();
+            s.dedup();
+            s
+        };
+        let (search, apart): (Vec<&crate::results::Ablation>, Vec<&crate::results::Ablation>) = candidates
+            .iter()
+            .filter(|a| covers(a, *env))
+            .partition(|a| main_seeds.is_empty() || seeds_of(a, *env).iter().any(|s| main_seeds.contains(s)));
+        if !apart.is_empty() {
+            let named: Vec<String> =
+                apart.iter().map(|a| format!("`{}` (seeds {})", a.option, seed_list(&seeds_of(a, *env)))).collect();
+            apart_lines.push(format!(
+                "{}: left out of the search, sharing no seed with the main runs (seeds {}): {}. An option on other seeds is a test, read in the ablation table above.{}",
+                model_title(*env),
+                seed_list(&main_seeds),
+                named.join(", "),
+                if search.is_empty() { " No option is left, so the rule has nothing to choose." } else { "" }
+            ));
+        }
+        if search.is_empty() {
+            continue;
+        }
+        // The seeds every option of the search was run on, so every row compares the same
+        // seeds (an option run on more seeds is restricted too).
         let seeds: Vec<u64> = {
             let mut common: Option<Vec<u64>> = None;
-            for a in candidates.iter().filter(|a| covers(a, *env)) {
-                let mut s: Vec<u64> = a.runs.iter().filter(|r| r.0 == *env).map(|r| r.2).collect();
-                s.sort_unstable();
-                s.dedup();
+            for a in &search {
+                let s = seeds_of(a, *env);
                 common = Some(match common {
                     None => s,
                     Some(c) => c.into_iter().filter(|x| s.contains(x)).collect(),
@@ -1205,7 +1235,7 @@ fn selection_section(out: &mut String, sweep: &SweepData, envs: &[EnvKind]) {
                     })
                     .collect(),
             )];
-            for a in candidates.iter().filter(|a| covers(a, *env)) {
+            for a in &search {
                 let cells = kinds
                     .iter()
                     .map(|&k| {
@@ -1237,19 +1267,18 @@ fn selection_section(out: &mut String, sweep: &SweepData, envs: &[EnvKind]) {
                 Some((g, _)) => g.iter().map(|x| format!("{x:.3}")).collect::<Vec<_>>().join(" | "),
                 None => vec!["—"; kinds.len()].join(" | "),
             };
-            let _ = writeln!(
-                out,
+            table.push(format!(
                 "| {} | {name} | {n} | {gaps} | {} | {} | {} |",
                 model_title(*env),
                 fin.as_ref().map_or("—".into(), |x| format!("{:.3}", x.1)),
                 best.map_or("—".into(), |x| format!("{x:.3}")),
                 if chosen == Some(i) { "**yes**" } else { "" }
-            );
+            ));
         }
         // The held-out check: the rows run on more seeds than the shared ones, scored by the
         // same rule on the extra seeds they all have, which took no part in the choice.
         let mut every: Vec<u64> = sweep.runs.iter().filter(|r| r.env == *env).map(|r| r.seed).collect();
-        for a in candidates.iter().filter(|a| covers(a, *env)) {
+        for a in &search {
             every.extend(a.runs.iter().filter(|r| r.0 == *env).map(|r| r.2));
         }
         every.sort_unstable();
@@ -1304,7 +1333,21 @@ fn selection_section(out: &mut String, sweep: &SweepData, envs: &[EnvKind]) {
             Some(c) => {
                 let name = &rows[c].0;
                 let pair: Vec<u64> = extra[c].iter().copied().filter(|s| extra[0].contains(s)).collect();
-                if pair.is_empty() {
+                if pair.is_empty() && extra[0].is_empty() {
+                    // Neither has seeds beyond the choice's: name fresh ones, past every seed run.
+                    let next = candidates
+                        .iter()
+                        .flat_map(|a| seeds_of(a, *env))
+                        .chain(main_seeds.iter().copied())
+                        .max()
+                        .map_or(0, |m| m + 1);
+                    confirm.push(format!(
+                        "- {}: the rule chooses `{name}` on seeds {}; **not confirmed yet**: the main runs have no seeds beyond those, so run both on fresh seeds (for example `--first-seed {next} --seeds {}`).",
+                        model_title(*env),
+                        seed_list(&seeds),
+                        seeds.len()
+                    ));
+                } else if pair.is_empty() {
                     confirm.push(format!(
                         "- {}: the rule chooses `{name}`; **not confirmed yet**: it has no held-out seeds in common with the main runs (run it on seeds {} too).",
                         model_title(*env),
@@ -1335,7 +1378,18 @@ fn selection_section(out: &mut String, sweep: &SweepData, envs: &[EnvKind]) {
             None => {}
         }
     }
-    out.push('\n');
+    if !table.is_empty() {
+        let _ =
+            writeln!(out, "| Model | Option | seeds | {} | score (final) | score (best) | chosen |", head.join(" | "));
+        let _ = writeln!(out, "| --- | --- | --- |{} --- | --- | --- |", " --- |".repeat(kinds.len()));
+        for line in table {
+            let _ = writeln!(out, "{line}");
+        }
+        out.push('\n');
+    }
+    for line in apart_lines {
+        let _ = writeln!(out, "{line}\n");
+    }
     if !no_common.is_empty() {
         let _ = writeln!(
             out,
@@ -2196,8 +2250,8 @@ mod tests {
         fs::write(run.join("config.toml"), config::to_text(cfg)).unwrap();
     }
 
-    /// Options on seeds of their own (fresh seeds beside the main runs' 0–9) share none with each
-    /// other, so the selection has no score and says why instead of choosing.
+    /// Options on seeds of their own (fresh seeds beside the main runs' 0–9) are no options of
+    /// the search: they are named as left out, and with nothing left the rule chooses nothing.
     #[test]
     fn options_that_share_no_seed_get_no_choice_and_a_reason() {
         let dir = std::env::temp_dir().join(format!("pireward-no-common-{}", std::process::id()));
@@ -2214,8 +2268,52 @@ mod tests {
         let mut s = sweep(|kind, seed| if kind == RewardKind::Abs { abs(seed) } else { qua(seed) });
         s.ablations = crate::results::load_ablations(&dir).unwrap();
         let text = report_text(&s, &[]);
-        assert!(text.contains("| ACC | fresh | 0 | — |") && !text.contains("| **yes** |"), "{text}");
-        assert!(text.contains("ACC: no seed is shared by all the options, so no row has a score"), "{text}");
+        // No selection row for it (its ablation rows, "| ACC | fresh | DDPG-…", stay).
+        assert!(!text.contains("| ACC | fresh | 0 |") && !text.contains("| ACC | fresh | 5 |"), "{text}");
+        assert!(!text.contains("| **yes** |"), "{text}");
+        assert!(
+            text.contains("ACC: left out of the search, sharing no seed with the main runs (seeds 0–9): `fresh` (seeds 10–14), `other` (seeds 20–24). An option on other seeds is a test, read in the ablation table above. No option is left, so the rule has nothing to choose."),
+            "{text}"
+        );
+        assert!(!text.contains("| Model | Option | seeds | gap qua"), "no table without a row: {text}");
+        // An option on the main runs' seeds 0–4 is a search again, scored on those seeds, while
+        // the fresh one stays out (before, it emptied every row's shared seeds).
+        for kind in RewardKind::ALL {
+            for seed in 0..5 {
+                let m =
+                    if kind == RewardKind::Abs { metrics(0.1, -19.9, 0.3, 7.5) } else { metrics(0.1, -9.2, 0.3, 7.5) };
+                write_option_run(&dir, "better", kind, seed, m, &cfg);
+            }
+        }
+        s.ablations = crate::results::load_ablations(&dir).unwrap();
+        let text = report_text(&s, &[]);
+        assert!(
+            text.contains("| ACC | better | 5 | 0.010 | 0.010 | 0.010 | 0.006 | 0.010 |")
+                && text.contains("| **yes** |"),
+            "{text}"
+        );
+        assert!(text.contains("| ACC | main runs | 5 |") && !text.contains("| ACC | fresh | 5 |"), "{text}");
+        assert!(text.contains("`fresh` (seeds 10–14), `other` (seeds 20–24). An option on other seeds is a test, read in the ablation table above.\n"), "{text}");
+        assert!(!text.contains("no seed is shared by all the options"), "{text}");
+        // Chosen on 0–4 with the main runs' 5–9 held out, it has no runs there: run it there.
+        assert!(
+            text.contains("- ACC: the rule chooses `better`; **not confirmed yet**: it has no held-out seeds in common with the main runs (run it on seeds 5–9 too)."),
+            "{text}"
+        );
+        // On every seed of the main runs, nothing is held out: fresh seeds past every seed run.
+        for kind in RewardKind::ALL {
+            for seed in 5..10 {
+                let m =
+                    if kind == RewardKind::Abs { metrics(0.1, -19.9, 0.3, 7.5) } else { metrics(0.1, -9.2, 0.3, 7.5) };
+                write_option_run(&dir, "better", kind, seed, m, &cfg);
+            }
+        }
+        s.ablations = crate::results::load_ablations(&dir).unwrap();
+        let text = report_text(&s, &[]);
+        assert!(
+            text.contains("- ACC: the rule chooses `better` on seeds 0–9; **not confirmed yet**: the main runs have no seeds beyond those, so run both on fresh seeds (for example `--first-seed 25 --seeds 10`)."),
+            "{text}"
+        );
         let _ = fs::remove_dir_all(&dir);
     }
 
