@@ -1438,6 +1438,11 @@ pub fn choose(rows: &[(Option<f64>, Option<f64>)]) -> Option<usize> {
     })
 }
 
+/// `1 run`, `2 runs`: a count with its noun in the right number.
+fn counted(n: usize, one: &str, many: &str) -> String {
+    format!("{n} {}", if n == 1 { one } else { many })
+}
+
 /// `0–4` for a contiguous run of seeds, else the list.
 fn seed_list(seeds: &[u64]) -> String {
     match (seeds.first(), seeds.last()) {
@@ -1490,10 +1495,10 @@ pub fn report_text_with(sweep: &SweepData, figures: &[Figure], ablations: &[(Env
     let _ = writeln!(o, "- Models: {}", envs.iter().map(|e| model_title(*e)).collect::<Vec<_>>().join(", "));
     let _ = writeln!(
         o,
-        "- Seeds: {} ({} per variant), {} training runs at a time",
+        "- Seeds: {} ({} per variant), {} at a time",
         seeds_text(&sweep.seeds),
         sweep.seed_count(),
-        sweep.jobs
+        counted(sweep.jobs, "training run", "training runs")
     );
     for env in &envs {
         let c = sweep.config(*env);
@@ -1668,12 +1673,12 @@ pub fn report_text_with(sweep: &SweepData, figures: &[Figure], ablations: &[(Env
     let _ = writeln!(o, "## Wall time\n");
     let _ = writeln!(
         o,
-        "- This invocation: **{:.1} s ({:.1} min)** with {} runs at a time on {} cores: {} runs trained from scratch, {} resumed, {} skipped as complete{}.",
+        "- This invocation: **{:.1} s ({:.1} min)** with {} at a time on {} cores: {} trained from scratch, {} resumed, {} skipped as complete{}.",
         t.wall_seconds,
         t.wall_seconds / 60.0,
-        sweep.jobs,
+        counted(sweep.jobs, "run", "runs"),
         std::thread::available_parallelism().map_or(1, |n| n.get()),
-        t.trained,
+        counted(t.trained, "run", "runs"),
         t.resumed,
         t.skipped,
         if t.interrupted { "; interrupted" } else { "" }
@@ -1691,9 +1696,9 @@ pub fn report_text_with(sweep: &SweepData, figures: &[Figure], ablations: &[(Env
     if t.skipped > 0 || t.resumed > 0 {
         let _ = writeln!(
             o,
-            "- Runs were skipped or resumed, so this invocation's wall time is not the cost of the whole sweep; from scratch it would take about Σ run wall / jobs ≈ {:.1} min at {} jobs (if the runs pack evenly).",
+            "- Runs were skipped or resumed, so this invocation's wall time is not the cost of the whole sweep; from scratch it would take about Σ run wall / jobs ≈ {:.1} min at {} (if the runs pack evenly).",
             run_seconds / 60.0 / sweep.jobs as f64,
-            sweep.jobs
+            counted(sweep.jobs, "job", "jobs")
         );
     } else if is_default {
         let met = if t.wall_seconds <= 900.0 { "met" } else { "**not met**" };
