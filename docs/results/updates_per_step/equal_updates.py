@@ -1,4 +1,4 @@
-"""Session 21's f per variant (docs/recipe.md "Session 21"; session 22's part 3 added a row): the share of a longer budget's gain in
+"""Session 21's f per variant (docs/recipe.md "Session 21"; session 22 added two rows): the share of a longer budget's gain in
 median final base episodic reward that more updates per environment step recover on the same data,
 f = (J_more_updates - J_1x) / (J_equal_updates - J_1x), over seeds 0-9; shown only where the longer
 budget moved the median by more than 10 % of |J_1x|. Run from anywhere: python3 equal_updates.py"""
@@ -32,7 +32,9 @@ CELLS = [('acc', 'acc_utd_4', 'acc_320k_30_seeds/table.csv', '4x budget (320,000
          ('lane', 'lane_utd_4', 'lane_200k_70_seeds/table.csv', '4x budget (200,000)'),
          ('acc', 'acc_utd_2', 'acc_160k_30_seeds/table.csv', '2x budget (160,000)'),
          # session 22, part 3: 4 updates a step at a quarter of both learning rates
-         ('lane', 'lane_utd_4_lr_quarter', 'lane_200k_70_seeds/table.csv', '4x budget (200,000)')]
+         ('lane', 'lane_utd_4_lr_quarter', 'lane_200k_70_seeds/table.csv', '4x budget (200,000)'),
+         # session 22, part 4: the same on ACC
+         ('acc', 'acc_utd_4_lr_quarter', 'acc_320k_30_seeds/table.csv', '4x budget (320,000)')]
 for env, option, table, name in CELLS:
     print(f'== {env}: {option} against the {name}, seeds 0-9')
     for m in ['qua', 'pi1', 'pi2', 'abs']:
