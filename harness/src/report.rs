@@ -1277,7 +1277,7 @@ fn selection_section(out: &mut String, sweep: &SweepData, envs: &[EnvKind]) {
         }
         // The held-out check: the rows run on more seeds than the shared ones, scored by the
         // same rule on the extra seeds they all have, which took no part in the choice.
-        let mut every: Vec<u64> = sweep.runs.iter().filter(|r| r.env == *env).map(|r| r.seed).collect();
+        let mut every: Vec<u64> = main_seeds.clone();
         for a in &search {
             every.extend(a.runs.iter().filter(|r| r.0 == *env).map(|r| r.2));
         }
@@ -2283,13 +2283,20 @@ mod tests {
         assert!(!text.contains("| Model | Option | seeds | gap qua"), "no table without a row: {text}");
         // An option on the main runs' seeds 0–4 is a search again, scored on those seeds, while
         // the fresh one stays out (before, it emptied every row's shared seeds).
-        for kind in RewardKind::ALL {
-            for seed in 0..5 {
-                let m =
-                    if kind == RewardKind::Abs { metrics(0.1, -19.9, 0.3, 7.5) } else { metrics(0.1, -9.2, 0.3, 7.5) };
-                write_option_run(&dir, "better", kind, seed, m, &cfg);
+        // The option "better": near the optimum on every variant, on the given seeds.
+        let write_better = |seeds: std::ops::Range<u64>| {
+            for kind in RewardKind::ALL {
+                for seed in seeds.clone() {
+                    let m = if kind == RewardKind::Abs {
+                        metrics(0.1, -19.9, 0.3, 7.5)
+                    } else {
+                        metrics(0.1, -9.2, 0.3, 7.5)
+                    };
+                    write_option_run(&dir, "better", kind, seed, m, &cfg);
+                }
             }
-        }
+        };
+        write_better(0..5);
         s.ablations = crate::results::load_ablations(&dir).unwrap();
         let text = report_text(&s, &[]);
         assert!(
@@ -2306,13 +2313,7 @@ mod tests {
             "{text}"
         );
         // On every seed of the main runs, nothing is held out: fresh seeds past every seed run.
-        for kind in RewardKind::ALL {
-            for seed in 5..10 {
-                let m =
-                    if kind == RewardKind::Abs { metrics(0.1, -19.9, 0.3, 7.5) } else { metrics(0.1, -9.2, 0.3, 7.5) };
-                write_option_run(&dir, "better", kind, seed, m, &cfg);
-            }
-        }
+        write_better(5..10);
         s.ablations = crate::results::load_ablations(&dir).unwrap();
         let text = report_text(&s, &[]);
         assert!(
