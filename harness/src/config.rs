@@ -97,10 +97,11 @@ pub fn load(env: EnvKind, source: &Source, overrides: &[String]) -> Result<Confi
             add_known_tables(&mut value, &defaults, ov);
         }
     }
+    let base = value.clone();
     for ov in overrides {
         apply_override(&mut value, ov).with_context(|| format!("{origin}: override `{ov}`"))?;
     }
-    let cfg = from_value(value, &origin)?;
+    let cfg = from_value(value, &origin).map_err(|e| blame_override(base, overrides, &origin).unwrap_or(e))?;
     if cfg.env() != env {
         return Err(anyhow!(
             "{origin}: key `env`: the file describes `{}` but --env is `{}`",
@@ -109,6 +110,22 @@ pub fn load(env: EnvKind, source: &Source, overrides: &[String]) -> Result<Confi
         ));
     }
     Ok(cfg)
+}
+
+/// When the configuration with every `--set` applied is refused: if the file alone is accepted,
+/// the error of the first `--set` after which it is refused, labelled with that `--set`, so that
+/// `--set ddpg.actor_lr=abc` is not reported as a fault of the file. `None` when the file alone
+/// is refused, or when only the overrides together are (their error is then the file's, with
+/// every override applied).
+fn blame_override(mut value: toml::Value, overrides: &[String], origin: &str) -> Option<anyhow::Error> {
+    from_value(value.clone(), origin).ok()?;
+    for ov in overrides {
+        apply_override(&mut value, ov).ok()?;
+        if let Err(e) = from_value(value.clone(), &format!("{origin} with --set `{ov}`")) {
+            return Some(e);
+        }
+    }
+    None
 }
 
 /// Read a run directory's `config.toml` (what `train` wrote there).
@@ -188,6 +205,36 @@ mod props;
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A `--set` whose value the configuration refuses is named in the error, with the key and
+    /// what is allowed; a file that is itself refused is still reported as the file's fault.
+    #[test]
+    fn a_refused_set_is_named_as_the_culprit() {
+        let acc = Source::Default(EnvKind::Acc);
+        let sets = |v: &[&str]| v.iter().map(|s| s.to_string()).collect::<Vec<_>>();
+        let e = load(EnvKind::Acc, &acc, &sets(&["ddpg.batch_size=64", "ddpg.actor_lr=abc"])).unwrap_err().to_string();
+        assert!(
+            e.starts_with(
+                "(built-in configs/acc.toml) with --set `ddpg.actor_lr=abc`: key `ddpg.actor_lr`: invalid type"
+            ),
+            "{e}"
+        );
+        let e = load(EnvKind::Acc, &acc, &sets(&["ddpg.actor_lr=-1"])).unwrap_err().to_string();
+        assert!(e.contains("with --set `ddpg.actor_lr=-1`") && e.contains("ddpg.actor_lr"), "{e}");
+        // Accepted overrides leave the message alone; so does a file refused on its own.
+        assert!(load(EnvKind::Acc, &acc, &sets(&["ddpg.actor_lr=3e-4"])).is_ok());
+        let dir = std::env::temp_dir().join(format!("pireward-cfg-blame-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let bad = dir.join("bad.toml");
+        let text = default_text(EnvKind::Acc).replacen("dt_s = 0.1", "dt_s = -0.1", 1);
+        std::fs::write(&bad, text).unwrap();
+        let e = load(EnvKind::Acc, &Source::File(bad.clone()), &sets(&["ddpg.actor_lr=3e-4"])).unwrap_err().to_string();
+        assert!(
+            e.starts_with(&format!("{}: ", bad.display())) && !e.contains("--set") && e.contains("model.dt_s"),
+            "{e}"
+        );
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 
     /// A run directory's config.toml omits sections at their defaults; `--set` on it still
     /// reaches their keys, and a key the built-in config does not know is still refused.
