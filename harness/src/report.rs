@@ -1785,15 +1785,19 @@ mod tests {
                 });
             }
         }
-        // The measured optima (docs/spec.md §5, §6).
-        let optimal = [
-            (RewardKind::Qua, metrics(7.9e-8, -9.110979, 0.2397, 7.037)),
-            (RewardKind::Abs, metrics(1.6e-6, -19.785839, 3.2326, 27.264)),
-            (RewardKind::Pi1, metrics(3.0e-9, -9.117641, 0.2425, 7.101)),
-            (RewardKind::Pi2, metrics(2.0e-8, -9.110979, 0.2397, 7.037)),
-        ]
-        .map(|(kind, metrics)| OptimalData { env, kind, metrics, converged: true, traj: Series::default() })
-        .to_vec();
+        // The measured optima (docs/spec.md §5, §6); a variant beyond the paper's four gets qua's,
+        // so that these tests hold for any `RewardKind::ALL` (docs/extending.md).
+        let optimal = RewardKind::ALL
+            .map(|kind| {
+                let metrics = match kind {
+                    RewardKind::Abs => metrics(1.6e-6, -19.785839, 3.2326, 27.264),
+                    RewardKind::Pi1 => metrics(3.0e-9, -9.117641, 0.2425, 7.101),
+                    RewardKind::Pi2 => metrics(2.0e-8, -9.110979, 0.2397, 7.037),
+                    _ => metrics(7.9e-8, -9.110979, 0.2397, 7.037),
+                };
+                OptimalData { env, kind, metrics, converged: true, traj: Series::default() }
+            })
+            .to_vec();
         SweepData {
             seeds: 0..10,
             jobs: 2,
@@ -1805,6 +1809,17 @@ mod tests {
             timing: SweepTiming::default(),
             ablations: Vec::new(),
         }
+    }
+
+    /// The cells of one selection-table row, a gap per variant of `RewardKind::ALL` in its order:
+    /// `abs` for abs, `other` for every other variant (the tests give all but abs qua's runs).
+    fn gap_cells(abs: &str, other: &str) -> String {
+        RewardKind::ALL.map(|k| if k == RewardKind::Abs { abs } else { other }).join(" | ")
+    }
+
+    /// Where `kind` stands in `RewardKind::ALL`, the order of the rule's gaps.
+    fn position(kind: RewardKind) -> usize {
+        RewardKind::ALL.iter().position(|&k| k == kind).expect("a variant")
     }
 
     /// qua: errors 0.1 … 1.0, rewards −9.30 … −9.39; abs fluctuates 10× more than qua.
@@ -1879,7 +1894,7 @@ mod tests {
         let svg = fs::read_to_string(&path).unwrap();
         let _ = fs::remove_dir_all(&dir);
         assert!(!svg.contains("NaN") && svg.contains("DDPG-IASA"), "{svg}");
-        assert_eq!(svg.matches("<circle").count(), 100);
+        assert_eq!(svg.matches("<circle").count(), (RewardKind::ALL.len() + 1) * 10 * 2);
     }
 
     #[test]
@@ -1967,7 +1982,8 @@ mod tests {
                     RewardKind::Pi1 => with(pi1(seed)),
                     RewardKind::Pi2 => with(pi2(seed)),
                     RewardKind::Abs => abs(seed),
-                    RewardKind::Qua | RewardKind::Iasa => q,
+                    // qua, and any variant beyond the paper's four (docs/extending.md).
+                    _ => q,
                 }
             });
             assert_eq!(smoother_than_abs_outcome(&s, EnvKind::Acc, RewardKind::Pi1, Policy::Final), want1);
@@ -1992,8 +2008,7 @@ mod tests {
                 let q = qua(seed);
                 metrics(q.steady_state_error - 0.005, q.episodic_reward, 0.3, 7.5)
             }
-            RewardKind::Pi2 | RewardKind::Qua | RewardKind::Iasa => qua(seed),
-            RewardKind::Abs => qua(seed),
+            _ => qua(seed),
         });
         let i = compare(&s, EnvKind::Acc, RewardKind::Pi1, Policy::Final, sse, Better::Lower, "steady_state_error")
             .improvement
@@ -2018,9 +2033,10 @@ mod tests {
                 RewardKind::Pi1 => metrics(q.steady_state_error * 10.0, q.episodic_reward, 0.3, 7.5),
                 // 100× lower errors, but every reward 20 % worse than every qua reward.
                 RewardKind::Pi2 => metrics(q.steady_state_error / 100.0, -11.5 - 0.01 * seed as f64, 0.3, 7.5),
-                RewardKind::Qua | RewardKind::Iasa => q,
                 // abs fluctuates less than qua.
                 RewardKind::Abs => metrics(0.1, -21.0, 0.01, 1.0),
+                // qua, and any variant beyond the paper's four (docs/extending.md).
+                _ => q,
             }
         });
         assert_eq!(pi_outcome(&s, EnvKind::Acc, RewardKind::Pi1, Policy::Final), Outcome::Contradicted);
@@ -2098,8 +2114,10 @@ mod tests {
         let text = report_text(&s, &[]);
         assert!(text.contains("| ACC | huber_loss | DDPG-qua-pi1 | 3 (seeds 0–2) |"), "{text}");
         assert!(text.contains("| ACC | main runs | DDPG-qua | 10 |"), "{text}");
-        // Two of four variants: the selection rule has no score for the option.
-        assert!(text.contains("| ACC | huber_loss | 0 | — | — | — | — | — | — |  |"), "{text}");
+        // Two of the variants: the selection rule has no score for the option (a dash per gap, and
+        // for both scores).
+        let dashes = vec!["—"; RewardKind::ALL.len() + 2].join(" | ");
+        assert!(text.contains(&format!("| ACC | huber_loss | 0 | {dashes} |  |")), "{text}");
         assert!(text.contains("| ACC | warm (beyond the paper) | DDPG-qua-pi1 | 3 (seeds 0–2) |"), "{text}");
         assert_eq!(seed_list(&[3, 5]), "3, 5");
         assert_eq!(seed_list(&[11, 12]), "11–12");
@@ -2109,7 +2127,11 @@ mod tests {
 
         // The figure: a heading per option, a label per row, and one dot per row and panel.
         let rows = ablation_rows(&s, EnvKind::Acc);
-        assert_eq!(rows.len(), 4 + 2 + 2, "main runs: the four variants; huber_loss and warm: qua and pi1");
+        assert_eq!(
+            rows.len(),
+            RewardKind::ALL.len() + 2 + 2,
+            "main runs: every variant; huber_loss and warm: qua and pi1"
+        );
         // The PI claim per option, by the verdict's rule. huber_loss: pi1's error is always below
         // qua's and its reward always worse, by 0.97 % of qua's median (−9.4 against −9.31).
         let huber_pi1 = rows.iter().find(|r| r.option == "huber_loss" && r.kind == RewardKind::Pi1).unwrap();
@@ -2202,8 +2224,9 @@ mod tests {
         let (gaps, score) = selection_score(&s, EnvKind::Acc, &cells).unwrap();
         let q = (-9.110979 - (-9.30 - 0.01 * 4.5)) / 9.110979;
         let a = (-19.785839 - (-21.0 - 0.1 * 4.5)) / 19.785839;
-        assert!((gaps[0] - q).abs() < 1e-12 && (gaps[3] - a).abs() < 1e-12, "{gaps:?}");
-        // Three variants at q and one at a: the median over four is q.
+        let (qi, ai) = (position(RewardKind::Qua), position(RewardKind::Abs));
+        assert!((gaps[qi] - q).abs() < 1e-12 && (gaps[ai] - a).abs() < 1e-12, "{gaps:?}");
+        // abs at a and every other variant at q (three of the paper's four): the median is q.
         assert!((score - q).abs() < 1e-12);
         // A variant without runs leaves no score.
         let mut partial = cells.clone();
@@ -2231,9 +2254,10 @@ mod tests {
             (report_text(&s, &[]), s)
         };
         let (four, _) = text_with(&RewardKind::ALL);
-        assert!(four.contains("| gap abs | score (final)") && !four.contains("gap iasa"), "{four}");
+        let last = RewardKind::ALL[RewardKind::ALL.len() - 1].name();
+        assert!(four.contains(&format!("| gap {last} | score (final)")) && !four.contains("gap iasa"), "{four}");
         let (five, s) = text_with(&RewardKind::METHODS);
-        assert!(five.contains("| gap abs | gap iasa | score (final)"), "{five}");
+        assert!(five.contains(&format!("| gap {last} | gap iasa | score (final)")), "{five}");
         // The main runs have no IASA runs here, so only the option is scored.
         let cells: Cells = RewardKind::METHODS
             .into_iter()
@@ -2241,8 +2265,8 @@ mod tests {
             .collect();
         let (gaps, score) = selection_score(&s, EnvKind::Acc, &cells).unwrap();
         let q = (-9.110979 - (-9.30 - 0.01)) / 9.110979;
-        assert_eq!(gaps.len(), 5);
-        assert!((gaps[4] - q).abs() < 1e-12 && (score - q).abs() < 1e-12, "{gaps:?}");
+        assert_eq!(gaps.len(), RewardKind::METHODS.len());
+        assert!((gaps[RewardKind::METHODS.len() - 1] - q).abs() < 1e-12 && (score - q).abs() < 1e-12, "{gaps:?}");
         let _ = fs::remove_dir_all(&dir);
     }
 
@@ -2300,7 +2324,7 @@ mod tests {
         s.ablations = crate::results::load_ablations(&dir).unwrap();
         let text = report_text(&s, &[]);
         assert!(
-            text.contains("| ACC | better | 5 | 0.010 | 0.010 | 0.010 | 0.006 | 0.010 |")
+            text.contains(&format!("| ACC | better | 5 | {} | 0.010 |", gap_cells("0.006", "0.010")))
                 && text.contains("| **yes** |"),
             "{text}"
         );
@@ -2357,7 +2381,8 @@ mod tests {
         s.ablations = crate::results::load_ablations(&dir).unwrap();
         let text = report_text(&s, &[]);
         // Chosen on the shared seeds 0–4 (gap (9.2 − 9.110979)/9.110979 = 0.0098).
-        assert!(text.contains("| ACC | lucky | 5 | 0.010 | 0.010 | 0.010 | 0.006 | 0.010 |"), "{text}");
+        let row = format!("| ACC | lucky | 5 | {} | 0.010 |", gap_cells("0.006", "0.010"));
+        assert!(text.contains(&row), "{text}");
         assert!(text.contains("| **yes** |"), "{text}");
         // Held out: main runs at seed 7's −9.37 (0.028), lucky at −20 (1.195); all ten seeds:
         // main at the median −9.345 (0.026).
@@ -2399,8 +2424,8 @@ mod tests {
         crate::figures::seed_dots(&path, &s, EnvKind::Acc).unwrap();
         let svg = fs::read_to_string(&path).unwrap();
         assert!(svg.starts_with("<svg") && !svg.contains("NaN"));
-        // 4 variants × 10 seeds × (final, best) dots.
-        assert_eq!(svg.matches("<circle").count(), 80, "{svg}");
+        // Every variant × 10 seeds × (final, best) dots.
+        assert_eq!(svg.matches("<circle").count(), RewardKind::ALL.len() * 10 * 2, "{svg}");
         assert!(svg.contains("DDPG-qua-pi2"), "the variants label the axis");
         let _ = fs::remove_dir_all(&dir);
     }
