@@ -63,6 +63,12 @@ pub enum Command {
     /// several seeds, then DIR/report.md (Tables III and IV), DIR/table.csv, DIR/learning.csv and
     /// the figures.
     Reproduce(ReproduceArgs),
+    /// Pool the table.csv files of several sweeps of the same cells (seed sets trained in other
+    /// sessions, on other machines or cluster nodes; no run directories needed) into one
+    /// DIR/report.md (verdicts, tables and per-seed values as `reproduce` computes them) and one
+    /// DIR/table.csv. Refuses a run whose config hash is not the built-in configuration's at its
+    /// budget (with `--set`), a method with two budgets, and one seed with two results.
+    Pool(PoolArgs),
     /// Print the per-run commands of a plan file (DIR/jobs.tsv, written by `reproduce` and
     /// `sweep`), one a line for GNU parallel; run one of them (`--index I`, e.g. a Kubernetes
     /// Indexed Job's JOB_COMPLETION_INDEX or HTCondor's $(ProcId)); or rerun one here and compare
@@ -415,6 +421,31 @@ pub struct SimulateArgs {
     pub out: Option<PathBuf>,
 }
 
+/// Flags of `pireward pool`.
+#[derive(Args, Debug)]
+pub struct PoolArgs {
+    /// The table.csv files to pool (written by `reproduce`, or by an earlier `pool`).
+    #[arg(required = true, value_name = "TABLE.csv")]
+    pub tables: Vec<PathBuf>,
+    /// Output directory: report.md and table.csv.
+    #[arg(long, value_name = "DIR", default_value = "runs/pool")]
+    pub out: PathBuf,
+    /// The overrides the runs were trained with, as given to `reproduce --set` (repeatable;
+    /// `acc:`/`lane:` prefixes as there; the step budget comes from each row). Every row's
+    /// config_hash must equal the one recomputed from the built-in configuration with these.
+    #[arg(long = "set", value_name = "[MODEL:]KEY=VALUE")]
+    pub set: Vec<String>,
+}
+
+impl PoolArgs {
+    /// The command as the report names it.
+    pub fn command_line(&self) -> String {
+        let tables: Vec<String> = self.tables.iter().map(|t| t.display().to_string()).collect();
+        let sets: String = self.set.iter().map(|s| format!(" --set {s}")).collect();
+        format!("pireward pool {}{sets} --out {}", tables.join(" "), self.out.display())
+    }
+}
+
 /// The default `reproduce --seeds`.
 pub const DEFAULT_SEEDS: u64 = 10;
 
@@ -475,14 +506,7 @@ impl ReproduceArgs {
 
     /// Refuse a `MODEL:` prefix that names no model.
     pub fn check_prefixes(&self) -> Result<()> {
-        for s in &self.set {
-            if let Some((model, _)) = s.split_once(':') {
-                if !model.contains('=') && !matches!(model, "acc" | "lane") {
-                    bail!("--set {s}: unknown model prefix `{model}:` (allowed: acc:, lane:)");
-                }
-            }
-        }
-        Ok(())
+        check_model_prefixes(&self.set)
     }
 
     /// The overrides that apply to `env`: unprefixed ones, and those prefixed with its name.
@@ -491,7 +515,20 @@ impl ReproduceArgs {
     }
 }
 
-fn model_overrides(env: EnvKind, set: &[String]) -> Vec<String> {
+/// Refuse a `--set MODEL:KEY=VALUE` whose `MODEL:` names no model.
+pub fn check_model_prefixes(set: &[String]) -> Result<()> {
+    for s in set {
+        if let Some((model, _)) = s.split_once(':') {
+            if !model.contains('=') && !matches!(model, "acc" | "lane") {
+                bail!("--set {s}: unknown model prefix `{model}:` (allowed: acc:, lane:)");
+            }
+        }
+    }
+    Ok(())
+}
+
+/// The overrides of `set` that apply to `env`: unprefixed ones, and those prefixed with its name.
+pub fn model_overrides(env: EnvKind, set: &[String]) -> Vec<String> {
     set.iter()
         .filter_map(|s| match s.split_once(':') {
             Some((model, rest)) if !model.contains('=') => (model == env.name()).then(|| rest.to_string()),

@@ -3,7 +3,7 @@
 //!
 //! Module layers (an arrow is "imports"; there are no loops):
 //! - commands: `train_cmd` (train, eval, and the training loop `verify` reuses), `sweep`,
-//!   `reproduce`, `verify`, `cmd_baseline` (optimal, simulate), `bench`, `shm_tools`;
+//!   `reproduce`, `pool`, `verify`, `cmd_baseline` (optimal, simulate), `bench`, `shm_tools`;
 //! - `report` and `figures`, side by side → `results` (run data, statistics, paper numbers);
 //! - `slurm` (the backends: local, a Slurm job array, a plan file; claims; `pireward jobs`) →
 //!   `scheduler`, `cli`, `rundir`, `checkpoint`;
@@ -23,6 +23,7 @@ mod figures;
 mod line_aligned;
 mod mp;
 mod output;
+mod pool;
 mod report;
 mod reproduce;
 mod results;
@@ -60,6 +61,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Optimal(args) => cmd_baseline::optimal(args),
         Command::Simulate(args) => cmd_baseline::simulate(args),
         Command::Reproduce(args) => reproduce::run(args),
+        Command::Pool(args) => pool::run(&args),
         Command::Jobs(args) => slurm::jobs_command(&args),
         Command::Shm(c) => shm_tools::run_command(c),
         Command::TrainWorker(a) => mp::run_worker(a),

@@ -109,7 +109,7 @@ fn default_env_steps(env: EnvKind) -> u64 {
 /// The columns of `table.csv`: the run, the final policy's metrics, the best policy's, the wall
 /// time, the paper's two numbers, then the run's step budget, the steps it took and its
 /// `params_digest` (so anyone can recompute the statistics and check a run against a rerun).
-fn table_header() -> Vec<String> {
+pub(crate) fn table_header() -> Vec<String> {
     let mut h: Vec<String> = ["env", "method", "seed", "episodes", "config_hash"].map(String::from).to_vec();
     h.extend(Metrics::NAMES.iter().map(|n| format!("final_{n}")));
     h.push("best_episode".into());
@@ -1444,7 +1444,7 @@ fn counted(n: usize, one: &str, many: &str) -> String {
 }
 
 /// `0–4` for a contiguous run of seeds, else the list.
-fn seed_list(seeds: &[u64]) -> String {
+pub(crate) fn seed_list(seeds: &[u64]) -> String {
     match (seeds.first(), seeds.last()) {
         (Some(a), Some(b)) if b - a + 1 == seeds.len() as u64 && seeds.windows(2).all(|w| w[1] == w[0] + 1) => {
             if a == b {
@@ -1464,6 +1464,165 @@ fn seeds_text(seeds: &std::ops::Range<u64>) -> String {
     } else {
         format!("{}–{}", seeds.start, seeds.end - 1)
     }
+}
+
+/// The verdict section (returned) and, written to `o`, the **Outcome** lines that lead a report
+/// with each claim's one-word outcome.
+fn outcome_and_verdicts(o: &mut String, sweep: &SweepData, envs: &[EnvKind]) -> String {
+    let mut verdicts = String::from("## Verdict (computed from the intervals)\n\n");
+    let _ = writeln!(
+        verdicts,
+        "A PI variant's claim is **reproduced** only when the 95 % interval of P(sse_PI < sse_qua) lies above 0.5 and its median episodic reward is within {COST_LIMIT_PCT} % of DDPG-qua's (the paper's cost); **contradicted** when that interval lies below 0.5, or when the interval of P(reward_PI > reward_qua) lies below 0.5 at a median cost above {COST_LIMIT_PCT} % whatever the error does (the claim's \"at little reward cost\" is then reliably false); otherwise **inconclusive**, with the seeds per variant that would be expected to decide it if the interval shrank as 1/√n around the same estimate. The abs claim is reproduced when both intervals of P(abs > qua) on the fluctuation metrics lie above 0.5, contradicted when both lie below. A PI variant's \"without the jerky control of abs\" is reproduced (smoother than abs) when neither interval of P(PI < abs) on the fluctuation metrics lies below 0.5 and at least one lies above, contradicted (jerkier) when neither lies above and at least one below, mixed when one lies above and the other below.\n"
+    );
+    let mut outcomes = Vec::new();
+    for env in envs {
+        for policy in [Policy::Final, Policy::Best] {
+            let _ = writeln!(verdicts, "### {} — {} policy\n", model_title(*env), policy.name());
+            outcomes.push((*env, policy, verdict(&mut verdicts, sweep, *env, policy)));
+        }
+    }
+    let _ = writeln!(o, "**Outcome** (details in the Verdict section):\n");
+    for (env, policy, list) in &outcomes {
+        let items: Vec<String> =
+            list.iter().map(|(claim, outcome)| format!("{claim} — **{}**", outcome.text())).collect();
+        let _ = writeln!(o, "- {}, {} policy: {}", model_title(*env), policy.name(), items.join("; "));
+    }
+    verdicts
+}
+
+/// Per model: Tables III/IV (final and best policies), the probability of improvement over qua,
+/// the success rates and the optimum under each objective.
+fn paper_tables(o: &mut String, sweep: &SweepData, envs: &[EnvKind], figures: &[Figure]) {
+    for env in envs {
+        let n = if *env == EnvKind::Acc { "III" } else { "IV" };
+        for policy in [Policy::Final, Policy::Best] {
+            let _ = writeln!(o, "## Table {n} — {} ({} policy)\n", model_title(*env), policy.name());
+            paper_table(o, sweep, *env, policy);
+        }
+        for f in figures.iter().filter(|f| f.place == Place::Tables(*env)) {
+            let _ = writeln!(o, "![{}](figures/{})\n\n*{}*\n", f.caption, f.file, f.caption);
+        }
+        let _ = writeln!(o, "### {}: probability of improvement over DDPG-qua\n", model_title(*env));
+        improvement_table(o, sweep, *env);
+        let _ = writeln!(
+            o,
+            "### {}: success rates (base episodic reward within {:.0} % of the base optimum)\n",
+            model_title(*env),
+            SUCCESS_GAP * 100.0
+        );
+        success_table(o, sweep, *env);
+        let _ = writeln!(o, "### {}: the optimum under each objective\n", model_title(*env));
+        let _ = writeln!(
+            o,
+            "IPO-pi1 and IPO-pi2 minimise the PI-augmented cost itself (docs/spec.md §6): the base reward they give up against IPO-qua is what the integral term costs a perfect learner, the yardstick for \"at little reward cost\".\n"
+        );
+        optimum_table(o, sweep, *env);
+    }
+}
+
+/// The rate-fluctuation medians of every method (and the optima).
+fn rate_section(o: &mut String, sweep: &SweepData, envs: &[EnvKind]) {
+    let _ = writeln!(o, "## Rate fluctuations\n");
+    let _ = writeln!(
+        o,
+        "The rate is the jerk (ACC, m/s³) or the wheel-angle rate (lane change, rad/s) of the evaluation episode; median over seeds. `rate_peak` is the plain max |rate| (on ACC always the first step's 5 m/s³), `after transient` the max over t ≥ T/10, `TV` the total variation.\n"
+    );
+    let _ = writeln!(
+        o,
+        "| Model | Method | peak final | after transient final | TV final | after transient best | TV best |"
+    );
+    let _ = writeln!(o, "| --- | --- | --- | --- | --- | --- | --- |");
+    let f3 = |x: Option<f64>| x.map_or("—".into(), |x| format!("{x:.3}"));
+    for env in envs {
+        for kind in RewardKind::ALL {
+            if let Some(opt) = sweep.optimal_of(*env, kind) {
+                let m = &opt.metrics;
+                let _ = writeln!(
+                    o,
+                    "| {} | IPO-{} | {:.3} | {:.3} | {:.3} | — | — |",
+                    model_title(*env),
+                    kind.name(),
+                    m.rate_peak,
+                    m.rate_peak_after_transient,
+                    m.rate_total_variation
+                );
+            }
+        }
+        for kind in methods(sweep, *env) {
+            let med = |p: Policy, f: fn(&Metrics) -> f64| stats::median(&sweep.sample(*env, kind, p, f));
+            let _ = writeln!(
+                o,
+                "| {} | {} | {} | {} | {} | {} | {} |",
+                model_title(*env),
+                method_label(kind),
+                f3(med(Policy::Final, |m| m.rate_peak)),
+                f3(med(Policy::Final, peak_after)),
+                f3(med(Policy::Final, total_variation)),
+                f3(med(Policy::Best, peak_after)),
+                f3(med(Policy::Best, total_variation))
+            );
+        }
+    }
+    o.push('\n');
+}
+
+/// One row per run: its final and best policies' main metrics and its wall time.
+fn per_seed_section(o: &mut String, sweep: &SweepData, envs: &[EnvKind]) {
+    let _ = writeln!(o, "## Per-seed values\n");
+    let _ = writeln!(
+        o,
+        "| Model | Method | seed | sse final [m] | reward final | peak after transient final | TV final | best episode | sse best [m] | reward best | run wall [s] |"
+    );
+    let _ = writeln!(o, "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |");
+    for env in envs {
+        for kind in methods(sweep, *env) {
+            for r in sweep.runs_of(*env, kind) {
+                let f = r.metrics(Policy::Final).expect("a final policy always exists");
+                let b = r.metrics(Policy::Best);
+                let _ = writeln!(
+                    o,
+                    "| {} | {} | {} | {:.3e} | {:.4} | {:.3} | {:.3} | {} | {} | {} | {:.1} |",
+                    model_title(*env),
+                    method_label(kind),
+                    r.seed,
+                    f.steady_state_error,
+                    f.episodic_reward,
+                    f.rate_peak_after_transient,
+                    f.rate_total_variation,
+                    r.summary.best_episode.map_or("—".into(), |e| e.to_string()),
+                    b.map_or("—".into(), |b| format!("{:.3e}", b.steady_state_error)),
+                    b.map_or("—".into(), |b| format!("{:.4}", b.episodic_reward)),
+                    r.summary.wall_seconds
+                );
+            }
+        }
+    }
+    o.push('\n');
+}
+
+/// The report's list of methods: the statistics, the metrics, success, the policy shown.
+fn method_lines(o: &mut String) {
+    let _ = writeln!(
+        o,
+        "- **Statistics** (Agarwal et al., \"Deep RL at the edge of the statistical precipice\", NeurIPS 2021; the estimators of their `rliable` library): per cell the **median** and the **IQM** (interquartile mean, the 25 % trimmed mean) over seeds, each with a **95 % stratified-bootstrap percentile interval** ({REPS} resamples, drawn from a stream named after the cell, so the report is bit-reproducible); the **probability of improvement** P(X < Y) of one variant's runs over qua's (the Mann–Whitney U statistic over n·m, ties counted as one half) with its bootstrap interval. The paper reports a single run per cell.\n- Steady-state error = |err_T| of the final state; episodic reward = −Σ C_base (C_qua for qua/pi1/pi2, C_abs for abs); the fluctuation metrics (docs/spec.md §5): the rate's peak after the initial transient (t ≥ T/10) and its total variation Σ|rate_(t+1) − rate_t|.\n- **Success** of a run: its base episodic reward within {:.0} % of its variant's base optimum (IPO-qua for qua, pi1 and pi2; IPO-abs for abs).\n- **Policy shown:** the headline tables use the **final** policy (the actor at the end of training); the best policy (the best base episodic reward over the evaluations, selected by reward only, never by steady-state error) follows.\n",
+        SUCCESS_GAP * 100.0
+    );
+}
+
+/// The text of a pooled `report.md` (`pireward pool`): `header`, then the report's statistics,
+/// outcome, tables, verdicts, rate fluctuations and per-seed values, computed by the functions
+/// that write `reproduce`'s report.
+pub fn pooled_report_text(sweep: &SweepData, header: &str) -> String {
+    let mut o = header.to_string();
+    let envs: Vec<EnvKind> = sweep.envs().collect();
+    method_lines(&mut o);
+    let verdicts = outcome_and_verdicts(&mut o, sweep, &envs);
+    o.push('\n');
+    paper_tables(&mut o, sweep, &envs, &[]);
+    o.push_str(&verdicts);
+    rate_section(&mut o, sweep, &envs);
+    per_seed_section(&mut o, sweep, &envs);
+    o
 }
 
 /// Write `report.md`, with the ablation rows of [`ablation_table`].
@@ -1517,108 +1676,21 @@ pub fn report_text_with(sweep: &SweepData, figures: &[Figure], ablations: &[(Env
     if !sweep.overrides.is_empty() {
         let _ = writeln!(o, "- Overrides: `{}`", sweep.overrides.join("`, `"));
     }
-    let _ = writeln!(
-        o,
-        "- **Statistics** (Agarwal et al., \"Deep RL at the edge of the statistical precipice\", NeurIPS 2021; the estimators of their `rliable` library): per cell the **median** and the **IQM** (interquartile mean, the 25 % trimmed mean) over seeds, each with a **95 % stratified-bootstrap percentile interval** ({REPS} resamples, drawn from a stream named after the cell, so the report is bit-reproducible); the **probability of improvement** P(X < Y) of one variant's runs over qua's (the Mann–Whitney U statistic over n·m, ties counted as one half) with its bootstrap interval. The paper reports a single run per cell.\n- Steady-state error = |err_T| of the final state; episodic reward = −Σ C_base (C_qua for qua/pi1/pi2, C_abs for abs); the fluctuation metrics (docs/spec.md §5): the rate's peak after the initial transient (t ≥ T/10) and its total variation Σ|rate_(t+1) − rate_t|.\n- **Success** of a run: its base episodic reward within {:.0} % of its variant's base optimum (IPO-qua for qua, pi1 and pi2; IPO-abs for abs).\n- **Policy shown:** the headline tables use the **final** policy (the actor at the end of training); the best policy (the best base episodic reward over the evaluations, selected by reward only, never by steady-state error) follows.\n",
-        SUCCESS_GAP * 100.0
-    );
+    method_lines(&mut o);
 
     // The verdicts are computed first so their one-word outcomes can lead the report.
-    let mut verdicts = String::from("## Verdict (computed from the intervals)\n\n");
-    let _ = writeln!(
-        verdicts,
-        "A PI variant's claim is **reproduced** only when the 95 % interval of P(sse_PI < sse_qua) lies above 0.5 and its median episodic reward is within {COST_LIMIT_PCT} % of DDPG-qua's (the paper's cost); **contradicted** when that interval lies below 0.5, or when the interval of P(reward_PI > reward_qua) lies below 0.5 at a median cost above {COST_LIMIT_PCT} % whatever the error does (the claim's \"at little reward cost\" is then reliably false); otherwise **inconclusive**, with the seeds per variant that would be expected to decide it if the interval shrank as 1/√n around the same estimate. The abs claim is reproduced when both intervals of P(abs > qua) on the fluctuation metrics lie above 0.5, contradicted when both lie below. A PI variant's \"without the jerky control of abs\" is reproduced (smoother than abs) when neither interval of P(PI < abs) on the fluctuation metrics lies below 0.5 and at least one lies above, contradicted (jerkier) when neither lies above and at least one below, mixed when one lies above and the other below.\n"
-    );
-    let mut outcomes = Vec::new();
-    for env in &envs {
-        for policy in [Policy::Final, Policy::Best] {
-            let _ = writeln!(verdicts, "### {} — {} policy\n", model_title(*env), policy.name());
-            outcomes.push((*env, policy, verdict(&mut verdicts, sweep, *env, policy)));
-        }
-    }
-    let _ = writeln!(o, "**Outcome** (details in the Verdict section):\n");
-    for (env, policy, list) in &outcomes {
-        let items: Vec<String> =
-            list.iter().map(|(claim, outcome)| format!("{claim} — **{}**", outcome.text())).collect();
-        let _ = writeln!(o, "- {}, {} policy: {}", model_title(*env), policy.name(), items.join("; "));
-    }
+    let verdicts = outcome_and_verdicts(&mut o, sweep, &envs);
     if sweep.seed_count() == 1 {
         let _ = writeln!(o, "- a single seed per variant: no interval says anything");
     }
     o.push('\n');
 
-    for env in &envs {
-        let n = if *env == EnvKind::Acc { "III" } else { "IV" };
-        for policy in [Policy::Final, Policy::Best] {
-            let _ = writeln!(o, "## Table {n} — {} ({} policy)\n", model_title(*env), policy.name());
-            paper_table(&mut o, sweep, *env, policy);
-        }
-        for f in figures.iter().filter(|f| f.place == Place::Tables(*env)) {
-            let _ = writeln!(o, "![{}](figures/{})\n\n*{}*\n", f.caption, f.file, f.caption);
-        }
-        let _ = writeln!(o, "### {}: probability of improvement over DDPG-qua\n", model_title(*env));
-        improvement_table(&mut o, sweep, *env);
-        let _ = writeln!(
-            o,
-            "### {}: success rates (base episodic reward within {:.0} % of the base optimum)\n",
-            model_title(*env),
-            SUCCESS_GAP * 100.0
-        );
-        success_table(&mut o, sweep, *env);
-        let _ = writeln!(o, "### {}: the optimum under each objective\n", model_title(*env));
-        let _ = writeln!(
-            o,
-            "IPO-pi1 and IPO-pi2 minimise the PI-augmented cost itself (docs/spec.md §6): the base reward they give up against IPO-qua is what the integral term costs a perfect learner, the yardstick for \"at little reward cost\".\n"
-        );
-        optimum_table(&mut o, sweep, *env);
-    }
-
+    paper_tables(&mut o, sweep, &envs, figures);
     o.push_str(&verdicts);
     ablation_section(&mut o, sweep, ablations, figures);
     selection_section(&mut o, sweep, &envs);
 
-    let _ = writeln!(o, "## Rate fluctuations\n");
-    let _ = writeln!(
-        o,
-        "The rate is the jerk (ACC, m/s³) or the wheel-angle rate (lane change, rad/s) of the evaluation episode; median over seeds. `rate_peak` is the plain max |rate| (on ACC always the first step's 5 m/s³), `after transient` the max over t ≥ T/10, `TV` the total variation.\n"
-    );
-    let _ = writeln!(
-        o,
-        "| Model | Method | peak final | after transient final | TV final | after transient best | TV best |"
-    );
-    let _ = writeln!(o, "| --- | --- | --- | --- | --- | --- | --- |");
-    let f3 = |x: Option<f64>| x.map_or("—".into(), |x| format!("{x:.3}"));
-    for env in &envs {
-        for kind in RewardKind::ALL {
-            if let Some(opt) = sweep.optimal_of(*env, kind) {
-                let m = &opt.metrics;
-                let _ = writeln!(
-                    o,
-                    "| {} | IPO-{} | {:.3} | {:.3} | {:.3} | — | — |",
-                    model_title(*env),
-                    kind.name(),
-                    m.rate_peak,
-                    m.rate_peak_after_transient,
-                    m.rate_total_variation
-                );
-            }
-        }
-        for kind in methods(sweep, *env) {
-            let med = |p: Policy, f: fn(&Metrics) -> f64| stats::median(&sweep.sample(*env, kind, p, f));
-            let _ = writeln!(
-                o,
-                "| {} | {} | {} | {} | {} | {} | {} |",
-                model_title(*env),
-                method_label(kind),
-                f3(med(Policy::Final, |m| m.rate_peak)),
-                f3(med(Policy::Final, peak_after)),
-                f3(med(Policy::Final, total_variation)),
-                f3(med(Policy::Best, peak_after)),
-                f3(med(Policy::Best, total_variation))
-            );
-        }
-    }
-    o.push('\n');
+    rate_section(&mut o, sweep, &envs);
     learning_section(&mut o, sweep, &envs);
 
     let _ = writeln!(o, "## Figures\n");
@@ -1638,36 +1710,7 @@ pub fn report_text_with(sweep: &SweepData, figures: &[Figure], ablations: &[(Env
         let _ = writeln!(o, "Best policies: {}\n", best.join(", "));
     }
 
-    let _ = writeln!(o, "## Per-seed values\n");
-    let _ = writeln!(
-        o,
-        "| Model | Method | seed | sse final [m] | reward final | peak after transient final | TV final | best episode | sse best [m] | reward best | run wall [s] |"
-    );
-    let _ = writeln!(o, "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |");
-    for env in &envs {
-        for kind in methods(sweep, *env) {
-            for r in sweep.runs_of(*env, kind) {
-                let f = r.metrics(Policy::Final).expect("a final policy always exists");
-                let b = r.metrics(Policy::Best);
-                let _ = writeln!(
-                    o,
-                    "| {} | {} | {} | {:.3e} | {:.4} | {:.3} | {:.3} | {} | {} | {} | {:.1} |",
-                    model_title(*env),
-                    method_label(kind),
-                    r.seed,
-                    f.steady_state_error,
-                    f.episodic_reward,
-                    f.rate_peak_after_transient,
-                    f.rate_total_variation,
-                    r.summary.best_episode.map_or("—".into(), |e| e.to_string()),
-                    b.map_or("—".into(), |b| format!("{:.3e}", b.steady_state_error)),
-                    b.map_or("—".into(), |b| format!("{:.4}", b.episodic_reward)),
-                    r.summary.wall_seconds
-                );
-            }
-        }
-    }
-    o.push('\n');
+    per_seed_section(&mut o, sweep, &envs);
     let t = &sweep.timing;
     let run_seconds: f64 = sweep.runs.iter().map(|r| r.summary.wall_seconds).sum();
     let _ = writeln!(o, "## Wall time\n");

@@ -7,6 +7,7 @@ mod common;
 mod cli;
 mod iasa;
 mod mp;
+mod pool;
 mod reproduce;
 mod shm;
 mod slurm;
