@@ -159,3 +159,50 @@ fn pool_refuses_mixed_experiments_and_names_the_file_and_line() {
     assert!(!dir.join("out").exists(), "a refused pool writes nothing");
     let _ = fs::remove_dir_all(&dir);
 }
+
+/// The committed pooled reports (docs/results/*_pooled/) are what `pool` writes today from the
+/// committed tables their first line names: they need no run directory, so every session can
+/// regenerate them, and a change to the report's text or statistics shows here.
+#[test]
+fn committed_pooled_reports_are_what_pool_writes_today() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let mut checked = 0;
+    for entry in fs::read_dir(root.join("docs/results")).unwrap() {
+        let dir = entry.unwrap().path();
+        if !dir.file_name().unwrap().to_string_lossy().ends_with("_pooled") {
+            continue;
+        }
+        let committed = fs::read_to_string(dir.join("report.md")).unwrap();
+        let command = committed.lines().nth(2).and_then(|l| l.split('`').nth(1)).expect("the command on line 3");
+        let words: Vec<&str> = command.split_whitespace().collect();
+        let out_at = words.iter().position(|w| *w == "--out").expect("--out");
+        let tables: Vec<PathBuf> = words[2..out_at].iter().map(|t| root.join(t)).collect();
+        let refs: Vec<&Path> = tables.iter().map(|p| p.as_path()).collect();
+        let scratch_dir = scratch(&format!("pool-committed-{checked}"));
+        let today = pool(&refs, &[], &scratch_dir);
+        // The first lines name the command and the tables' paths; the rest must be equal.
+        let body = |t: &str| t.split("\n| Model | Method | seeds |").nth(1).map(str::to_string);
+        assert_eq!(body(&today), body(&committed), "{}", dir.display());
+        assert!(body(&today).is_some());
+        assert_eq!(fs::read(scratch_dir.join("table.csv")).unwrap(), fs::read(dir.join("table.csv")).unwrap());
+        let _ = fs::remove_dir_all(&scratch_dir);
+        checked += 1;
+    }
+    assert!(checked >= 3, "the pooled reports of session 26 are committed");
+}
+
+/// Runs trained with a `--set` pool only when the pool is told of it: session 21–22's lane runs
+/// at 4 updates a step, seeds 0–9 and 10–29.
+#[test]
+fn runs_trained_with_an_override_pool_with_that_override() {
+    let dir = scratch("pool-set");
+    let utd = results("updates_per_step");
+    let (a, b) = (utd.join("lane_utd_4/table.csv"), utd.join("lane_utd_4_seeds_10_29/table.csv"));
+    let out = dir.join("out").display().to_string();
+    let (a_s, b_s) = (a.display().to_string(), b.display().to_string());
+    refused(&["pool", &a_s, &b_s, "--out", &out], &["lane_utd_4/table.csv: line 6", "lane qua seed 0"]);
+    let text = pool(&[&a, &b], &["--set", "lane:train.updates_per_round=4"], &dir.join("out"));
+    assert!(text.contains("at its step budget and `--set lane:train.updates_per_round=4`"), "{text}");
+    assert!(text.contains("| lane change | DDPG-qua-pi2 | 0–29 | 30 | 50000 |"), "{text}");
+    let _ = fs::remove_dir_all(&dir);
+}
