@@ -601,6 +601,22 @@ pub fn ablation_chart(path: &Path, sweep: &SweepData, env: EnvKind, rows: &[Abla
     root.present().map_err(|e| err(&e))
 }
 
+/// Write the per-seed dot plot of `env` into `dir` (`seeds_<env>.svg`, shown beside the tables);
+/// it needs only the runs' metrics, so `pool` draws it too.
+pub fn seed_dots_figure(sweep: &SweepData, env: EnvKind, dir: &Path) -> Result<Figure> {
+    let file = format!("seeds_{}.svg", env.name());
+    seed_dots(&dir.join(&file), sweep, env)?;
+    Ok(Figure {
+        file,
+        place: Place::Tables(env),
+        policy: Policy::Final,
+        caption: format!(
+            "{}: steady-state error of every seed and variant (log axis); filled dots: final policies, hollow: best policies, ×: the paper's single run.",
+            model_title(env)
+        ),
+    })
+}
+
 /// Write every figure of the sweep into `dir`; returns them in report order. The time-series
 /// figures exist for the final policies (`fig*.svg`, embedded in the report) and for the best
 /// ones (`fig*_best.svg`); the per-seed dot plots and the learning curves are one per model.
@@ -658,17 +674,7 @@ pub fn write_all(sweep: &SweepData, ablations: &[(EnvKind, Vec<AblationRow>)], d
                 caption: format!("{title}, the paper's Fig. {}: first {steps} steps.", paper_figs.1),
             });
         }
-        let file = format!("seeds_{}.svg", env.name());
-        seed_dots(&dir.join(&file), sweep, env)?;
-        figs.push(Figure {
-            file,
-            place: Place::Tables(env),
-            policy: Policy::Final,
-            caption: format!(
-                "{}: steady-state error of every seed and variant (log axis); filled dots: final policies, hollow: best policies, ×: the paper's single run.",
-                model_title(env)
-            ),
-        });
+        figs.push(seed_dots_figure(sweep, env, dir)?);
         let file = format!("learning_{}.svg", env.name());
         learning_curves(&dir.join(&file), sweep, env)?;
         figs.push(Figure {

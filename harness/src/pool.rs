@@ -4,7 +4,8 @@
 //! final and best metrics, its config hash, budget and `params_digest`), so the pooled verdicts,
 //! tables and per-seed values are computed exactly as `reproduce` computes them from run
 //! directories (the same functions of `report`); what needs the curves or trajectories (the
-//! learning table, the figures, the recipe selection) is left out.
+//! learning table, the time-series and learning figures, the recipe selection) is left out; the
+//! per-seed dot plots, which need only metrics, are drawn.
 //!
 //! Pooling is refused where it would mix different experiments: every row's `config_hash` must
 //! be the one recomputed from the built-in configuration at the row's step budget with the
@@ -24,9 +25,9 @@ use pireward::{EnvKind, Metrics, RewardKind};
 
 use crate::cli::{self, Budget, PoolArgs};
 use crate::config::{self, Source};
-use crate::report;
 use crate::results::{OptimalData, RunData, Series, SweepData, SweepTiming};
 use crate::rundir::{RunSpec, Summary};
+use crate::{figures, report};
 
 /// Where a row came from, for the messages.
 #[derive(Clone, Debug)]
@@ -362,7 +363,7 @@ fn header(pooled: &Pooled, set: &[String], command: &str) -> String {
     let _ = writeln!(o, "# Pooled report\n");
     let _ = writeln!(
         o,
-        "Written by `{command}`; every number below is computed from the `table.csv` files listed here (their pooled rows are in `table.csv` beside this report). Nothing here is written by hand. The verdicts, tables and per-seed values are those `pireward reproduce` computes from run directories; the learning table, the figures, the recipe selection and the wall time need the run directories themselves and are left out.\n"
+        "Written by `{command}`; every number below is computed from the `table.csv` files listed here (their pooled rows are in `table.csv` beside this report). Nothing here is written by hand. The verdicts, tables, per-seed dot plots and per-seed values are those `pireward reproduce` computes from run directories; the learning table, the time-series and learning-curve figures, the recipe selection and the wall time need the run directories themselves and are left out.\n"
     );
     let _ = writeln!(o, "- Tables:");
     for f in &pooled.files {
@@ -408,7 +409,14 @@ pub fn run(args: &PoolArgs) -> Result<()> {
     fs::create_dir_all(&args.out).with_context(|| format!("cannot create {}", args.out.display()))?;
     let table = args.out.join("table.csv");
     report::write_table_csv(&pooled.sweep, &table)?;
-    let text = report::pooled_report_text(&pooled.sweep, &header(&pooled, &args.set, &args.command_line()));
+    let figures_dir = args.out.join("figures");
+    fs::create_dir_all(&figures_dir).with_context(|| format!("cannot create {}", figures_dir.display()))?;
+    let figures = pooled
+        .sweep
+        .envs()
+        .map(|env| figures::seed_dots_figure(&pooled.sweep, env, &figures_dir))
+        .collect::<Result<Vec<_>>>()?;
+    let text = report::pooled_report_text(&pooled.sweep, &figures, &header(&pooled, &args.set, &args.command_line()));
     let path = args.out.join("report.md");
     fs::write(&path, &text).with_context(|| format!("cannot write {}", path.display()))?;
     let mut counts = Vec::new();

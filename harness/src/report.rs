@@ -1610,15 +1610,15 @@ fn method_lines(o: &mut String) {
 }
 
 /// The text of a pooled `report.md` (`pireward pool`): `header`, then the report's statistics,
-/// outcome, tables, verdicts, rate fluctuations and per-seed values, computed by the functions
-/// that write `reproduce`'s report.
-pub fn pooled_report_text(sweep: &SweepData, header: &str) -> String {
+/// outcome, tables (with `figures` placed beside them), verdicts, rate fluctuations and per-seed
+/// values, computed by the functions that write `reproduce`'s report.
+pub fn pooled_report_text(sweep: &SweepData, figures: &[Figure], header: &str) -> String {
     let mut o = header.to_string();
     let envs: Vec<EnvKind> = sweep.envs().collect();
     method_lines(&mut o);
     let verdicts = outcome_and_verdicts(&mut o, sweep, &envs);
     o.push('\n');
-    paper_tables(&mut o, sweep, &envs, &[]);
+    paper_tables(&mut o, sweep, &envs, figures);
     o.push_str(&verdicts);
     rate_section(&mut o, sweep, &envs);
     per_seed_section(&mut o, sweep, &envs);

@@ -68,6 +68,9 @@ fn one_table_pools_to_its_own_report_and_table() {
     assert_eq!(outcome(&text), outcome(&original));
     assert_eq!(fs::read(dir.join("table.csv")).unwrap(), fs::read(src.join("table.csv")).unwrap());
     assert!(text.contains("| lane change | DDPG-qua-pi2 | 70–99 | 30 | 200000 |"), "{text}");
+    // The per-seed dot plot the report embeds: one dot per run and policy, 240 in all.
+    let svg = fs::read_to_string(dir.join("figures/seeds_lane.svg")).unwrap();
+    assert!(svg.starts_with("<svg") && svg.matches("<circle").count() >= 240, "{}", svg.len());
     let _ = fs::remove_dir_all(&dir);
 }
 
