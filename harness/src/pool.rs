@@ -78,13 +78,14 @@ struct Row<'a> {
 }
 
 impl Row<'_> {
-    fn get(&self, column: &str) -> Result<&str> {
+    /// The cell of `column` (empty where the record is short).
+    fn get(&self, column: &str) -> &str {
         let i = self.header.iter().position(|h| h == column).expect("the header was checked");
-        Ok(self.record.get(i).unwrap_or(""))
+        self.record.get(i).unwrap_or("")
     }
 
     fn number<T: std::str::FromStr>(&self, column: &str) -> Result<Option<T>> {
-        let v = self.get(column)?;
+        let v = self.get(column);
         if v.is_empty() {
             return Ok(None);
         }
@@ -156,8 +157,8 @@ fn read_table(path: &Path) -> Result<(Vec<RunRow>, OptimalRows)> {
         let line = record.position().map_or(0, |p| p.line());
         let origin = Origin { file: path.to_path_buf(), line };
         let row = Row { header: &header, record: &record, origin: &origin };
-        let env = parse_env(row.get("env")?, &origin)?;
-        let method = row.get("method")?;
+        let env = parse_env(row.get("env"), &origin)?;
+        let method = row.get("method");
         if let Some(name) = method.strip_prefix("optimal-") {
             let kind = parse_kind(name, &origin)?;
             let metrics = row
@@ -171,7 +172,7 @@ fn read_table(path: &Path) -> Result<(Vec<RunRow>, OptimalRows)> {
         let kind = parse_kind(method, &origin)?;
         let seed: u64 = row.required("seed")?;
         let metrics = row.metrics("final_")?.with_context(|| format!("{origin}: the `final_*` columns are empty"))?;
-        let config_hash = row.get("config_hash")?.to_string();
+        let config_hash = row.get("config_hash").to_string();
         let budget: u64 = row.required("env_steps_budget")?;
         let summary = Summary {
             env: env.name().into(),
@@ -187,7 +188,7 @@ fn read_table(path: &Path) -> Result<(Vec<RunRow>, OptimalRows)> {
             best_episode: row.number("best_episode")?,
             best: row.metrics("best_")?,
             average: None,
-            params_digest: row.get("params_digest")?.to_string(),
+            params_digest: row.get("params_digest").to_string(),
             curve_digest: String::new(),
             config_hash: config_hash.clone(),
             wall_seconds: row.required("wall_seconds")?,
