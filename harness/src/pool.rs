@@ -21,10 +21,10 @@ use std::fs;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
-use pireward::{EnvKind, Metrics, RewardKind};
+use pireward::{Config, EnvKind, Metrics, RewardKind};
 
 use crate::cli::{self, Budget, PoolArgs};
-use crate::config::{self, Source};
+use crate::config::Source;
 use crate::results::{OptimalData, RunData, Series, SweepData, SweepTiming};
 use crate::rundir::{RunSpec, Summary};
 use crate::{figures, report};
@@ -52,6 +52,13 @@ struct RunRow {
     budget: u64,
     summary: Summary,
     origin: Origin,
+}
+
+impl RunRow {
+    /// `lane qua seed 70`, as the messages name a run.
+    fn name(&self) -> String {
+        format!("{} {} seed {}", self.env.name(), self.kind.name(), self.seed)
+    }
 }
 
 /// One table file as read.
@@ -225,11 +232,22 @@ fn order(env: EnvKind, kind: RewardKind) -> (u8, usize) {
     (e, RewardKind::METHODS.iter().position(|k| *k == kind).unwrap_or(usize::MAX))
 }
 
-/// The config hash a run of the built-in configuration (with `set` and its budget) has.
-fn expected_hash(env: EnvKind, kind: RewardKind, seed: u64, budget: u64, set: &[String]) -> Result<String> {
-    let budget = Budget { env_steps: Some(budget), envs: None };
-    let cfg = cli::resolve(env, &Source::Default(env), &cli::model_overrides(env, set), budget)?;
-    Ok(RunSpec::new(cfg, kind, seed, PathBuf::new()).config_hash_hex())
+/// The built-in configuration of `env` with `set` and `budget`, resolved once per model and
+/// budget.
+fn resolved<'c>(
+    cache: &'c mut BTreeMap<(u8, u64), Config>,
+    env: EnvKind,
+    budget: u64,
+    set: &[String],
+) -> Result<&'c Config> {
+    let key = (order(env, RewardKind::Qua).0, budget);
+    match cache.entry(key) {
+        std::collections::btree_map::Entry::Occupied(e) => Ok(e.into_mut()),
+        std::collections::btree_map::Entry::Vacant(e) => {
+            let b = Budget { env_steps: Some(budget), envs: None };
+            Ok(e.insert(cli::resolve(env, &Source::Default(env), &cli::model_overrides(env, set), b)?))
+        }
+    }
 }
 
 /// Read and check every table, and pool their rows; `set` are the overrides the runs were
@@ -242,6 +260,7 @@ pub fn load(paths: &[PathBuf], set: &[String]) -> Result<Pooled> {
     let mut runs: BTreeMap<((u8, usize), u64), RunRow> = BTreeMap::new();
     let mut cells: BTreeMap<(u8, usize), (u64, Origin, EnvKind)> = BTreeMap::new();
     let mut optimal: OptimalRows = Vec::new();
+    let mut resolved_configs: BTreeMap<(u8, u64), Config> = BTreeMap::new();
     let mut files = Vec::new();
     let mut duplicates = 0;
     for path in paths {
@@ -259,15 +278,15 @@ pub fn load(paths: &[PathBuf], set: &[String]) -> Result<Pooled> {
             }
         }
         for r in rows {
-            let expected = expected_hash(r.env, r.kind, r.seed, r.budget, set)?;
+            // The config hash a run of the built-in configuration (with `set` and its budget) has.
+            let cfg = resolved(&mut resolved_configs, r.env, r.budget, set)?.clone();
+            let expected = RunSpec::new(cfg, r.kind, r.seed, PathBuf::new()).config_hash_hex();
             if r.config_hash != expected {
                 let with = if set.is_empty() { String::new() } else { format!(" and --set {}", set.join(" --set ")) };
                 bail!(
-                    "{}: {} {} seed {}: config_hash {} is not that of the built-in configuration with train.env_steps={}{with} ({expected}): the run was trained with other settings; pass them with --set as to `reproduce`",
+                    "{}: {}: config_hash {} is not that of the built-in configuration with train.env_steps={}{with} ({expected}): the run was trained with other settings; pass them with --set as to `reproduce`",
                     r.origin,
-                    r.env.name(),
-                    r.kind.name(),
-                    r.seed,
+                    r.name(),
                     r.config_hash,
                     r.budget
                 );
@@ -290,11 +309,9 @@ pub fn load(paths: &[PathBuf], set: &[String]) -> Result<Pooled> {
             if let Some(prev) = runs.get(&key) {
                 if !same_run(&prev.summary, &r.summary) {
                     bail!(
-                        "{}: {} {} seed {} has params_digest {} and these metrics, but {} has {} or other metrics: the same run cannot give two results",
+                        "{}: {} has params_digest {} and these metrics, but {} has {} or other metrics: the same run cannot give two results",
                         r.origin,
-                        r.env.name(),
-                        r.kind.name(),
-                        r.seed,
+                        r.name(),
                         r.summary.params_digest,
                         prev.origin,
                         prev.summary.params_digest
@@ -311,16 +328,13 @@ pub fn load(paths: &[PathBuf], set: &[String]) -> Result<Pooled> {
     }
     let mut envs: Vec<EnvKind> = runs.values().map(|r| r.env).collect();
     envs.dedup();
-    // Only each model's identity and budget are read from these configs (`SweepData::envs`);
-    // the runs' own settings are behind their config hashes, which the report prints.
+    // Each model's configuration as its runs' hashes were checked against (the budget of its
+    // first method); only the model and budget are read from it (`SweepData::envs`).
     let configs = envs
         .iter()
         .map(|&env| -> Result<_> {
-            let mut c = config::load(env, &Source::Default(env), &[])?;
-            if let Some((budget, _, _)) = cells.values().find(|v| v.2 == env) {
-                c.train.env_steps = *budget;
-            }
-            Ok((env, c))
+            let budget = cells.values().find(|v| v.2 == env).map(|v| v.0).expect("a model with runs has a budget");
+            Ok((env, resolved(&mut resolved_configs, env, budget, set)?.clone()))
         })
         .collect::<Result<Vec<_>>>()?;
     let seeds = runs.keys().map(|k| k.1);
