@@ -69,6 +69,11 @@ pub enum Command {
     /// DIR/table.csv. Refuses a run whose config hash is not the built-in configuration's at its
     /// budget (with `--set`), a method with two budgets, and one seed with two results.
     Pool(PoolArgs),
+    /// The paper's claims as a function of the step budget: the table.csv files of sweeps at
+    /// several budgets (checked as `pool` checks them; runs of one budget pooled across tables)
+    /// into DIR/budgets.md (each claim's verdict at each budget, final and best policies),
+    /// DIR/budgets.csv (the probabilities and intervals behind them) and one figure per model.
+    Budgets(BudgetsArgs),
     /// Print the per-run commands of a plan file (DIR/jobs.tsv, written by `reproduce` and
     /// `sweep`), one a line for GNU parallel; run one of them (`--index I`, e.g. a Kubernetes
     /// Indexed Job's JOB_COMPLETION_INDEX or HTCondor's $(ProcId)); or rerun one here and compare
@@ -443,6 +448,29 @@ impl PoolArgs {
         let tables: Vec<String> = self.tables.iter().map(|t| t.display().to_string()).collect();
         let sets: String = self.set.iter().map(|s| format!(" --set {s}")).collect();
         format!("pireward pool {}{sets} --out {}", tables.join(" "), self.out.display())
+    }
+}
+
+/// Flags of `pireward budgets`.
+#[derive(Args, Debug)]
+pub struct BudgetsArgs {
+    /// The table.csv files (written by `reproduce` or `pool`), at any step budgets.
+    #[arg(required = true, value_name = "TABLE.csv")]
+    pub tables: Vec<PathBuf>,
+    /// Output directory: budgets.md, budgets.csv and figures/budgets_<model>.svg.
+    #[arg(long, value_name = "DIR", default_value = "runs/budgets")]
+    pub out: PathBuf,
+    /// The overrides the runs were trained with, as for `pool --set` (repeatable).
+    #[arg(long = "set", value_name = "[MODEL:]KEY=VALUE")]
+    pub set: Vec<String>,
+}
+
+impl BudgetsArgs {
+    /// The command as the report names it.
+    pub fn command_line(&self) -> String {
+        let tables: Vec<String> = self.tables.iter().map(|t| t.display().to_string()).collect();
+        let sets: String = self.set.iter().map(|s| format!(" --set {s}")).collect();
+        format!("pireward budgets {}{sets} --out {}", tables.join(" "), self.out.display())
     }
 }
 

@@ -705,6 +705,150 @@ pub fn write_all(sweep: &SweepData, ablations: &[(EnvKind, Vec<AblationRow>)], d
     Ok(figs)
 }
 
+/// The budget figure of one model (`pireward budgets`): final policies, one column of points per
+/// budget (x: the budget as a multiple of the model's default), three panels — P(sse_PI <
+/// sse_qua) with its 95 % interval (line: 0.5), the median reward cost against qua in percent
+/// (dashed: the claim's limit), and P(TV_PI < TV_abs) with its interval (line: 0.5). The methods
+/// sit a little apart within a column so that their intervals do not hide each other.
+pub fn budget_chart(path: &Path, env: EnvKind, rows: &[&crate::budgets::Row<'_>]) -> Result<()> {
+    use crate::report::ClaimOf;
+    let err = |e: &dyn std::fmt::Display| anyhow!("{}: {e}", path.display());
+    let root = SVGBackend::new(path, (900, 900)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(&e))?;
+    let title = format!("{}: the claims at each step budget (final policies, 95 % intervals)", model_title(env));
+    root.draw_text(&title, &("sans-serif", 18).into_text_style(&root), (12, 10)).map_err(|e| err(&e))?;
+    // The methods that have an error claim somewhere, in the report's order.
+    let mut kinds: Vec<RewardKind> = Vec::new();
+    for r in rows {
+        for c in &r.claims[0].1 {
+            if let ClaimOf::LowerError(k) = c.of {
+                if c.outcome != crate::report::Outcome::NotAssessable && !kinds.contains(&k) {
+                    kinds.push(k);
+                }
+            }
+        }
+    }
+    let mut x = 40;
+    for k in &kinds {
+        let style = ("sans-serif", 14).into_font().color(&variant_color(*k));
+        root.draw_text(&format!("● {}", method_label(*k)), &style, (x, 36)).map_err(|e| err(&e))?;
+        x += 150;
+    }
+    let xs: Vec<f64> = rows.iter().map(|r| r.multiple).collect();
+    let (xmin, xmax) = xs.iter().fold((f64::INFINITY, 0.0f64), |(a, b), v| (a.min(*v), b.max(*v)));
+    let (xmin, xmax) = if xmin.is_finite() { (xmin, xmax) } else { (0.0, 1.0) };
+    let pad = ((xmax - xmin) * 0.08).max(0.3);
+    let spread = pad * 0.5;
+    let offset = |k: RewardKind| {
+        let i = kinds.iter().position(|x| *x == k).unwrap_or(0) as f64;
+        let n = kinds.len().max(1) as f64;
+        (i - (n - 1.0) / 2.0) * spread / n
+    };
+    // A capped point's label sits one line lower per method, so neighbours do not overprint.
+    let row = |k: RewardKind| kinds.iter().position(|x| *x == k).unwrap_or(0) as f64;
+    // (x, estimate, lo, hi, kind) of every point of a panel.
+    type Point = (f64, f64, f64, f64, RewardKind);
+    let mut error_points: Vec<Point> = Vec::new();
+    let mut cost_points: Vec<(f64, f64, RewardKind)> = Vec::new();
+    let mut tv_points: Vec<Point> = Vec::new();
+    for r in rows {
+        for c in &r.claims[0].1 {
+            match c.of {
+                ClaimOf::LowerError(k) => {
+                    if let Some(i) = &c.comparisons[0].improvement {
+                        error_points.push((r.multiple + offset(k), i.estimate, i.lo, i.hi, k));
+                    }
+                    if let (Some(cost), true) = (c.cost, c.outcome != crate::report::Outcome::NotAssessable) {
+                        cost_points.push((r.multiple + offset(k), cost, k));
+                    }
+                }
+                ClaimOf::SmootherThanAbs(k) => {
+                    if let Some(i) = &c.comparisons[1].improvement {
+                        tv_points.push((r.multiple + offset(k), i.estimate, i.lo, i.hi, k));
+                    }
+                }
+                ClaimOf::AbsJerkier => {}
+            }
+        }
+    }
+    let limit = crate::report::COST_LIMIT_PCT;
+    // Costs of several hundred percent (a failed variant) would flatten the ones near the limit
+    // that decide the claim: the axis stops at CAP and such points sit on its edge, labelled.
+    const CAP: f64 = 100.0;
+    let (cmin, cmax) =
+        cost_points.iter().fold((0.0f64.min(-limit), limit * 2.0), |(a, b), p| (a.min(p.1), b.max(p.1.min(CAP))));
+    let cpad = (cmax - cmin) * 0.08;
+    let body = root.margin(56, 8, 8, 8);
+    let panels = body.split_evenly((3, 1));
+    let x_label = |v: &f64| format!("{v}×");
+    for (pi, area) in panels.iter().enumerate() {
+        let (ylo, yhi, desc) = match pi {
+            0 => (0.0, 1.0, "P(sse_PI < sse_qua)".to_string()),
+            1 => (cmin - cpad, cmax + cpad, format!("median reward cost vs qua [%] (dashed: {limit} %)")),
+            _ => (0.0, 1.0, "P(TV_PI < TV_abs)".to_string()),
+        };
+        let x_range = (xmin - pad)..(xmax + pad);
+        let mut chart = ChartBuilder::on(area)
+            .margin(6)
+            .x_label_area_size(if pi == 2 { 40 } else { 22 })
+            .y_label_area_size(70)
+            .build_cartesian_2d(x_range, ylo..yhi)
+            .map_err(|e| err(&e))?;
+        let mut mesh = chart.configure_mesh();
+        mesh.x_labels(12).x_label_formatter(&x_label).y_desc(desc).light_line_style(RGBColor(235, 235, 235));
+        if pi == 2 {
+            mesh.x_desc("step budget (multiple of the model's default)");
+        }
+        mesh.draw().map_err(|e| err(&e))?;
+        let line = |y: f64| vec![(xmin - pad, y), (xmax + pad, y)];
+        match pi {
+            1 => {
+                chart
+                    .draw_series(std::iter::once(PathElement::new(line(0.0), RGBColor(150, 150, 150))))
+                    .map_err(|e| err(&e))?;
+                chart
+                    .draw_series(DashedLineSeries::new(line(limit), 6, 4, BLACK.stroke_width(1)))
+                    .map_err(|e| err(&e))?;
+                for &(x, y, k) in &cost_points {
+                    let c = variant_color(k);
+                    if y > CAP {
+                        chart
+                            .draw_series(std::iter::once(TriangleMarker::new((x, CAP), 6, c.filled())))
+                            .map_err(|e| err(&e))?;
+                        let style = ("sans-serif", 12).into_font().color(&c).pos(Pos::new(HPos::Left, VPos::Center));
+                        chart
+                            .draw_series(std::iter::once(Text::new(
+                                format!(" {y:.0} %"),
+                                (x, CAP - cpad * (0.6 + row(k))),
+                                style,
+                            )))
+                            .map_err(|e| err(&e))?;
+                    } else {
+                        chart.draw_series(std::iter::once(Circle::new((x, y), 5, c.filled()))).map_err(|e| err(&e))?;
+                    }
+                }
+            }
+            _ => {
+                chart
+                    .draw_series(DashedLineSeries::new(line(0.5), 6, 4, BLACK.stroke_width(1)))
+                    .map_err(|e| err(&e))?;
+                let points = if pi == 0 { &error_points } else { &tv_points };
+                for &(x, est, lo, hi, k) in points {
+                    let c = variant_color(k);
+                    chart
+                        .draw_series(std::iter::once(PathElement::new(vec![(x, lo), (x, hi)], c.stroke_width(2))))
+                        .map_err(|e| err(&e))?;
+                    chart.draw_series(std::iter::once(Circle::new((x, est), 5, c.filled()))).map_err(|e| err(&e))?;
+                }
+            }
+        }
+    }
+    if rows.is_empty() {
+        root.draw_text("no runs", &("sans-serif", 18).into_text_style(&root), (120, 80)).map_err(|e| err(&e))?;
+    }
+    root.present().map_err(|e| err(&e))
+}
+
 #[cfg(test)]
 mod tests {
     use super::{log_ticks, steps_label};

@@ -3,7 +3,8 @@
 //!
 //! Module layers (an arrow is "imports"; there are no loops):
 //! - commands: `train_cmd` (train, eval, and the training loop `verify` reuses), `sweep`,
-//!   `reproduce`, `pool`, `verify`, `cmd_baseline` (optimal, simulate), `bench`, `shm_tools`;
+//!   `reproduce`, `pool`, `budgets` (→ `pool`), `verify`, `cmd_baseline` (optimal, simulate),
+//!   `bench`, `shm_tools`;
 //! - `report` and `figures`, side by side → `results` (run data, statistics, paper numbers);
 //! - `slurm` (the backends: local, a Slurm job array, a plan file; claims; `pireward jobs`) →
 //!   `scheduler`, `cli`, `rundir`, `checkpoint`;
@@ -15,6 +16,7 @@
 //! - `config`, `output` at the bottom.
 
 mod bench;
+mod budgets;
 mod checkpoint;
 mod cli;
 mod cmd_baseline;
@@ -62,6 +64,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Simulate(args) => cmd_baseline::simulate(args),
         Command::Reproduce(args) => reproduce::run(args),
         Command::Pool(args) => pool::run(&args),
+        Command::Budgets(args) => budgets::run(&args),
         Command::Jobs(args) => slurm::jobs_command(&args),
         Command::Shm(c) => shm_tools::run_command(c),
         Command::TrainWorker(a) => mp::run_worker(a),

@@ -250,36 +250,39 @@ fn resolved<'c>(
     }
 }
 
-/// Read and check every table, and pool their rows; `set` are the overrides the runs were
-/// trained with (`reproduce --set`).
-pub fn load(paths: &[PathBuf], set: &[String]) -> Result<Pooled> {
+/// Every table's rows, read and checked: each run's `config_hash` recomputed, the optimum's rows
+/// agreeing across tables.
+struct Checked {
+    files: Vec<TableFile>,
+    runs: Vec<RunRow>,
+    optimal: OptimalRows,
+    configs: BTreeMap<(u8, u64), Config>,
+}
+
+/// Read every table and check its rows; `set` are the overrides the runs were trained with.
+fn read_checked(paths: &[PathBuf], set: &[String]) -> Result<Checked> {
     if paths.is_empty() {
         bail!("no table.csv given");
     }
     cli::check_model_prefixes(set)?;
-    let mut runs: BTreeMap<((u8, usize), u64), RunRow> = BTreeMap::new();
-    let mut cells: BTreeMap<(u8, usize), (u64, Origin, EnvKind)> = BTreeMap::new();
-    let mut optimal: OptimalRows = Vec::new();
-    let mut resolved_configs: BTreeMap<(u8, u64), Config> = BTreeMap::new();
-    let mut files = Vec::new();
-    let mut duplicates = 0;
+    let mut checked = Checked { files: Vec::new(), runs: Vec::new(), optimal: Vec::new(), configs: BTreeMap::new() };
     for path in paths {
         let (rows, opts) = read_table(path)?;
-        files.push(TableFile { path: path.clone(), runs: rows.len(), optimal: opts.len() });
+        checked.files.push(TableFile { path: path.clone(), runs: rows.len(), optimal: opts.len() });
         for (o, origin) in opts {
-            match optimal.iter().find(|(p, _)| p.env == o.env && p.kind == o.kind) {
+            match checked.optimal.iter().find(|(p, _)| p.env == o.env && p.kind == o.kind) {
                 Some((p, first)) if !same_metrics(&p.metrics, &o.metrics) => bail!(
                     "{origin}: the optimum {}-{} differs from {first}'s; the optimal baseline is deterministic, so these tables come from different code or configurations",
                     o.env.name(),
                     o.kind.name()
                 ),
                 Some(_) => {}
-                None => optimal.push((o, origin)),
+                None => checked.optimal.push((o, origin)),
             }
         }
         for r in rows {
             // The config hash a run of the built-in configuration (with `set` and its budget) has.
-            let cfg = resolved(&mut resolved_configs, r.env, r.budget, set)?.clone();
+            let cfg = resolved(&mut checked.configs, r.env, r.budget, set)?.clone();
             let expected = RunSpec::new(cfg, r.kind, r.seed, PathBuf::new()).config_hash_hex();
             if r.config_hash != expected {
                 let with = if set.is_empty() { String::new() } else { format!(" and --set {}", set.join(" --set ")) };
@@ -291,40 +294,57 @@ pub fn load(paths: &[PathBuf], set: &[String]) -> Result<Pooled> {
                     r.budget
                 );
             }
-            let cell = order(r.env, r.kind);
-            match cells.get(&cell) {
-                Some((budget, first, _)) if *budget != r.budget => bail!(
-                    "{}: {} {} was trained to a budget of {} steps, but {first} to {budget}: runs of one method with different budgets are different experiments and are not pooled",
-                    r.origin,
-                    r.env.name(),
-                    r.kind.name(),
-                    r.budget
-                ),
-                Some(_) => {}
-                None => {
-                    cells.insert(cell, (r.budget, r.origin.clone(), r.env));
-                }
-            }
-            let key = (cell, r.seed);
-            if let Some(prev) = runs.get(&key) {
-                if !same_run(&prev.summary, &r.summary) {
-                    bail!(
-                        "{}: {} has params_digest {} and these metrics, but {} has {} or other metrics: the same run cannot give two results",
-                        r.origin,
-                        r.name(),
-                        r.summary.params_digest,
-                        prev.origin,
-                        prev.summary.params_digest
-                    );
-                }
-                duplicates += 1;
-                continue;
-            }
-            runs.insert(key, r);
+            checked.runs.push(r);
         }
     }
-    if runs.is_empty() {
+    if checked.runs.is_empty() {
         bail!("the tables hold no training runs");
+    }
+    Ok(checked)
+}
+
+/// Pool checked rows into one sweep (and the number of rows counted once as duplicates): one
+/// step budget per model and method, one result per seed.
+fn assemble(
+    rows: Vec<RunRow>,
+    optimal: &OptimalRows,
+    configs: &mut BTreeMap<(u8, u64), Config>,
+    set: &[String],
+) -> Result<(SweepData, usize)> {
+    let mut runs: BTreeMap<((u8, usize), u64), RunRow> = BTreeMap::new();
+    let mut cells: BTreeMap<(u8, usize), (u64, Origin, EnvKind)> = BTreeMap::new();
+    let mut duplicates = 0;
+    for r in rows {
+        let cell = order(r.env, r.kind);
+        match cells.get(&cell) {
+            Some((budget, first, _)) if *budget != r.budget => bail!(
+                "{}: {} {} was trained to a budget of {} steps, but {first} to {budget}: runs of one method with different budgets are different experiments and are not pooled (`pireward budgets` compares them)",
+                r.origin,
+                r.env.name(),
+                r.kind.name(),
+                r.budget
+            ),
+            Some(_) => {}
+            None => {
+                cells.insert(cell, (r.budget, r.origin.clone(), r.env));
+            }
+        }
+        let key = (cell, r.seed);
+        if let Some(prev) = runs.get(&key) {
+            if !same_run(&prev.summary, &r.summary) {
+                bail!(
+                    "{}: {} has params_digest {} and these metrics, but {} has {} or other metrics: the same run cannot give two results",
+                    r.origin,
+                    r.name(),
+                    r.summary.params_digest,
+                    prev.origin,
+                    prev.summary.params_digest
+                );
+            }
+            duplicates += 1;
+            continue;
+        }
+        runs.insert(key, r);
     }
     let mut envs: Vec<EnvKind> = runs.values().map(|r| r.env).collect();
     envs.dedup();
@@ -334,7 +354,7 @@ pub fn load(paths: &[PathBuf], set: &[String]) -> Result<Pooled> {
         .iter()
         .map(|&env| -> Result<_> {
             let budget = cells.values().find(|v| v.2 == env).map(|v| v.0).expect("a model with runs has a budget");
-            Ok((env, resolved(&mut resolved_configs, env, budget, set)?.clone()))
+            Ok((env, resolved(configs, env, budget, set)?.clone()))
         })
         .collect::<Result<Vec<_>>>()?;
     let seeds = runs.keys().map(|k| k.1);
@@ -356,7 +376,7 @@ pub fn load(paths: &[PathBuf], set: &[String]) -> Result<Pooled> {
                 best_traj: None,
             })
             .collect(),
-        optimal: optimal.into_iter().filter(|(o, _)| envs.contains(&o.env)).map(|(o, _)| o).collect(),
+        optimal: optimal.iter().filter(|(o, _)| envs.contains(&o.env)).map(|(o, _)| o.clone()).collect(),
         missing: Vec::new(),
         timing: SweepTiming {
             wall_seconds: 0.0,
@@ -368,7 +388,41 @@ pub fn load(paths: &[PathBuf], set: &[String]) -> Result<Pooled> {
         },
         ablations: Vec::new(),
     };
-    Ok(Pooled { sweep, files, duplicates })
+    Ok((sweep, duplicates))
+}
+
+/// Read and check every table, and pool their rows; `set` are the overrides the runs were
+/// trained with (`reproduce --set`).
+pub fn load(paths: &[PathBuf], set: &[String]) -> Result<Pooled> {
+    let mut c = read_checked(paths, set)?;
+    let (sweep, duplicates) = assemble(c.runs, &c.optimal, &mut c.configs, set)?;
+    Ok(Pooled { sweep, files: c.files, duplicates })
+}
+
+/// One model at one step budget, pooled from every table's runs at that budget.
+pub struct AtBudget {
+    pub env: EnvKind,
+    pub budget: u64,
+    pub sweep: SweepData,
+    /// Rows found in more than one table, counted once.
+    pub duplicates: usize,
+}
+
+/// Read and check every table as [`load`] does, then pool the runs of each model and step
+/// budget separately (models in `reproduce`'s order, budgets ascending).
+pub fn load_by_budget(paths: &[PathBuf], set: &[String]) -> Result<(Vec<TableFile>, Vec<AtBudget>)> {
+    let mut c = read_checked(paths, set)?;
+    let mut groups: BTreeMap<(u8, u64), Vec<RunRow>> = BTreeMap::new();
+    for r in c.runs {
+        groups.entry((order(r.env, r.kind).0, r.budget)).or_default().push(r);
+    }
+    let mut out = Vec::new();
+    for ((_, budget), rows) in groups {
+        let env = rows[0].env;
+        let (sweep, duplicates) = assemble(rows, &c.optimal, &mut c.configs, set)?;
+        out.push(AtBudget { env, budget, sweep, duplicates });
+    }
+    Ok((c.files, out))
 }
 
 /// The report's opening: what was pooled, from where, under which configurations.

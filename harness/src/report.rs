@@ -99,7 +99,7 @@ fn paper_value(x: f64) -> Option<f64> {
 }
 
 /// The step budget of a model's default configuration (configs/*.toml `train.env_steps`).
-fn default_env_steps(env: EnvKind) -> u64 {
+pub(crate) fn default_env_steps(env: EnvKind) -> u64 {
     crate::config::parse(crate::config::default_text(env), "the built-in default").map_or(0, |c| c.train.env_steps)
 }
 
@@ -456,14 +456,102 @@ fn reward_cost_pct(sweep: &SweepData, env: EnvKind, kind: RewardKind, policy: Po
 /// P(reward_PI > reward_qua) lies below 0.5 at a median cost above the limit: the claim is "lower
 /// error *at little reward cost*", and its cost half is then reliably false; otherwise
 /// "inconclusive" with the seeds that would decide the undecided interval.
+/// (The verdict itself decides on [`claims`], which use the same rule.)
+#[cfg(test)]
 pub fn pi_outcome(sweep: &SweepData, env: EnvKind, kind: RewardKind, policy: Policy) -> Outcome {
+    lower_error_claim(sweep, env, kind, policy).outcome
+}
+
+/// The claim of [`pi_outcome`] with the intervals and the cost it is decided on.
+fn lower_error_claim(sweep: &SweepData, env: EnvKind, kind: RewardKind, policy: Policy) -> Claim {
     let e = compare(sweep, env, kind, policy, sse, Better::Lower, "steady_state_error");
     let r = compare(sweep, env, kind, policy, reward, Better::Higher, "episodic_reward");
-    let (Some(ei), Some(ri), Some(cost)) = (e.improvement, r.improvement, reward_cost_pct(sweep, env, kind, policy))
-    else {
-        return Outcome::NotAssessable;
+    let cost = reward_cost_pct(sweep, env, kind, policy);
+    let outcome = match (&e.improvement, &r.improvement, cost) {
+        (Some(ei), Some(ri), Some(c)) => pi_decision(ei, ri, c, e.n.0.min(e.n.1)),
+        _ => Outcome::NotAssessable,
     };
-    pi_decision(&ei, &ri, cost, e.n.0.min(e.n.1))
+    Claim { of: ClaimOf::LowerError(kind), comparisons: [e, r], cost, outcome }
+}
+
+/// Which of the paper's claims a [`Claim`] is.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ClaimOf {
+    /// The method (an integral variant, or IASA) cuts qua's steady-state error at little reward
+    /// cost: [`pi_outcome`].
+    LowerError(RewardKind),
+    /// abs fluctuates more than qua: [`abs_decision`].
+    AbsJerkier,
+    /// The integral variant avoids abs's jerky control: [`smoother_than_abs_decision`].
+    SmootherThanAbs(RewardKind),
+}
+
+impl ClaimOf {
+    /// The claim as the report's Outcome lines state it.
+    pub fn text(&self) -> String {
+        match self {
+            ClaimOf::LowerError(k) => {
+                format!("{} cuts qua's steady-state error at little reward cost", method_label(*k))
+            }
+            ClaimOf::AbsJerkier => "DDPG-abs fluctuates more than DDPG-qua".into(),
+            ClaimOf::SmootherThanAbs(k) => format!("{} avoids DDPG-abs's jerky control", method_label(*k)),
+        }
+    }
+
+    /// A short name for a CSV column or a table header: `pi1 error`, `abs jerk`, `pi1 vs abs`.
+    pub fn key(&self) -> String {
+        match self {
+            ClaimOf::LowerError(k) => format!("{} error", k.name()),
+            ClaimOf::AbsJerkier => "abs jerk".into(),
+            ClaimOf::SmootherThanAbs(k) => format!("{} vs abs", k.name()),
+        }
+    }
+
+    /// What the two comparisons of the claim estimate, in [`Claim::comparisons`]'s order.
+    pub fn metrics(&self) -> [&'static str; 2] {
+        match self {
+            ClaimOf::LowerError(_) => ["P(sse < qua's)", "P(reward > qua's)"],
+            ClaimOf::AbsJerkier => ["P(rate peak after the transient > qua's)", "P(rate total variation > qua's)"],
+            ClaimOf::SmootherThanAbs(_) => {
+                ["P(rate peak after the transient < abs's)", "P(rate total variation < abs's)"]
+            }
+        }
+    }
+}
+
+/// One claim on one model and policy: the two probabilities of improvement it is decided on
+/// (see [`ClaimOf::metrics`]), the median reward cost for the error claims, and the verdict —
+/// exactly what the report's Verdict lines print.
+#[derive(Clone, Debug)]
+pub struct Claim {
+    pub of: ClaimOf,
+    pub comparisons: [Comparison; 2],
+    /// The median reward cost against qua in percent (positive: worse); error claims only.
+    pub cost: Option<f64>,
+    pub outcome: Outcome,
+}
+
+/// Every claim the report decides on `env` and `policy`, in the Verdict section's order: the
+/// error claim of each integral variant (and of IASA when the sweep has its runs), abs against
+/// qua, then each integral variant against abs.
+pub fn claims(sweep: &SweepData, env: EnvKind, policy: Policy) -> Vec<Claim> {
+    let mut out: Vec<Claim> = methods(sweep, env)
+        .into_iter()
+        .filter(|k| k.has_integral() || k.is_iasa())
+        .map(|kind| lower_error_claim(sweep, env, kind, policy))
+        .collect();
+    let comparisons = abs_comparisons(sweep, env, policy);
+    out.push(Claim { of: ClaimOf::AbsJerkier, outcome: abs_decision(&comparisons), comparisons, cost: None });
+    for kind in RewardKind::INTEGRAL {
+        let comparisons = fluctuation_comparisons(sweep, env, kind, RewardKind::Abs, policy, Better::Lower);
+        out.push(Claim {
+            of: ClaimOf::SmootherThanAbs(kind),
+            outcome: smoother_than_abs_decision(&comparisons),
+            comparisons,
+            cost: None,
+        });
+    }
+    out
 }
 
 /// The rule of [`pi_outcome`] on its inputs: the intervals of P(sse_PI < sse_qua) and
@@ -786,85 +874,68 @@ fn verdict(out: &mut String, sweep: &SweepData, env: EnvKind, policy: Policy) ->
             fmt_r(o.metrics.episodic_reward)
         );
     }
-    let candidates: Vec<RewardKind> =
-        methods(sweep, env).into_iter().filter(|k| k.has_integral() || k.is_iasa()).collect();
-    for kind in candidates {
-        let e = compare(sweep, env, kind, policy, sse, Better::Lower, "steady_state_error");
-        let r = compare(sweep, env, kind, policy, reward, Better::Higher, "episodic_reward");
-        let cost = reward_cost_pct(sweep, env, kind, policy);
-        let ipo = match (sweep.optimal_of(env, kind), sweep.optimal_of(env, RewardKind::Qua)) {
-            (Some(p), Some(q)) => format!(
-                "; at the optimum the integral term costs {} (IPO-{} vs IPO-qua)",
-                fmt_pct(cost_pct(p.metrics.episodic_reward, q.metrics.episodic_reward), 3, false),
-                kind.name()
-            ),
-            _ => String::new(),
-        };
-        let outcome = pi_outcome(sweep, env, kind, policy);
-        // IASA against the integral term in the reward, on both metrics.
-        let rival = if kind.is_iasa() {
-            let against = |base: RewardKind| {
-                let e = compare_with(sweep, env, kind, base, policy, sse, Better::Lower, "steady_state_error");
-                let r = compare_with(sweep, env, kind, base, policy, reward, Better::Higher, "episodic_reward");
-                format!(
-                    "P(sse < {b}'s) = {}, P(reward > {b}'s) = {}",
-                    fmt_interval(e.improvement, 2, fmt_p),
-                    fmt_interval(r.improvement, 2, fmt_p),
-                    b = base.name()
-                )
-            };
-            let each: Vec<String> = RewardKind::INTEGRAL.into_iter().map(against).collect();
-            format!("; against the integral term in the reward: {}", each.join("; "))
-        } else {
-            String::new()
-        };
-        let _ = writeln!(
-            out,
-            "- {}: P(sse < qua's) = {}, P(reward > qua's) = {}, median reward cost against qua {} (positive: worse){ipo}{rival} — **{}**.",
-            method_label(kind),
-            fmt_interval(e.improvement, 2, fmt_p),
-            fmt_interval(r.improvement, 2, fmt_p),
-            cost.map_or("—".into(), |c| fmt_pct(c, 2, true)),
-            outcome.text()
-        );
-        outcomes.push((format!("{} cuts qua's steady-state error at little reward cost", method_label(kind)), outcome));
-    }
-    let comparisons = abs_comparisons(sweep, env, policy);
-    let outcome = abs_decision(&comparisons);
-    let [p, t] = comparisons;
-    let ipo = match (sweep.optimal_of(env, RewardKind::Abs), sweep.optimal_of(env, RewardKind::Qua)) {
-        (Some(a), Some(q)) => format!(
-            "; the optimal baselines: peak {:.3} vs {:.3}, total variation {:.3} vs {:.3} {}",
-            a.metrics.rate_peak_after_transient,
-            q.metrics.rate_peak_after_transient,
-            a.metrics.rate_total_variation,
-            q.metrics.rate_total_variation,
-            rate_unit(env)
-        ),
-        _ => String::new(),
-    };
-    let _ = writeln!(
-        out,
-        "- DDPG-abs: P(rate peak after the transient > qua's) = {}, P(rate total variation > qua's) = {}{ipo} — **{}**.",
-        fmt_interval(p.improvement, 2, fmt_p),
-        fmt_interval(t.improvement, 2, fmt_p),
-        outcome.text()
-    );
-    outcomes.push(("DDPG-abs fluctuates more than DDPG-qua".into(), outcome));
-    // The paper's "without the jerky control of abs", per integral variant.
-    for kind in RewardKind::INTEGRAL {
-        let comparisons = fluctuation_comparisons(sweep, env, kind, RewardKind::Abs, policy, Better::Lower);
-        let outcome = smoother_than_abs_decision(&comparisons);
-        let [p, t] = comparisons;
-        let _ = writeln!(
-            out,
-            "- {} against DDPG-abs: P(rate peak after the transient < abs's) = {}, P(rate total variation < abs's) = {} — **{}**.",
-            method_label(kind),
-            fmt_interval(p.improvement, 2, fmt_p),
-            fmt_interval(t.improvement, 2, fmt_p),
-            outcome.text()
-        );
-        outcomes.push((format!("{} avoids DDPG-abs's jerky control", method_label(kind)), outcome));
+    for claim in claims(sweep, env, policy) {
+        let [a, b] = &claim.comparisons;
+        let (pa, pb) = (fmt_interval(a.improvement, 2, fmt_p), fmt_interval(b.improvement, 2, fmt_p));
+        let [ma, mb] = claim.of.metrics();
+        let verdict = claim.outcome.text();
+        match claim.of {
+            ClaimOf::LowerError(kind) => {
+                let ipo = match (sweep.optimal_of(env, kind), sweep.optimal_of(env, RewardKind::Qua)) {
+                    (Some(p), Some(q)) => format!(
+                        "; at the optimum the integral term costs {} (IPO-{} vs IPO-qua)",
+                        fmt_pct(cost_pct(p.metrics.episodic_reward, q.metrics.episodic_reward), 3, false),
+                        kind.name()
+                    ),
+                    _ => String::new(),
+                };
+                // IASA against the integral term in the reward, on both metrics.
+                let rival = if kind.is_iasa() {
+                    let against = |base: RewardKind| {
+                        let e = compare_with(sweep, env, kind, base, policy, sse, Better::Lower, "steady_state_error");
+                        let r = compare_with(sweep, env, kind, base, policy, reward, Better::Higher, "episodic_reward");
+                        format!(
+                            "P(sse < {b}'s) = {}, P(reward > {b}'s) = {}",
+                            fmt_interval(e.improvement, 2, fmt_p),
+                            fmt_interval(r.improvement, 2, fmt_p),
+                            b = base.name()
+                        )
+                    };
+                    let each: Vec<String> = RewardKind::INTEGRAL.into_iter().map(against).collect();
+                    format!("; against the integral term in the reward: {}", each.join("; "))
+                } else {
+                    String::new()
+                };
+                let _ = writeln!(
+                    out,
+                    "- {}: {ma} = {pa}, {mb} = {pb}, median reward cost against qua {} (positive: worse){ipo}{rival} — **{verdict}**.",
+                    method_label(kind),
+                    claim.cost.map_or("—".into(), |c| fmt_pct(c, 2, true)),
+                );
+            }
+            ClaimOf::AbsJerkier => {
+                let ipo = match (sweep.optimal_of(env, RewardKind::Abs), sweep.optimal_of(env, RewardKind::Qua)) {
+                    (Some(a), Some(q)) => format!(
+                        "; the optimal baselines: peak {:.3} vs {:.3}, total variation {:.3} vs {:.3} {}",
+                        a.metrics.rate_peak_after_transient,
+                        q.metrics.rate_peak_after_transient,
+                        a.metrics.rate_total_variation,
+                        q.metrics.rate_total_variation,
+                        rate_unit(env)
+                    ),
+                    _ => String::new(),
+                };
+                let _ = writeln!(out, "- DDPG-abs: {ma} = {pa}, {mb} = {pb}{ipo} — **{verdict}**.");
+            }
+            ClaimOf::SmootherThanAbs(kind) => {
+                let _ = writeln!(
+                    out,
+                    "- {} against DDPG-abs: {ma} = {pa}, {mb} = {pb} — **{verdict}**.",
+                    method_label(kind)
+                );
+            }
+        }
+        outcomes.push((claim.of.text(), claim.outcome));
     }
     out.push('\n');
     outcomes

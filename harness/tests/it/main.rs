@@ -4,6 +4,7 @@
 
 mod common;
 
+mod budgets;
 mod cli;
 mod iasa;
 mod mp;

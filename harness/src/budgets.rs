@@ -1,0 +1,276 @@
+//! `pireward budgets`: the paper's claims as a function of the step budget. The tables of sweeps
+//! at several budgets (seed sets trained in different sessions or on different machines) are
+//! read and checked exactly as `pool` checks them (every `config_hash` recomputed at its row's
+//! budget, one result per seed); the runs of each model and budget are pooled across tables and
+//! each claim is decided on them by the report's own rule (`report::claims`, the same intervals,
+//! drawn from the same named bootstrap streams, as a report of those runs prints). Nothing is
+//! compared across budgets: each budget's verdicts stand on its own runs, and which seeds they
+//! are is listed beside them, since different budgets were often trained on different seeds.
+
+use std::fmt::Write as _;
+use std::fs;
+
+use anyhow::{Context, Result};
+use pireward::{EnvKind, RewardKind};
+
+use crate::cli::BudgetsArgs;
+use crate::pool::{self, AtBudget};
+use crate::report::{self, Claim, ClaimOf};
+use crate::results::{model_title, Policy};
+use crate::stats::Interval;
+
+/// A budget as a multiple of the model's default (`4×`, `1.5×`).
+pub fn multiple_text(budget: u64, default: u64) -> String {
+    if default == 0 {
+        return "—".into();
+    }
+    let m = budget as f64 / default as f64;
+    if (m - m.round()).abs() < 1e-9 {
+        format!("{}×", m.round())
+    } else {
+        format!("{m:.2}×")
+    }
+}
+
+/// One model at one budget with its claims on both policies.
+pub struct Row<'a> {
+    pub at: &'a AtBudget,
+    pub multiple: f64,
+    pub claims: [(Policy, Vec<Claim>); 2],
+}
+
+/// The claims of every model and budget.
+pub fn rows(groups: &[AtBudget]) -> Vec<Row<'_>> {
+    groups
+        .iter()
+        .map(|at| {
+            let default = report::default_env_steps(at.env);
+            Row {
+                at,
+                multiple: if default == 0 { 0.0 } else { at.budget as f64 / default as f64 },
+                claims: [Policy::Final, Policy::Best].map(|p| (p, report::claims(&at.sweep, at.env, p))),
+            }
+        })
+        .collect()
+}
+
+fn fmt_iv(i: &Option<Interval>) -> String {
+    match i {
+        Some(i) => format!("{:.2} [{:.2}, {:.2}]", i.estimate, i.lo, i.hi),
+        None => "—".into(),
+    }
+}
+
+/// The runs per method of one budget, `qua 30, pi2 30`.
+fn runs_text(at: &AtBudget) -> String {
+    let parts: Vec<String> = RewardKind::METHODS
+        .into_iter()
+        .filter_map(|k| {
+            let runs = at.sweep.runs_of(at.env, k);
+            (!runs.is_empty()).then(|| {
+                let seeds: Vec<u64> = runs.iter().map(|r| r.seed).collect();
+                format!("{} {} (seeds {})", k.name(), runs.len(), report::seed_list(&seeds))
+            })
+        })
+        .collect();
+    parts.join("; ")
+}
+
+/// One verdict cell: the verdict in a few words, then the first probability (and the cost for
+/// an error claim).
+fn cell(c: &Claim) -> String {
+    if c.outcome == report::Outcome::NotAssessable {
+        return "—".into();
+    }
+    let [a, b] = &c.comparisons;
+    match (c.of, c.cost) {
+        (ClaimOf::LowerError(_), Some(cost)) => {
+            format!("**{}**<br>{}, {cost:+.1} %", c.outcome.short(), fmt_iv(&a.improvement))
+        }
+        _ => format!("**{}**<br>peak {}<br>TV {}", c.outcome.short(), fmt_iv(&a.improvement), fmt_iv(&b.improvement)),
+    }
+}
+
+/// budgets.md.
+pub fn text(rows: &[Row<'_>], files: &[pool::TableFile], command: &str, figures: &[(EnvKind, String)]) -> String {
+    let mut o = String::new();
+    let _ = writeln!(o, "# The claims at each step budget\n");
+    let _ = writeln!(
+        o,
+        "Written by `{command}`; every number below is computed from the `table.csv` files listed here. Nothing here is written by hand. Each budget's runs are pooled across the tables (a seed in two tables must have one result, and is counted once), and each claim is decided on them by the rule of `pireward reproduce`'s Verdict section:\n"
+    );
+    let _ = writeln!(
+        o,
+        "- a PI variant's \"lower error at little reward cost\" is **reproduced** when the 95 % interval of P(sse_PI < sse_qua) lies above 0.5 and its median episodic reward is within {} % of qua's; **contradicted** when that interval lies below 0.5, **contradicted on the cost** when the interval of P(reward_PI > reward_qua) lies below 0.5 at a median cost above the limit; otherwise **inconclusive**;",
+        report::COST_LIMIT_PCT
+    );
+    let _ = writeln!(o, "- \"abs fluctuates more than qua\" is reproduced when both intervals of P(abs > qua) on the rate's peak after the transient and its total variation lie above 0.5, contradicted when both lie below;");
+    let _ = writeln!(o, "- a PI variant \"avoids abs's jerky control\" is reproduced (smoother) when neither interval of P(PI < abs) lies below 0.5 and at least one above, contradicted (jerkier) when neither lies above and at least one below.\n");
+    let _ = writeln!(
+        o,
+        "Each cell gives the verdict and the probabilities it is decided on with their 95 % intervals: for an error claim P(sse < qua's) and the median reward cost against qua (positive: worse; `budgets.csv` has P(reward > qua's) too); for abs against qua P(abs > qua) on the rate's peak after the transient and its total variation (TV); for a PI variant against abs P(PI < abs) on both. The verdicts of different budgets rest on different runs, often on different seeds: the seeds are listed with each budget.\n"
+    );
+    let _ = writeln!(o, "- Tables:");
+    for f in files {
+        let _ = writeln!(o, "  - `{}`: {} runs, {} optimum rows", f.path.display(), f.runs, f.optimal);
+    }
+    o.push('\n');
+    let mut envs: Vec<EnvKind> = rows.iter().map(|r| r.at.env).collect();
+    envs.dedup();
+    for env in envs {
+        let of: Vec<&Row> = rows.iter().filter(|r| r.at.env == env).collect();
+        let _ = writeln!(o, "## {} (default budget {} steps)\n", model_title(env), report::default_env_steps(env));
+        for (i, policy) in [Policy::Final, Policy::Best].into_iter().enumerate() {
+            let _ = writeln!(o, "### {} policies\n", policy.name());
+            // Columns: the claims any budget of this model decides.
+            let mut keys: Vec<ClaimOf> = Vec::new();
+            for r in &of {
+                for c in &r.claims[i].1 {
+                    if c.outcome != report::Outcome::NotAssessable && !keys.contains(&c.of) {
+                        keys.push(c.of);
+                    }
+                }
+            }
+            let header: Vec<String> = keys.iter().map(|k| k.key()).collect();
+            let _ = writeln!(o, "| budget | {} |", header.join(" | "));
+            let _ = writeln!(o, "| --- |{}", " --- |".repeat(keys.len()));
+            for r in &of {
+                let cells: Vec<String> =
+                    keys.iter().map(|k| r.claims[i].1.iter().find(|c| c.of == *k).map_or("—".into(), cell)).collect();
+                let _ = writeln!(
+                    o,
+                    "| {} steps ({}) | {} |",
+                    r.at.budget,
+                    multiple_text(r.at.budget, report::default_env_steps(env)),
+                    cells.join(" | ")
+                );
+            }
+            o.push('\n');
+        }
+        let _ = writeln!(o, "Runs at each budget:\n");
+        for r in &of {
+            let dup = if r.at.duplicates > 0 {
+                format!(" ({} rows in more than one table, counted once)", r.at.duplicates)
+            } else {
+                String::new()
+            };
+            let _ = writeln!(o, "- {} steps: {}{dup}", r.at.budget, runs_text(r.at));
+        }
+        o.push('\n');
+        for (_, file) in figures.iter().filter(|(e, _)| *e == env) {
+            let caption = format!(
+                "{}: final policies at each budget — P(sse_PI < sse_qua), the median reward cost against qua, and P(TV_PI < TV_abs), with 95 % intervals.",
+                model_title(env)
+            );
+            let _ = writeln!(o, "![{caption}](figures/{file})\n\n*{caption}*\n");
+        }
+    }
+    o
+}
+
+/// budgets.csv: one row per model, budget, policy and claim.
+pub fn write_csv(rows: &[Row<'_>], path: &std::path::Path) -> Result<()> {
+    let write = || -> Result<()> {
+        let mut w = csv::Writer::from_path(path)?;
+        w.write_record([
+            "env",
+            "env_steps",
+            "multiple",
+            "policy",
+            "claim",
+            "method",
+            "runs",
+            "base_runs",
+            "metric_1",
+            "p_1",
+            "lo_1",
+            "hi_1",
+            "metric_2",
+            "p_2",
+            "lo_2",
+            "hi_2",
+            "cost_pct",
+            "verdict",
+        ])?;
+        for r in rows {
+            for (policy, claims) in &r.claims {
+                for c in claims {
+                    let method = match c.of {
+                        ClaimOf::LowerError(k) | ClaimOf::SmootherThanAbs(k) => k.name(),
+                        ClaimOf::AbsJerkier => RewardKind::Abs.name(),
+                    };
+                    let [m1, m2] = c.of.metrics();
+                    let iv = |i: &Option<Interval>| match i {
+                        Some(i) => [i.estimate.to_string(), i.lo.to_string(), i.hi.to_string()],
+                        None => [String::new(), String::new(), String::new()],
+                    };
+                    let [p1, l1, h1] = iv(&c.comparisons[0].improvement);
+                    let [p2, l2, h2] = iv(&c.comparisons[1].improvement);
+                    w.write_record([
+                        r.at.env.name().to_string(),
+                        r.at.budget.to_string(),
+                        r.multiple.to_string(),
+                        policy.name().to_string(),
+                        c.of.key(),
+                        method.to_string(),
+                        c.comparisons[0].n.0.to_string(),
+                        c.comparisons[0].n.1.to_string(),
+                        m1.to_string(),
+                        p1,
+                        l1,
+                        h1,
+                        m2.to_string(),
+                        p2,
+                        l2,
+                        h2,
+                        c.cost.map_or(String::new(), |x| x.to_string()),
+                        c.outcome.short().to_string(),
+                    ])?;
+                }
+            }
+        }
+        w.flush()?;
+        Ok(())
+    };
+    write().with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// `pireward budgets`.
+pub fn run(args: &BudgetsArgs) -> Result<()> {
+    let (files, groups) = pool::load_by_budget(&args.tables, &args.set)?;
+    let rows = rows(&groups);
+    fs::create_dir_all(&args.out).with_context(|| format!("cannot create {}", args.out.display()))?;
+    let figures_dir = args.out.join("figures");
+    fs::create_dir_all(&figures_dir).with_context(|| format!("cannot create {}", figures_dir.display()))?;
+    let mut envs: Vec<EnvKind> = rows.iter().map(|r| r.at.env).collect();
+    envs.dedup();
+    let mut figures = Vec::new();
+    for env in envs {
+        let file = format!("budgets_{}.svg", env.name());
+        let of: Vec<&Row> = rows.iter().filter(|r| r.at.env == env).collect();
+        crate::figures::budget_chart(&figures_dir.join(&file), env, &of)?;
+        figures.push((env, file));
+    }
+    let csv = args.out.join("budgets.csv");
+    write_csv(&rows, &csv)?;
+    let md = args.out.join("budgets.md");
+    fs::write(&md, text(&rows, &files, &args.command_line(), &figures))
+        .with_context(|| format!("cannot write {}", md.display()))?;
+    for r in &rows {
+        let finals: Vec<String> = r.claims[0]
+            .1
+            .iter()
+            .filter(|c| c.outcome != report::Outcome::NotAssessable)
+            .map(|c| format!("{} {}", c.of.key(), c.outcome.short()))
+            .collect();
+        println!(
+            "{} {} steps ({}): {}",
+            r.at.env.name(),
+            r.at.budget,
+            multiple_text(r.at.budget, report::default_env_steps(r.at.env)),
+            finals.join(", ")
+        );
+    }
+    println!("→ {} and {}", md.display(), csv.display());
+    Ok(())
+}
