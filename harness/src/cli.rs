@@ -445,10 +445,15 @@ pub struct PoolArgs {
 impl PoolArgs {
     /// The command as the report names it.
     pub fn command_line(&self) -> String {
-        let tables: Vec<String> = self.tables.iter().map(|t| t.display().to_string()).collect();
-        let sets: String = self.set.iter().map(|s| format!(" --set {s}")).collect();
-        format!("pireward pool {}{sets} --out {}", tables.join(" "), self.out.display())
+        tables_command("pool", &self.tables, &self.set, &self.out)
     }
+}
+
+/// `pireward <command> TABLES [--set …] --out DIR`, as `pool` and `budgets` name themselves.
+fn tables_command(command: &str, tables: &[PathBuf], set: &[String], out: &std::path::Path) -> String {
+    let tables: Vec<String> = tables.iter().map(|t| t.display().to_string()).collect();
+    let sets: String = set.iter().map(|s| format!(" --set {s}")).collect();
+    format!("pireward {command} {}{sets} --out {}", tables.join(" "), out.display())
 }
 
 /// Flags of `pireward budgets`.
@@ -466,11 +471,9 @@ pub struct BudgetsArgs {
 }
 
 impl BudgetsArgs {
-    /// The command as the report names it.
+    /// The command as budgets.md names it.
     pub fn command_line(&self) -> String {
-        let tables: Vec<String> = self.tables.iter().map(|t| t.display().to_string()).collect();
-        let sets: String = self.set.iter().map(|s| format!(" --set {s}")).collect();
-        format!("pireward budgets {}{sets} --out {}", tables.join(" "), self.out.display())
+        tables_command("budgets", &self.tables, &self.set, &self.out)
     }
 }
 
