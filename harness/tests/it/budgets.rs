@@ -103,6 +103,7 @@ fn every_budget_gives_the_verdicts_of_its_committed_report() {
         "default_pooled",
         "acc_160k_30_seeds",
         "acc_320k_pooled",
+        "acc_480k_seeds_110_129",
         "acc_640k_pooled",
         "lane_150k_pooled",
         "lane_200k_pooled",
@@ -114,15 +115,16 @@ fn every_budget_gives_the_verdicts_of_its_committed_report() {
         ("lane", "50000", "default_pooled"),
         ("acc", "160000", "acc_160k_30_seeds"),
         ("acc", "320000", "acc_320k_pooled"),
+        ("acc", "480000", "acc_480k_seeds_110_129"),
         ("acc", "640000", "acc_640k_pooled"),
         ("lane", "150000", "lane_150k_pooled"),
         ("lane", "200000", "lane_200k_pooled"),
     ] {
         checked += check_against(&rows, env, steps, &results(name).join("report.md"), name != "acc_160k_30_seeds");
     }
-    // On each policy: five claims, six where IASA ran (ACC 1× and 4×, lane 1× and 4×), and the
-    // three that ACC 2×'s older report states.
-    assert_eq!(checked, 2 * (6 + 6 + 3 + 6 + 5 + 5 + 6));
+    // On each policy: five claims, six where IASA ran (ACC 1× and 4×, lane 1× and 4×), the
+    // three that ACC 2×'s older report states, and ACC 6×'s one (only qua and pi2 ran).
+    assert_eq!(checked, 2 * (6 + 6 + 3 + 6 + 1 + 5 + 5 + 6));
     // The multiple of the default, and the numbers behind a verdict.
     let pi2 = rows
         .iter()
@@ -168,4 +170,31 @@ fn pool_points_to_budgets_and_other_settings_are_refused() {
     refused(&["budgets", &a, &utd, "--out", &out], &["lane_utd_4/table.csv: line", "--set"]);
     refused(&["budgets", "--out", &out], &["TABLE.csv"]);
     let _ = fs::remove_dir_all(&dir);
+}
+
+/// docs/results/budgets/ is what `pireward budgets` writes today from the committed tables its
+/// first lines name (the command is on line 3): budgets.csv byte for byte, budgets.md from its
+/// first model section on (the lines before name the tables' paths as given).
+#[test]
+fn the_committed_budget_tables_are_what_budgets_writes_today() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let dir = root.join("docs/results/budgets");
+    let committed = fs::read_to_string(dir.join("budgets.md")).unwrap();
+    let command = committed.lines().nth(2).and_then(|l| l.split('`').nth(1)).expect("the command on line 3");
+    let words: Vec<&str> = command.split_whitespace().collect();
+    let out_at = words.iter().position(|w| *w == "--out").expect("--out");
+    let names: Vec<String> = words[2..out_at]
+        .iter()
+        .map(|t| t.strip_prefix("docs/results/").and_then(|t| t.strip_suffix("/table.csv")).unwrap().to_string())
+        .collect();
+    assert!(names.len() >= 7, "{names:?}");
+    let refs: Vec<&str> = names.iter().map(String::as_str).collect();
+    let scratch_dir = scratch("budgets-committed");
+    budgets(&refs, &scratch_dir);
+    let today = fs::read_to_string(scratch_dir.join("budgets.md")).unwrap();
+    let body = |t: &str| t.split_once("\n## ").map(|(_, b)| b.to_string());
+    assert!(body(&today).is_some());
+    assert_eq!(body(&today), body(&committed));
+    assert_eq!(fs::read(scratch_dir.join("budgets.csv")).unwrap(), fs::read(dir.join("budgets.csv")).unwrap());
+    let _ = fs::remove_dir_all(&scratch_dir);
 }
