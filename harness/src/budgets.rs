@@ -6,6 +6,8 @@
 //! drawn from the same named bootstrap streams, as a report of those runs prints). Nothing is
 //! compared across budgets: each budget's verdicts stand on its own runs, and which seeds they
 //! are is listed beside them, since different budgets were often trained on different seeds.
+//! Beside the verdicts, a descriptive table of how far each method's final policies slipped from
+//! their best evaluation at each budget (slips.csv has each run's value).
 
 use std::fmt::Write as _;
 use std::fs;
@@ -17,7 +19,7 @@ use crate::cli::BudgetsArgs;
 use crate::pool::{self, AtBudget};
 use crate::report::{self, Claim, ClaimOf};
 use crate::results::{model_title, Policy};
-use crate::stats::Interval;
+use crate::stats::{self, Interval};
 
 /// A budget as a multiple of the model's default (`4×`, `1.5×`).
 pub fn multiple_text(budget: u64, default: u64) -> String {
@@ -37,6 +39,59 @@ pub struct Row<'a> {
     pub at: &'a AtBudget,
     pub multiple: f64,
     pub claims: [(Policy, Vec<Claim>); 2],
+    /// How far each method's final policies fell below its best, methods in `reproduce`'s order.
+    pub slips: Vec<Slip>,
+}
+
+/// Runs whose final policy fell more than this far below its best evaluation [%] are counted.
+pub const SLIP_COUNT_PCT: f64 = 10.0;
+
+/// How far one method's final policies fell below their best evaluations at one budget: per
+/// run `100 · (best − final) / |best|` of the evaluated episodic reward (≥ 0, since the best
+/// evaluation is at least the last one). Descriptive: which method's final policies slipped is
+/// what moved the cost half of ACC's pi2 claim from one seed set to the next (docs/recipe.md).
+#[derive(Clone, Debug)]
+pub struct Slip {
+    pub method: RewardKind,
+    /// Runs with a best evaluation.
+    pub runs: usize,
+    /// The median slip [%] with its 95 % bootstrap interval.
+    pub median: Option<Interval>,
+    /// Runs that slipped more than [`SLIP_COUNT_PCT`].
+    pub over: usize,
+}
+
+/// Each run's slip [%] (final against best evaluated episodic reward), in seed order; runs
+/// without a best evaluation are left out.
+pub fn slip_pcts(at: &AtBudget, method: RewardKind) -> Vec<f64> {
+    at.sweep
+        .runs_of(at.env, method)
+        .iter()
+        .filter_map(|r| {
+            let best = r.summary.best?.episodic_reward;
+            let last = r.summary.metrics.episodic_reward;
+            (best != 0.0).then(|| 100.0 * (best - last) / best.abs())
+        })
+        .collect()
+}
+
+/// The slips of every method with runs at this budget.
+fn slips(at: &AtBudget) -> Vec<Slip> {
+    RewardKind::METHODS
+        .into_iter()
+        .filter_map(|method| {
+            let xs = slip_pcts(at, method);
+            (!xs.is_empty()).then(|| {
+                let label = format!("{}/budget{}/{}/slip/median", at.env.name(), at.budget, method.name());
+                Slip {
+                    method,
+                    runs: xs.len(),
+                    median: stats::interval_of(&xs, stats::median, report::REPS, &label),
+                    over: xs.iter().filter(|&&x| x > SLIP_COUNT_PCT).count(),
+                }
+            })
+        })
+        .collect()
 }
 
 /// The claims of every model and budget.
@@ -49,6 +104,7 @@ pub fn rows(groups: &[AtBudget]) -> Vec<Row<'_>> {
                 at,
                 multiple: if default == 0 { 0.0 } else { at.budget as f64 / default as f64 },
                 claims: [Policy::Final, Policy::Best].map(|p| (p, report::claims(&at.sweep, at.env, p))),
+                slips: slips(at),
             }
         })
         .collect()
@@ -157,6 +213,7 @@ pub fn text(rows: &[Row<'_>], files: &[pool::TableFile], command: &str, figures:
             let _ = writeln!(o, "- {} steps: {}{dup}", r.at.budget, runs_text(r.at));
         }
         o.push('\n');
+        slip_table(&mut o, &of);
         for (_, file) in figures.iter().filter(|(e, _)| *e == env) {
             let caption = format!(
                 "{}: final policies at each budget — P(sse_PI < sse_qua), the median reward cost against qua, and P(TV_PI < TV_abs), with 95 % intervals.",
@@ -166,6 +223,98 @@ pub fn text(rows: &[Row<'_>], files: &[pool::TableFile], command: &str, figures:
         }
     }
     o
+}
+
+/// The slip table of one model: a row per budget, a column per method.
+fn slip_table(o: &mut String, of: &[&Row<'_>]) {
+    let mut methods: Vec<RewardKind> = Vec::new();
+    for m in RewardKind::METHODS {
+        if of.iter().any(|r| r.slips.iter().any(|s| s.method == m)) {
+            methods.push(m);
+        }
+    }
+    if methods.is_empty() {
+        return;
+    }
+    let _ = writeln!(
+        o,
+        "### How far the final policies slipped from their best
+"
+    );
+    let _ = writeln!(
+        o,
+        "Per run, the final policy's evaluated episodic reward against the run's best evaluation, `100 · (best − final) / |best|` (0 when the last evaluation was the best). Each cell: the median over the runs with its 95 % interval, then how many runs slipped by more than {SLIP_COUNT_PCT} %. Descriptive, no claim rests on it: the cost half of an error claim compares final policies, so it moves with whichever method's final policies slipped further on a seed set. `slips.csv` has each run's value.\n"
+    );
+    let names: Vec<&str> = methods.iter().map(|m| m.name()).collect();
+    let _ = writeln!(o, "| budget | {} |", names.join(" | "));
+    let _ = writeln!(o, "| --- |{}", " --- |".repeat(methods.len()));
+    for r in of {
+        let cells: Vec<String> = methods
+            .iter()
+            .map(|m| match r.slips.iter().find(|s| s.method == *m) {
+                Some(s) => format!("{}<br>{} of {} over {SLIP_COUNT_PCT} %", fmt_pct_iv(&s.median), s.over, s.runs),
+                None => "—".into(),
+            })
+            .collect();
+        let _ = writeln!(
+            o,
+            "| {} steps ({}) | {} |",
+            r.at.budget,
+            multiple_text(r.at.budget, report::default_env_steps(r.at.env)),
+            cells.join(" | ")
+        );
+    }
+    o.push('\n');
+}
+
+fn fmt_pct_iv(i: &Option<Interval>) -> String {
+    match i {
+        Some(i) => format!("{:.1} % [{:.1}, {:.1}]", i.estimate, i.lo, i.hi),
+        None => "—".into(),
+    }
+}
+
+/// slips.csv: one row per run, its final and best evaluated episodic reward and its slip.
+pub fn write_slips_csv(rows: &[Row<'_>], path: &std::path::Path) -> Result<()> {
+    let write = || -> Result<()> {
+        let mut w = csv::Writer::from_path(path)?;
+        w.write_record([
+            "env",
+            "env_steps",
+            "method",
+            "seed",
+            "final_episodic_reward",
+            "best_episodic_reward",
+            "best_episode",
+            "slip_pct",
+        ])?;
+        for r in rows {
+            for m in RewardKind::METHODS {
+                for run in r.at.sweep.runs_of(r.at.env, m) {
+                    let Some(best) = run.summary.best else { continue };
+                    let last = run.summary.metrics.episodic_reward;
+                    let slip = if best.episodic_reward == 0.0 {
+                        String::new()
+                    } else {
+                        (100.0 * (best.episodic_reward - last) / best.episodic_reward.abs()).to_string()
+                    };
+                    w.write_record([
+                        r.at.env.name().to_string(),
+                        r.at.budget.to_string(),
+                        m.name().to_string(),
+                        run.seed.to_string(),
+                        last.to_string(),
+                        best.episodic_reward.to_string(),
+                        run.summary.best_episode.map_or(String::new(), |e| e.to_string()),
+                        slip,
+                    ])?;
+                }
+            }
+        }
+        w.flush()?;
+        Ok(())
+    };
+    write().with_context(|| format!("cannot write {}", path.display()))
 }
 
 /// budgets.csv: one row per model, budget, policy and claim.
@@ -253,6 +402,8 @@ pub fn run(args: &BudgetsArgs) -> Result<()> {
     }
     let csv = args.out.join("budgets.csv");
     write_csv(&rows, &csv)?;
+    let slips_csv = args.out.join("slips.csv");
+    write_slips_csv(&rows, &slips_csv)?;
     let md = args.out.join("budgets.md");
     fs::write(&md, text(&rows, &files, &args.command_line(), &figures))
         .with_context(|| format!("cannot write {}", md.display()))?;
@@ -271,6 +422,6 @@ pub fn run(args: &BudgetsArgs) -> Result<()> {
             finals.join(", ")
         );
     }
-    println!("→ {} and {}", md.display(), csv.display());
+    println!("→ {}, {} and {}", md.display(), csv.display(), slips_csv.display());
     Ok(())
 }

@@ -462,7 +462,7 @@ pub struct BudgetsArgs {
     /// The table.csv files (written by `reproduce` or `pool`), at any step budgets.
     #[arg(required = true, value_name = "TABLE.csv")]
     pub tables: Vec<PathBuf>,
-    /// Output directory: budgets.md, budgets.csv and figures/budgets_<model>.svg.
+    /// Output directory: budgets.md, budgets.csv, slips.csv and figures/budgets_<model>.svg.
     #[arg(long, value_name = "DIR", default_value = "runs/budgets")]
     pub out: PathBuf,
     /// The overrides the runs were trained with, as for `pool --set` (repeatable).

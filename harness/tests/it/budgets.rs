@@ -196,5 +196,51 @@ fn the_committed_budget_tables_are_what_budgets_writes_today() {
     assert!(body(&today).is_some());
     assert_eq!(body(&today), body(&committed));
     assert_eq!(fs::read(scratch_dir.join("budgets.csv")).unwrap(), fs::read(dir.join("budgets.csv")).unwrap());
+    assert_eq!(fs::read(scratch_dir.join("slips.csv")).unwrap(), fs::read(dir.join("slips.csv")).unwrap());
     let _ = fs::remove_dir_all(&scratch_dir);
+}
+
+/// The slip of every run is its table row's `100 · (best − final) / |best|` of the evaluated
+/// episodic reward, never negative, and the slip table's median and count are those of the runs.
+#[test]
+fn the_slips_are_the_tables_final_against_best() {
+    let dir = scratch("budgets-slips");
+    budgets(&["acc_640k_pooled"], &dir);
+    // The committed table: (method, seed) → (final, best) episodic reward.
+    let mut reader = csv::Reader::from_path(results("acc_640k_pooled").join("table.csv")).unwrap();
+    let header = reader.headers().unwrap().clone();
+    let col = |name: &str| header.iter().position(|h| h == name).unwrap();
+    let (m, s, f, b) = (col("method"), col("seed"), col("final_episodic_reward"), col("best_episodic_reward"));
+    let mut table = std::collections::BTreeMap::new();
+    for r in reader.records() {
+        let r = r.unwrap();
+        if let (Ok(last), Ok(best)) = (r[f].parse::<f64>(), r[b].parse::<f64>()) {
+            table.insert((r[m].to_string(), r[s].to_string()), (last, best));
+        }
+    }
+    let mut reader = csv::Reader::from_path(dir.join("slips.csv")).unwrap();
+    let mut per_method: std::collections::BTreeMap<String, Vec<f64>> = Default::default();
+    for r in reader.records() {
+        let r = r.unwrap();
+        let (last, best) = table[&(r[2].to_string(), r[3].to_string())];
+        let slip: f64 = r[7].parse().unwrap();
+        assert_eq!(slip, 100.0 * (best - last) / best.abs(), "{r:?}");
+        assert!(slip >= 0.0, "{r:?}");
+        per_method.entry(r[2].to_string()).or_default().push(slip);
+    }
+    assert_eq!(per_method.values().map(Vec::len).sum::<usize>(), 220);
+    let md = fs::read_to_string(dir.join("budgets.md")).unwrap();
+    let row = md.lines().find(|l| l.starts_with("| 640000 steps") && l.contains(" over 10 %")).expect("the slip row");
+    for (method, mut xs) in per_method {
+        xs.sort_by(f64::total_cmp);
+        let n = xs.len();
+        let median = if n % 2 == 1 { xs[n / 2] } else { 0.5 * (xs[n / 2 - 1] + xs[n / 2]) };
+        let over = xs.iter().filter(|&&x| x > 10.0).count();
+        let cell = format!("{median:.1} % [");
+        assert!(
+            row.contains(&cell) && row.contains(&format!("{over} of {n} over 10 %")),
+            "{method}: {cell} {over}/{n} in {row}"
+        );
+    }
+    let _ = fs::remove_dir_all(&dir);
 }
