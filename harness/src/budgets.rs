@@ -216,7 +216,7 @@ pub fn text(rows: &[Row<'_>], files: &[pool::TableFile], command: &str, figures:
         slip_table(&mut o, &of);
         for (_, file) in figures.iter().filter(|(e, _)| *e == env) {
             let caption = format!(
-                "{}: final policies at each budget — P(sse_PI < sse_qua), the median reward cost against qua, and P(TV_PI < TV_abs), with 95 % intervals.",
+                "{}: final policies at each budget — P(sse_PI < sse_qua), the median reward cost against qua, P(TV_PI < TV_abs), and the median slip of qua's and the PI variants' final policies from their best, with 95 % intervals.",
                 model_title(env)
             );
             let _ = writeln!(o, "![{caption}](figures/{file})\n\n*{caption}*\n");

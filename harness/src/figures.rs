@@ -706,19 +706,22 @@ pub fn write_all(sweep: &SweepData, ablations: &[(EnvKind, Vec<AblationRow>)], d
 }
 
 /// The budget figure of one model (`pireward budgets`): final policies, one column of points per
-/// budget (x: the budget as a multiple of the model's default), three panels — P(sse_PI <
+/// budget (x: the budget as a multiple of the model's default), four panels — P(sse_PI <
 /// sse_qua) with its 95 % interval (line: 0.5), the median reward cost against qua in percent
-/// (dashed: the claim's limit), and P(TV_PI < TV_abs) with its interval (line: 0.5). The methods
-/// sit a little apart within a column so that their intervals do not hide each other.
+/// (dashed: the claim's limit), P(TV_PI < TV_abs) with its interval (line: 0.5), and the median
+/// slip of qua's and the PI variants' final policies from their best (`budgets::Slip`) with its
+/// interval, capped at 60 % with the value written beside. The methods sit a little apart within
+/// a column so that their intervals do not hide each other.
 pub fn budget_chart(path: &Path, env: EnvKind, rows: &[&crate::budgets::Row<'_>]) -> Result<()> {
     use crate::report::ClaimOf;
     let err = |e: &dyn std::fmt::Display| anyhow!("{}: {e}", path.display());
-    let root = SVGBackend::new(path, (900, 900)).into_drawing_area();
+    let root = SVGBackend::new(path, (900, 1160)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| err(&e))?;
     let title = format!("{}: the claims at each step budget (final policies, 95 % intervals)", model_title(env));
     root.draw_text(&title, &("sans-serif", 18).into_text_style(&root), (12, 10)).map_err(|e| err(&e))?;
-    // The methods that have an error claim somewhere, in the report's order.
-    let mut kinds: Vec<RewardKind> = Vec::new();
+    // qua (drawn in the slip panel only), then the methods that have an error claim somewhere,
+    // in the report's order.
+    let mut kinds: Vec<RewardKind> = vec![RewardKind::Qua];
     for r in rows {
         for c in &r.claims[0].1 {
             if let ClaimOf::LowerError(k) = c.of {
@@ -751,7 +754,13 @@ pub fn budget_chart(path: &Path, env: EnvKind, rows: &[&crate::budgets::Row<'_>]
     let mut error_points: Vec<Point> = Vec::new();
     let mut cost_points: Vec<(f64, f64, RewardKind)> = Vec::new();
     let mut tv_points: Vec<Point> = Vec::new();
+    let mut slip_points: Vec<Point> = Vec::new();
     for r in rows {
+        for sl in r.slips.iter().filter(|sl| kinds.contains(&sl.method)) {
+            if let Some(i) = &sl.median {
+                slip_points.push((r.multiple + offset(sl.method), i.estimate, i.lo, i.hi, sl.method));
+            }
+        }
         for c in &r.claims[0].1 {
             match c.of {
                 ClaimOf::LowerError(k) => {
@@ -778,25 +787,30 @@ pub fn budget_chart(path: &Path, env: EnvKind, rows: &[&crate::budgets::Row<'_>]
     let (cmin, cmax) =
         cost_points.iter().fold((0.0f64.min(-limit), limit * 2.0), |(a, b), p| (a.min(p.1), b.max(p.1.min(CAP))));
     let cpad = (cmax - cmin) * 0.08;
+    // Slips of a failed variant (hundreds of percent) are capped the same way.
+    const SLIP_CAP: f64 = 60.0;
+    let smax = slip_points.iter().fold(10.0f64, |a, p| a.max(p.3.min(SLIP_CAP)));
+    let spad = smax * 0.08;
     let body = root.margin(56, 8, 8, 8);
-    let panels = body.split_evenly((3, 1));
+    let panels = body.split_evenly((4, 1));
     let x_label = |v: &f64| format!("{v}×");
     for (pi, area) in panels.iter().enumerate() {
         let (ylo, yhi, desc) = match pi {
             0 => (0.0, 1.0, "P(sse_PI < sse_qua)".to_string()),
             1 => (cmin - cpad, cmax + cpad, format!("median reward cost vs qua [%] (dashed: {limit} %)")),
-            _ => (0.0, 1.0, "P(TV_PI < TV_abs)".to_string()),
+            2 => (0.0, 1.0, "P(TV_PI < TV_abs)".to_string()),
+            _ => (0.0, smax + spad, "median slip of final from best [%]".to_string()),
         };
         let x_range = (xmin - pad)..(xmax + pad);
         let mut chart = ChartBuilder::on(area)
             .margin(6)
-            .x_label_area_size(if pi == 2 { 40 } else { 22 })
+            .x_label_area_size(if pi == 3 { 40 } else { 22 })
             .y_label_area_size(70)
             .build_cartesian_2d(x_range, ylo..yhi)
             .map_err(|e| err(&e))?;
         let mut mesh = chart.configure_mesh();
         mesh.x_labels(12).x_label_formatter(&x_label).y_desc(desc).light_line_style(RGBColor(235, 235, 235));
-        if pi == 2 {
+        if pi == 3 {
             mesh.x_desc("step budget (multiple of the model's default)");
         }
         mesh.draw().map_err(|e| err(&e))?;
@@ -825,6 +839,35 @@ pub fn budget_chart(path: &Path, env: EnvKind, rows: &[&crate::budgets::Row<'_>]
                             .map_err(|e| err(&e))?;
                     } else {
                         chart.draw_series(std::iter::once(Circle::new((x, y), 5, c.filled()))).map_err(|e| err(&e))?;
+                    }
+                }
+            }
+            3 => {
+                for &(x, est, lo, hi, k) in &slip_points {
+                    let c = variant_color(k);
+                    let top = hi.min(SLIP_CAP);
+                    chart
+                        .draw_series(std::iter::once(PathElement::new(
+                            vec![(x, lo.min(SLIP_CAP)), (x, top)],
+                            c.stroke_width(2),
+                        )))
+                        .map_err(|e| err(&e))?;
+                    if est > SLIP_CAP {
+                        chart
+                            .draw_series(std::iter::once(TriangleMarker::new((x, SLIP_CAP), 6, c.filled())))
+                            .map_err(|e| err(&e))?;
+                        let style = ("sans-serif", 12).into_font().color(&c).pos(Pos::new(HPos::Left, VPos::Center));
+                        chart
+                            .draw_series(std::iter::once(Text::new(
+                                format!(" {est:.0} %"),
+                                (x, SLIP_CAP - spad * (0.6 + row(k))),
+                                style,
+                            )))
+                            .map_err(|e| err(&e))?;
+                    } else {
+                        chart
+                            .draw_series(std::iter::once(Circle::new((x, est), 5, c.filled())))
+                            .map_err(|e| err(&e))?;
                     }
                 }
             }
