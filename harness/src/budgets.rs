@@ -59,6 +59,9 @@ pub struct Slip {
     pub median: Option<Interval>,
     /// Runs that slipped more than [`SLIP_COUNT_PCT`].
     pub over: usize,
+    /// For a method other than qua: P(slip < qua's slip) with its 95 % interval (the
+    /// probability that a run of this method slipped less than one of qua's at this budget).
+    pub less_than_qua: Option<Interval>,
 }
 
 /// Each run's slip [%] (final against best evaluated episodic reward), in seed order; runs
@@ -77,17 +80,23 @@ pub fn slip_pcts(at: &AtBudget, method: RewardKind) -> Vec<f64> {
 
 /// The slips of every method with runs at this budget.
 fn slips(at: &AtBudget) -> Vec<Slip> {
+    let qua = slip_pcts(at, RewardKind::Qua);
     RewardKind::METHODS
         .into_iter()
         .filter_map(|method| {
             let xs = slip_pcts(at, method);
             (!xs.is_empty()).then(|| {
-                let label = format!("{}/budget{}/{}/slip/median", at.env.name(), at.budget, method.name());
+                let label = |stat: &str| format!("{}/budget{}/{}/slip/{stat}", at.env.name(), at.budget, method.name());
                 Slip {
                     method,
                     runs: xs.len(),
-                    median: stats::interval_of(&xs, stats::median, report::REPS, &label),
+                    median: stats::interval_of(&xs, stats::median, report::REPS, &label("median")),
                     over: xs.iter().filter(|&&x| x > SLIP_COUNT_PCT).count(),
+                    less_than_qua: if method == RewardKind::Qua || qua.is_empty() {
+                        None
+                    } else {
+                        stats::improvement_interval(&xs, &qua, stats::Better::Lower, report::REPS, &label("vs_qua"))
+                    },
                 }
             })
         })
@@ -243,7 +252,7 @@ fn slip_table(o: &mut String, of: &[&Row<'_>]) {
     );
     let _ = writeln!(
         o,
-        "Per run, the final policy's evaluated episodic reward against the run's best evaluation, `100 · (best − final) / |best|` (0 when the last evaluation was the best). Each cell: the median over the runs with its 95 % interval, then how many runs slipped by more than {SLIP_COUNT_PCT} %. Descriptive, no claim rests on it: the cost half of an error claim compares final policies, so it moves with whichever method's final policies slipped further on a seed set. `slips.csv` has each run's value.\n"
+        "Per run, the final policy's evaluated episodic reward against the run's best evaluation, `100 · (best − final) / |best|` (0 when the last evaluation was the best). Each cell: the median over the runs with its 95 % interval, then how many runs slipped by more than {SLIP_COUNT_PCT} %, and for a method other than qua the probability that one of its runs slipped less than one of qua's, P(< qua's), with its 95 % interval. Descriptive, no claim rests on it: the cost half of an error claim compares final policies, so it moves with whichever method's final policies slipped further on a seed set. `slips.csv` has each run's value.\n"
     );
     let names: Vec<&str> = methods.iter().map(|m| m.name()).collect();
     let _ = writeln!(o, "| budget | {} |", names.join(" | "));
@@ -252,7 +261,13 @@ fn slip_table(o: &mut String, of: &[&Row<'_>]) {
         let cells: Vec<String> = methods
             .iter()
             .map(|m| match r.slips.iter().find(|s| s.method == *m) {
-                Some(s) => format!("{}<br>{} of {} over {SLIP_COUNT_PCT} %", fmt_pct_iv(&s.median), s.over, s.runs),
+                Some(s) => {
+                    let vs = s
+                        .less_than_qua
+                        .as_ref()
+                        .map_or(String::new(), |i| format!("<br>P(< qua's) {}", fmt_iv(&Some(*i))));
+                    format!("{}<br>{} of {} over {SLIP_COUNT_PCT} %{vs}", fmt_pct_iv(&s.median), s.over, s.runs)
+                }
                 None => "—".into(),
             })
             .collect();

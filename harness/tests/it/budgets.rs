@@ -231,6 +231,24 @@ fn the_slips_are_the_tables_final_against_best() {
     assert_eq!(per_method.values().map(Vec::len).sum::<usize>(), 220);
     let md = fs::read_to_string(dir.join("budgets.md")).unwrap();
     let row = md.lines().find(|l| l.starts_with("| 640000 steps") && l.contains(" over 10 %")).expect("the slip row");
+    // P(slip_pi2 < slip_qua): the Mann–Whitney probability, ties counted as one half.
+    let (pi2, qua) = (&per_method["pi2"], &per_method["qua"]);
+    let wins: f64 = pi2
+        .iter()
+        .flat_map(|x| {
+            qua.iter().map(move |y| {
+                if x < y {
+                    1.0
+                } else if x == y {
+                    0.5
+                } else {
+                    0.0
+                }
+            })
+        })
+        .sum();
+    let p = wins / (pi2.len() * qua.len()) as f64;
+    assert!(row.contains(&format!("P(< qua's) {p:.2} [")), "{p} in {row}");
     for (method, mut xs) in per_method {
         xs.sort_by(f64::total_cmp);
         let n = xs.len();
