@@ -18,7 +18,7 @@ use pireward::{EnvKind, RewardKind};
 use crate::cli::BudgetsArgs;
 use crate::pool::{self, AtBudget};
 use crate::report::{self, Claim, ClaimOf};
-use crate::results::{model_title, Policy};
+use crate::results::{model_title, Policy, RunData};
 use crate::stats::{self, Interval};
 
 /// A budget as a multiple of the model's default (`4×`, `1.5×`).
@@ -67,15 +67,14 @@ pub struct Slip {
 /// Each run's slip [%] (final against best evaluated episodic reward), in seed order; runs
 /// without a best evaluation are left out.
 pub fn slip_pcts(at: &AtBudget, method: RewardKind) -> Vec<f64> {
-    at.sweep
-        .runs_of(at.env, method)
-        .iter()
-        .filter_map(|r| {
-            let best = r.summary.best?.episodic_reward;
-            let last = r.summary.metrics.episodic_reward;
-            (best != 0.0).then(|| 100.0 * (best - last) / best.abs())
-        })
-        .collect()
+    at.sweep.runs_of(at.env, method).into_iter().filter_map(slip_pct).collect()
+}
+
+/// One run's slip [%]; `None` without a best evaluation or when its reward is 0.
+fn slip_pct(r: &RunData) -> Option<f64> {
+    let best = r.summary.best?.episodic_reward;
+    let last = r.summary.metrics.episodic_reward;
+    (best != 0.0).then(|| 100.0 * (best - last) / best.abs())
 }
 
 /// The slips of every method with runs at this budget.
@@ -307,18 +306,13 @@ pub fn write_slips_csv(rows: &[Row<'_>], path: &std::path::Path) -> Result<()> {
             for m in RewardKind::METHODS {
                 for run in r.at.sweep.runs_of(r.at.env, m) {
                     let Some(best) = run.summary.best else { continue };
-                    let last = run.summary.metrics.episodic_reward;
-                    let slip = if best.episodic_reward == 0.0 {
-                        String::new()
-                    } else {
-                        (100.0 * (best.episodic_reward - last) / best.episodic_reward.abs()).to_string()
-                    };
+                    let slip = slip_pct(run).map_or(String::new(), |x| x.to_string());
                     w.write_record([
                         r.at.env.name().to_string(),
                         r.at.budget.to_string(),
                         m.name().to_string(),
                         run.seed.to_string(),
-                        last.to_string(),
+                        run.summary.metrics.episodic_reward.to_string(),
                         best.episodic_reward.to_string(),
                         run.summary.best_episode.map_or(String::new(), |e| e.to_string()),
                         slip,
