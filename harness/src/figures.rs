@@ -705,6 +705,29 @@ pub fn write_all(sweep: &SweepData, ablations: &[(EnvKind, Vec<AblationRow>)], d
     Ok(figs)
 }
 
+/// A point at `(x, y)`, or, above `cap`, a triangle on the axis's edge with the value written
+/// beside it at `label_y`.
+fn capped_point<DB: DrawingBackend>(
+    chart: &mut ChartContext<
+        '_,
+        DB,
+        Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>,
+    >,
+    (x, y): (f64, f64),
+    cap: f64,
+    label_y: f64,
+    c: RGBColor,
+) -> std::result::Result<(), DrawingAreaErrorKind<DB::ErrorType>> {
+    if y > cap {
+        chart.draw_series(std::iter::once(TriangleMarker::new((x, cap), 6, c.filled())))?;
+        let style = ("sans-serif", 12).into_font().color(&c).pos(Pos::new(HPos::Left, VPos::Center));
+        chart.draw_series(std::iter::once(Text::new(format!(" {y:.0} %"), (x, label_y), style)))?;
+    } else {
+        chart.draw_series(std::iter::once(Circle::new((x, y), 5, c.filled())))?;
+    }
+    Ok(())
+}
+
 /// The budget figure of one model (`pireward budgets`): final policies, one column of points per
 /// budget (x: the budget as a multiple of the model's default), four panels — P(sse_PI <
 /// sse_qua) with its 95 % interval (line: 0.5), the median reward cost against qua in percent
@@ -824,22 +847,8 @@ pub fn budget_chart(path: &Path, env: EnvKind, rows: &[&crate::budgets::Row<'_>]
                     .draw_series(DashedLineSeries::new(line(limit), 6, 4, BLACK.stroke_width(1)))
                     .map_err(|e| err(&e))?;
                 for &(x, y, k) in &cost_points {
-                    let c = variant_color(k);
-                    if y > CAP {
-                        chart
-                            .draw_series(std::iter::once(TriangleMarker::new((x, CAP), 6, c.filled())))
-                            .map_err(|e| err(&e))?;
-                        let style = ("sans-serif", 12).into_font().color(&c).pos(Pos::new(HPos::Left, VPos::Center));
-                        chart
-                            .draw_series(std::iter::once(Text::new(
-                                format!(" {y:.0} %"),
-                                (x, CAP - cpad * (0.6 + row(k))),
-                                style,
-                            )))
-                            .map_err(|e| err(&e))?;
-                    } else {
-                        chart.draw_series(std::iter::once(Circle::new((x, y), 5, c.filled()))).map_err(|e| err(&e))?;
-                    }
+                    capped_point(&mut chart, (x, y), CAP, CAP - cpad * (0.6 + row(k)), variant_color(k))
+                        .map_err(|e| err(&e))?;
                 }
             }
             3 => {
@@ -852,23 +861,8 @@ pub fn budget_chart(path: &Path, env: EnvKind, rows: &[&crate::budgets::Row<'_>]
                             c.stroke_width(2),
                         )))
                         .map_err(|e| err(&e))?;
-                    if est > SLIP_CAP {
-                        chart
-                            .draw_series(std::iter::once(TriangleMarker::new((x, SLIP_CAP), 6, c.filled())))
-                            .map_err(|e| err(&e))?;
-                        let style = ("sans-serif", 12).into_font().color(&c).pos(Pos::new(HPos::Left, VPos::Center));
-                        chart
-                            .draw_series(std::iter::once(Text::new(
-                                format!(" {est:.0} %"),
-                                (x, SLIP_CAP - spad * (0.6 + row(k))),
-                                style,
-                            )))
-                            .map_err(|e| err(&e))?;
-                    } else {
-                        chart
-                            .draw_series(std::iter::once(Circle::new((x, est), 5, c.filled())))
-                            .map_err(|e| err(&e))?;
-                    }
+                    capped_point(&mut chart, (x, est), SLIP_CAP, SLIP_CAP - spad * (0.6 + row(k)), c)
+                        .map_err(|e| err(&e))?;
                 }
             }
             _ => {
