@@ -251,7 +251,7 @@ fn slip_table(o: &mut String, of: &[&Row<'_>]) {
     );
     let _ = writeln!(
         o,
-        "Per run, the final policy's evaluated episodic reward against the run's best evaluation, `100 · (best − final) / |best|` (0 when the last evaluation was the best). Each cell: the median over the runs with its 95 % interval, then how many runs slipped by more than {SLIP_COUNT_PCT} %, and for a method other than qua the probability that one of its runs slipped less than one of qua's, P(< qua's), with its 95 % interval. Descriptive, no claim rests on it: the cost half of an error claim compares final policies, so it moves with whichever method's final policies slipped further on a seed set. `slips.csv` has each run's value.\n"
+        "Per run, the final policy's evaluated episodic reward against the run's best evaluation, `100 · (best − final) / |best|` (0 when the last evaluation was the best). Each cell: the median over the runs with its 95 % interval, then how many runs slipped by more than {SLIP_COUNT_PCT} %, and for a method other than qua the probability that one of its runs slipped less than one of qua's, P(< qua's), with its 95 % interval. Descriptive, no claim rests on it: the cost half of an error claim compares final policies, so it moves with whichever method's final policies slipped further on a seed set. The best is the maximum over the run's evaluations (one every `train.eval_every_steps`), so the slip grows with the number of evaluations as well: methods compare fairly within a budget, budgets less so. `slips.csv` has each run's value.\n"
     );
     let names: Vec<&str> = methods.iter().map(|m| m.name()).collect();
     let _ = writeln!(o, "| budget | {} |", names.join(" | "));
