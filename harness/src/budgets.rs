@@ -118,9 +118,11 @@ pub fn rows(groups: &[AtBudget]) -> Vec<Row<'_>> {
         .collect()
 }
 
-fn fmt_iv(i: &Option<Interval>) -> String {
+/// `0.84 [0.76, 0.91]`: an interval's estimate and bounds with `decimals` digits, the estimate
+/// followed by `unit` (`10.5 % [5.8, 17.4]`); `—` for none.
+fn fmt_iv(i: &Option<Interval>, decimals: usize, unit: &str) -> String {
     match i {
-        Some(i) => format!("{:.2} [{:.2}, {:.2}]", i.estimate, i.lo, i.hi),
+        Some(i) => format!("{:.d$}{unit} [{:.d$}, {:.d$}]", i.estimate, i.lo, i.hi, d = decimals),
         None => "—".into(),
     }
 }
@@ -149,9 +151,14 @@ fn cell(c: &Claim) -> String {
     let [a, b] = &c.comparisons;
     match (c.of, c.cost) {
         (ClaimOf::LowerError(_), Some(cost)) => {
-            format!("**{}**<br>{}, {cost:+.1} %", c.outcome.short(), fmt_iv(&a.improvement))
+            format!("**{}**<br>{}, {cost:+.1} %", c.outcome.short(), fmt_iv(&a.improvement, 2, ""))
         }
-        _ => format!("**{}**<br>peak {}<br>TV {}", c.outcome.short(), fmt_iv(&a.improvement), fmt_iv(&b.improvement)),
+        _ => format!(
+            "**{}**<br>peak {}<br>TV {}",
+            c.outcome.short(),
+            fmt_iv(&a.improvement, 2, ""),
+            fmt_iv(&b.improvement, 2, "")
+        ),
     }
 }
 
@@ -261,11 +268,11 @@ fn slip_table(o: &mut String, of: &[&Row<'_>]) {
             .iter()
             .map(|m| match r.slips.iter().find(|s| s.method == *m) {
                 Some(s) => {
-                    let vs = s
-                        .less_than_qua
-                        .as_ref()
-                        .map_or(String::new(), |i| format!("<br>P(< qua's) {}", fmt_iv(&Some(*i))));
-                    format!("{}<br>{} of {} over {SLIP_COUNT_PCT} %{vs}", fmt_pct_iv(&s.median), s.over, s.runs)
+                    let vs = match s.less_than_qua {
+                        Some(_) => format!("<br>P(< qua's) {}", fmt_iv(&s.less_than_qua, 2, "")),
+                        None => String::new(),
+                    };
+                    format!("{}<br>{} of {} over {SLIP_COUNT_PCT} %{vs}", fmt_iv(&s.median, 1, " %"), s.over, s.runs)
                 }
                 None => "—".into(),
             })
@@ -279,13 +286,6 @@ fn slip_table(o: &mut String, of: &[&Row<'_>]) {
         );
     }
     o.push('\n');
-}
-
-fn fmt_pct_iv(i: &Option<Interval>) -> String {
-    match i {
-        Some(i) => format!("{:.1} % [{:.1}, {:.1}]", i.estimate, i.lo, i.hi),
-        None => "—".into(),
-    }
 }
 
 /// slips.csv: one row per run, its final and best evaluated episodic reward and its slip.
