@@ -37,10 +37,28 @@ pub fn multiple_text(budget: u64, default: u64) -> String {
 /// One model at one budget with its claims on both policies.
 pub struct Row<'a> {
     pub at: &'a AtBudget,
-    pub multiple: f64,
+    /// The model's default budget in environment steps (its built-in configuration's
+    /// `train.env_steps`), read once per row.
+    pub default_budget: u64,
     pub claims: [(Policy, Vec<Claim>); 2],
     /// How far each method's final policies fell below its best, methods in `reproduce`'s order.
     pub slips: Vec<Slip>,
+}
+
+impl Row<'_> {
+    /// The budget as a multiple of the model's default (0 if the default were 0).
+    pub fn multiple(&self) -> f64 {
+        if self.default_budget == 0 {
+            0.0
+        } else {
+            self.at.budget as f64 / self.default_budget as f64
+        }
+    }
+
+    /// The budget as a multiple of the model's default, as the tables print it (`4×`).
+    pub fn multiple_text(&self) -> String {
+        multiple_text(self.at.budget, self.default_budget)
+    }
 }
 
 /// Runs whose final policy fell more than this far below its best evaluation [%] are counted.
@@ -106,14 +124,11 @@ fn slips(at: &AtBudget) -> Vec<Slip> {
 pub fn rows(groups: &[AtBudget]) -> Vec<Row<'_>> {
     groups
         .iter()
-        .map(|at| {
-            let default = report::default_env_steps(at.env);
-            Row {
-                at,
-                multiple: if default == 0 { 0.0 } else { at.budget as f64 / default as f64 },
-                claims: [Policy::Final, Policy::Best].map(|p| (p, report::claims(&at.sweep, at.env, p))),
-                slips: slips(at),
-            }
+        .map(|at| Row {
+            at,
+            default_budget: report::default_env_steps(at.env),
+            claims: [Policy::Final, Policy::Best].map(|p| (p, report::claims(&at.sweep, at.env, p))),
+            slips: slips(at),
         })
         .collect()
 }
@@ -190,7 +205,7 @@ pub fn text(rows: &[Row<'_>], files: &[pool::TableFile], command: &str, figures:
     envs.dedup();
     for env in envs {
         let of: Vec<&Row> = rows.iter().filter(|r| r.at.env == env).collect();
-        let _ = writeln!(o, "## {} (default budget {} steps)\n", model_title(env), report::default_env_steps(env));
+        let _ = writeln!(o, "## {} (default budget {} steps)\n", model_title(env), of[0].default_budget);
         for (i, policy) in [Policy::Final, Policy::Best].into_iter().enumerate() {
             let _ = writeln!(o, "### {} policies\n", policy.name());
             // Columns: the claims any budget of this model decides.
@@ -208,13 +223,7 @@ pub fn text(rows: &[Row<'_>], files: &[pool::TableFile], command: &str, figures:
             for r in &of {
                 let cells: Vec<String> =
                     keys.iter().map(|k| r.claims[i].1.iter().find(|c| c.of == *k).map_or("—".into(), cell)).collect();
-                let _ = writeln!(
-                    o,
-                    "| {} steps ({}) | {} |",
-                    r.at.budget,
-                    multiple_text(r.at.budget, report::default_env_steps(env)),
-                    cells.join(" | ")
-                );
+                let _ = writeln!(o, "| {} steps ({}) | {} |", r.at.budget, r.multiple_text(), cells.join(" | "));
             }
             o.push('\n');
         }
@@ -277,13 +286,7 @@ fn slip_table(o: &mut String, of: &[&Row<'_>]) {
                 None => "—".into(),
             })
             .collect();
-        let _ = writeln!(
-            o,
-            "| {} steps ({}) | {} |",
-            r.at.budget,
-            multiple_text(r.at.budget, report::default_env_steps(r.at.env)),
-            cells.join(" | ")
-        );
+        let _ = writeln!(o, "| {} steps ({}) | {} |", r.at.budget, r.multiple_text(), cells.join(" | "));
     }
     o.push('\n');
 }
@@ -367,7 +370,7 @@ pub fn write_csv(rows: &[Row<'_>], path: &std::path::Path) -> Result<()> {
                     w.write_record([
                         r.at.env.name().to_string(),
                         r.at.budget.to_string(),
-                        r.multiple.to_string(),
+                        r.multiple().to_string(),
                         policy.name().to_string(),
                         c.of.key(),
                         method.to_string(),
@@ -423,13 +426,7 @@ pub fn run(args: &BudgetsArgs) -> Result<()> {
             .filter(|c| c.outcome != report::Outcome::NotAssessable)
             .map(|c| format!("{} {}", c.of.key(), c.outcome.short()))
             .collect();
-        println!(
-            "{} {} steps ({}): {}",
-            r.at.env.name(),
-            r.at.budget,
-            multiple_text(r.at.budget, report::default_env_steps(r.at.env)),
-            finals.join(", ")
-        );
+        println!("{} {} steps ({}): {}", r.at.env.name(), r.at.budget, r.multiple_text(), finals.join(", "));
     }
     println!("→ {}, {} and {}", md.display(), csv.display(), slips_csv.display());
     Ok(())

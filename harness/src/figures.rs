@@ -760,7 +760,7 @@ pub fn budget_chart(path: &Path, env: EnvKind, rows: &[&crate::budgets::Row<'_>]
         root.draw_text(&format!("● {}", method_label(*k)), &style, (x, 36)).map_err(|e| err(&e))?;
         x += 150;
     }
-    let xs: Vec<f64> = rows.iter().map(|r| r.multiple).collect();
+    let xs: Vec<f64> = rows.iter().map(|r| r.multiple()).collect();
     let (xmin, xmax) = xs.iter().fold((f64::INFINITY, 0.0f64), |(a, b), v| (a.min(*v), b.max(*v)));
     let (xmin, xmax) = if xmin.is_finite() { (xmin, xmax) } else { (0.0, 1.0) };
     let pad = ((xmax - xmin) * 0.08).max(0.3);
@@ -781,22 +781,22 @@ pub fn budget_chart(path: &Path, env: EnvKind, rows: &[&crate::budgets::Row<'_>]
     for r in rows {
         for sl in r.slips.iter().filter(|sl| kinds.contains(&sl.method)) {
             if let Some(i) = &sl.median {
-                slip_points.push((r.multiple + offset(sl.method), i.estimate, i.lo, i.hi, sl.method));
+                slip_points.push((r.multiple() + offset(sl.method), i.estimate, i.lo, i.hi, sl.method));
             }
         }
         for c in &r.claims[0].1 {
             match c.of {
                 ClaimOf::LowerError(k) => {
                     if let Some(i) = &c.comparisons[0].improvement {
-                        error_points.push((r.multiple + offset(k), i.estimate, i.lo, i.hi, k));
+                        error_points.push((r.multiple() + offset(k), i.estimate, i.lo, i.hi, k));
                     }
                     if let (Some(cost), true) = (c.cost, c.outcome != crate::report::Outcome::NotAssessable) {
-                        cost_points.push((r.multiple + offset(k), cost, k));
+                        cost_points.push((r.multiple() + offset(k), cost, k));
                     }
                 }
                 ClaimOf::SmootherThanAbs(k) => {
                     if let Some(i) = &c.comparisons[1].improvement {
-                        tv_points.push((r.multiple + offset(k), i.estimate, i.lo, i.hi, k));
+                        tv_points.push((r.multiple() + offset(k), i.estimate, i.lo, i.hi, k));
                     }
                 }
                 ClaimOf::AbsJerkier => {}
