@@ -64,7 +64,21 @@ pub fn parse(text: &str, origin: &str) -> Result<Config> {
 }
 
 fn parse_toml(text: &str, origin: &str) -> Result<toml::Value> {
-    text.parse::<toml::Value>().map_err(|e| anyhow!("{origin}: not valid TOML: {}", e.message()))
+    text.parse::<toml::Value>().map_err(|e| {
+        let at = e.span().map_or(String::new(), |s| {
+            let (line, column) = line_column(text, s.start);
+            format!(" line {line}, column {column}:")
+        });
+        let message: Vec<&str> = e.message().lines().map(str::trim).filter(|l| !l.is_empty()).collect();
+        anyhow!("{origin}:{at} not valid TOML: {}", message.join("; "))
+    })
+}
+
+/// The 1-based line and column (in characters) of byte `offset` of `text`.
+fn line_column(text: &str, offset: usize) -> (usize, usize) {
+    let before = text.get(..offset).unwrap_or(text);
+    let line_start = before.rfind('\n').map_or(0, |i| i + 1);
+    (before.matches('\n').count() + 1, before[line_start..].chars().count() + 1)
 }
 
 fn from_value(value: toml::Value, origin: &str) -> Result<Config> {
@@ -234,6 +248,19 @@ mod tests {
             "{e}"
         );
         let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// A file that is not TOML is refused with the line and column of the fault, its message on
+    /// one line; the column counts characters, not bytes.
+    #[test]
+    fn a_toml_syntax_error_names_its_line_and_column() {
+        let e = parse("env = \"acc\"\n# é\n[ddpg\nactor_lr = 1\n", "my.toml").unwrap_err().to_string();
+        assert!(e.starts_with("my.toml: line 3, column 6: not valid TOML: "), "{e}");
+        assert!(!e.contains('\n'), "{e}");
+        assert_eq!(line_column("ab\ncé\nd", 0), (1, 1));
+        assert_eq!(line_column("ab\ncé\nd", 3), (2, 1));
+        assert_eq!(line_column("ab\ncé\nd", 6), (2, 3));
+        assert_eq!(line_column("ab\ncé\nd", 7), (3, 1));
     }
 
     /// A run directory's config.toml omits sections at their defaults; `--set` on it still
