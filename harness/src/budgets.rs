@@ -21,19 +21,6 @@ use crate::report::{self, Claim, ClaimOf};
 use crate::results::{model_title, Policy, RunData};
 use crate::stats::{self, Interval};
 
-/// A budget as a multiple of the model's default (`4×`, `1.5×`).
-pub fn multiple_text(budget: u64, default: u64) -> String {
-    if default == 0 {
-        return "—".into();
-    }
-    let m = budget as f64 / default as f64;
-    if (m - m.round()).abs() < 1e-9 {
-        format!("{}×", m.round())
-    } else {
-        format!("{m:.2}×")
-    }
-}
-
 /// One model at one budget with its claims on both policies.
 pub struct Row<'a> {
     pub at: &'a AtBudget,
@@ -55,9 +42,23 @@ impl Row<'_> {
         }
     }
 
-    /// The budget as a multiple of the model's default, as the tables print it (`4×`).
+    /// The budget as a multiple of the model's default, as the tables print it (`4×`, `1.5×`;
+    /// `—` without a default).
     pub fn multiple_text(&self) -> String {
-        multiple_text(self.at.budget, self.default_budget)
+        if self.default_budget == 0 {
+            return "—".into();
+        }
+        let m = self.multiple();
+        if (m - m.round()).abs() < 1e-9 {
+            format!("{}×", m.round())
+        } else {
+            format!("{m:.2}×")
+        }
+    }
+
+    /// The row's budget as the tables and the summary line name it: `320000 steps (4×)`.
+    pub fn budget_label(&self) -> String {
+        format!("{} steps ({})", self.at.budget, self.multiple_text())
     }
 }
 
@@ -223,7 +224,7 @@ pub fn text(rows: &[Row<'_>], files: &[pool::TableFile], command: &str, figures:
             for r in &of {
                 let cells: Vec<String> =
                     keys.iter().map(|k| r.claims[i].1.iter().find(|c| c.of == *k).map_or("—".into(), cell)).collect();
-                let _ = writeln!(o, "| {} steps ({}) | {} |", r.at.budget, r.multiple_text(), cells.join(" | "));
+                let _ = writeln!(o, "| {} | {} |", r.budget_label(), cells.join(" | "));
             }
             o.push('\n');
         }
@@ -286,7 +287,7 @@ fn slip_table(o: &mut String, of: &[&Row<'_>]) {
                 None => "—".into(),
             })
             .collect();
-        let _ = writeln!(o, "| {} steps ({}) | {} |", r.at.budget, r.multiple_text(), cells.join(" | "));
+        let _ = writeln!(o, "| {} | {} |", r.budget_label(), cells.join(" | "));
     }
     o.push('\n');
 }
@@ -426,7 +427,7 @@ pub fn run(args: &BudgetsArgs) -> Result<()> {
             .filter(|c| c.outcome != report::Outcome::NotAssessable)
             .map(|c| format!("{} {}", c.of.key(), c.outcome.short()))
             .collect();
-        println!("{} {} steps ({}): {}", r.at.env.name(), r.at.budget, r.multiple_text(), finals.join(", "));
+        println!("{} {}: {}", r.at.env.name(), r.budget_label(), finals.join(", "));
     }
     println!("→ {}, {} and {}", md.display(), csv.display(), slips_csv.display());
     Ok(())
